@@ -1,0 +1,329 @@
+"""Harmonic balance by alternating frequency/time (AFT) on collocation points.
+
+Turns any :class:`~wm_casadi.model.SymbolicModel` into CasADi Functions of the
+scaled Fourier coefficients ``X`` (and of the speed Omega and the parameters p)
+giving the Galerkin-projected residual ``R`` and its exact Jacobians by AD:
+
+    q(tau) = X0 + sum_h (Xs_h sin h tau + Xc_h cos h tau),   tau = Omega t
+    R0 = 1/(2 pi) int r dtau,  Rs_h = 1/pi int r sin h tau dtau,  Rc_h = 1/pi int r cos h tau dtau
+
+The per-sample physics stays in SX (mapped over the samples); the IDFT and the
+projection are constant matrices in an MX graph around it, the hybrid that
+keeps memory low for large H and N. Small graphs are expanded to SX, which
+evaluates faster.
+
+Coefficient layout: ``X`` is the column-major flattening of the
+(n_dof x n_harm) matrix whose columns are [0, s1, c1, s2, c2, ...]
+(the column 0 is absent when ``mean = False``), so harmonic-major.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, asdict
+
+import casadi as ca
+import numpy as np
+
+from .errors import ConfigError
+from .jenkins import jenkins_march_function
+from .model import SymbolicModel
+
+QUADRATURES = ("uniform", "gauss")
+
+
+@dataclass
+class HBSettings:
+    """Harmonic-balance discretisation.
+
+    Attributes
+    ----------
+    harmonics : int
+        Highest harmonic H (>= 1); harmonics 0..H are balanced.
+    points : int
+        Collocation points N per period (>= 2H + 1); 0 picks ``max(64, 4 (2H + 1))``.
+    quadrature : str
+        ``"uniform"`` (trapezoidal rule on equispaced points; exact for
+        trigonometric polynomials of degree < N) or ``"gauss"`` (N-point
+        Gauss-Legendre on [0, 2 pi], the thesis's choice with 64 points).
+    mean : bool
+        Balance the zeroth harmonic (mean). ``False`` is non-physical: it hides
+        the mean drift of mechanism-like suspensions; only for comparison with
+        the thesis.
+    graph : str
+        ``"auto"`` (expand to SX when small), ``"sx"`` or ``"mx"``.
+    """
+
+    harmonics: int = 1
+    points: int = 0
+    quadrature: str = "uniform"
+    mean: bool = True
+    graph: str = "auto"
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        H = self.harmonics
+        if isinstance(H, bool) or not isinstance(H, int) or H < 1:
+            raise ConfigError(f"hb.harmonics = {H!r}: must be an integer >= 1")
+        if isinstance(self.points, bool) or not isinstance(self.points, int) or self.points < 0:
+            raise ConfigError(f"hb.points = {self.points!r}: must be an integer >= {2 * H + 1} "
+                              "(or 0 for automatic)")
+        if self.points and self.points < 2 * H + 1:
+            raise ConfigError(f"hb.points = {self.points}: must be >= 2*harmonics+1 = {2 * H + 1} "
+                              "(or 0 for automatic)")
+        if self.quadrature not in QUADRATURES:
+            raise ConfigError(f"hb.quadrature = {self.quadrature!r}: must be one of "
+                              + ", ".join(repr(q) for q in QUADRATURES))
+        if not isinstance(self.mean, bool):
+            raise ConfigError(f"hb.mean = {self.mean!r}: must be true or false")
+        if self.graph not in ("auto", "sx", "mx"):
+            raise ConfigError(f"hb.graph = {self.graph!r}: must be one of 'auto', 'sx', 'mx'")
+
+    @property
+    def n_points(self) -> int:
+        return self.points or max(64, 4 * (2 * self.harmonics + 1))
+
+    def to_dict(self):
+        return asdict(self)
+
+
+def quadrature(n: int, kind: str = "uniform"):
+    """Collocation phases and weights on [0, 2 pi).
+
+    Returns
+    -------
+    tau, w : np.ndarray
+        Phases (rad, increasing) and weights (summing to 2 pi).
+    """
+    if kind == "uniform":
+        tau = 2.0 * np.pi * np.arange(n) / n
+        w = np.full(n, 2.0 * np.pi / n)
+    elif kind == "gauss":
+        x, wx = np.polynomial.legendre.leggauss(n)
+        tau = np.pi * (x + 1.0)
+        w = np.pi * wx
+    else:
+        raise ConfigError(f"hb.quadrature = {kind!r}: must be one of 'uniform', 'gauss'")
+    return tau, w
+
+
+def basis(H: int, tau: np.ndarray):
+    """Trigonometric basis and its first two tau-derivatives.
+
+    Returns
+    -------
+    E0, E1, E2 : np.ndarray, shape (2H+1, N)
+        Rows [1, sin tau, cos tau, sin 2tau, cos 2tau, ...] and d/dtau, d2/dtau2.
+    """
+    n = len(tau)
+    E0 = np.zeros((2 * H + 1, n))
+    E1 = np.zeros_like(E0)
+    E2 = np.zeros_like(E0)
+    E0[0] = 1.0
+    for h in range(1, H + 1):
+        s, c = np.sin(h * tau), np.cos(h * tau)
+        E0[2 * h - 1], E0[2 * h] = s, c
+        E1[2 * h - 1], E1[2 * h] = h * c, -h * s
+        E2[2 * h - 1], E2[2 * h] = -h * h * s, -h * h * c
+    return E0, E1, E2
+
+
+def harmonic_labels(H: int, mean: bool = True):
+    """Names of the coefficient columns: ['0', 's1', 'c1', ...]."""
+    lab = ["0"] + [f"{k}{h}" for h in range(1, H + 1) for k in ("s", "c")]
+    return lab if mean else lab[1:]
+
+
+class HarmonicBalance:
+    """Frequency-domain equations of a model: R(X, Omega, p) = 0 with AD Jacobians.
+
+    Parameters
+    ----------
+    model : SymbolicModel
+        Per-sample equations of motion.
+    settings : HBSettings
+        Harmonics, points, quadrature.
+
+    Attributes
+    ----------
+    n_x : int
+        Number of (scaled) unknowns = n_dof * (2H + 1) (minus n_dof without the mean).
+    x_scale : np.ndarray
+        Physical size of one scaled unit of each unknown (m or rad).
+    r_scale : np.ndarray
+        Physical size of one scaled unit of each equation (N or N m).
+    """
+
+    def __init__(self, model: SymbolicModel, settings: HBSettings | None = None):
+        self.model = model
+        self.settings = settings or HBSettings()
+        s = self.settings
+        self.H = s.harmonics
+        self.N = s.n_points
+        self.n_dof = model.n_dof
+        self.n_harm = 2 * self.H + 1 - (0 if s.mean else 1)
+        self.n_x = self.n_dof * self.n_harm
+        self.n_p = int(model.p.numel())
+        self.tau, self.weights = quadrature(self.N, s.quadrature)
+        dof_scale = np.ones(self.n_dof) if model.dof_scale is None else np.asarray(model.dof_scale, float)
+        force_scale = np.ones(self.n_dof) if model.force_scale is None else np.asarray(model.force_scale, float)
+        self.dof_scale = dof_scale
+        self.force_scale = force_scale
+        self.x_scale = np.tile(dof_scale, self.n_harm)
+        self.r_scale = np.tile(force_scale, self.n_harm)
+        self.labels = harmonic_labels(self.H, s.mean)
+        self._sample = model.sample_function()
+        self._hyst = model.hysteresis_function()
+        self._build()
+
+    # ------------------------------------------------------------------ graph
+    def coefficient_matrix(self, x):
+        """Physical coefficients as (n_dof x (2H+1)) matrix (MX/SX/DM or numpy) from scaled x."""
+        if isinstance(x, np.ndarray):
+            Xm = (np.asarray(x, float) * self.x_scale).reshape((self.n_dof, self.n_harm), order="F")
+            if not self.settings.mean:
+                Xm = np.hstack([np.zeros((self.n_dof, 1)), Xm])
+            return Xm
+        Xm = ca.reshape(x * ca.DM(self.x_scale), self.n_dof, self.n_harm)
+        if not self.settings.mean:
+            Xm = ca.horzcat(ca.DM.zeros(self.n_dof, 1), Xm)
+        return Xm
+
+    def signals(self, x, omega, p, tau, weights=None):
+        """Symbolic signals on the phases ``tau`` (time order).
+
+        Returns a dict with q, qd, qdd (n_dof x N), s_h, f_h (n_h x N),
+        r (n_dof x N), F (n_c x N).
+        """
+        m = self.model
+        n = len(tau)
+        E0, E1, E2 = basis(self.H, np.asarray(tau, float))
+        Xm = self.coefficient_matrix(x)
+        Q = ca.mtimes(Xm, ca.DM(E0))
+        Qd = omega * ca.mtimes(Xm, ca.DM(E1))
+        Qdd = omega ** 2 * ca.mtimes(Xm, ca.DM(E2))
+        nh = m.n_hyst
+        if nh:
+            S, KD, MU = self._hyst.map(n)(Q, p)
+            wkey = None if weights is None else tuple(float(v) for v in weights)
+            march = jenkins_march_function(n, wkey)
+            rows = [ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0])) for i in range(nh)]
+            FH = ca.vertcat(*rows)
+        else:
+            S = FH = ca.DM.zeros(0, n)
+        Rs, Fs = self._sample.map(n)(Q, Qd, Qdd, ca.DM(np.asarray(tau, float)).T, omega, p, FH)
+        return {"q": Q, "qd": Qd, "qdd": Qdd, "s_h": S, "f_h": FH, "r": Rs, "F": Fs}
+
+    def _projection(self):
+        tau, w = self.tau, self.weights
+        E0, _, _ = basis(self.H, tau)
+        P = (E0 * w).T / np.pi
+        P[:, 0] /= 2.0
+        if not self.settings.mean:
+            P = P[:, 1:]
+        return P
+
+    def _build(self):
+        x = ca.MX.sym("X", self.n_x)
+        om = ca.MX.sym("Omega")
+        p = ca.MX.sym("p", self.n_p)
+        sig = self.signals(x, om, p, self.tau, None if self.settings.quadrature == "uniform" else self.weights)
+        Rm = ca.mtimes(sig["r"], ca.DM(self._projection()))
+        R = ca.vec(Rm) / ca.DM(self.r_scale)
+        Jx = ca.jacobian(R, x)
+        Jo = ca.jacobian(R, om)
+        Jp = ca.jacobian(R, p)
+        names = ["X", "Omega", "p"]
+        f_R = ca.Function("hb_residual", [x, om, p], [R], names, ["R"])
+        f_J = ca.Function("hb_jacobian", [x, om, p], [R, ca.densify(Jx), ca.densify(Jo)],
+                          names, ["R", "dR_dX", "dR_dOmega"])
+        f_Jp = ca.Function("hb_jacobian_p", [x, om, p], [ca.densify(Jp)], names, ["dR_dp"])
+        graph = self.settings.graph
+        if graph == "auto":
+            graph = "sx" if self.N * (self.n_dof + self.model.n_hyst) <= 4096 else "mx"
+        if graph == "sx":
+            f_R, f_J, f_Jp = f_R.expand(), f_J.expand(), f_Jp.expand()
+        self.graph = graph
+        self.f_residual, self.f_jacobian, self.f_jacobian_p = f_R, f_J, f_Jp
+        self._sym = (x, om, p)
+        self._buf = _Buffered(f_J, [self.n_x, 1, self.n_p], [(self.n_x,), (self.n_x, self.n_x), (self.n_x,)])
+
+    # --------------------------------------------------------------- numerics
+    def residual(self, x, omega, p=None) -> np.ndarray:
+        """Scaled residual R (n_x,) at scaled coefficients x and speed omega (rad/s)."""
+        p = self.model.param_values if p is None else p
+        return np.asarray(self.f_residual(x, omega, p)).ravel()
+
+    def jacobian(self, x, omega, p=None):
+        """(R, dR/dX, dR/dOmega) as numpy arrays (scaled), via a zero-copy buffer.
+
+        The returned arrays are reused by the next call; copy them to keep them.
+        """
+        p = self.model.param_values if p is None else p
+        return self._buf(x, omega, p)
+
+    def jacobian_p(self, x, omega, p=None) -> np.ndarray:
+        """dR/dp (n_x x n_p), scaled residual per physical parameter unit."""
+        p = self.model.param_values if p is None else p
+        return np.asarray(self.f_jacobian_p(x, omega, p))
+
+    def scale(self, X_phys: np.ndarray) -> np.ndarray:
+        """Scaled unknowns from physical coefficients (flattened, same layout)."""
+        return np.asarray(X_phys, float) / self.x_scale
+
+    def unscale(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x, float) * self.x_scale
+
+    def zero(self) -> np.ndarray:
+        return np.zeros(self.n_x)
+
+    def index(self, dof: int, label: str) -> int:
+        """Position in X of coefficient ``label`` ('0', 's1', 'c1', ...) of DOF index ``dof``."""
+        return self.labels.index(label) * self.n_dof + dof
+
+    def sampler(self, n_fine: int = 512):
+        """Function (X, Omega, p) -> q, qd, s_h, f_h, F on ``n_fine`` uniform phases.
+
+        Used for output quantities: the hysteretic forces are re-marched on the
+        fine grid so amplitudes and peaks are not limited by the collocation grid.
+        """
+        key = int(n_fine)
+        cache = self.__dict__.setdefault("_samplers", {})
+        if key not in cache:
+            x, om, p = self._sym
+            tau, _ = quadrature(key, "uniform")
+            sig = self.signals(x, om, p, tau)
+            outs = ["q", "qd", "s_h", "f_h", "F"]
+            cache[key] = ca.Function("hb_sampler", [x, om, p], [sig[k] for k in outs],
+                                     ["X", "Omega", "p"], outs)
+        return cache[key]
+
+    def sample(self, x, omega, p=None, n_fine: int = 512) -> dict:
+        """Numeric signals over one period on ``n_fine`` uniform phases (dict of arrays)."""
+        p = self.model.param_values if p is None else p
+        f = self.sampler(n_fine)
+        res = f(x, omega, p)
+        out = {k: np.asarray(v) for k, v in zip(f.name_out(), res)}
+        out["tau"] = quadrature(n_fine, "uniform")[0]
+        return out
+
+
+class _Buffered:
+    """Evaluate a CasADi Function into preallocated numpy arrays (about 1 us overhead)."""
+
+    def __init__(self, f: ca.Function, in_sizes, out_shapes):
+        self.f = f
+        self.buf, self.trigger = f.buffer()
+        self.args = [np.zeros(n) for n in in_sizes]
+        self.outs = [np.zeros(int(np.prod(s))) for s in out_shapes]
+        self.views = [o.reshape(s, order="F") for o, s in zip(self.outs, out_shapes)]
+        for i, a in enumerate(self.args):
+            self.buf.set_arg(i, memoryview(a))
+        for i, o in enumerate(self.outs):
+            self.buf.set_res(i, memoryview(o))
+
+    def __call__(self, *args):
+        for a, v in zip(self.args, args):
+            a[:] = np.ravel(v)
+        self.trigger()
+        return self.views

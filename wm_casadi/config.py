@@ -1,0 +1,200 @@
+"""Run configurations: TOML files with sections [model], [params], [hb], [continuation], [output].
+
+Every key is validated; an unknown key, a wrong type or a value out of range
+raises :class:`~wm_casadi.errors.ConfigError` whose message names the key and
+the allowed range. ``--set section.key=value`` overrides are applied before
+validation, with the value parsed as a TOML value (``3``, ``1e-3``, ``true``,
+``"jenkins"``; bare words are taken as strings).
+"""
+from __future__ import annotations
+
+import copy
+import math
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Iterable
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib
+
+from .continuation import ContinuationSettings
+from .errors import ConfigError
+from .hb import HBSettings
+
+SECTIONS = ("model", "params", "hb", "continuation", "output", "design", "study")
+
+
+@dataclass
+class OutputSettings:
+    """What a run writes.
+
+    Attributes
+    ----------
+    plots : bool
+        Write PNG plots.
+    fine_points : int
+        Uniform phases per period used to evaluate amplitudes and peaks of the
+        output signals (>= 16); hysteretic forces are re-marched on this grid.
+    clearance : float
+        Drum clearance, m: a mean offset beyond it is reported as a warning.
+    max_mean_angle : float
+        Mean rocking angle, rad, beyond which a warning is reported.
+    """
+
+    plots: bool = True
+    fine_points: int = 512
+    clearance: float = 0.06
+    max_mean_angle: float = 0.1
+
+    def __post_init__(self):
+        if not isinstance(self.plots, bool):
+            raise ConfigError(f"output.plots = {self.plots!r}: must be true or false")
+        if isinstance(self.fine_points, bool) or not isinstance(self.fine_points, int) or self.fine_points < 16:
+            raise ConfigError(f"output.fine_points = {self.fine_points!r}: must be an integer >= 16")
+        for k in ("clearance", "max_mean_angle"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"output.{k} = {v!r}: must be a finite number > 0")
+
+
+@dataclass
+class RunConfig:
+    """A validated run configuration.
+
+    Attributes
+    ----------
+    kind : str
+        Model kind (``[model] kind``).
+    options : dict
+        Other ``[model]`` options (damper, gravity, ...).
+    params : dict
+        ``[params]`` as given (validated by the model definition).
+    hb : HBSettings
+    continuation : ContinuationSettings
+    output : OutputSettings
+    raw : dict
+        The merged TOML document (after overrides).
+    source : str
+        Path of the config file, or "<dict>".
+    """
+
+    kind: str
+    options: dict
+    params: dict
+    hb: HBSettings
+    continuation: ContinuationSettings
+    output: OutputSettings
+    raw: dict
+    source: str = "<dict>"
+
+    def build(self):
+        """(definition, SymbolicModel) of this config's model."""
+        from .models import build_model
+
+        return build_model(self.kind, self.params, self.options)
+
+    def resolved(self) -> dict:
+        """Fully resolved configuration (defaults filled in), JSON-serialisable."""
+        definition, _ = self.build()
+        return {
+            "model": {"kind": self.kind, **definition.opts},
+            "params": dict(definition.values),
+            "hb": asdict(self.hb),
+            "continuation": asdict(self.continuation),
+            "output": asdict(self.output),
+            "source": self.source,
+        }
+
+
+def parse_value(text: str) -> Any:
+    """Parse an override value as TOML; bare words become strings."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(doc: dict, overrides: Iterable[str]) -> dict:
+    """Apply ``section.key=value`` overrides to a config document (copied)."""
+    doc = copy.deepcopy(doc)
+    for item in overrides or ():
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"--set {item!r}: must look like section.key=value")
+        path, value = item.split("=", 1)
+        section, key = path.strip().split(".", 1)
+        if section not in SECTIONS:
+            raise ConfigError(f"--set {item!r}: unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
+        doc.setdefault(section, {})[key.strip()] = parse_value(value.strip())
+    return doc
+
+
+def _dataclass_from(cls, section: str, data: dict):
+    names = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"{section}.{unknown[0]}: unknown key; allowed: {', '.join(names)}")
+    clean = {}
+    for k, v in data.items():
+        default = names[k].default
+        # TOML writes 3 for 3.0; accept integers where floats are expected
+        if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if isinstance(default, int) and not isinstance(default, bool) and isinstance(v, float) and v.is_integer():
+            v = int(v)
+        clean[k] = v
+    try:
+        return cls(**clean)
+    except TypeError as exc:  # pragma: no cover - names are checked above
+        raise ConfigError(f"{section}: {exc}") from None
+
+
+def from_dict(doc: dict, source: str = "<dict>", default_omega=None, allow_sections=SECTIONS) -> RunConfig:
+    """Validate a config document and return a :class:`RunConfig`."""
+    if not isinstance(doc, dict):
+        raise ConfigError("config: must be a TOML table")
+    unknown = sorted(set(doc) - set(allow_sections))
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown section; allowed: {', '.join(allow_sections)}")
+    for sec, val in doc.items():
+        if not isinstance(val, dict):
+            raise ConfigError(f"{sec}: must be a table ([{sec}])")
+    model = dict(doc.get("model", {}))
+    if "kind" not in model:
+        raise ConfigError("model.kind: missing; set e.g. kind = \"oscillator\" or \"2d\"")
+    kind = model.pop("kind")
+    from .models import model_class
+
+    cls = model_class(kind)
+    params = dict(doc.get("params", {}))
+    # the model definition validates params and options (names, types, ranges)
+    cls(params, model)
+    hb = _dataclass_from(HBSettings, "hb", dict(doc.get("hb", {})))
+    cont = dict(doc.get("continuation", {}))
+    lo, hi = cls.default_omega if default_omega is None else default_omega
+    cont.setdefault("omega_min", float(lo))
+    cont.setdefault("omega_max", float(hi))
+    continuation = _dataclass_from(ContinuationSettings, "continuation", cont)
+    output = _dataclass_from(OutputSettings, "output", dict(doc.get("output", {})))
+    return RunConfig(kind=kind, options=model, params=params, hb=hb, continuation=continuation,
+                     output=output, raw=doc, source=source)
+
+
+def read_toml(path: str | os.PathLike) -> dict:
+    """Read a TOML file; ConfigError with the path on a syntax error or a missing file."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def load_config(path: str | os.PathLike, overrides: Iterable[str] = ()) -> RunConfig:
+    """Read, override and validate a run config file."""
+    doc = apply_overrides(read_toml(path), overrides)
+    return from_dict(doc, source=str(path))

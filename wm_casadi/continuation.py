@@ -1,0 +1,494 @@
+"""Newton correctors and arc-length continuation of harmonic-balance equations.
+
+The unknowns are y = (X, w) with X the scaled HB coefficients and
+w = Omega / omega_scale. From the solution at the lowest speed the branch is
+followed with a tangent predictor and a corrector on the bordered system
+
+    R(X, Omega) = 0,   t_k . (y - y_k) = ds          (pseudo-arc-length, default)
+    R(X, Omega) = 0,   |y - y_k|^2 = ds^2            (arc length, thesis eq. 2.38)
+
+The step ds adapts to the corrector's iteration count; turning points (folds)
+are where the Omega-component of the tangent changes sign and are traversed.
+
+Near-singular Jacobians (the gravity-free drum suspensions are mechanisms,
+MODEL.md section 1) are handled by the corrector: a Newton step that does not
+reduce the residual is backtracked, and if that fails the iteration switches
+to Levenberg-Marquardt steps (J^T J + lambda I) dy = -J^T G with adaptive
+lambda; a singular system is solved in the least-squares sense.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .errors import ConfigError
+from .hb import HarmonicBalance
+
+RPM = 30.0 / math.pi
+
+
+@dataclass
+class ContinuationSettings:
+    """Arc-length continuation settings.
+
+    Attributes
+    ----------
+    omega_min : float
+        Lowest speed, rad/s (> 0); the branch starts here.
+    omega_max : float
+        Highest speed, rad/s (> omega_min); the branch ends here.
+    step : float
+        Initial arc-length step in scaled units (> 0).
+    step_min : float
+        Smallest step before giving up, scaled units (> 0).
+    step_max : float
+        Largest step, scaled units (>= step).
+    method : str
+        ``"pseudo"`` (pseudo-arc-length) or ``"arclength"`` (sphere, thesis eq. 2.38).
+    target_iters : int
+        Newton iterations per point the step control aims at (>= 1).
+    max_iters : int
+        Newton iterations before a step is rejected and halved (>= 2).
+    tol : float
+        Convergence tolerance on the scaled residual norm (> 0).
+    max_points : int
+        Maximum number of accepted points (>= 2).
+    max_angle : float
+        Largest angle between consecutive tangents, degrees; larger turns are
+        rejected and the step halved (guards against branch jumping).
+    omega_scale : float
+        Speed unit of the arc length, rad/s; 0 means (omega_max - omega_min).
+    """
+
+    omega_min: float = 0.1
+    omega_max: float = 3.0
+    step: float = 0.02
+    step_min: float = 1e-6
+    step_max: float = 0.2
+    method: str = "pseudo"
+    target_iters: int = 4
+    max_iters: int = 12
+    tol: float = 1e-9
+    max_points: int = 20000
+    max_angle: float = 30.0
+    omega_scale: float = 0.0
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        def num(name, lo=None, lo_open=False, integer=False):
+            v = getattr(self, name)
+            ok_type = isinstance(v, int) if integer else isinstance(v, (int, float))
+            if isinstance(v, bool) or not ok_type or (not integer and not math.isfinite(v)):
+                kind = "an integer" if integer else "a finite number"
+                raise ConfigError(f"continuation.{name} = {v!r}: must be {kind}")
+            if lo is not None and (v <= lo if lo_open else v < lo):
+                raise ConfigError(f"continuation.{name} = {v!r}: must be {'>' if lo_open else '>='} {lo:g}")
+            return v
+
+        num("omega_min", 0.0, lo_open=True)
+        num("omega_max")
+        if self.omega_max <= self.omega_min:
+            raise ConfigError(f"continuation.omega_max = {self.omega_max:g}: must be > "
+                              f"continuation.omega_min = {self.omega_min:g} rad/s")
+        num("step", 0.0, lo_open=True)
+        num("step_min", 0.0, lo_open=True)
+        num("step_max", self.step)
+        if self.step_min > self.step:
+            raise ConfigError(f"continuation.step_min = {self.step_min:g}: must be <= continuation.step = {self.step:g}")
+        if self.method not in ("pseudo", "arclength"):
+            raise ConfigError(f"continuation.method = {self.method!r}: must be 'pseudo' or 'arclength'")
+        num("target_iters", 1, integer=True)
+        num("max_iters", 2, integer=True)
+        num("tol", 0.0, lo_open=True)
+        num("max_points", 2, integer=True)
+        num("max_angle", 0.0, lo_open=True)
+        num("omega_scale", 0.0)
+
+    def to_dict(self):
+        return asdict(self)
+
+
+@dataclass
+class NewtonResult:
+    """Outcome of a Newton solve (like scipy's OptimizeResult).
+
+    Attributes
+    ----------
+    x : np.ndarray
+        Final iterate.
+    success : bool
+        Residual norm below tolerance.
+    message : str
+        Why it stopped.
+    iterations : int
+        Jacobian evaluations used.
+    residual : float
+        Final residual norm (scaled).
+    lm_steps : int
+        Iterations that needed Levenberg-Marquardt steps.
+    """
+
+    x: np.ndarray
+    success: bool
+    message: str
+    iterations: int
+    residual: float
+    lm_steps: int = 0
+
+
+def _solve(A, b):
+    try:
+        d = np.linalg.solve(A, b)
+        if np.all(np.isfinite(d)):
+            return d
+    except np.linalg.LinAlgError:
+        pass
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20,
+           max_step: float | None = None) -> NewtonResult:
+    """Damped Newton with Levenberg-Marquardt fallback for square systems G(y) = 0.
+
+    Parameters
+    ----------
+    fun : callable
+        ``fun(y) -> (G, dG/dy)`` as numpy arrays (they are copied, so buffers may be reused).
+    y0 : np.ndarray
+        Start.
+    tol : float
+        Converged when |G| <= tol.
+    max_iters : int
+        Outer iterations allowed.
+    max_step : float, optional
+        Trust bound on the norm of a Newton step.
+    """
+    y = np.array(y0, dtype=float)
+    G, A = (np.array(v) for v in fun(y))
+    r = float(np.linalg.norm(G))
+    lam = None  # None: plain (damped) Newton; a number: Levenberg-Marquardt
+    lm = 0
+    for it in range(1, max_iters + 1):
+        if not np.isfinite(r):
+            return NewtonResult(y, False, "residual is not finite", it - 1, r, lm)
+        if r <= tol:
+            return NewtonResult(y, True, "converged", it - 1, r, lm)
+        accepted = False
+        if lam is None:
+            d = _solve(A, -G)
+            if max_step is not None and np.linalg.norm(d) > max_step:
+                d *= max_step / np.linalg.norm(d)
+            alpha = 1.0
+            for _ in range(5):
+                Gn, An = fun(y + alpha * d)
+                rn = float(np.linalg.norm(Gn))
+                if np.isfinite(rn) and rn < r:
+                    y, G, A, r = y + alpha * d, np.array(Gn), np.array(An), rn
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                # the Newton direction does not descend: the system is near-singular here
+                lam = 1e-3 * max(1.0, float(np.max(np.diag(A.T @ A))))
+        if not accepted:
+            lm += 1
+            AtA, g = A.T @ A, A.T @ G
+            I = np.eye(len(y))
+            for _ in range(14):
+                d = _solve(AtA + lam * I, -g)
+                Gn, An = fun(y + d)
+                rn = float(np.linalg.norm(Gn))
+                if np.isfinite(rn) and rn < r:
+                    y, G, A, r = y + d, np.array(Gn), np.array(An), rn
+                    lam /= 10.0
+                    if lam < 1e-12:
+                        lam = None  # well-conditioned again: back to Newton
+                    break
+                lam *= 10.0
+            else:
+                return NewtonResult(y, False, f"no descent step (residual {r:.3e})", it, r, lm)
+    ok = r <= tol
+    return NewtonResult(y, ok, "converged" if ok else
+                        f"no convergence in {max_iters} iterations (residual {r:.3e})", max_iters, r, lm)
+
+
+def solve_fixed(hb: HarmonicBalance, omega: float, x0=None, p=None, tol: float = 1e-9,
+                max_iters: int = 50) -> NewtonResult:
+    """Solve R(X, omega) = 0 at a fixed speed (rad/s) from ``x0`` (zeros: the linear solution)."""
+    p = hb.model.param_values if p is None else p
+    x0 = hb.zero() if x0 is None else x0
+
+    def fun(x):
+        R, J, _ = hb.jacobian(x, omega, p)
+        return R, J
+
+    return newton(fun, x0, tol=tol, max_iters=max_iters)
+
+
+@dataclass
+class Fold:
+    """A turning point of the branch (dOmega/ds = 0).
+
+    Attributes
+    ----------
+    index : int
+        Index of the first point past the fold.
+    omega : float
+        Estimated speed of the fold, rad/s.
+    rpm : float
+        The same in rpm.
+    kind : str
+        ``"turn back"`` (Omega starts decreasing) or ``"turn forward"``.
+    """
+
+    index: int
+    omega: float
+    rpm: float
+    kind: str
+
+
+@dataclass
+class FrequencyResponse:
+    """A branch of steady-state harmonic-balance solutions.
+
+    Attributes
+    ----------
+    omega : np.ndarray
+        Speed of each point, rad/s, in branch order.
+    x : np.ndarray
+        Scaled HB coefficients, one row per point (see :class:`HarmonicBalance`).
+    residual : np.ndarray
+        Scaled residual norm |R| at each point.
+    newton_iters : np.ndarray
+        Newton iterations of each point's corrector.
+    folds : list of Fold
+        Turning points traversed.
+    success : bool
+        Whether the branch reached omega_max.
+    message : str
+        How the continuation ended.
+    hb : HarmonicBalance
+        The discretisation the points belong to.
+    p : np.ndarray
+        Model parameters used.
+    tangent_omega : np.ndarray
+        Omega-component of the unit tangent at each point (sign: direction).
+    n_evaluations : int
+        Residual-and-Jacobian evaluations.
+    wall_time : float
+        Seconds spent.
+    rejected_steps : int
+        Corrector failures that halved the step.
+    lm_points : int
+        Points whose corrector needed Levenberg-Marquardt steps.
+    """
+
+    omega: np.ndarray
+    x: np.ndarray
+    residual: np.ndarray
+    newton_iters: np.ndarray
+    folds: list
+    success: bool
+    message: str
+    hb: HarmonicBalance
+    p: np.ndarray
+    tangent_omega: np.ndarray
+    n_evaluations: int = 0
+    wall_time: float = 0.0
+    rejected_steps: int = 0
+    lm_points: int = 0
+    settings: ContinuationSettings | None = None
+
+    @property
+    def rpm(self) -> np.ndarray:
+        return self.omega * RPM
+
+    def __len__(self):
+        return len(self.omega)
+
+    def coefficients(self, i: int) -> np.ndarray:
+        """Physical coefficients of point i, (n_dof x 2H+1), columns [0, s1, c1, ...]."""
+        return self.hb.coefficient_matrix(self.x[i])
+
+    def stats(self) -> dict:
+        return {
+            "points": int(len(self.omega)),
+            "folds": len(self.folds),
+            "success": bool(self.success),
+            "message": self.message,
+            "newton_iterations_total": int(np.sum(self.newton_iters)),
+            "newton_iterations_mean": float(np.mean(self.newton_iters)) if len(self.omega) else 0.0,
+            "residual_max": float(np.max(self.residual)) if len(self.omega) else float("nan"),
+            "evaluations": int(self.n_evaluations),
+            "rejected_steps": int(self.rejected_steps),
+            "levenberg_marquardt_points": int(self.lm_points),
+            "wall_time_s": float(self.wall_time),
+        }
+
+
+class _Counter:
+    def __init__(self, hb, p, oscale):
+        self.hb, self.p, self.oscale, self.n = hb, p, oscale, 0
+
+    def __call__(self, y):
+        self.n += 1
+        R, Jx, Jo = self.hb.jacobian(y[:-1], y[-1] * self.oscale, self.p)
+        return R, Jx, Jo * self.oscale
+
+
+def continuation(hb: HarmonicBalance, settings: ContinuationSettings, p=None, x0=None,
+                 progress: Callable[[float], None] | None = None) -> FrequencyResponse:
+    """Follow the HB branch from ``omega_min`` to ``omega_max`` by arc-length continuation.
+
+    Parameters
+    ----------
+    hb : HarmonicBalance
+        Frequency-domain equations.
+    settings : ContinuationSettings
+        Range and step control.
+    p : np.ndarray, optional
+        Model parameters (defaults to the model's values).
+    x0 : np.ndarray, optional
+        Start guess at omega_min (zeros: Newton's first step is the linear solution).
+    progress : callable, optional
+        Called with the current speed (rad/s) after each accepted point.
+
+    Returns
+    -------
+    FrequencyResponse
+        Every accepted point; ``success`` is False with a message naming the
+        speed reached when the corrector fails at the minimum step.
+    """
+    s = settings
+    p = np.asarray(hb.model.param_values if p is None else p, dtype=float)
+    t0 = time.perf_counter()
+    oscale = s.omega_scale or (s.omega_max - s.omega_min)
+    F = _Counter(hb, p, oscale)
+    n = hb.n_x
+
+    pts, res, its, tw = [], [], [], []
+    folds: list = []
+    rejected = 0
+    lm_points = 0
+
+    def finish(success, message):
+        P = np.array(pts) if pts else np.zeros((0, n + 1))
+        return FrequencyResponse(
+            omega=P[:, -1] * oscale, x=P[:, :-1], residual=np.array(res), newton_iters=np.array(its, int),
+            folds=folds, success=success, message=message, hb=hb, p=p, tangent_omega=np.array(tw),
+            n_evaluations=F.n, wall_time=time.perf_counter() - t0, rejected_steps=rejected,
+            lm_points=lm_points, settings=s)
+
+    # first point at omega_min
+    w0 = s.omega_min / oscale
+
+    def fixed(y_guess, w):
+        def fun(x):
+            R, Jx, _ = F(np.append(x, w))
+            return R, Jx
+        return newton(fun, y_guess, tol=s.tol, max_iters=max(50, s.max_iters))
+
+    r0 = fixed(hb.zero() if x0 is None else np.asarray(x0, float), w0)
+    if not r0.success:
+        return finish(False, f"no solution at omega_min = {s.omega_min:g} rad/s "
+                             f"({s.omega_min * RPM:.1f} rpm): {r0.message}")
+    y = np.append(r0.x, w0)
+    pts.append(y.copy()); res.append(r0.residual); its.append(r0.iterations)
+    lm_points += r0.lm_steps > 0
+
+    def tangent(y, t_prev):
+        R, Jx, Jo = F(y)
+        A = np.vstack([np.hstack([Jx, Jo[:, None]]), t_prev[None, :]])
+        b = np.zeros(n + 1); b[-1] = 1.0
+        t = _solve(A, b)
+        return t / np.linalg.norm(t)
+
+    t = tangent(y, np.append(np.zeros(n), 1.0))
+    if t[-1] < 0:
+        t = -t
+    tw.append(t[-1])
+    ds = s.step
+    w_end = s.omega_max / oscale
+    w_lo = s.omega_min / oscale
+    cos_max = math.cos(math.radians(s.max_angle))
+
+    while True:
+        if len(pts) >= s.max_points:
+            return finish(False, f"stopped after max_points = {s.max_points} at Omega = "
+                                 f"{y[-1] * oscale:.4g} rad/s ({y[-1] * oscale * RPM:.1f} rpm)")
+        yp = y + ds * t
+        if yp[-1] > w_end and t[-1] > 0:
+            # land exactly on omega_max
+            frac = (w_end - y[-1]) / (yp[-1] - y[-1]) if yp[-1] != y[-1] else 1.0
+            xg = y[:-1] + frac * (yp[:-1] - y[:-1])
+            rend = fixed(xg, w_end)
+            if rend.success and np.linalg.norm(np.append(rend.x, w_end) - y) <= 2 * ds:
+                yn = np.append(rend.x, w_end)
+                pts.append(yn); res.append(rend.residual); its.append(rend.iterations)
+                lm_points += rend.lm_steps > 0
+                tw.append(t[-1])
+                if progress:
+                    progress(w_end * oscale)
+                return finish(True, f"reached omega_max = {s.omega_max:g} rad/s")
+            # otherwise fall through and take a normal (shorter) step
+            ds *= 0.5
+            if ds < s.step_min:
+                return finish(False, f"could not land on omega_max from Omega = {y[-1] * oscale:.6g} rad/s")
+            continue
+
+        yk, tk = y, t
+        if s.method == "pseudo":
+            def G(z):
+                R, Jx, Jo = F(z)
+                g = np.append(R, tk @ (z - yk) - ds)
+                A = np.vstack([np.hstack([Jx, Jo[:, None]]), tk[None, :]])
+                return g, A
+        else:
+            def G(z):
+                R, Jx, Jo = F(z)
+                dz = z - yk
+                g = np.append(R, 0.5 * (dz @ dz - ds * ds) / ds)
+                A = np.vstack([np.hstack([Jx, Jo[:, None]]), (dz / ds)[None, :]])
+                return g, A
+        rc = newton(G, yp, tol=s.tol, max_iters=s.max_iters, max_step=max(ds, 1e-12) * 2.0)
+        ok = rc.success
+        if ok:
+            yn = rc.x
+            tn = tangent(yn, tk)
+            # a non-smooth force (stick-slip onset) puts genuine kinks in the branch:
+            # once the step is tiny a sharp turn is a kink, not a jump to another branch
+            ok = np.all(np.isfinite(tn)) and (float(tn @ tk) >= cos_max or ds <= 100 * s.step_min)
+            if s.method == "arclength" and ok and float((yn - yk) @ tk) <= 0:
+                ok = False  # the sphere has a second root behind us
+        if not ok:
+            rejected += 1
+            ds *= 0.5
+            if ds < s.step_min:
+                om = y[-1] * oscale
+                why = rc.message if not rc.success else "tangent turned by more than max_angle"
+                return finish(False, f"continuation stopped at Omega = {om:.6g} rad/s ({om * RPM:.2f} rpm): "
+                                     f"corrector failed with step < step_min = {s.step_min:g} ({why})")
+            continue
+        if np.sign(tn[-1]) != np.sign(tk[-1]) and tk[-1] != 0:
+            # dw/ds taken linear across the step locates the turning point
+            a, b = tk[-1], tn[-1]
+            sig = ds * a / (a - b)
+            w_f = yk[-1] + a * sig + 0.5 * (b - a) / ds * sig * sig
+            om_f = float(w_f * oscale)
+            folds.append(Fold(len(pts), om_f, om_f * RPM, "turn back" if a > 0 else "turn forward"))
+        y, t = yn, tn
+        pts.append(y.copy()); res.append(rc.residual); its.append(rc.iterations)
+        lm_points += rc.lm_steps > 0
+        tw.append(t[-1])
+        if progress:
+            progress(y[-1] * oscale)
+        if y[-1] < w_lo and t[-1] < 0:
+            return finish(False, f"branch turned back below omega_min = {s.omega_min:g} rad/s")
+        ratio = s.target_iters / max(rc.iterations, 1)
+        ds = float(min(s.step_max, ds * min(2.0, max(0.5, ratio))))

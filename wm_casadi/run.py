@@ -1,0 +1,147 @@
+"""One frequency-response run: config -> model -> HB -> continuation -> table, summary, plots."""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import RunConfig
+from .continuation import RPM, FrequencyResponse, continuation
+from .hb import HarmonicBalance
+from .io import write_csv, write_json
+from .postprocess import local_maxima, peaks, response_table
+
+
+@dataclass
+class RunResult:
+    """Everything one run produced.
+
+    Attributes
+    ----------
+    config : RunConfig
+    response : FrequencyResponse
+        The continuation branch.
+    table : dict
+        Output columns (see :func:`wm_casadi.postprocess.response_table`).
+    summary : dict
+        Peaks, folds, warnings, solver statistics, resolved config.
+    success : bool
+        Whether the branch reached omega_max.
+    """
+
+    config: RunConfig
+    response: FrequencyResponse
+    table: dict
+    summary: dict
+    success: bool
+    extra: dict = field(default_factory=dict)
+
+
+def drift_warnings(table: dict, dofs, units, clearance: float, max_angle: float) -> list:
+    """Warnings for mean offsets beyond the clearance (m) or mean angles beyond ``max_angle`` (rad)."""
+    out = []
+    for d, u in zip(dofs, units):
+        v = np.abs(table[f"mean_{d}"])
+        if not len(v):
+            continue
+        i = int(np.argmax(v))
+        limit = clearance if u == "m" else max_angle
+        if v[i] > limit:
+            out.append(f"mean {d} reaches {table[f'mean_{d}'][i]:+.4g} {u} at {table['rpm'][i]:.1f} rpm, "
+                       f"beyond the {'clearance' if u == 'm' else 'mean-angle limit'} {limit:g} {u}: "
+                       "the suspension drifts along a zero-stiffness path (mechanism)")
+    return out
+
+
+def run(config: RunConfig, progress: bool | None = None) -> RunResult:
+    """Compute the frequency response described by ``config``.
+
+    Parameters
+    ----------
+    config : RunConfig
+        Validated configuration.
+    progress : bool, optional
+        Show a progress bar (default: only on an interactive terminal).
+    """
+    t0 = time.perf_counter()
+    definition, model = config.build()
+    hb = HarmonicBalance(model, config.hb)
+    t_build = time.perf_counter() - t0
+    c = config.continuation
+    bar = None
+    cb = None
+    if progress is not False:
+        from tqdm import tqdm
+
+        bar = tqdm(total=round(c.omega_max - c.omega_min, 3), unit="rad/s", desc="continuation",
+                   disable=None if progress is None else not progress, file=sys.stderr, leave=False,
+                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} rad/s [{elapsed}<{remaining}]")
+        state = {"top": c.omega_min}
+
+        def cb(om):
+            if om > state["top"]:
+                bar.update(om - state["top"])
+                state["top"] = om
+    try:
+        fr = continuation(hb, c, progress=cb)
+    finally:
+        if bar is not None:
+            bar.close()
+    t_cont = time.perf_counter() - t0 - t_build
+    table = response_table(fr, config.output.fine_points)
+    t_post = time.perf_counter() - t0 - t_build - t_cont
+    quantities = [f"amp_{d}" for d in model.dofs] + [f"max_{d}" for d in model.dofs]
+    quantities += list(model.force_components) + (["F_total", "F_peak"] if model.n_force else [])
+    warnings = []
+    if model.n_force:
+        warnings += drift_warnings(table, model.dofs, model.dof_units, config.output.clearance,
+                                   config.output.max_mean_angle)
+    if not config.hb.mean:
+        warnings.append("hb.mean = false: the zeroth harmonic is dropped; this is NON-PHYSICAL and hides "
+                        "mean drift (offered only for comparison with the thesis)")
+    if not fr.success:
+        warnings.append(fr.message)
+    summary = {
+        "model": model.name,
+        "kind": config.kind,
+        "success": bool(fr.success),
+        "message": fr.message,
+        "non_physical": not config.hb.mean,
+        "peaks": peaks(table, quantities),
+        "folds": [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in fr.folds],
+        "warnings": warnings,
+        "solver": {**fr.stats(), "build_time_s": t_build, "postprocess_time_s": t_post,
+                   "harmonics": hb.H, "points": hb.N, "quadrature": config.hb.quadrature, "unknowns": hb.n_x,
+                   "graph": hb.graph},
+        "model_info": model.info,
+        "config": config.resolved(),
+    }
+    if model.n_force:
+        summary["F_total_local_maxima"] = local_maxima(table, "F_total")
+    return RunResult(config, fr, table, summary, bool(fr.success))
+
+
+def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
+    """Write frf.csv, summary.json and plots into ``out_dir`` (each file atomically)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    m = result.response.hb.model
+    paths = [write_csv(out / "frf.csv", result.table)]
+    do_plots = result.config.output.plots if plots is None else plots
+    if do_plots and len(result.response):
+        from .plotting import save_response_plots
+
+        cfg = result.config
+        title = (f"{cfg.kind} {cfg.options.get('damper', '')} "
+                 f"(H = {cfg.hb.harmonics}, N = {result.response.hb.N}, {cfg.hb.quadrature}"
+                 + (f", gravity {'on' if cfg.options.get('gravity', True) else 'off'}" if m.n_force else "") + ")")
+        note = None
+        if result.summary["warnings"]:
+            note = "; ".join(w.split(":")[0] for w in result.summary["warnings"])
+        paths += save_response_plots(out, result.table, m.dofs, m.dof_units, m.force_components,
+                                     result.summary["folds"], title, result.table.get("stable"), note)
+    paths.append(write_json(out / "summary.json", result.summary))
+    return paths

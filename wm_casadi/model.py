@@ -151,6 +151,11 @@ class SymbolicModel:
         Typical size of each residual (N or N m) used to scale the HB equations.
     info : dict
         Free-form facts about the instance (preloads, warnings) for summaries.
+    readable : dict
+        Optional human-readable equations for ``eom`` output (strings only):
+        ``{"definitions": [[name, text], ...], "equations": [[dof, lhs, rhs], ...],
+        "hysteretic": [[force_symbol, elongation_name], ...]}`` with the
+        intermediate quantities named; empty if the model gives none.
     """
 
     name: str
@@ -174,6 +179,7 @@ class SymbolicModel:
     dof_scale: np.ndarray = None
     force_scale: np.ndarray = None
     info: dict = field(default_factory=dict)
+    readable: dict = field(default_factory=dict)
 
     @property
     def n_dof(self) -> int:

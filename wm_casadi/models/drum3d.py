@@ -1,0 +1,286 @@
+"""Three-dimensional (6-DOF) drum model of MODEL.md section 2 (thesis Chapter 4).
+
+Generalised coordinates q = (x, y, z, theta1, theta2, theta3): drum-centre
+displacement in the inertial frame F0 (u1 = drum/roll axis, u2 lateral,
+u3 vertical up), m, and the IFB 1-2-3 rotation angles about u1, u2, u3, rad.
+
+Eight resilient elements in the planes u1 = +-Lr (dampers A-D below the axis
+at angle theta_c, springs E-H above it at theta_k), each pointing at the drum
+axis at rest. For every element, with s its drum-frame attachment point and Q
+the cabinet point (the same with R replaced by R + L, fixed in F0):
+
+    P = r_W + C s,   P' = r_W' + omega x (C s),   d = Q - P,   l = |d|,
+    n = d / l,   elongation e = l - L,   e' = -P'.n,   F = f n,   M = (C s) x F
+
+with f = k e (+ preload T) for springs, f = c e' (viscous) and/or the Jenkins
+force f_h(e) (dry friction) for dampers. A rotating unbalance m2 at drum-frame
+position (e1, -e_d sin Omega t, e_d cos Omega t), an optional front gasket
+(springs kg1..3 at drum point (Lg, 0, 0)) and gravity complete the loads, and
+Newton-Euler in F0 gives
+
+    M_t r_W''        = sum F + F_g + F_u - M_t g u3
+    J alpha + omega x (J omega) = sum M + M_g + M_u,       J = C J^d C^T.
+
+The residual is forces minus inertia: three translational rows (N) then three
+rotational rows (N m), all in F0 components.
+"""
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from ..errors import ConfigError
+from ..model import Model, OptionSpec, ParamSpec, SymbolicModel
+from ..rotation import U3, kinematics
+
+#: element labels in the order of MODEL.md section 2's table
+DAMPERS = ("A", "B", "C", "D")
+SPRINGS = ("E", "F", "G", "H")
+
+_POS = dict(lower=0.0, lower_open=True)
+_NONNEG = dict(lower=0.0)
+_ANGLE = dict(lower=0.0, upper=90.0, lower_open=True, upper_open=True)
+
+
+def _p(name, default, unit, doc, **rng):
+    return ParamSpec(name, default, unit, doc, **rng)
+
+
+class Drum3D(Model):
+    """6-DOF drum on four springs and four dampers in two planes (thesis Table 4.1 defaults).
+
+    Parameters (``[params]``) are per element: each of the four springs has
+    stiffness ``k``, each of the four dampers ``c`` (viscous) and/or ``kd``,
+    ``muN`` (Jenkins). ``J1``, ``J2`` are the empty-tub moments of inertia; the
+    laundry adds ``m2 e_d^2`` to the roll and ``m2 e1^2`` to the pitch/yaw
+    inertia. ``Lg`` defaults to ``Lr`` when not given.
+
+    Options (``[model]``): ``damper`` in {"viscous", "jenkins", "both"}
+    ("both" puts a viscous damper and a Jenkins element in parallel in every
+    damper position) and ``gravity`` (weight along -u3 carried by preloaded
+    springs; the rest configuration stays the static equilibrium).
+    """
+
+    kind = "3d"
+    description = "3D drum (6 DOF: x, y, z, theta1..3), 4 springs + 4 dampers in two planes, gasket"
+    params = {
+        "m1": _p("m1", 40.0, "kg", "drum (tub) mass", **_POS),
+        "m2": _p("m2", 6.0, "kg", "unbalanced laundry mass", **_POS),
+        "e1": _p("e1", 0.1, "m", "axial (u1) position of the unbalance"),
+        "e_d": _p("e_d", 0.1, "m", "radial eccentricity of the unbalance", **_NONNEG),
+        "J1": _p("J1", 1.25, "kg m^2", "roll (u1) moment of inertia of the empty tub", **_POS),
+        "J2": _p("J2", 14.0, "kg m^2", "pitch/yaw (u2, u3) moment of inertia of the empty tub", **_POS),
+        "R": _p("R", 0.3, "m", "radius of the drum-side attachment points", **_POS),
+        "L": _p("L", 0.5, "m", "element length at rest", **_POS),
+        "Lr": _p("Lr", 0.3, "m", "axial offset of the two element planes (u1 = +-Lr)", **_POS),
+        "theta_k": _p("theta_k", 45.0, "deg", "spring angle above the horizontal", **_ANGLE),
+        "theta_c": _p("theta_c", 45.0, "deg", "damper angle below the horizontal", **_ANGLE),
+        "k": _p("k", 2000.0, "N/m", "stiffness of each spring", **_NONNEG),
+        "c": _p("c", 100.0, "N s/m", "viscous coefficient of each damper", **_NONNEG),
+        "kd": _p("kd", 2000.0, "N/m", "Jenkins series stiffness of each damper", **_NONNEG),
+        "muN": _p("muN", 50.0, "N", "Jenkins slip load of each damper", **_NONNEG),
+        "kg1": _p("kg1", 0.0, "N/m", "gasket stiffness along u1", **_NONNEG),
+        "kg2": _p("kg2", 0.0, "N/m", "gasket stiffness along u2", **_NONNEG),
+        "kg3": _p("kg3", 0.0, "N/m", "gasket stiffness along u3", **_NONNEG),
+        "Lg": _p("Lg", 0.3, "m", "axial position of the gasket point (default: Lr)"),
+        "g": _p("g", 9.81, "m/s^2", "gravitational acceleration (used when gravity = true)", **_NONNEG),
+    }
+    options = {
+        "damper": OptionSpec("damper", "viscous", ("viscous", "jenkins", "both"),
+                             "damper law: viscous, Jenkins dry friction, or both in parallel"),
+        "gravity": OptionSpec("gravity", True, None,
+                              "weight along -u3 with spring preload (false reproduces the thesis)"),
+    }
+    default_omega = (1.0, 150.0)
+
+    DOFS = ("x", "y", "z", "theta1", "theta2", "theta3")
+    DOF_UNITS = ("m", "m", "m", "rad", "rad", "rad")
+
+    def __init__(self, params=None, options=None):
+        params = dict(params or {})
+        # the gasket sits on the front element plane unless placed explicitly
+        if "Lg" not in params and "Lr" in params:
+            params["Lg"] = params["Lr"]
+        super().__init__(params, options)
+
+    def preload(self) -> float:
+        """Tension T of each spring at the static equilibrium q = 0, N (0 with gravity off)."""
+        v = self.values
+        if not self.opts["gravity"]:
+            return 0.0
+        return (v["m1"] + v["m2"]) * v["g"] / (4.0 * math.sin(math.radians(v["theta_k"])))
+
+    def validate(self):
+        v = self.values
+        T = self.preload()
+        # a coil spring carries its share of the weight only with a positive free length
+        if T > 0.0 and v["k"] * v["L"] <= T:
+            raise ConfigError(
+                f"params.k = {v['k']:g}: with model.gravity = true each spring carries the "
+                f"preload T = {T:.4g} N and needs a positive free length L0 = L - T/k, so k "
+                f"must exceed T/L = {T / v['L']:.4g} N/m; raise k or set model.gravity = false")
+
+    # ------------------------------------------------------------------ geometry
+    @staticmethod
+    def attachment_points(R, L, Lr, theta_k, theta_c):
+        """Drum-side points s (drum frame) and cabinet points Q (F0) of the elements, m.
+
+        Parameters
+        ----------
+        R, L, Lr : float or ca.SX
+            Attachment radius, element length and plane offset, m.
+        theta_k, theta_c : float or ca.SX
+            Spring and damper angles, rad.
+
+        Returns
+        -------
+        dict
+            label -> (s, Q) as 3 x 1 expressions, for labels "A".."H".
+        """
+        out = {}
+        rows = [("A", +1, -1, theta_c, -1), ("B", +1, +1, theta_c, -1),
+                ("C", -1, -1, theta_c, -1), ("D", -1, +1, theta_c, -1),
+                ("E", +1, -1, theta_k, +1), ("F", +1, +1, theta_k, +1),
+                ("G", -1, -1, theta_k, +1), ("H", -1, +1, theta_k, +1)]
+        for lab, sx, sy, ang, sz in rows:
+            out[lab] = tuple(ca.vertcat(sx * Lr, sy * rad * ca.cos(ang), sz * rad * ca.sin(ang))
+                             for rad in (R, R + L))
+        return out
+
+    # --------------------------------------------------------------------- build
+    def build(self) -> SymbolicModel:
+        q, qd, qdd, tau, om, p, names, values, P = self._symbols(self.DOFS)
+        damper = self.opts["damper"]
+        gravity = bool(self.opts["gravity"])
+        viscous = damper in ("viscous", "both")
+        jenkins = damper in ("jenkins", "both")
+
+        r, rd, rdd = q[0:3], qd[0:3], qdd[0:3]
+        C, w, alpha = kinematics(q[3:6], qd[3:6], qdd[3:6])
+
+        m1, m2, e1, ed = P["m1"], P["m2"], P["e1"], P["e_d"]
+        Mt = m1 + m2
+        deg = math.pi / 180.0
+        th_k, th_c = P["theta_k"] * deg, P["theta_c"] * deg
+        g = P["g"] if gravity else ca.SX(0)
+        # symmetric preload of each spring so that q = 0 is the static equilibrium
+        # (4 T sin(theta_k) = M_t g); written as f = k e + T, which equals
+        # k (l - L0) with free length L0 = L - T/k and stays valid for k -> 0
+        T = Mt * g / (4.0 * ca.sin(th_k))
+
+        pts = self.attachment_points(P["R"], P["L"], P["Lr"], th_k, th_c)
+        fh = ca.SX.sym("f_h", 4 if jenkins else 0)
+        F_sum = ca.SX.zeros(3)
+        M_sum = ca.SX.zeros(3)
+        s_h = []
+        for lab in DAMPERS + SPRINGS:
+            s_d, Q = pts[lab]
+            arm = ca.mtimes(C, s_d)
+            Pt = r + arm
+            Pv = rd + ca.cross(w, arm)
+            d = Q - Pt
+            ell = ca.norm_2(d)
+            n = d / ell
+            elong = ell - P["L"]
+            if lab in SPRINGS:
+                f = P["k"] * elong + T
+            else:
+                f = ca.SX(0)
+                if viscous:
+                    # the drum point moving toward the cabinet shortens the element
+                    f = f + P["c"] * (-ca.dot(Pv, n))
+                if jenkins:
+                    j = DAMPERS.index(lab)
+                    f = f + fh[j]
+                    s_h.append(elong)
+            F = f * n
+            F_sum = F_sum + F
+            M_sum = M_sum + ca.cross(arm, F)
+
+        # gasket: linear springs at the front centre, measured from its rest position
+        sG = ca.vertcat(P["Lg"], 0, 0)
+        armG = ca.mtimes(C, sG)
+        kg = ca.vertcat(P["kg1"], P["kg2"], P["kg3"])
+        F_g = -kg * (r + armG - sG)
+        M_g = ca.cross(armG, F_g)
+
+        # unbalance: laundry turning at Omega relative to the tub (motor on the tub)
+        su = ca.vertcat(e1, ed * ca.cos(math.pi / 2 + tau), ed * ca.sin(math.pi / 2 + tau))
+        Fud = m2 * ed * om ** 2 * ca.vertcat(0, ca.cos(math.pi / 2 + tau), ca.sin(math.pi / 2 + tau))
+        F_u = ca.mtimes(C, Fud)
+        M_u = ca.cross(ca.mtimes(C, su), F_u)
+
+        Jd = ca.diag(ca.vertcat(P["J1"] + m2 * ed ** 2, P["J2"] + m2 * e1 ** 2, P["J2"] + m2 * e1 ** 2))
+        J = ca.mtimes([C, Jd, C.T])
+        Jw = ca.mtimes(J, w)
+
+        r_trans = F_sum + F_g + F_u - Mt * g * ca.DM(U3) - Mt * rdd
+        r_rot = M_sum + M_g + M_u - ca.mtimes(J, alpha) - ca.cross(w, Jw)
+        residual = ca.vertcat(r_trans, r_rot)
+        cabinet = -(F_sum + F_g)
+
+        if jenkins:
+            s_h = ca.vertcat(*s_h)
+            kd_v = ca.repmat(P["kd"], 4, 1)
+            mu_v = ca.repmat(P["muN"], 4, 1)
+        else:
+            s_h = kd_v = mu_v = ca.SX(0, 1)
+
+        v = self.values
+        dof_scale, force_scale = self._scales(v, jenkins)
+        info = self._info(v, gravity, damper)
+        return SymbolicModel(
+            name="3d", dofs=self.DOFS, dof_units=self.DOF_UNITS,
+            q=q, qd=qd, qdd=qdd, tau=tau, omega=om, p=p,
+            param_names=names, param_values=values,
+            residual=residual, fh=fh, s_h=s_h, kd=kd_v, muN=mu_v,
+            force_components=("F_x", "F_y", "F_z"), cabinet_force=cabinet,
+            dof_scale=dof_scale, force_scale=force_scale, info=info,
+        )
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _scales(v, jenkins):
+        """Typical DOF sizes (0.01 m / 0.01 rad) and matching force and moment sizes.
+
+        Residual rows are scaled by the restoring load of a 0.01 displacement
+        through all elements (4 springs, 4 dampers' stiffness if Jenkins, the
+        gasket); moments by the same stiffness times the squared lever arm.
+        The floor keeps the scale positive for all-zero stiffnesses.
+        """
+        x_ref = 0.01
+        k_sum = 4.0 * v["k"] + (4.0 * v["kd"] if jenkins else 0.0) + max(v["kg1"], v["kg2"], v["kg3"])
+        k_sum = max(k_sum, (v["m1"] + v["m2"]) * 1.0)
+        arm2 = v["R"] ** 2 + v["Lr"] ** 2
+        f_ref = k_sum * x_ref
+        m_ref = k_sum * arm2 * x_ref
+        return (np.array([x_ref] * 6),
+                np.array([f_ref] * 3 + [m_ref] * 3))
+
+    def _info(self, v, gravity, damper):
+        info = {
+            "total_mass_kg": v["m1"] + v["m2"],
+            "J1_effective_kg_m2": v["J1"] + v["m2"] * v["e_d"] ** 2,
+            "J2_effective_kg_m2": v["J2"] + v["m2"] * v["e1"] ** 2,
+            "damper": damper,
+            "gravity": gravity,
+            "gasket": any(v[n] > 0.0 for n in ("kg1", "kg2", "kg3")),
+        }
+        T = self.preload()
+        info["spring_preload_N"] = T
+        info["spring_free_length_m"] = v["L"] - T / v["k"] if T > 0.0 else v["L"]
+        ignored = []
+        if damper == "viscous":
+            ignored += ["kd", "muN"]
+        elif damper == "jenkins":
+            ignored += ["c"]
+        if not gravity:
+            ignored.append("g")
+            info["warning"] = ("gravity off: the unpreloaded suspension is a mechanism (zero "
+                               "stiffness along the axial translation x and the roll theta1); "
+                               "balance the mean harmonic")
+        if ignored:
+            info["ignored_params"] = ignored
+        return info

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from wm_casadi import ContinuationSettings, HarmonicBalance, HBSettings, build_model, continuation
+from wm_casadi import ContinuationSettings, HarmonicBalance, HBSettings, build_model, frequency_response
 from wm_casadi.continuation import newton
 
 DUFFING = dict(m=1.0, k=1.0, c=0.05, k3=0.1, F=0.18)
@@ -22,7 +22,7 @@ def duffing_h1_amplitudes(omega, m, k, c, k3, F):
 def duffing_h1():
     _, model = build_model("oscillator", DUFFING)
     hb = HarmonicBalance(model, HBSettings(harmonics=1, points=16))
-    return continuation(hb, ContinuationSettings(omega_min=0.1, omega_max=3.0))
+    return frequency_response(hb, ContinuationSettings(omega_min=0.1, omega_max=3.0))
 
 
 def test_duffing_h1_equals_closed_form_along_whole_branch(duffing_h1):
@@ -66,7 +66,7 @@ def test_branch_points_keep_residual_and_iterations(duffing_h1):
 def test_arclength_sphere_method_gives_same_curve():
     _, model = build_model("oscillator", DUFFING)
     hb = HarmonicBalance(model, HBSettings(harmonics=1, points=16))
-    fr = continuation(hb, ContinuationSettings(omega_min=0.1, omega_max=3.0, method="arclength"))
+    fr = frequency_response(hb, ContinuationSettings(omega_min=0.1, omega_max=3.0, method="arclength"))
     assert fr.success and len(fr.folds) == 2
     for i in range(0, len(fr), 7):
         A = np.hypot(*fr.coefficients(i)[0, 1:3])
@@ -78,7 +78,7 @@ def test_failure_returns_partial_branch_and_names_the_speed():
     hb = HarmonicBalance(model, HBSettings(harmonics=1, points=16))
     # one Newton iteration allowed per step: the corrector cannot converge
     s = ContinuationSettings(omega_min=0.1, omega_max=3.0, max_iters=2, tol=1e-14, step=0.2, step_min=0.1)
-    fr = continuation(hb, s)
+    fr = frequency_response(hb, s)
     assert not fr.success
     assert "rad/s" in fr.message and "rpm" in fr.message
     assert len(fr) >= 1  # what was computed is kept

@@ -4,7 +4,7 @@ Pipeline: model (symbolic per-sample equations of motion) -> HarmonicBalance
 (frequency-domain equations with AD Jacobians) -> continuation (frequency
 response) -> postprocess / plots. See README.md.
 """
-from .continuation import (ContinuationSettings, Fold, FrequencyResponse, NewtonResult, continuation,
+from .continuation import (ContinuationSettings, Fold, FrequencyResponse, NewtonResult, frequency_response,
                            newton, solve_fixed)
 from .config import RunConfig, load_config
 from .errors import ConfigError, ConvergenceError
@@ -19,6 +19,6 @@ __version__ = "0.1.0"
 __all__ = [
     "ConfigError", "ConvergenceError", "ContinuationSettings", "Fold", "FrequencyResponse", "HBSettings",
     "HarmonicBalance", "JenkinsDamper", "Model", "NewtonResult", "ParamSpec", "RunConfig", "SymbolicModel",
-    "amplitude", "build_model", "continuation", "jenkins_first_harmonic", "jenkins_force",
+    "amplitude", "build_model", "frequency_response", "jenkins_first_harmonic", "jenkins_force",
     "jenkins_march_function", "load_config", "newton", "quadrature", "response_table", "solve_fixed",
 ]

@@ -182,9 +182,14 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
         accepted = False
         if lam is None:
             d = _solve(A, -G)
+            if r <= 1e3 * tol and np.linalg.norm(d) <= 1e-10 * (1.0 + np.linalg.norm(y)):
+                # a piecewise-smooth residual (a friction sample on its kink) can stall Newton
+                # just above tol although the iterate no longer moves: that is converged
+                return NewtonResult(y, True, "converged (step below round-off)", it - 1, r, lm)
             if max_step is not None and np.linalg.norm(d) > max_step:
                 d *= max_step / np.linalg.norm(d)
             alpha = 1.0
+            A_far = None
             for _ in range(5):
                 Gn, An = fun(y + alpha * d)
                 rn = float(np.linalg.norm(Gn))
@@ -192,7 +197,18 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
                     y, G, A, r = y + alpha * d, np.array(Gn), np.array(An), rn
                     accepted = True
                     break
+                if A_far is None:
+                    A_far = np.array(An)
                 alpha *= 0.5
+            if not accepted and A_far is not None:
+                # a root across a kink of a piecewise-smooth residual (stick-slip): Newton
+                # cycles between the two sides; the far side's Jacobian is the right one there
+                d = _solve(A_far, -G)
+                Gn, An = fun(y + d)
+                rn = float(np.linalg.norm(Gn))
+                if np.isfinite(rn) and rn < r:
+                    y, G, A, r = y + d, np.array(Gn), np.array(An), rn
+                    accepted = True
             if not accepted:
                 # the Newton direction does not descend: the system is near-singular here
                 lam = 1e-3 * max(1.0, float(np.max(np.diag(A.T @ A))))
@@ -287,6 +303,9 @@ class FrequencyResponse:
         Corrector failures that halved the step.
     lm_points : int
         Points whose corrector needed Levenberg-Marquardt steps.
+    kinks : int
+        Corners of the piecewise-smooth branch (stick-slip thresholds) left along
+        one-sided null directions.
     """
 
     omega: np.ndarray
@@ -303,6 +322,7 @@ class FrequencyResponse:
     wall_time: float = 0.0
     rejected_steps: int = 0
     lm_points: int = 0
+    kinks: int = 0
     settings: ContinuationSettings | None = None
 
     @property
@@ -328,6 +348,7 @@ class FrequencyResponse:
             "evaluations": int(self.n_evaluations),
             "rejected_steps": int(self.rejected_steps),
             "levenberg_marquardt_points": int(self.lm_points),
+            "kinks": int(self.kinks),
             "wall_time_s": float(self.wall_time),
         }
 
@@ -342,7 +363,41 @@ class _Counter:
         return R, Jx, Jo * self.oscale
 
 
-def continuation(hb: HarmonicBalance, settings: ContinuationSettings, p=None, x0=None,
+def _null_direction(F, y):
+    R, Jx, Jo = F(y)
+    return np.linalg.svd(np.hstack([Jx, Jo[:, None]]))[2][-1]
+
+
+def _kink_step(F, yk, tk, y_prev, ds, s):
+    """Try to leave a corner of the branch along one-sided null directions.
+
+    Returns (NewtonResult, y_new, t_new) or None.
+    """
+    cands = [_null_direction(F, yk), _null_direction(F, yk + ds * tk), tk]
+    back = None if y_prev is None else (yk - y_prev) / max(np.linalg.norm(yk - y_prev), 1e-300)
+    for d0 in cands:
+        for d in (d0, -d0):
+            if back is not None and float(d @ back) < -0.5:
+                continue  # that is the way we came
+
+            def G(z, d=d):
+                R, Jx, Jo = F(z)
+                return np.append(R, d @ (z - yk) - ds), np.vstack([np.hstack([Jx, Jo[:, None]]), d[None, :]])
+
+            rc = newton(G, yk + ds * d, tol=s.tol, max_iters=s.max_iters, max_step=2.0 * ds)
+            if not rc.success:
+                continue
+            sec = rc.x - yk
+            if back is not None and float(sec @ back) < -0.5 * np.linalg.norm(sec):
+                continue
+            tn = _null_direction(F, rc.x)
+            if float(tn @ sec) < 0:
+                tn = -tn
+            return rc, rc.x, tn
+    return None
+
+
+def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=None, x0=None,
                  progress: Callable[[float], None] | None = None) -> FrequencyResponse:
     """Follow the HB branch from ``omega_min`` to ``omega_max`` by arc-length continuation.
 
@@ -376,6 +431,7 @@ def continuation(hb: HarmonicBalance, settings: ContinuationSettings, p=None, x0
     folds: list = []
     rejected = 0
     lm_points = 0
+    kinks = 0
 
     def finish(success, message):
         P = np.array(pts) if pts else np.zeros((0, n + 1))
@@ -383,7 +439,7 @@ def continuation(hb: HarmonicBalance, settings: ContinuationSettings, p=None, x0
             omega=P[:, -1] * oscale, x=P[:, :-1], residual=np.array(res), newton_iters=np.array(its, int),
             folds=folds, success=success, message=message, hb=hb, p=p, tangent_omega=np.array(tw),
             n_evaluations=F.n, wall_time=time.perf_counter() - t0, rejected_steps=rejected,
-            lm_points=lm_points, settings=s)
+            lm_points=lm_points, kinks=kinks, settings=s)
 
     # first point at omega_min
     w0 = s.omega_min / oscale
@@ -443,29 +499,46 @@ def continuation(hb: HarmonicBalance, settings: ContinuationSettings, p=None, x0
             continue
 
         yk, tk = y, t
-        if s.method == "pseudo":
-            def G(z):
-                R, Jx, Jo = F(z)
-                g = np.append(R, tk @ (z - yk) - ds)
-                A = np.vstack([np.hstack([Jx, Jo[:, None]]), tk[None, :]])
-                return g, A
-        else:
-            def G(z):
-                R, Jx, Jo = F(z)
-                dz = z - yk
-                g = np.append(R, 0.5 * (dz @ dz - ds * ds) / ds)
-                A = np.vstack([np.hstack([Jx, Jo[:, None]]), (dz / ds)[None, :]])
-                return g, A
-        rc = newton(G, yp, tol=s.tol, max_iters=s.max_iters, max_step=max(ds, 1e-12) * 2.0)
-        ok = rc.success
-        if ok:
+
+        def G_plane(z):
+            R, Jx, Jo = F(z)
+            return np.append(R, tk @ (z - yk) - ds), np.vstack([np.hstack([Jx, Jo[:, None]]), tk[None, :]])
+
+        def G_sphere(z):
+            R, Jx, Jo = F(z)
+            dz = z - yk
+            return (np.append(R, 0.5 * (dz @ dz - ds * ds) / ds),
+                    np.vstack([np.hstack([Jx, Jo[:, None]]), (dz / ds)[None, :]]))
+
+        first, second = (G_plane, G_sphere) if s.method == "pseudo" else (G_sphere, None)
+        ok, rc, tn, yn = False, None, None, None
+        for G in (first, second):
+            if G is None:
+                break
+            rc = newton(G, yp, tol=s.tol, max_iters=s.max_iters, max_step=max(ds, 1e-12) * 2.0)
+            if not rc.success:
+                # A sharp kink of a friction branch can turn it back by more than 90 degrees:
+                # then the plane ahead misses the branch, but the sphere around y_k still cuts it.
+                continue
             yn = rc.x
-            tn = tangent(yn, tk)
+            sec = yn - yk
+            if G is G_sphere and float(sec @ tk) < -0.9 * ds:
+                continue  # the sphere's other root: the branch we came along
+            tn = tangent(yn, sec / max(np.linalg.norm(sec), 1e-300))
             # a non-smooth force (stick-slip onset) puts genuine kinks in the branch:
             # once the step is tiny a sharp turn is a kink, not a jump to another branch
-            ok = np.all(np.isfinite(tn)) and (float(tn @ tk) >= cos_max or ds <= 100 * s.step_min)
-            if s.method == "arclength" and ok and float((yn - yk) @ tk) <= 0:
-                ok = False  # the sphere has a second root behind us
+            ok = bool(np.all(np.isfinite(tn)) and (float(tn @ tk) >= cos_max or ds <= 100 * s.step_min))
+            if ok:
+                break
+        if not ok and ds <= 1e3 * s.step_min:
+            # still failing at a tiny step: the point sits on a corner of the piecewise-smooth
+            # residual (a Jenkins element exactly at its slip threshold). Leave along the
+            # null directions of the one-sided Jacobians there.
+            rec = _kink_step(F, yk, tk, pts[-2] if len(pts) > 1 else None, max(ds, 10 * s.step_min), s)
+            if rec is not None:
+                rc, yn, tn = rec
+                ok = True
+                kinks += 1
         if not ok:
             rejected += 1
             ds *= 0.5

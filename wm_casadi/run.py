@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import RunConfig
-from .continuation import RPM, FrequencyResponse, continuation
+from .continuation import RPM, FrequencyResponse, frequency_response
 from .hb import HarmonicBalance
 from .io import write_csv, write_json
 from .postprocess import local_maxima, peaks, response_table
@@ -86,7 +86,7 @@ def run(config: RunConfig, progress: bool | None = None) -> RunResult:
                 bar.update(om - state["top"])
                 state["top"] = om
     try:
-        fr = continuation(hb, c, progress=cb)
+        fr = frequency_response(hb, c, progress=cb)
     finally:
         if bar is not None:
             bar.close()

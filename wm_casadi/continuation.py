@@ -62,6 +62,16 @@ class ContinuationSettings:
         rejected and the step halved (guards against branch jumping).
     omega_scale : float
         Speed unit of the arc length, rad/s; 0 means (omega_max - omega_min).
+    max_jumps : int
+        How often the branch may be restarted past a point where it cannot be
+        followed (a stick-slip corner, or a stall: ``stall_points`` points without
+        a new highest speed) by a fixed-speed solve slightly beyond the highest
+        speed reached; every jump is reported as a gap. 0 disables.
+    jump : float
+        First relative speed increment of a jump (doubled up to 6 times).
+    stall_points : int
+        Accepted points without progress beyond the highest speed reached that
+        count as a stall (>= 10).
     """
 
     omega_min: float = 0.1
@@ -76,6 +86,9 @@ class ContinuationSettings:
     max_points: int = 20000
     max_angle: float = 30.0
     omega_scale: float = 0.0
+    max_jumps: int = 20
+    jump: float = 0.002
+    stall_points: int = 300
 
     def __post_init__(self):
         self.validate()
@@ -109,6 +122,9 @@ class ContinuationSettings:
         num("max_points", 2, integer=True)
         num("max_angle", 0.0, lo_open=True)
         num("omega_scale", 0.0)
+        num("max_jumps", 0, integer=True)
+        num("jump", 0.0, lo_open=True)
+        num("stall_points", 10, integer=True)
 
     def to_dict(self):
         return asdict(self)
@@ -132,6 +148,8 @@ class NewtonResult:
         Final residual norm (scaled).
     lm_steps : int
         Iterations that needed Levenberg-Marquardt steps.
+    jac : np.ndarray or None
+        Jacobian at the final iterate (saves an evaluation for the tangent).
     """
 
     x: np.ndarray
@@ -140,6 +158,7 @@ class NewtonResult:
     iterations: int
     residual: float
     lm_steps: int = 0
+    jac: np.ndarray | None = None
 
 
 def _solve(A, b):
@@ -153,7 +172,7 @@ def _solve(A, b):
 
 
 def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20,
-           max_step: float | None = None) -> NewtonResult:
+           max_step: float | None = None, reject_slow: bool = False) -> NewtonResult:
     """Damped Newton with Levenberg-Marquardt fallback for square systems G(y) = 0.
 
     Parameters
@@ -168,29 +187,38 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
         Outer iterations allowed.
     max_step : float, optional
         Trust bound on the norm of a Newton step.
+    reject_slow : bool
+        Give up early when the residual stops contracting (continuation correctors,
+        where a shorter step is the better remedy).
     """
     y = np.array(y0, dtype=float)
     G, A = (np.array(v) for v in fun(y))
     r = float(np.linalg.norm(G))
     lam = None  # None: plain (damped) Newton; a number: Levenberg-Marquardt
     lm = 0
+    r_hist = [r]
     for it in range(1, max_iters + 1):
         if not np.isfinite(r):
             return NewtonResult(y, False, "residual is not finite", it - 1, r, lm)
         if r <= tol:
-            return NewtonResult(y, True, "converged", it - 1, r, lm)
+            return NewtonResult(y, True, "converged", it - 1, r, lm, A)
+        if reject_slow and it > 3 and lam is None and r > 0.25 * r_hist[-1]:
+            # no longer contracting like Newton: a smaller continuation step is cheaper
+            if reject_slow:
+                return NewtonResult(y, False, f"not contracting (residual {r:.3e})", it - 1, r, lm, A)
+        r_hist.append(r)
         accepted = False
         if lam is None:
             d = _solve(A, -G)
             if r <= 1e3 * tol and np.linalg.norm(d) <= 1e-10 * (1.0 + np.linalg.norm(y)):
                 # a piecewise-smooth residual (a friction sample on its kink) can stall Newton
                 # just above tol although the iterate no longer moves: that is converged
-                return NewtonResult(y, True, "converged (step below round-off)", it - 1, r, lm)
+                return NewtonResult(y, True, "converged (step below round-off)", it - 1, r, lm, A)
             if max_step is not None and np.linalg.norm(d) > max_step:
                 d *= max_step / np.linalg.norm(d)
             alpha = 1.0
             A_far = None
-            for _ in range(5):
+            for _ in range(3 if reject_slow else 5):
                 Gn, An = fun(y + alpha * d)
                 rn = float(np.linalg.norm(Gn))
                 if np.isfinite(rn) and rn < r:
@@ -213,6 +241,9 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
                 # the Newton direction does not descend: the system is near-singular here
                 lam = 1e-3 * max(1.0, float(np.max(np.diag(A.T @ A))))
         if not accepted:
+            if reject_slow and lm >= 2:
+                # LM creeps at a corner; in continuation a shorter step is the cheaper cure
+                return NewtonResult(y, False, f"Levenberg-Marquardt too slow (residual {r:.3e})", it - 1, r, lm, A)
             lm += 1
             AtA, g = A.T @ A, A.T @ G
             I = np.eye(len(y))
@@ -228,10 +259,10 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
                     break
                 lam *= 10.0
             else:
-                return NewtonResult(y, False, f"no descent step (residual {r:.3e})", it, r, lm)
+                return NewtonResult(y, False, f"no descent step (residual {r:.3e})", it, r, lm, A)
     ok = r <= tol
     return NewtonResult(y, ok, "converged" if ok else
-                        f"no convergence in {max_iters} iterations (residual {r:.3e})", max_iters, r, lm)
+                        f"no convergence in {max_iters} iterations (residual {r:.3e})", max_iters, r, lm, A)
 
 
 def solve_fixed(hb: HarmonicBalance, omega: float, x0=None, p=None, tol: float = 1e-9,
@@ -267,6 +298,26 @@ class Fold:
     omega: float
     rpm: float
     kind: str
+
+
+@dataclass
+class Gap:
+    """A stretch the continuation could not follow and jumped over.
+
+    Attributes
+    ----------
+    index : int
+        Index of the first point after the gap (the start of a new segment).
+    omega_from, omega_to : float
+        Highest speed reached before the gap and the speed solved after it, rad/s.
+    reason : str
+        Why the branch could not be followed there.
+    """
+
+    index: int
+    omega_from: float
+    omega_to: float
+    reason: str
 
 
 @dataclass
@@ -306,6 +357,10 @@ class FrequencyResponse:
     kinks : int
         Corners of the piecewise-smooth branch (stick-slip thresholds) left along
         one-sided null directions.
+    gaps : list of Gap
+        Restarts past stretches that could not be followed (see ``max_jumps``).
+    segment : np.ndarray
+        Segment number of each point (incremented at every gap).
     """
 
     omega: np.ndarray
@@ -323,6 +378,8 @@ class FrequencyResponse:
     rejected_steps: int = 0
     lm_points: int = 0
     kinks: int = 0
+    gaps: list = field(default_factory=list)
+    segment: np.ndarray | None = None
     settings: ContinuationSettings | None = None
 
     @property
@@ -349,6 +406,7 @@ class FrequencyResponse:
             "rejected_steps": int(self.rejected_steps),
             "levenberg_marquardt_points": int(self.lm_points),
             "kinks": int(self.kinks),
+            "gaps": len(self.gaps),
             "wall_time_s": float(self.wall_time),
         }
 
@@ -398,7 +456,7 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
 
 
 def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=None, x0=None,
-                 progress: Callable[[float], None] | None = None) -> FrequencyResponse:
+                       progress: Callable[[float], None] | None = None) -> FrequencyResponse:
     """Follow the HB branch from ``omega_min`` to ``omega_max`` by arc-length continuation.
 
     Parameters
@@ -417,8 +475,10 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
     Returns
     -------
     FrequencyResponse
-        Every accepted point; ``success`` is False with a message naming the
-        speed reached when the corrector fails at the minimum step.
+        Every accepted point. Where the branch cannot be followed (after step
+        halving to ``step_min`` or a stall) it is restarted beyond the highest
+        speed reached and the gap is listed; ``success`` is False, with a
+        message naming the speed reached, when that fails too.
     """
     s = settings
     p = np.asarray(hb.model.param_values if p is None else p, dtype=float)
@@ -426,73 +486,103 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
     oscale = s.omega_scale or (s.omega_max - s.omega_min)
     F = _Counter(hb, p, oscale)
     n = hb.n_x
+    e_w = np.append(np.zeros(n), 1.0)
 
-    pts, res, its, tw = [], [], [], []
+    pts, res, its, tw, seg = [], [], [], [], []
     folds: list = []
-    rejected = 0
-    lm_points = 0
-    kinks = 0
+    gaps: list = []
+    stats = {"rejected": 0, "lm": 0, "kinks": 0}
 
     def finish(success, message):
         P = np.array(pts) if pts else np.zeros((0, n + 1))
         return FrequencyResponse(
             omega=P[:, -1] * oscale, x=P[:, :-1], residual=np.array(res), newton_iters=np.array(its, int),
             folds=folds, success=success, message=message, hb=hb, p=p, tangent_omega=np.array(tw),
-            n_evaluations=F.n, wall_time=time.perf_counter() - t0, rejected_steps=rejected,
-            lm_points=lm_points, kinks=kinks, settings=s)
+            n_evaluations=F.n, wall_time=time.perf_counter() - t0, rejected_steps=stats["rejected"],
+            lm_points=stats["lm"], kinks=stats["kinks"], gaps=gaps, segment=np.array(seg, int), settings=s)
 
-    # first point at omega_min
-    w0 = s.omega_min / oscale
+    def accept(y, r: NewtonResult, t):
+        pts.append(np.array(y)); res.append(r.residual); its.append(r.iterations)
+        tw.append(t[-1]); seg.append(len(gaps))
+        stats["lm"] += r.lm_steps > 0
+        if progress:
+            progress(y[-1] * oscale)
 
-    def fixed(y_guess, w):
+    def fixed(x_guess, w):
         def fun(x):
             R, Jx, _ = F(np.append(x, w))
             return R, Jx
-        return newton(fun, y_guess, tol=s.tol, max_iters=max(50, s.max_iters))
+        return newton(fun, x_guess, tol=s.tol, max_iters=max(50, s.max_iters))
 
+    def tangent(y, t_ref, jac=None):
+        if jac is None:
+            R, Jx, Jo = F(y)
+            jac = np.hstack([Jx, Jo[:, None]])
+        A = np.vstack([jac[:n], t_ref[None, :]])
+        b = np.zeros(n + 1); b[-1] = 1.0
+        t = _solve(A, b)
+        return t / np.linalg.norm(t)
+
+    w0 = s.omega_min / oscale
     r0 = fixed(hb.zero() if x0 is None else np.asarray(x0, float), w0)
     if not r0.success:
         return finish(False, f"no solution at omega_min = {s.omega_min:g} rad/s "
                              f"({s.omega_min * RPM:.1f} rpm): {r0.message}")
     y = np.append(r0.x, w0)
-    pts.append(y.copy()); res.append(r0.residual); its.append(r0.iterations)
-    lm_points += r0.lm_steps > 0
-
-    def tangent(y, t_prev):
-        R, Jx, Jo = F(y)
-        A = np.vstack([np.hstack([Jx, Jo[:, None]]), t_prev[None, :]])
-        b = np.zeros(n + 1); b[-1] = 1.0
-        t = _solve(A, b)
-        return t / np.linalg.norm(t)
-
-    t = tangent(y, np.append(np.zeros(n), 1.0))
+    t = tangent(y, e_w)
     if t[-1] < 0:
         t = -t
-    tw.append(t[-1])
+    accept(y, r0, t)
     ds = s.step
     w_end = s.omega_max / oscale
     w_lo = s.omega_min / oscale
     cos_max = math.cos(math.radians(s.max_angle))
+    top = {"w": y[-1], "y": y.copy(), "since": 0}
+
+    def jump(reason):
+        """Restart past the highest speed reached; returns (y, t) or None."""
+        if len(gaps) >= s.max_jumps:
+            return None
+        yb = top["y"]
+        for k in range(7):
+            w = min(yb[-1] * (1.0 + s.jump * 2 ** k), w_end)
+            if w <= yb[-1]:
+                return None
+            r = fixed(yb[:-1], w)
+            if r.success:
+                gaps.append(Gap(len(pts), float(yb[-1] * oscale), float(w * oscale), reason))
+                yn = np.append(r.x, w)
+                tn = tangent(yn, e_w)
+                if tn[-1] < 0:
+                    tn = -tn
+                accept(yn, r, tn)
+                top.update(w=w, y=yn.copy(), since=0)
+                return yn, tn
+        return None
 
     while True:
         if len(pts) >= s.max_points:
             return finish(False, f"stopped after max_points = {s.max_points} at Omega = "
                                  f"{y[-1] * oscale:.4g} rad/s ({y[-1] * oscale * RPM:.1f} rpm)")
+        if top["since"] > s.stall_points:
+            om = top["w"] * oscale
+            restart = jump(f"stalled: {s.stall_points} points without passing {om:.6g} rad/s")
+            if restart is None:
+                # no solution just beyond the highest speed: that was a genuine fold, keep following
+                top["since"] = 0
+            else:
+                y, t = restart
+                ds = s.step
+                continue
         yp = y + ds * t
         if yp[-1] > w_end and t[-1] > 0:
             # land exactly on omega_max
             frac = (w_end - y[-1]) / (yp[-1] - y[-1]) if yp[-1] != y[-1] else 1.0
-            xg = y[:-1] + frac * (yp[:-1] - y[:-1])
-            rend = fixed(xg, w_end)
+            rend = fixed(y[:-1] + frac * (yp[:-1] - y[:-1]), w_end)
             if rend.success and np.linalg.norm(np.append(rend.x, w_end) - y) <= 2 * ds:
-                yn = np.append(rend.x, w_end)
-                pts.append(yn); res.append(rend.residual); its.append(rend.iterations)
-                lm_points += rend.lm_steps > 0
-                tw.append(t[-1])
-                if progress:
-                    progress(w_end * oscale)
-                return finish(True, f"reached omega_max = {s.omega_max:g} rad/s")
-            # otherwise fall through and take a normal (shorter) step
+                accept(np.append(rend.x, w_end), rend, t)
+                return finish(True, f"reached omega_max = {s.omega_max:g} rad/s"
+                              + (f" with {len(gaps)} gap(s)" if gaps else ""))
             ds *= 0.5
             if ds < s.step_min:
                 return finish(False, f"could not land on omega_max from Omega = {y[-1] * oscale:.6g} rad/s")
@@ -510,12 +600,12 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             return (np.append(R, 0.5 * (dz @ dz - ds * ds) / ds),
                     np.vstack([np.hstack([Jx, Jo[:, None]]), (dz / ds)[None, :]]))
 
-        first, second = (G_plane, G_sphere) if s.method == "pseudo" else (G_sphere, None)
         ok, rc, tn, yn = False, None, None, None
-        for G in (first, second):
-            if G is None:
-                break
-            rc = newton(G, yp, tol=s.tol, max_iters=s.max_iters, max_step=max(ds, 1e-12) * 2.0)
+        # the sphere fallback is for sharp kinks, which matter once the step is small
+        tries = (G_plane, G_sphere) if ds <= 1e-2 else (G_plane,)
+        for G in (tries if s.method == "pseudo" else (G_sphere,)):
+            rc = newton(G, yp, tol=s.tol, max_iters=s.max_iters, max_step=max(ds, 1e-12) * 2.0,
+                        reject_slow=True)
             if not rc.success:
                 # A sharp kink of a friction branch can turn it back by more than 90 degrees:
                 # then the plane ahead misses the branch, but the sphere around y_k still cuts it.
@@ -524,7 +614,7 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             sec = yn - yk
             if G is G_sphere and float(sec @ tk) < -0.9 * ds:
                 continue  # the sphere's other root: the branch we came along
-            tn = tangent(yn, sec / max(np.linalg.norm(sec), 1e-300))
+            tn = tangent(yn, sec / max(np.linalg.norm(sec), 1e-300), rc.jac)
             # a non-smooth force (stick-slip onset) puts genuine kinks in the branch:
             # once the step is tiny a sharp turn is a kink, not a jump to another branch
             ok = bool(np.all(np.isfinite(tn)) and (float(tn @ tk) >= cos_max or ds <= 100 * s.step_min))
@@ -538,15 +628,20 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             if rec is not None:
                 rc, yn, tn = rec
                 ok = True
-                kinks += 1
+                stats["kinks"] += 1
         if not ok:
-            rejected += 1
+            stats["rejected"] += 1
             ds *= 0.5
             if ds < s.step_min:
                 om = y[-1] * oscale
                 why = rc.message if not rc.success else "tangent turned by more than max_angle"
-                return finish(False, f"continuation stopped at Omega = {om:.6g} rad/s ({om * RPM:.2f} rpm): "
-                                     f"corrector failed with step < step_min = {s.step_min:g} ({why})")
+                msg = (f"continuation stopped at Omega = {om:.6g} rad/s ({om * RPM:.2f} rpm): "
+                       f"corrector failed with step < step_min = {s.step_min:g} ({why})")
+                restart = jump(msg)
+                if restart is None:
+                    return finish(False, msg)
+                y, t = restart
+                ds = s.step
             continue
         if np.sign(tn[-1]) != np.sign(tk[-1]) and tk[-1] != 0:
             # dw/ds taken linear across the step locates the turning point
@@ -556,11 +651,11 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             om_f = float(w_f * oscale)
             folds.append(Fold(len(pts), om_f, om_f * RPM, "turn back" if a > 0 else "turn forward"))
         y, t = yn, tn
-        pts.append(y.copy()); res.append(rc.residual); its.append(rc.iterations)
-        lm_points += rc.lm_steps > 0
-        tw.append(t[-1])
-        if progress:
-            progress(y[-1] * oscale)
+        accept(y, rc, t)
+        if y[-1] > top["w"] * (1.0 + 1e-9):
+            top.update(w=y[-1], y=y.copy(), since=0)
+        else:
+            top["since"] += 1
         if y[-1] < w_lo and t[-1] < 0:
             return finish(False, f"branch turned back below omega_min = {s.omega_min:g} rad/s")
         ratio = s.target_iters / max(rc.iterations, 1)

@@ -64,9 +64,11 @@ class ContinuationSettings:
         Speed unit of the arc length, rad/s; 0 means (omega_max - omega_min).
     max_jumps : int
         How often the branch may be restarted past a point where it cannot be
-        followed (a stick-slip corner, or a stall: ``stall_points`` points without
-        a new highest speed) by a fixed-speed solve slightly beyond the highest
-        speed reached; every jump is reported as a gap. 0 disables.
+        followed (a stick-slip corner; a stall: ``stall_points`` points without
+        a new highest speed; a branch that turns back below omega_min, as the
+        drifting branches of a mechanism do) by a fixed-speed solve slightly
+        beyond the highest speed reached, from the last solution there or else
+        from the linear solution; every jump is reported as a gap. 0 disables.
     jump : float
         First relative speed increment of a jump (doubled up to 6 times).
     stall_points : int
@@ -514,6 +516,67 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             return R, Jx
         return newton(fun, x_guess, tol=s.tol, max_iters=max(50, s.max_iters))
 
+    mean_idx = np.arange(hb.n_dof) if hb.settings.mean else np.zeros(0, int)
+
+    def fixed_homotopy(w):
+        """Solve at speed w from rest through an artificial stiffness on the mean, relaxed to zero.
+
+        A mechanism has no stiffness along its zero-energy path, so Newton from rest
+        wanders off. The term eps * X0 added to the mean equations anchors it at
+        eps = 1; the solution is then followed by pseudo-arc-length in (X, eps)
+        down to eps = 0, because as eps shrinks the mean drifts far along the path
+        and the eps-path may fold.
+        """
+        def fun(z):
+            x, eps = z[:-1], z[-1]
+            R, Jx, _ = F(np.append(x, w))
+            R = R.copy(); Jx = Jx.copy()
+            R[mean_idx] += eps * x[mean_idx]
+            Jx[mean_idx, mean_idx] += eps
+            Je = np.zeros(n); Je[mean_idx] = x[mean_idx]
+            return R, np.hstack([Jx, Je[:, None]])
+
+        r = newton(lambda x: (lambda R, J: (R, J[:, :-1]))(*fun(np.append(x, 1.0))), hb.zero(),
+                   tol=s.tol, max_iters=50)
+        if not r.success:
+            return r
+        z = np.append(r.x, 1.0)
+        _, J = fun(z)
+        tz = np.linalg.svd(J)[2][-1]
+        if tz[-1] > 0:
+            tz = -tz
+        h = 0.05
+        for _ in range(2000):
+            zp = z + h * tz
+            if zp[-1] < 0.0:
+                # land on eps = 0
+                rr = fixed(z[:-1] + (zp[:-1] - z[:-1]) * z[-1] / (z[-1] - zp[-1]), w)
+                if rr.success:
+                    return rr
+                h *= 0.5
+                if h < 1e-8:
+                    return rr
+                continue
+            zk, tk = z, tz
+
+            def G(q):
+                R, J = fun(q)
+                return np.append(R, tk @ (q - zk) - h), np.vstack([J, tk[None, :]])
+
+            rc = newton(G, zp, tol=s.tol, max_iters=10, reject_slow=True)
+            if not rc.success:
+                h *= 0.5
+                if h < 1e-8:
+                    return NewtonResult(z[:-1], False, f"artificial-stiffness homotopy stalled at eps = "
+                                        f"{z[-1]:.3g} ({rc.message})", rc.iterations, rc.residual)
+                continue
+            z = rc.x
+            A = np.vstack([rc.jac[:n], tk[None, :]])
+            b = np.zeros(n + 1); b[-1] = 1.0
+            tz = _solve(A, b); tz /= np.linalg.norm(tz)
+            h = min(0.5, h * (1.5 if rc.iterations <= 3 else 0.7))
+        return NewtonResult(z[:-1], False, "artificial-stiffness homotopy: too many steps", 0, float("nan"))
+
     def tangent(y, t_ref, jac=None):
         if jac is None:
             R, Jx, Jo = F(y)
@@ -549,6 +612,12 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             if w <= yb[-1]:
                 return None
             r = fixed(yb[:-1], w)
+            if not r.success:
+                # no solution near the old one (a fold of a mechanism's drifting branch):
+                # start afresh from rest, as at omega_min
+                r = fixed(hb.zero(), w)
+            if not r.success and len(mean_idx):
+                r = fixed_homotopy(w)
             if r.success:
                 gaps.append(Gap(len(pts), float(yb[-1] * oscale), float(w * oscale), reason))
                 yn = np.append(r.x, w)
@@ -657,6 +726,13 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
         else:
             top["since"] += 1
         if y[-1] < w_lo and t[-1] < 0:
-            return finish(False, f"branch turned back below omega_min = {s.omega_min:g} rad/s")
+            msg = (f"branch turned back below omega_min = {s.omega_min:g} rad/s after reaching "
+                   f"{top['w'] * oscale:.6g} rad/s")
+            restart = jump(msg)
+            if restart is None:
+                return finish(False, msg)
+            y, t = restart
+            ds = s.step
+            continue
         ratio = s.target_iters / max(rc.iterations, 1)
         ds = float(min(s.step_max, ds * min(2.0, max(0.5, ratio))))

@@ -55,7 +55,8 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
     dict of str -> np.ndarray
         ``omega`` (rad/s), ``rpm``, per DOF ``mean_<d>``, ``amp_<d>``,
         ``max_<d>`` (m or rad); for models with cabinet forces ``F_<c>``
-        amplitudes, ``F_total`` and ``F_peak`` (N); ``residual``, ``newton_iters``.
+        amplitudes, ``F_total`` and ``F_peak`` (N); ``residual``, ``newton_iters``,
+        ``segment`` (continuation segment; a new one starts after every gap).
     """
     hb = fr.hb
     m = hb.model
@@ -70,6 +71,7 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
             cols["F_total"] = cols["F_peak"] = np.zeros(0)
         cols["residual"] = np.zeros(0)
         cols["newton_iters"] = np.zeros(0, int)
+        cols["segment"] = np.zeros(0, int)
         return cols
     f = hb.sampler(fine_points).map(n)
     q, qd, s_h, f_h, F = (np.asarray(v) for v in f(fr.x.T, fr.omega[None, :], fr.p))
@@ -91,6 +93,8 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
         cols["F_peak"] = refined_max(np.sqrt(np.sum(F ** 2, axis=0)))
     cols["residual"] = fr.residual.copy()
     cols["newton_iters"] = fr.newton_iters.copy()
+    cols["segment"] = (np.zeros(n, int) if fr.segment is None or len(fr.segment) != n
+                       else fr.segment.copy())
     return cols
 
 

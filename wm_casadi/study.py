@@ -1,0 +1,341 @@
+"""Studies: a set of runs that differ in a few keys, drawn as one overlay figure.
+
+A study file (TOML) names a base run config and the cases::
+
+    [study]
+    title = "Effect of the slip load"
+    figure = "3.15-3.16"                 # thesis figure(s) it reproduces
+    description = "..."
+    base = "../configs/2d_friction_thesis.toml"   # relative to the study file
+    quantities = ["amp_x", "amp_y", "F_total"]    # frf.csv columns to overlay
+    set = ["continuation.omega_max=150"]          # overrides for every case (optional)
+
+    [[case]]
+    label = "muN = 50 N"
+    set = { "params.muN" = 50 }
+
+A grid study adds ``[grid]`` with ``param`` (a ``section.key``), ``values`` and
+``metric`` (a column whose maximum over the branch is drawn against the
+parameter); each ``[[case]]`` is then a series over the grid.
+
+Outputs (atomic): ``curves.csv`` (long table: case, point, every column),
+``study.json`` (per case: peaks, folds, gaps, warnings, solver statistics; for
+grids the metric table), ``grid.csv`` and one PNG per quantity.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import apply_overrides, from_dict, read_toml
+from .errors import ConfigError
+from .io import save_figure, write_csv, write_json
+
+STUDY_KEYS = {"title", "figure", "description", "base", "quantities", "set", "x", "xlim", "logy", "workers"}
+CASE_KEYS = {"label", "set", "style"}
+GRID_KEYS = {"param", "values", "metric", "label", "log"}
+
+
+@dataclass
+class StudyCase:
+    """One configuration of a study.
+
+    Attributes
+    ----------
+    label : str
+        Legend text.
+    overrides : list of str
+        ``section.key=value`` overrides on top of the base config and the study-wide ones.
+    style : str
+        Matplotlib line style.
+    """
+
+    label: str
+    overrides: list
+    style: str = "-"
+
+
+@dataclass
+class Study:
+    """A parsed study definition (see module docstring)."""
+
+    title: str
+    figure: str
+    description: str
+    base: Path
+    quantities: list
+    overrides: list
+    cases: list
+    x: str = "rpm"
+    xlim: tuple | None = None
+    logy: bool = False
+    grid: dict | None = None
+    source: str = ""
+    workers: int = 0
+
+
+def _fmt(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace('"', '\\"') + '"'
+    return repr(v)
+
+
+def _override_list(obj, where):
+    if obj is None:
+        return []
+    if isinstance(obj, dict):
+        return [f"{k}={_fmt(v)}" for k, v in obj.items()]
+    if isinstance(obj, list) and all(isinstance(s, str) for s in obj):
+        return list(obj)
+    raise ConfigError(f"{where}: must be a table of section.key = value or a list of 'section.key=value'")
+
+
+def load_study(path) -> Study:
+    """Read and validate a study file; every case's config is validated too."""
+    path = Path(path)
+    doc = read_toml(path)
+    unknown = sorted(set(doc) - {"study", "case", "grid"})
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown section in a study file; allowed: study, case, grid")
+    st = doc.get("study")
+    if not isinstance(st, dict):
+        raise ConfigError("study: missing [study] section")
+    bad = sorted(set(st) - STUDY_KEYS)
+    if bad:
+        raise ConfigError(f"study.{bad[0]}: unknown key; allowed: {', '.join(sorted(STUDY_KEYS))}")
+    if "base" not in st:
+        raise ConfigError("study.base: missing (path of the base run config, relative to the study file)")
+    base = (path.parent / st["base"]).resolve()
+    cases = []
+    for i, c in enumerate(doc.get("case", [])):
+        bad = sorted(set(c) - CASE_KEYS)
+        if bad:
+            raise ConfigError(f"case[{i}].{bad[0]}: unknown key; allowed: label, set, style")
+        cases.append(StudyCase(str(c.get("label", f"case {i + 1}")), _override_list(c.get("set"), f"case[{i}].set"),
+                               str(c.get("style", "-"))))
+    if not cases:
+        cases = [StudyCase("base", [])]
+    grid = doc.get("grid")
+    if grid is not None:
+        bad = sorted(set(grid) - GRID_KEYS)
+        if bad:
+            raise ConfigError(f"grid.{bad[0]}: unknown key; allowed: {', '.join(sorted(GRID_KEYS))}")
+        for k in ("param", "values", "metric"):
+            if k not in grid:
+                raise ConfigError(f"grid.{k}: missing")
+        vals = grid["values"]
+        if not isinstance(vals, list) or not vals or not all(isinstance(v, (int, float)) for v in vals):
+            raise ConfigError("grid.values: must be a non-empty list of numbers")
+    quantities = st.get("quantities", ["F_total"])
+    if not isinstance(quantities, list) or not quantities:
+        raise ConfigError("study.quantities: must be a non-empty list of frf.csv column names")
+    study = Study(title=str(st.get("title", path.stem)), figure=str(st.get("figure", "")),
+                  description=str(st.get("description", "")), base=base, quantities=list(quantities),
+                  overrides=_override_list(st.get("set"), "study.set"), cases=cases,
+                  x=str(st.get("x", "rpm")), xlim=tuple(st["xlim"]) if "xlim" in st else None,
+                  logy=bool(st.get("logy", False)), grid=grid, source=str(path),
+                  workers=int(st.get("workers", 0)))
+    for job in _jobs(study):  # validate every configuration before anything runs
+        _config(study, job[1])
+    return study
+
+
+def _config(study: Study, overrides):
+    doc = apply_overrides(read_toml(study.base), overrides)
+    return from_dict(doc, source=str(study.base))
+
+
+def _jobs(study: Study):
+    jobs = []
+    for ci, case in enumerate(study.cases):
+        ov = study.overrides + case.overrides
+        if study.grid:
+            for gi, v in enumerate(study.grid["values"]):
+                jobs.append(((ci, gi), ov + [f"{study.grid['param']}={_fmt(v)}"]))
+        else:
+            jobs.append(((ci, None), ov))
+    return jobs
+
+
+def _run_job(args):
+    """Worker: one run; returns picklable columns and summary (never raises)."""
+    base, overrides, fine = args
+    from .config import from_dict as _fd
+    from .run import run
+
+    try:
+        doc = apply_overrides(read_toml(base), overrides)
+        cfg = _fd(doc, source=str(base))
+        if fine:
+            cfg.output.fine_points = fine
+        res = run(cfg, progress=False)
+        cols = {k: np.asarray(v) for k, v in res.table.items()}
+        return {"ok": True, "table": cols, "summary": res.summary,
+                "dofs": list(res.response.hb.model.dofs), "units": list(res.response.hb.model.dof_units)}
+    except Exception as exc:  # a failed case is recorded, the study goes on
+        return {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+
+
+def run_study(study: Study, workers: int | None = None, progress: bool | None = None) -> dict:
+    """Run every case (in parallel processes) and return the collected results."""
+    jobs = _jobs(study)
+    n = workers if workers else (study.workers or min(len(jobs), os.cpu_count() or 1))
+    args = [(str(study.base), ov, None) for _, ov in jobs]
+    from tqdm import tqdm
+
+    results = []
+    if n <= 1 or len(jobs) == 1:
+        for a in tqdm(args, desc="study", disable=None if progress is None else not progress, leave=False):
+            results.append(_run_job(a))
+    else:
+        with ProcessPoolExecutor(max_workers=n) as ex:
+            results = list(tqdm(ex.map(_run_job, args), total=len(args), desc="study",
+                                disable=None if progress is None else not progress, leave=False))
+    return {"jobs": jobs, "results": results}
+
+
+def _case_summary(res):
+    if not res["ok"]:
+        return {"ok": False, "error": res["error"]}
+    s = res["summary"]
+    return {"ok": True, "success": s["success"], "message": s["message"], "peaks": s["peaks"],
+            "folds": len(s["folds"]), "gaps": s.get("gaps", []), "warnings": s["warnings"],
+            "wall_time_s": s["solver"]["wall_time_s"], "points": s["solver"]["points"]}
+
+
+def write_study(study: Study, out, collected: dict) -> dict:
+    """Write curves.csv, study.json, grid.csv and figures; returns the study summary."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs, results = collected["jobs"], collected["results"]
+    summary = {"title": study.title, "figure": study.figure, "description": study.description,
+               "base": str(study.base), "source": study.source, "cases": []}
+    long = {}
+    for ((ci, gi), ov), res in zip(jobs, results):
+        case = study.cases[ci]
+        entry = {"label": case.label, "overrides": ov, **_case_summary(res)}
+        if gi is not None:
+            entry["grid_value"] = study.grid["values"][gi]
+        summary["cases"].append(entry)
+        if res["ok"] and gi is None:
+            t = res["table"]
+            npts = len(t["omega"])
+            long.setdefault("case", []).extend([case.label] * npts)
+            long.setdefault("point", []).extend(range(npts))
+            for k, v in t.items():
+                long.setdefault(k, []).extend(list(v))
+    if long:
+        # columns present in only some cases (e.g. theta absent in a linear model) are padded
+        n = len(long["case"])
+        for k in list(long):
+            if len(long[k]) != n:
+                long.pop(k)
+        write_csv(out / "curves.csv", long)
+    figs = []
+    if study.grid is None:
+        for q in study.quantities:
+            fig, ax = plt.subplots(figsize=(7.5, 4.5))
+            drawn = False
+            for ((ci, _), _), res in zip(jobs, results):
+                if not res["ok"] or q not in res["table"]:
+                    continue
+                t = res["table"]
+                x = t[study.x]
+                y = t[q]
+                seg = t.get("segment")
+                stable = t.get("stable")
+                case = study.cases[ci]
+                color = None
+                # break the line at continuation gaps; unstable parts dashed
+                idx = np.arange(len(x))
+                pieces = np.split(idx, np.nonzero(np.diff(seg))[0] + 1) if seg is not None else [idx]
+                first = True
+                for pc in pieces:
+                    if stable is not None:
+                        st = np.asarray(stable).astype(bool)[pc]
+                        runs = np.split(np.arange(len(pc)), np.nonzero(np.diff(st.astype(int)))[0] + 1)
+                    else:
+                        st, runs = None, [np.arange(len(pc))]
+                    for r in runs:
+                        rr = pc[r[0]: r[-1] + 2] if r[-1] + 1 < len(pc) else pc[r]
+                        ls = case.style if (st is None or st[r[0]]) else "--"
+                        (ln,) = ax.plot(x[rr], y[rr], ls, color=color, lw=1.2,
+                                        label=case.label if first else None)
+                        color = ln.get_color()
+                        first = False
+                drawn = True
+            if not drawn:
+                plt.close(fig)
+                continue
+            ax.set_xlabel("drum speed [rpm]" if study.x == "rpm" else "speed [rad/s]")
+            ax.set_ylabel(_label(q))
+            if study.xlim:
+                ax.set_xlim(*study.xlim)
+            if study.logy:
+                ax.set_yscale("log")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+            ax.set_title(f"{study.title}" + (f" (thesis Fig. {study.figure})" if study.figure else ""), fontsize=9)
+            figs.append(save_figure(fig, out / f"{q}.png"))
+            plt.close(fig)
+    else:
+        metric = study.grid["metric"]
+        vals = study.grid["values"]
+        grid_cols = {"value": list(vals)}
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for ci, case in enumerate(study.cases):
+            ys, rp = [], []
+            for ((cj, gi), _), res in zip(jobs, results):
+                if cj != ci:
+                    continue
+                if res["ok"] and metric in res["summary"]["peaks"]:
+                    pk = res["summary"]["peaks"][metric]
+                    ys.append(pk["value"]); rp.append(pk["rpm"])
+                else:
+                    ys.append(math.nan); rp.append(math.nan)
+            grid_cols[f"{case.label} max {metric}"] = ys
+            grid_cols[f"{case.label} rpm"] = rp
+            ax.plot(vals, ys, "o" + case.style, label=case.label, ms=3)
+        write_csv(out / "grid.csv", grid_cols)
+        summary["grid"] = {"param": study.grid["param"], "metric": metric, "table": grid_cols}
+        ax.set_xlabel(study.grid.get("label", study.grid["param"]))
+        ax.set_ylabel(f"max {_label(metric)}")
+        if study.grid.get("log"):
+            ax.set_xscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        ax.set_title(f"{study.title}" + (f" (thesis Fig. {study.figure})" if study.figure else ""), fontsize=9)
+        figs.append(save_figure(fig, out / f"grid_{metric}.png"))
+        plt.close(fig)
+    summary["figures"] = [str(p.name) for p in figs]
+    write_json(out / "study.json", summary)
+    return summary
+
+
+def _label(q: str) -> str:
+    if q.startswith("amp_"):
+        return f"amplitude of {q[4:]} [{'rad' if 'theta' in q else 'm'}]"
+    if q.startswith("mean_"):
+        return f"mean {q[5:]} [{'rad' if 'theta' in q else 'm'}]"
+    if q.startswith("max_"):
+        return f"max |{q[4:]}| [{'rad' if 'theta' in q else 'm'}]"
+    if q == "F_total":
+        return "total transmitted force F_total [N]"
+    if q == "F_peak":
+        return "peak transmitted force |F| [N]"
+    if q.startswith("F_"):
+        return f"transmitted force amplitude {q} [N]"
+    return q

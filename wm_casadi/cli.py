@@ -59,6 +59,141 @@ def cmd_eom(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    import math
+
+    from .config import load_config
+    from .continuation import RPM
+    from .hb import HarmonicBalance
+    from .continuation import frequency_response
+    from .io import write_json
+    from .verify import VerifySettings, plot_verify, verify_branch
+
+    cfg = load_config(args.config, args.set)
+    oms = [r / RPM for r in args.rpm]
+    c = cfg.continuation
+    for r, om in zip(args.rpm, oms):
+        if not c.omega_min <= om <= c.omega_max:
+            raise ConfigError(f"--rpm {r:g}: outside the continuation range "
+                              f"{c.omega_min * RPM:.4g}..{c.omega_max * RPM:.4g} rpm of the config")
+    if args.max_periods < 10:
+        raise ConfigError(f"--max-periods {args.max_periods}: must be >= 10")
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    fr = frequency_response(hb, c)
+    vs = VerifySettings(max_periods=args.max_periods, from_rest=not args.no_rest)
+    res = verify_branch(fr, oms, vs)
+    out = Path(args.out) if args.out else _default_out(args.config, "_verify")
+    doc = {"config": cfg.resolved(), "success": res.success, "message": res.message,
+           "hb_continuation_time_s": res.hb_time_s, "hb_points": len(fr),
+           "hb_time_per_point_s": res.hb_time_s / max(len(fr), 1), "verify_time_s": res.verify_time_s,
+           "method": {"integrator": "scipy DOP853 with exact stick/slip events (wm_casadi.timesim)",
+                      "rtol": vs.rtol, "steady_state_tol": vs.tol,
+                      "monodromy": "shooting Newton + central finite differences over one period, "
+                                   f"eps = {vs.eps:g} of each state scale",
+                      "hill": "wm_casadi.stability (AFT Jacobian for Jenkins elements)"},
+           "points": [p.to_dict(model.dofs) for p in res.points]}
+    write_json(out / "verify.json", doc)
+    if not args.no_plots and res.points:
+        plot_verify(res, model, out / "verify.png", title=f"{Path(args.config).name}: HB (lines) vs time "
+                    "integration (o from HB, x from rest)")
+    print(f"verify: {len(res.points)} HB solutions at {len(oms)} speeds -> {out}")
+    for p in res.points:
+        st = "stable" if p.hill.stable else "unstable"
+        line = f"  {p.rpm:8.2f} rpm  Hill {st:<8s} max|mu| {max(abs(p.hill.multipliers)):.6f}"
+        if p.monodromy is not None and p.monodromy.success:
+            line += f"  monodromy {abs(p.monodromy.multipliers[0]):.6f}  |dmu| {p.multiplier_error:.1e}"
+        for chk in (p.from_hb, p.from_rest):
+            if chk is not None:
+                e = float(max(chk.amplitude_error)) if len(chk.amplitude_error) else math.nan
+                line += f"  from {chk.start}: amp err {e:.1e}" + ("" if chk.success else " (not periodic)")
+        print(line)
+    if not res.success:
+        print(f"wm-casadi: verify: {res.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_runup(args) -> int:
+    from .config import load_config
+    from .continuation import RPM, frequency_response
+    from .hb import HarmonicBalance
+    from .io import write_csv, write_json
+    from .postprocess import response_table
+    from .runup import RunupSettings, plot_runup, simulate_runup
+    from .stability import branch_stability
+
+    cfg = load_config(args.config, args.set)
+    c = cfg.continuation
+    om0 = (args.from_rpm / RPM) if args.from_rpm is not None else c.omega_min
+    settings = RunupSettings(om0, args.to_rpm / RPM, args.seconds, start=args.start)
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    res = simulate_runup(hb, settings)
+    table = None
+    if not args.no_hb:
+        import dataclasses
+
+        cs = dataclasses.replace(c, omega_min=min(c.omega_min, om0), omega_max=max(settings.omega_end, om0 * 1.0001))
+        fr = frequency_response(hb, cs)
+        table = response_table(fr, cfg.output.fine_points)
+        if len(fr):
+            table["stable"] = branch_stability(fr).stable
+    out = Path(args.out) if args.out else _default_out(args.config, "_runup")
+    write_csv(out / "runup.csv", res.envelope)
+    if table is not None:
+        write_csv(out / "runup_hb.csv", table)
+    env = res.envelope
+    summ = {"config": cfg.resolved(), "success": res.success, "message": res.message,
+            "omega_start": settings.omega_start, "omega_end": settings.omega_end, "seconds": settings.seconds,
+            "start": settings.start, "revolutions": int(len(env["t"])), "stick_slip_events": res.events,
+            "integration_time_s": res.time_s,
+            "note": "no dOmega/dt (tangential unbalance) force in the model contract"}
+    key = "F_total" if model.n_force else f"amp_{model.dofs[0]}"
+    if len(env["t"]):
+        i = int(env[key].argmax())
+        summ["runup_max"] = {"quantity": key, "value": float(env[key][i]), "rpm": float(env["rpm"][i])}
+    if table is not None and len(table["rpm"]):
+        j = int(table[key].argmax())
+        summ["hb_max"] = {"quantity": key, "value": float(table[key][j]), "rpm": float(table["rpm"][j])}
+    write_json(out / "runup.json", summ)
+    if not args.no_plots:
+        plot_runup(res, model, table, out / "runup.png",
+                   title=f"{Path(args.config).name}: run-up {settings.omega_start * RPM:.0f} -> "
+                         f"{settings.omega_end * RPM:.0f} rpm in {settings.seconds:g} s over the HB curve")
+    print(f"runup: {len(env['t'])} revolutions in {res.time_s:.2f} s -> {out}")
+    if "runup_max" in summ:
+        print(f"  run-up max {key} = {summ['runup_max']['value']:.6g} at {summ['runup_max']['rpm']:.1f} rpm")
+    if "hb_max" in summ:
+        print(f"  HB max     {key} = {summ['hb_max']['value']:.6g} at {summ['hb_max']['rpm']:.1f} rpm")
+    if not res.success:
+        print(f"wm-casadi: runup: {res.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_study(args) -> int:
+    from .study import load_study, run_study, write_study
+
+    study = load_study(args.study)
+    out = Path(args.out) if args.out else Path("out") / "studies" / Path(args.study).stem
+    collected = run_study(study, workers=args.workers, progress=args.progress)
+    summary = write_study(study, out, collected)
+    failed = [c for c in summary["cases"] if not c.get("ok") or not c.get("success")]
+    for c in summary["cases"]:
+        tag = c["label"] + (f" @ {c['grid_value']:g}" if "grid_value" in c else "")
+        if not c.get("ok"):
+            print(f"  {tag}: FAILED {c['error']}")
+            continue
+        pk = c["peaks"].get("F_total") or next(iter(c["peaks"].values()), None)
+        extra = f", {len(c['gaps'])} gap(s)" if c.get("gaps") else ""
+        if pk:
+            print(f"  {tag}: max {'F_total' if 'F_total' in c['peaks'] else next(iter(c['peaks']))} = "
+                  f"{pk['value']:.4g} at {pk['rpm']:.1f} rpm ({c['folds']} folds{extra})")
+    print(f"{len(summary['cases'])} runs -> {out}")
+    return 1 if failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wm-casadi", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -81,6 +216,36 @@ def build_parser() -> argparse.ArgumentParser:
     common(e)
     e.add_argument("--format", choices=("text", "json"), default="text")
     e.set_defaults(func=cmd_eom)
+
+    st = sub.add_parser("study", help="run a set of configurations and draw the overlay figure")
+    st.add_argument("study", help="study TOML file (studies/*.toml)")
+    st.add_argument("--out", help="output folder (default out/studies/<study name>)")
+    st.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    gs = st.add_mutually_exclusive_group()
+    gs.add_argument("--progress", dest="progress", action="store_true", default=None)
+    gs.add_argument("--no-progress", dest="progress", action="store_false")
+    st.set_defaults(func=cmd_study)
+
+    v = sub.add_parser("verify", help="check HB solutions by time integration: steady state and Floquet multipliers")
+    common(v)
+    v.add_argument("--rpm", type=float, nargs="+", required=True, metavar="R", help="drum speeds, rpm")
+    v.add_argument("--out", help="output folder (default out/<config name>_verify)")
+    v.add_argument("--max-periods", type=int, default=3000, help="periods allowed to reach a steady state")
+    v.add_argument("--no-rest", action="store_true", help="skip the integration from rest")
+    v.add_argument("--no-plots", action="store_true", help="skip the PNG plot")
+    v.set_defaults(func=cmd_verify)
+
+    u = sub.add_parser("runup", help="time integration of a linear spin ramp over the steady-state HB curve")
+    common(u)
+    u.add_argument("--to-rpm", type=float, required=True, help="final speed, rpm")
+    u.add_argument("--seconds", type=float, required=True, help="ramp duration, s")
+    u.add_argument("--from-rpm", type=float, default=None, help="start speed, rpm (default continuation.omega_min)")
+    u.add_argument("--start", choices=("hb", "rest"), default="hb",
+                   help="start on the HB steady state at the start speed (default) or from rest")
+    u.add_argument("--out", help="output folder (default out/<config name>_runup)")
+    u.add_argument("--no-hb", action="store_true", help="skip the HB curve")
+    u.add_argument("--no-plots", action="store_true", help="skip the PNG plot")
+    u.set_defaults(func=cmd_runup)
     return p
 
 

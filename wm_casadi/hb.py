@@ -99,7 +99,10 @@ def quadrature(n: int, kind: str = "uniform"):
         tau = 2.0 * np.pi * np.arange(n) / n
         w = np.full(n, 2.0 * np.pi / n)
     elif kind == "gauss":
-        x, wx = np.polynomial.legendre.leggauss(n)
+        # scipy's Golub-Welsch is O(n^2); numpy's leggauss is O(n^3) and slow for large n
+        from scipy.special import roots_legendre
+
+        x, wx = roots_legendre(n)
         tau = np.pi * (x + 1.0)
         w = np.pi * wx
     else:

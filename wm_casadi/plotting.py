@@ -42,9 +42,35 @@ def _mark_folds(ax, cols, key, folds, xkey="rpm"):
         ax.plot(cols[xkey][i], cols[key][i], "kx", ms=5)
 
 
+#: marker style and legend text of each bifurcation kind (wm_casadi.stability)
+BIF_STYLE = {"fold": ("D", "tab:blue", "fold"), "period-doubling": ("s", "tab:green", "period doubling"),
+             "neimark-sacker": ("o", "tab:purple", "Neimark-Sacker")}
+
+
+def _mark_bifurcations(ax, cols, key, bifurcations, xkey="rpm", legend=True):
+    """Markers at located bifurcations (dicts with kind, index, fraction), interpolated on the curve."""
+    seen = set()
+    n = len(cols[xkey])
+    for b in bifurcations or ():
+        if b.get("detected_by") == "continuation" or n < 2:
+            continue  # plain continuation folds are marked by _mark_folds
+        i = min(max(int(b["index"]), 1), n - 1)
+        a = float(b.get("fraction", 0.5))
+        x = (1 - a) * cols[xkey][i - 1] + a * cols[xkey][i]
+        y = (1 - a) * cols[key][i - 1] + a * cols[key][i]
+        mk, col, lab = BIF_STYLE.get(b["kind"], ("*", "k", b["kind"]))
+        ax.plot(x, y, mk, mfc="none", mec=col, ms=7, mew=1.3,
+                label=None if (lab in seen or not legend) else lab)
+        seen.add(lab)
+
+
 def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title="", stable=None,
-                  note=None):
-    """Figure of amplitudes, mean offsets and (if any) transmitted forces against rpm."""
+                  note=None, bifurcations=()):
+    """Figure of amplitudes, mean offsets and (if any) transmitted forces against rpm.
+
+    Unstable parts (``stable`` = 0) are dashed; ``bifurcations`` (see
+    :class:`wm_casadi.stability.Bifurcation`, as dicts) are marked.
+    """
     has_force = bool(force_components)
     # drum speeds read naturally in rpm; textbook oscillators in rad/s
     xk = "rpm" if has_force else "omega"
@@ -56,6 +82,7 @@ def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title=
     for d in lin:
         _curve(ax, cols[xk], cols[f"amp_{d}"], stable, label=f"{d}")
         _mark_folds(ax, cols, f"amp_{d}", folds, xk)
+        _mark_bifurcations(ax, cols, f"amp_{d}", bifurcations, xk, legend=d == lin[0])
     ax.set_ylabel("amplitude [m]" if lin else "amplitude [rad]")
     if ang and lin:
         ax2 = ax.twinx()
@@ -77,6 +104,7 @@ def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title=
             _curve(ax, cols[xk], cols[c], stable, label=f"{c} amplitude", lw=0.9)
         _curve(ax, cols[xk], cols["F_total"], stable, label="F_total", color="k", lw=1.6)
         _mark_folds(ax, cols, "F_total", folds, xk)
+        _mark_bifurcations(ax, cols, "F_total", bifurcations, xk)
         _curve(ax, cols[xk], cols["F_peak"], stable, label="peak |F|", color="tab:red", lw=0.8)
         ax.set_ylabel("transmitted force [N]")
         ax.legend(fontsize=8)
@@ -91,16 +119,17 @@ def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title=
 
 
 def save_response_plots(out_dir, cols, dofs, units, force_components=(), folds=(), title="",
-                        stable=None, note=None):
+                        stable=None, note=None, bifurcations=()):
     """Write ``response.png`` (and ``force.png`` for drum models) into ``out_dir``."""
     paths = []
-    fig = plot_response(cols, dofs, units, force_components, folds, title, stable, note)
+    fig = plot_response(cols, dofs, units, force_components, folds, title, stable, note, bifurcations)
     paths.append(save_figure(fig, f"{out_dir}/response.png"))
     plt.close(fig)
     if force_components:
         fig, ax = plt.subplots(figsize=(7, 4))
         _curve(ax, cols["rpm"], cols["F_total"], stable, label="F_total", color="k")
         _mark_folds(ax, cols, "F_total", folds)
+        _mark_bifurcations(ax, cols, "F_total", bifurcations)
         ax.set_xlabel("drum speed [rpm]")
         ax.set_ylabel("total transmitted force [N]")
         ax.grid(alpha=0.3)

@@ -92,6 +92,13 @@ def run(config: RunConfig, progress: bool | None = None) -> RunResult:
             bar.close()
     t_cont = time.perf_counter() - t0 - t_build
     table = response_table(fr, config.output.fine_points)
+    # Hill's stability of every point (issue 6): 1 stable / 0 unstable, bifurcations located
+    from .stability import branch_stability
+
+    stab = branch_stability(fr) if len(fr) else None
+    if stab is not None:
+        table["stable"] = stab.stable
+        table["floquet_growth"] = stab.growth
     t_post = time.perf_counter() - t0 - t_build - t_cont
     quantities = [f"amp_{d}" for d in model.dofs] + [f"max_{d}" for d in model.dofs]
     quantities += list(model.force_components) + (["F_total", "F_peak"] if model.n_force else [])
@@ -104,6 +111,9 @@ def run(config: RunConfig, progress: bool | None = None) -> RunResult:
                         "mean drift (offered only for comparison with the thesis)")
     if not fr.success:
         warnings.append(fr.message)
+    for g in fr.gaps:
+        warnings.append(f"gap in the branch from {g.omega_from:.5g} to {g.omega_to:.5g} rad/s "
+                        f"({g.omega_from * RPM:.1f}-{g.omega_to * RPM:.1f} rpm): {g.reason}")
     summary = {
         "model": model.name,
         "kind": config.kind,
@@ -112,6 +122,8 @@ def run(config: RunConfig, progress: bool | None = None) -> RunResult:
         "non_physical": not config.hb.mean,
         "peaks": peaks(table, quantities),
         "folds": [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in fr.folds],
+        "gaps": [{"index": g.index, "omega_from": g.omega_from, "omega_to": g.omega_to,
+                  "rpm_from": g.omega_from * RPM, "rpm_to": g.omega_to * RPM, "reason": g.reason} for g in fr.gaps],
         "warnings": warnings,
         "solver": {**fr.stats(), "build_time_s": t_build, "postprocess_time_s": t_post,
                    "harmonics": hb.H, "points": hb.N, "quadrature": config.hb.quadrature, "unknowns": hb.n_x,
@@ -121,6 +133,9 @@ def run(config: RunConfig, progress: bool | None = None) -> RunResult:
     }
     if model.n_force:
         summary["F_total_local_maxima"] = local_maxima(table, "F_total")
+    if stab is not None:
+        summary["bifurcations"] = [b.to_dict() for b in stab.bifurcations]
+        summary["stability"] = stab.summary()
     return RunResult(config, fr, table, summary, bool(fr.success))
 
 
@@ -142,6 +157,7 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
         if result.summary["warnings"]:
             note = "; ".join(w.split(":")[0] for w in result.summary["warnings"])
         paths += save_response_plots(out, result.table, m.dofs, m.dof_units, m.force_components,
-                                     result.summary["folds"], title, result.table.get("stable"), note)
+                                     result.summary["folds"], title, result.table.get("stable"), note,
+                                     bifurcations=result.summary.get("bifurcations", ()))
     paths.append(write_json(out / "summary.json", result.summary))
     return paths

@@ -74,6 +74,11 @@ class ContinuationSettings:
     stall_points : int
         Accepted points without progress beyond the highest speed reached that
         count as a stall (>= 10).
+    broyden : bool
+        Corrector iterations after the first use Broyden updates of the Jacobian
+        and residual-only evaluations while they contract fast (an HB Jacobian
+        costs 5-30 residuals); otherwise full Newton. The tangent is then taken
+        from the updated Jacobian.
     """
 
     omega_min: float = 0.1
@@ -91,6 +96,7 @@ class ContinuationSettings:
     max_jumps: int = 20
     jump: float = 0.002
     stall_points: int = 300
+    broyden: bool = True
 
     def __post_init__(self):
         self.validate()
@@ -127,6 +133,8 @@ class ContinuationSettings:
         num("max_jumps", 0, integer=True)
         num("jump", 0.0, lo_open=True)
         num("stall_points", 10, integer=True)
+        if not isinstance(self.broyden, bool):
+            raise ConfigError(f"continuation.broyden = {self.broyden!r}: must be true or false")
 
     def to_dict(self):
         return asdict(self)
@@ -152,6 +160,8 @@ class NewtonResult:
         Iterations that needed Levenberg-Marquardt steps.
     jac : np.ndarray or None
         Jacobian at the final iterate (saves an evaluation for the tangent).
+    broyden_steps : int
+        Iterations done as residual-only Broyden steps (included in ``iterations``).
     """
 
     x: np.ndarray
@@ -161,6 +171,7 @@ class NewtonResult:
     residual: float
     lm_steps: int = 0
     jac: np.ndarray | None = None
+    broyden_steps: int = 0
 
 
 def _solve(A, b):
@@ -174,7 +185,8 @@ def _solve(A, b):
 
 
 def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20,
-           max_step: float | None = None, reject_slow: bool = False) -> NewtonResult:
+           max_step: float | None = None, reject_slow: bool = False,
+           fun_r: Callable | None = None, jac0: np.ndarray | None = None) -> NewtonResult:
     """Damped Newton with Levenberg-Marquardt fallback for square systems G(y) = 0.
 
     Parameters
@@ -192,30 +204,58 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
     reject_slow : bool
         Give up early when the residual stops contracting (continuation correctors,
         where a shorter step is the better remedy).
+    fun_r : callable, optional
+        ``fun_r(y) -> G`` alone. When given, steps are first tried as Broyden
+        quasi-Newton steps that need only the residual (an HB Jacobian costs about
+        20 residuals); a step that does not halve the residual falls back to a
+        full Newton step with a fresh Jacobian.
+    jac0 : np.ndarray, optional
+        Jacobian approximation at ``y0`` (with ``fun_r``): saves the first
+        Jacobian evaluation, e.g. the exact Jacobian at the last branch point.
     """
     y = np.array(y0, dtype=float)
-    G, A = (np.array(v) for v in fun(y))
+    if jac0 is not None and fun_r is not None:
+        G, A = np.array(fun_r(y)), np.array(jac0, dtype=float)
+    else:
+        G, A = (np.array(v) for v in fun(y))
     r = float(np.linalg.norm(G))
     lam = None  # None: plain (damped) Newton; a number: Levenberg-Marquardt
     lm = 0
     r_hist = [r]
+    broyden_ok = True
+    n_broyden = 0
     for it in range(1, max_iters + 1):
         if not np.isfinite(r):
             return NewtonResult(y, False, "residual is not finite", it - 1, r, lm)
         if r <= tol:
-            return NewtonResult(y, True, "converged", it - 1, r, lm, A)
-        if reject_slow and it > 3 and lam is None and r > 0.25 * r_hist[-1]:
+            return NewtonResult(y, True, "converged", it - 1, r, lm, A, n_broyden)
+        if reject_slow and it > 3 and lam is None and r > (0.5 if broyden_ok else 0.25) * r_hist[-1]:
             # no longer contracting like Newton: a smaller continuation step is cheaper
             if reject_slow:
-                return NewtonResult(y, False, f"not contracting (residual {r:.3e})", it - 1, r, lm, A)
+                return NewtonResult(y, False, f"not contracting (residual {r:.3e})", it - 1, r, lm, A, n_broyden)
         r_hist.append(r)
         accepted = False
+        if lam is None and fun_r is not None and broyden_ok:
+            d = _solve(A, -G)
+            if max_step is not None and np.linalg.norm(d) > max_step:
+                d *= max_step / np.linalg.norm(d)
+            Gn = np.array(fun_r(y + d))
+            rn = float(np.linalg.norm(Gn))
+            if np.isfinite(rn) and rn < 0.5 * r:
+                dd = d @ d
+                if dd > 0:
+                    A = A + np.outer(Gn - G - A @ d, d) / dd  # Broyden's good update
+                y, G, r = y + d, Gn, rn
+                n_broyden += 1
+                continue
+            broyden_ok = False  # this solve needs true Jacobians from here on
+            G, A = (np.array(v) for v in fun(y))
         if lam is None:
             d = _solve(A, -G)
             if r <= 1e3 * tol and np.linalg.norm(d) <= 1e-10 * (1.0 + np.linalg.norm(y)):
                 # a piecewise-smooth residual (a friction sample on its kink) can stall Newton
                 # just above tol although the iterate no longer moves: that is converged
-                return NewtonResult(y, True, "converged (step below round-off)", it - 1, r, lm, A)
+                return NewtonResult(y, True, "converged (step below round-off)", it - 1, r, lm, A, n_broyden)
             if max_step is not None and np.linalg.norm(d) > max_step:
                 d *= max_step / np.linalg.norm(d)
             alpha = 1.0
@@ -245,7 +285,7 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
         if not accepted:
             if reject_slow and lm >= 2:
                 # LM creeps at a corner; in continuation a shorter step is the cheaper cure
-                return NewtonResult(y, False, f"Levenberg-Marquardt too slow (residual {r:.3e})", it - 1, r, lm, A)
+                return NewtonResult(y, False, f"Levenberg-Marquardt too slow (residual {r:.3e})", it - 1, r, lm, A, n_broyden)
             lm += 1
             AtA, g = A.T @ A, A.T @ G
             I = np.eye(len(y))
@@ -261,10 +301,10 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
                     break
                 lam *= 10.0
             else:
-                return NewtonResult(y, False, f"no descent step (residual {r:.3e})", it, r, lm, A)
+                return NewtonResult(y, False, f"no descent step (residual {r:.3e})", it, r, lm, A, n_broyden)
     ok = r <= tol
     return NewtonResult(y, ok, "converged" if ok else
-                        f"no convergence in {max_iters} iterations (residual {r:.3e})", max_iters, r, lm, A)
+                        f"no convergence in {max_iters} iterations (residual {r:.3e})", max_iters, r, lm, A, n_broyden)
 
 
 def solve_fixed(hb: HarmonicBalance, omega: float, x0=None, p=None, tol: float = 1e-9,
@@ -350,6 +390,8 @@ class FrequencyResponse:
         Omega-component of the unit tangent at each point (sign: direction).
     n_evaluations : int
         Residual-and-Jacobian evaluations.
+    n_residuals : int
+        Residual-only evaluations (Broyden steps).
     wall_time : float
         Seconds spent.
     rejected_steps : int
@@ -376,6 +418,7 @@ class FrequencyResponse:
     p: np.ndarray
     tangent_omega: np.ndarray
     n_evaluations: int = 0
+    n_residuals: int = 0
     wall_time: float = 0.0
     rejected_steps: int = 0
     lm_points: int = 0
@@ -405,6 +448,7 @@ class FrequencyResponse:
             "newton_iterations_mean": float(np.mean(self.newton_iters)) if len(self.omega) else 0.0,
             "residual_max": float(np.max(self.residual)) if len(self.omega) else float("nan"),
             "evaluations": int(self.n_evaluations),
+            "residual_evaluations": int(self.n_residuals),
             "rejected_steps": int(self.rejected_steps),
             "levenberg_marquardt_points": int(self.lm_points),
             "kinks": int(self.kinks),
@@ -414,13 +458,19 @@ class FrequencyResponse:
 
 
 class _Counter:
+    """Scaled (X, w) interface to the HB equations that counts evaluations."""
+
     def __init__(self, hb, p, oscale):
-        self.hb, self.p, self.oscale, self.n = hb, p, oscale, 0
+        self.hb, self.p, self.oscale, self.n, self.n_r = hb, p, oscale, 0, 0
 
     def __call__(self, y):
         self.n += 1
         R, Jx, Jo = self.hb.jacobian(y[:-1], y[-1] * self.oscale, self.p)
         return R, Jx, Jo * self.oscale
+
+    def r(self, y):
+        self.n_r += 1
+        return self.hb.residual_fast(y[:-1], y[-1] * self.oscale, self.p)
 
 
 def _null_direction(F, y):
@@ -500,7 +550,7 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
         return FrequencyResponse(
             omega=P[:, -1] * oscale, x=P[:, :-1], residual=np.array(res), newton_iters=np.array(its, int),
             folds=folds, success=success, message=message, hb=hb, p=p, tangent_omega=np.array(tw),
-            n_evaluations=F.n, wall_time=time.perf_counter() - t0, rejected_steps=stats["rejected"],
+            n_evaluations=F.n, n_residuals=F.n_r, wall_time=time.perf_counter() - t0, rejected_steps=stats["rejected"],
             lm_points=stats["lm"], kinks=stats["kinks"], gaps=gaps, segment=np.array(seg, int), settings=s)
 
     def accept(y, r: NewtonResult, t):
@@ -601,6 +651,8 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
     w_lo = s.omega_min / oscale
     cos_max = math.cos(math.radians(s.max_angle))
     top = {"w": y[-1], "y": y.copy(), "since": 0}
+    J_last = None  # exact [dR/dX, dR/dw] at the last accepted point
+    jac_n = None
 
     def jump(reason):
         """Restart past the highest speed reached; returns (y, t) or None."""
@@ -641,6 +693,7 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
                 top["since"] = 0
             else:
                 y, t = restart
+                J_last = None
                 ds = s.step
                 continue
         yp = y + ds * t
@@ -669,12 +722,20 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             return (np.append(R, 0.5 * (dz @ dz - ds * ds) / ds),
                     np.vstack([np.hstack([Jx, Jo[:, None]]), (dz / ds)[None, :]]))
 
+        def Gr_plane(z):
+            return np.append(F.r(z), tk @ (z - yk) - ds)
+
+        def Gr_sphere(z):
+            dz = z - yk
+            return np.append(F.r(z), 0.5 * (dz @ dz - ds * ds) / ds)
+
         ok, rc, tn, yn = False, None, None, None
         # the sphere fallback is for sharp kinks, which matter once the step is small
         tries = (G_plane, G_sphere) if ds <= 1e-2 else (G_plane,)
         for G in (tries if s.method == "pseudo" else (G_sphere,)):
             rc = newton(G, yp, tol=s.tol, max_iters=s.max_iters, max_step=max(ds, 1e-12) * 2.0,
-                        reject_slow=True)
+                        reject_slow=True, fun_r=(Gr_plane if G is G_plane else Gr_sphere) if s.broyden else None,
+                        jac0=np.vstack([J_last, tk[None, :]]) if (s.broyden and J_last is not None) else None)
             if not rc.success:
                 # A sharp kink of a friction branch can turn it back by more than 90 degrees:
                 # then the plane ahead misses the branch, but the sphere around y_k still cuts it.
@@ -683,7 +744,13 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             sec = yn - yk
             if G is G_sphere and float(sec @ tk) < -0.9 * ds:
                 continue  # the sphere's other root: the branch we came along
-            tn = tangent(yn, sec / max(np.linalg.norm(sec), 1e-300), rc.jac)
+            # the exact Jacobian at the new point gives an exact tangent (folds are located
+            # by its sign) and starts the next corrector's Broyden iteration
+            jac_n = rc.jac if not s.broyden else None
+            if jac_n is None:
+                _, Jx_n, Jo_n = F(yn)
+                jac_n = np.hstack([Jx_n, Jo_n[:, None]])
+            tn = tangent(yn, sec / max(np.linalg.norm(sec), 1e-300), jac_n)
             # a non-smooth force (stick-slip onset) puts genuine kinks in the branch:
             # once the step is tiny a sharp turn is a kink, not a jump to another branch
             ok = bool(np.all(np.isfinite(tn)) and (float(tn @ tk) >= cos_max or ds <= 100 * s.step_min))
@@ -696,6 +763,7 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             rec = _kink_step(F, yk, tk, pts[-2] if len(pts) > 1 else None, max(ds, 10 * s.step_min), s)
             if rec is not None:
                 rc, yn, tn = rec
+                jac_n = None  # one-sided at a corner: let the next corrector start afresh
                 ok = True
                 stats["kinks"] += 1
         if not ok:
@@ -710,6 +778,7 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
                 if restart is None:
                     return finish(False, msg)
                 y, t = restart
+                J_last = None
                 ds = s.step
             continue
         if np.sign(tn[-1]) != np.sign(tk[-1]) and tk[-1] != 0:
@@ -720,6 +789,7 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             om_f = float(w_f * oscale)
             folds.append(Fold(len(pts), om_f, om_f * RPM, "turn back" if a > 0 else "turn forward"))
         y, t = yn, tn
+        J_last = np.array(jac_n[:n]) if jac_n is not None else None
         accept(y, rc, t)
         if y[-1] > top["w"] * (1.0 + 1e-9):
             top.update(w=y[-1], y=y.copy(), since=0)
@@ -732,7 +802,10 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             if restart is None:
                 return finish(False, msg)
             y, t = restart
+            J_last = None
             ds = s.step
             continue
-        ratio = s.target_iters / max(rc.iterations, 1)
+        # a Broyden step costs a residual, a fraction of a Newton step's Jacobian
+        effort = rc.iterations - 0.75 * rc.broyden_steps
+        ratio = s.target_iters / max(effort, 1)
         ds = float(min(s.step_max, ds * min(2.0, max(0.5, ratio))))

@@ -250,6 +250,7 @@ class HarmonicBalance:
         self.f_residual, self.f_jacobian, self.f_jacobian_p = f_R, f_J, f_Jp
         self._sym = (x, om, p)
         self._buf = _Buffered(f_J, [self.n_x, 1, self.n_p], [(self.n_x,), (self.n_x, self.n_x), (self.n_x,)])
+        self._buf_r = _Buffered(f_R, [self.n_x, 1, self.n_p], [(self.n_x,)])
 
     # --------------------------------------------------------------- numerics
     def residual(self, x, omega, p=None) -> np.ndarray:
@@ -264,6 +265,11 @@ class HarmonicBalance:
         """
         p = self.model.param_values if p is None else p
         return self._buf(x, omega, p)
+
+    def residual_fast(self, x, omega, p=None) -> np.ndarray:
+        """Scaled residual through a zero-copy buffer (the array is reused by the next call)."""
+        p = self.model.param_values if p is None else p
+        return self._buf_r(x, omega, p)[0]
 
     def jacobian_p(self, x, omega, p=None) -> np.ndarray:
         """dR/dp (n_x x n_p), scaled residual per physical parameter unit."""

@@ -42,14 +42,21 @@ class OutputSettings:
         Drum clearance, m: a mean offset beyond it is reported as a warning.
     max_mean_angle : float
         Mean rocking angle, rad, beyond which a warning is reported.
+    stability : str
+        Hill's stability of every point: ``"auto"`` (stability column; bifurcations
+        located by bisection except for models with Jenkins elements, where they are
+        listed at the branch points), ``"full"`` (always locate) or ``"off"``.
     """
 
     plots: bool = True
     fine_points: int = 512
     clearance: float = 0.06
     max_mean_angle: float = 0.1
+    stability: str = "auto"
 
     def __post_init__(self):
+        if self.stability not in ("auto", "full", "off"):
+            raise ConfigError(f"output.stability = {self.stability!r}: must be 'auto', 'full' or 'off'")
         if not isinstance(self.plots, bool):
             raise ConfigError(f"output.plots = {self.plots!r}: must be true or false")
         if isinstance(self.fine_points, bool) or not isinstance(self.fine_points, int) or self.fine_points < 16:

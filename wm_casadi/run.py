@@ -56,7 +56,7 @@ def drift_warnings(table: dict, dofs, units, clearance: float, max_angle: float)
     return out
 
 
-def run(config: RunConfig, progress: bool | None = None) -> RunResult:
+def run(config: RunConfig, progress: bool | None = None, stability: bool = True) -> RunResult:
     """Compute the frequency response described by ``config``.
 
     Parameters
@@ -65,6 +65,9 @@ def run(config: RunConfig, progress: bool | None = None) -> RunResult:
         Validated configuration.
     progress : bool, optional
         Show a progress bar (default: only on an interactive terminal).
+    stability : bool
+        Hill's stability of every point (the ``stable`` column); False skips it
+        (it dominates the run time of many-harmonic friction branches).
     """
     t0 = time.perf_counter()
     definition, model = config.build()
@@ -93,9 +96,15 @@ def run(config: RunConfig, progress: bool | None = None) -> RunResult:
     t_cont = time.perf_counter() - t0 - t_build
     table = response_table(fr, config.output.fine_points)
     # Hill's stability of every point (issue 6): 1 stable / 0 unstable, bifurcations located
-    from .stability import branch_stability
+    from .stability import StabilitySettings, branch_stability
 
-    stab = branch_stability(fr) if len(fr) else None
+    mode = config.output.stability
+    stab = None
+    if stability and mode != "off" and len(fr):
+        # Hill's exponents of friction models come from the AFT Jacobian and are approximate;
+        # locating their many (often spurious) changes by bisection costs more than the branch
+        locate = mode == "full" or model.n_hyst == 0
+        stab = branch_stability(fr, StabilitySettings(locate=locate))
     if stab is not None:
         table["stable"] = stab.stable
         table["floquet_growth"] = stab.growth
@@ -158,6 +167,8 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
             note = "; ".join(w.split(":")[0] for w in result.summary["warnings"])
         paths += save_response_plots(out, result.table, m.dofs, m.dof_units, m.force_components,
                                      result.summary["folds"], title, result.table.get("stable"), note,
-                                     bifurcations=result.summary.get("bifurcations", ()))
+                                     bifurcations=(result.summary.get("bifurcations", ()) if m.n_hyst == 0 else
+                                                   [b for b in result.summary.get("bifurcations", ())
+                                                    if b.get("kind") == "fold"]))
     paths.append(write_json(out / "summary.json", result.summary))
     return paths

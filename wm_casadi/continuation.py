@@ -638,6 +638,9 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
 
     w0 = s.omega_min / oscale
     r0 = fixed(hb.zero() if x0 is None else np.asarray(x0, float), w0)
+    if not r0.success and len(mean_idx):
+        # a mechanism: nothing holds the mean at rest, anchor it and let go (see fixed_homotopy)
+        r0 = fixed_homotopy(w0)
     if not r0.success:
         return finish(False, f"no solution at omega_min = {s.omega_min:g} rad/s "
                              f"({s.omega_min * RPM:.1f} rpm): {r0.message}")

@@ -23,7 +23,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .linearize import Modes, linearize, modes, static_equilibrium
+from .linearize import Modes, dof_motions, linearize, modes, static_equilibrium
 from .model import Model, SymbolicModel
 
 
@@ -130,7 +130,8 @@ def eom_report(model, definition: Model | None = None, p=None) -> dict:
 
     eq = static_equilibrium(model, pv)
     lin = linearize(model, q0=eq.q, p=pv)
-    md = modes(lin.M, lin.K, model.dofs)
+    motions = dof_motions(model)  # 3D: pitch/yaw/roll/bounce/lateral/axial
+    md = modes(lin.M, lin.K, model.dofs, motions=motions)
     report = {
         "model": model.name,
         "dofs": list(model.dofs),
@@ -152,10 +153,11 @@ def eom_report(model, definition: Model | None = None, p=None) -> dict:
         "info": model.info,
         "linearization": {"q0": lin.q0, "M": lin.M, "C": lin.C, "K": lin.K},
         "modes": {"springs": _modes_dict(md)},
+        "dof_motions": motions or {},
     }
     if model.n_hyst:
         report["linearization"]["K_stuck"] = lin.K_stuck
-        report["modes"]["jenkins_stuck"] = _modes_dict(modes(lin.M, lin.K_stuck, model.dofs))
+        report["modes"]["jenkins_stuck"] = _modes_dict(modes(lin.M, lin.K_stuck, model.dofs, motions=motions))
     zero = []
     for key, m in report["modes"].items():
         for z in m["zero_stiffness"]:

@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ConfigError
-from .jenkins import jenkins_march_function
+from .jenkins import jenkins_clip_function, jenkins_march_function
 from .model import SymbolicModel
 
 QUADRATURES = ("uniform", "gauss")
@@ -50,6 +50,14 @@ class HBSettings:
         the thesis.
     graph : str
         ``"auto"`` (expand to SX when small), ``"sx"`` or ``"mx"``.
+    jacobian : str
+        ``"auto"`` (default): "chain" for models with several DOFs, "ad" for one.
+        ``"chain"``: per-sample AD Jacobians of the equations of motion
+        with respect to q, q', q'' (and the element elongations), contracted with
+        the constant DFT matrices, plus the exact derivative of the Jenkins march
+        from its saturation pattern; ``"ad"``: AD of the whole assembled residual.
+        Both are exact; "chain" costs O(n_dof) instead of O(n_dof (2H+1))
+        directional derivatives per sample.
     """
 
     harmonics: int = 1
@@ -57,6 +65,7 @@ class HBSettings:
     quadrature: str = "uniform"
     mean: bool = True
     graph: str = "auto"
+    jacobian: str = "auto"
 
     def __post_init__(self):
         self.validate()
@@ -78,6 +87,8 @@ class HBSettings:
             raise ConfigError(f"hb.mean = {self.mean!r}: must be true or false")
         if self.graph not in ("auto", "sx", "mx"):
             raise ConfigError(f"hb.graph = {self.graph!r}: must be one of 'auto', 'sx', 'mx'")
+        if self.jacobian not in ("auto", "chain", "ad"):
+            raise ConfigError(f"hb.jacobian = {self.jacobian!r}: must be 'auto', 'chain' or 'ad'")
 
     @property
     def n_points(self) -> int:
@@ -233,24 +244,132 @@ class HarmonicBalance:
         sig = self.signals(x, om, p, self.tau, None if self.settings.quadrature == "uniform" else self.weights)
         Rm = ca.mtimes(sig["r"], ca.DM(self._projection()))
         R = ca.vec(Rm) / ca.DM(self.r_scale)
-        Jx = ca.jacobian(R, x)
-        Jo = ca.jacobian(R, om)
-        Jp = ca.jacobian(R, p)
         names = ["X", "Omega", "p"]
         f_R = ca.Function("hb_residual", [x, om, p], [R], names, ["R"])
-        f_J = ca.Function("hb_jacobian", [x, om, p], [R, ca.densify(Jx), ca.densify(Jo)],
-                          names, ["R", "dR_dX", "dR_dOmega"])
-        f_Jp = ca.Function("hb_jacobian_p", [x, om, p], [ca.densify(Jp)], names, ["dR_dp"])
         graph = self.settings.graph
         if graph == "auto":
             graph = "sx" if self.N * (self.n_dof + self.model.n_hyst) <= 4096 else "mx"
         if graph == "sx":
-            f_R, f_J, f_Jp = f_R.expand(), f_J.expand(), f_Jp.expand()
+            f_R = f_R.expand()
         self.graph = graph
-        self.f_residual, self.f_jacobian, self.f_jacobian_p = f_R, f_J, f_Jp
+        self.f_residual = f_R
+        self._R_mx = R
         self._sym = (x, om, p)
-        self._buf = _Buffered(f_J, [self.n_x, 1, self.n_p], [(self.n_x,), (self.n_x, self.n_x), (self.n_x,)])
         self._buf_r = _Buffered(f_R, [self.n_x, 1, self.n_p], [(self.n_x,)])
+        mode = self.settings.jacobian
+        # the chain rule saves (2H+1)-fold directional derivatives but adds numpy work that
+        # only pays off beyond one DOF
+        self.jacobian_mode = ("chain" if self.n_dof > 1 else "ad") if mode == "auto" else mode
+        if self.jacobian_mode == "chain":
+            self._build_chain()
+
+    def _ad(self, name):
+        """The whole-graph AD Functions, built on first use."""
+        if "_f_jacobian" not in self.__dict__:
+            x, om, p = self._sym
+            R = self._R_mx
+            names = ["X", "Omega", "p"]
+            f_J = ca.Function("hb_jacobian", [x, om, p],
+                              [R, ca.densify(ca.jacobian(R, x)), ca.densify(ca.jacobian(R, om))],
+                              names, ["R", "dR_dX", "dR_dOmega"])
+            f_Jp = ca.Function("hb_jacobian_p", [x, om, p], [ca.densify(ca.jacobian(R, p))], names, ["dR_dp"])
+            if self.graph == "sx":
+                f_J, f_Jp = f_J.expand(), f_Jp.expand()
+            self._f_jacobian, self._f_jacobian_p = f_J, f_Jp
+            self._buf = _Buffered(f_J, [self.n_x, 1, self.n_p],
+                                  [(self.n_x,), (self.n_x, self.n_x), (self.n_x,)])
+        return getattr(self, name)
+
+    @property
+    def f_jacobian(self) -> ca.Function:
+        """CasADi Function (X, Omega, p) -> (R, dR/dX, dR/dOmega) by AD of the whole residual."""
+        return self._ad("_f_jacobian")
+
+    @property
+    def f_jacobian_p(self) -> ca.Function:
+        """CasADi Function (X, Omega, p) -> dR/dp by AD."""
+        return self._ad("_f_jacobian_p")
+
+    def _build_chain(self):
+        """Per-sample AD Jacobians on the collocation grid, for the chain-rule assembly."""
+        m = self.model
+        n, ne, N = self.n_dof, m.n_hyst, self.N
+        local = ca.Function(
+            "hb_local_jac", m.sample_inputs(),
+            [ca.jacobian(m.residual, m.q), ca.jacobian(m.residual, m.qd), ca.jacobian(m.residual, m.qdd),
+             ca.jacobian(m.residual, m.omega), ca.jacobian(m.residual, m.fh)])
+        hyst = ca.Function("hb_local_hyst", [m.q, m.p], [ca.jacobian(m.s_h, m.q)])
+        x, om, p = self._sym
+        E0, E1, E2 = basis(self.H, self.tau)
+        Xm = self.coefficient_matrix(x)
+        Q, Qp, Qpp = (ca.mtimes(Xm, ca.DM(E)) for E in (E0, E1, E2))
+        wts = None if self.settings.quadrature == "uniform" else self.weights
+        sig = self.signals(x, om, p, self.tau, wts)
+        A, B, C, W, D = local.map(N)(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p, sig["f_h"])
+        outs = [self._R_mx, A, B, C, W, D, Qp, Qpp]
+        shapes = [(self.n_x,), (n, n, N), (n, n, N), (n, n, N), (n, N), (n, ne, N), (n, N), (n, N)]
+        if ne:
+            S = hyst.map(N)(Q, p)
+            _, KD, MU = self._hyst.map(N)(Q, p)
+            wkey = None if wts is None else tuple(float(v) for v in wts)
+            clip = jenkins_clip_function(N, wkey)
+            flags = ca.horzcat(*[clip(ca.transpose(sig["s_h"][i, :]), KD[i, 0], MU[i, 0]) for i in range(ne)])
+            outs += [S, flags, KD[:, 0]]
+            shapes += [(ne, n, N), (2 * N, ne), (ne,)]
+        # buffers receive the nonzeros only: every output must be dense
+        f = ca.Function("hb_chain", [x, om, p], [ca.densify(o) for o in outs])
+        if self.graph == "sx":
+            f = f.expand()
+        self.f_chain = f
+        self._buf_chain = _Buffered(f, [self.n_x, 1, self.n_p], shapes)
+        # constant tensors of the assembly, harmonic rows in the layout of X
+        rows = slice(0, None) if self.settings.mean else slice(1, None)
+        self._P = self._projection()                         # (N, n_harm)
+        self._E = [E[rows] for E in (E0, E1, E2)]            # (n_harm, N) each
+        w = self.weights / self.weights.sum()
+        self._wmean = w
+        self._Z = [(self._P[:, :, None] * E.T[:, None, :]).reshape(N, -1) for E in self._E]
+        self._scale_J = (1.0 / self.r_scale)[:, None] * self.x_scale[None, :]
+
+    def _jacobian_chain(self, x, omega, p):
+        out = self._buf_chain(x, omega, p)
+        R, A, B, C, W, D, Qp, Qpp = out[:8]
+        n, nh, N = self.n_dof, self.n_harm, self.N
+        P = self._P
+        Z0, Z1, Z2 = self._Z
+        # J[h,a,k,b] = sum_j P[j,h] (A_j E0[k,j] + Omega B_j E1[k,j] + Omega^2 C_j E2[k,j])[a,b],
+        # as BLAS products of the (a,b)-by-j local Jacobians with constant (j)-by-(h,k) tensors
+        M = (A.reshape(n * n, N) @ Z0 + omega * (B.reshape(n * n, N) @ Z1)
+             + omega ** 2 * (C.reshape(n * n, N) @ Z2))
+        v = np.einsum("abj,bj->aj", B, Qp) + 2.0 * omega * np.einsum("abj,bj->aj", C, Qpp) + W
+        if self.model.n_hyst:
+            # The kept pass of the march has d f_j / d s = kd (e_j - e_c), c the last saturated
+            # step (or kd (e_j - mean) if none), and zero where step j saturates itself.
+            S, flags, KD = out[8:]
+            seq = np.arange(2 * N)
+            E0 = self._E[0]
+            L = np.zeros((n, n, N))
+            for e in range(self.model.n_hyst):
+                last = np.maximum.accumulate(np.where(flags[:, e] > 0.5, seq, -1))[N:]
+                moving = last != seq[N:]
+                kD = KD[e] * D[:, e, :] * moving                 # (n, N)
+                L += kD[:, None, :] * S[e][None, :, :]
+                clip = moving & (last >= 0)
+                if clip.any():
+                    c = last[clip] % N
+                    U = kD[:, None, clip] * S[e][None, :, c]      # (n, n, m)
+                    Zc = (P[clip][:, :, None] * E0[:, c].T[:, None, :]).reshape(len(c), nh * nh)
+                    M -= U.reshape(n * n, -1) @ Zc
+                mean = moving & (last < 0)
+                if mean.any():
+                    PD = P[mean].T @ kD[:, mean].T                 # (nh, n)  [h, a]
+                    SW = (S[e] * self._wmean[None, :]) @ E0.T      # (n, nh)  [b, k]
+                    M -= np.einsum("ha,bk->abhk", PD, SW).reshape(n * n, nh * nh)
+            M += L.reshape(n * n, N) @ Z0
+        J = M.reshape(n, n, nh, nh).transpose(2, 0, 3, 1).reshape(nh * n, nh * n)
+        J *= self._scale_J
+        Jo = (v @ P).T.reshape(nh * n) / self.r_scale
+        return R, J, Jo
 
     # --------------------------------------------------------------- numerics
     def residual(self, x, omega, p=None) -> np.ndarray:
@@ -264,6 +383,9 @@ class HarmonicBalance:
         The returned arrays are reused by the next call; copy them to keep them.
         """
         p = self.model.param_values if p is None else p
+        if self.jacobian_mode == "chain":
+            return self._jacobian_chain(x, omega, p)
+        self._ad("_buf")
         return self._buf(x, omega, p)
 
     def residual_fast(self, x, omega, p=None) -> np.ndarray:

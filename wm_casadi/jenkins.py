@@ -57,6 +57,33 @@ def jenkins_march_function(n_points: int, weights: tuple | None = None) -> ca.Fu
                        ["s", "kd", "muN"], ["f"])
 
 
+@lru_cache(maxsize=64)
+def jenkins_clip_function(n_points: int, weights: tuple | None = None) -> ca.Function:
+    """SX Function ``(s[N], kd, muN) -> clipped[2N]``: 1 where the return map saturates.
+
+    Entry t < N is step t of the settling pass (t = 0: the start value), entry
+    N + j step j of the kept pass. With the march's derivative being
+    ``kd (e_j - e_c)`` after the last saturation c (or ``kd (e_j - mean)`` if
+    there was none), these flags give the exact Jacobian of the march cheaply.
+    """
+    s = ca.SX.sym("s", n_points)
+    kd = ca.SX.sym("kd")
+    muN = ca.SX.sym("muN")
+    if weights is None:
+        mean = ca.sum1(s) / n_points
+    else:
+        w = np.asarray(weights, dtype=float)
+        mean = ca.dot(ca.DM(w / w.sum()), s)
+    flags = []
+    f = None
+    for sweep in range(2):
+        for j in range(n_points):
+            pre = kd * (s[0] - mean) if (sweep == 0 and j == 0) else f + kd * (s[j] - s[j - 1])
+            flags.append(ca.fabs(pre) > muN)
+            f = ca.fmin(ca.fmax(pre, -muN), muN)
+    return ca.Function("jenkins_clip", [s, kd, muN], [ca.vertcat(*flags)], ["s", "kd", "muN"], ["clipped"])
+
+
 def jenkins_force(s, kd: float, muN: float, weights=None) -> np.ndarray:
     """Steady-state Jenkins force over one sampled period.
 

@@ -107,7 +107,8 @@ class ZeroMode:
     index : int
         Position in the sorted mode list.
     name : str
-        Dominant DOF(s), e.g. ``"theta"`` or ``"x+theta"``.
+        Dominant DOF(s), e.g. ``"theta"`` or ``"x+theta"`` (motions such as
+        ``"roll"`` when :func:`modes` got a motion map).
     shape : np.ndarray
         Mode shape (largest component +1, physical units per DOF).
     eigenvalue : float
@@ -290,7 +291,51 @@ def linearize(model: SymbolicModel, q0=None, p=None, omega: float = 0.0) -> Line
                          dofs=tuple(model.dofs), dof_units=tuple(model.dof_units), equilibrium=eq)
 
 
-def modes(M, K, dofs=None, zero_tol: float = 1e-9, share_min: float = 0.05) -> Modes:
+#: physical motion along/about each DOF of a model kind, used to name modes
+#: (3D: x along the drum axis u1, y lateral u2, z vertical u3; theta1..3 about u1..u3)
+DOF_MOTIONS = {
+    "3d": {"x": "axial", "y": "lateral", "z": "bounce",
+           "theta1": "roll", "theta2": "pitch", "theta3": "yaw"},
+}
+
+
+def dof_motions(model: SymbolicModel) -> dict | None:
+    """DOF -> motion name (e.g. ``theta2 -> pitch``) for ``model``, or None if it has none.
+
+    A model may carry its own map in ``info["dof_motions"]``; otherwise
+    :data:`DOF_MOTIONS` is looked up by the model name.
+    """
+    m = model.info.get("dof_motions") if isinstance(model.info, dict) else None
+    return dict(m) if m else DOF_MOTIONS.get(model.name)
+
+
+def _canonical_clusters(lam, V, ref, rel_tol=1e-8):
+    """Rotate the basis of each (near-)repeated eigenvalue so its vectors align with DOFs.
+
+    Within a repeated eigenvalue any basis is an eigenbasis, and LAPACK returns an
+    arbitrary one (for the symmetric drum y and z mix at 45 degrees). Each cluster's
+    basis is replaced by the one whose vector i has a unit entry on pivot DOF i and
+    zeros on the other pivots (pivots from a column-pivoted QR of the cluster), then
+    re-orthonormalised with respect to M by the caller's normalisation.
+    """
+    n = len(lam)
+    i = 0
+    V = V.copy()
+    while i < n:
+        j = i + 1
+        while j < n and abs(lam[j] - lam[i]) <= rel_tol * ref:
+            j += 1
+        if j - i > 1:
+            B = V[:, i:j]
+            _, _, piv = scipy.linalg.qr(B.T, pivoting=True)
+            piv = piv[: j - i]
+            V[:, i:j] = B @ np.linalg.inv(B[piv, :])
+        i = j
+    return V
+
+
+def modes(M, K, dofs=None, zero_tol: float = 1e-9, share_min: float = 0.05,
+          motions: dict | None = None) -> Modes:
     """Undamped natural frequencies and mode shapes of K phi = lambda M phi.
 
     Parameters
@@ -303,11 +348,15 @@ def modes(M, K, dofs=None, zero_tol: float = 1e-9, share_min: float = 0.05) -> M
         An eigenvalue counts as zero if |lambda| <= zero_tol * max|lambda| (1/s^2).
     share_min : float
         Minimum kinetic-energy share for a DOF to appear in a mode's name.
+    motions : dict, optional
+        DOF -> motion name (e.g. :data:`DOF_MOTIONS` ``["3d"]``); the modes are then
+        named by motions ("pitch+axial") instead of DOFs ("theta2+x").
 
     Returns
     -------
     Modes
         Frequencies in rad/s and rpm, shapes, names and the zero-stiffness modes.
+        Repeated eigenvalues get the DOF-aligned basis of :func:`_canonical_clusters`.
     """
     M = np.asarray(M, float)
     K = np.asarray(K, float)
@@ -316,6 +365,8 @@ def modes(M, K, dofs=None, zero_tol: float = 1e-9, share_min: float = 0.05) -> M
     Ks = 0.5 * (K + K.T)  # the static stiffness of a conservative suspension is symmetric
     lam, V = scipy.linalg.eigh(Ks, 0.5 * (M + M.T))
     ref = max(np.max(np.abs(lam), initial=0.0), np.finfo(float).tiny)
+    V = _canonical_clusters(lam, V, ref)
+    labels = tuple(motions.get(d, d) for d in dofs) if motions else dofs
     shapes = np.zeros_like(V)
     share = np.zeros_like(V)
     names, status, zero_modes = [], [], []
@@ -327,7 +378,7 @@ def modes(M, K, dofs=None, zero_tol: float = 1e-9, share_min: float = 0.05) -> M
         e = np.diag(M) * v ** 2
         share[:, i] = e / e.sum()
         order = np.argsort(-share[:, i])
-        name = "+".join(dofs[k] for k in order if share[k, i] >= share_min)
+        name = "+".join(labels[k] for k in order if share[k, i] >= share_min)
         names.append(name)
         if abs(lam[i]) <= zero_tol * ref:
             status.append("zero")

@@ -7,6 +7,7 @@ A study file (TOML) names a base run config and the cases::
     figure = "3.15-3.16"                 # thesis figure(s) it reproduces
     description = "..."
     base = "../configs/2d_friction_thesis.toml"   # relative to the study file
+    stability = true                     # Hill stability per point (false: skip, faster)
     quantities = ["amp_x", "amp_y", "F_total"]    # frf.csv columns to overlay
     set = ["continuation.omega_max=150"]          # overrides for every case (optional)
 
@@ -37,7 +38,8 @@ from .config import apply_overrides, from_dict, read_toml
 from .errors import ConfigError
 from .io import save_figure, write_csv, write_json
 
-STUDY_KEYS = {"title", "figure", "description", "base", "quantities", "set", "x", "xlim", "logy", "workers"}
+STUDY_KEYS = {"title", "figure", "description", "base", "quantities", "set", "x", "xlim", "logy", "workers",
+              "stability"}
 CASE_KEYS = {"label", "set", "style"}
 GRID_KEYS = {"param", "values", "metric", "label", "log"}
 
@@ -78,6 +80,7 @@ class Study:
     grid: dict | None = None
     source: str = ""
     workers: int = 0
+    stability: bool = True
 
 
 def _fmt(v):
@@ -142,7 +145,7 @@ def load_study(path) -> Study:
                   overrides=_override_list(st.get("set"), "study.set"), cases=cases,
                   x=str(st.get("x", "rpm")), xlim=tuple(st["xlim"]) if "xlim" in st else None,
                   logy=bool(st.get("logy", False)), grid=grid, source=str(path),
-                  workers=int(st.get("workers", 0)))
+                  workers=int(st.get("workers", 0)), stability=bool(st.get("stability", True)))
     for job in _jobs(study):  # validate every configuration before anything runs
         _config(study, job[1])
     return study
@@ -167,7 +170,7 @@ def _jobs(study: Study):
 
 def _run_job(args):
     """Worker: one run; returns picklable columns and summary (never raises)."""
-    base, overrides, fine = args
+    base, overrides, fine, stability = args
     from .config import from_dict as _fd
     from .run import run
 
@@ -176,7 +179,7 @@ def _run_job(args):
         cfg = _fd(doc, source=str(base))
         if fine:
             cfg.output.fine_points = fine
-        res = run(cfg, progress=False)
+        res = run(cfg, progress=False, stability=stability)
         cols = {k: np.asarray(v) for k, v in res.table.items()}
         return {"ok": True, "table": cols, "summary": res.summary,
                 "dofs": list(res.response.hb.model.dofs), "units": list(res.response.hb.model.dof_units)}
@@ -188,7 +191,7 @@ def run_study(study: Study, workers: int | None = None, progress: bool | None = 
     """Run every case (in parallel processes) and return the collected results."""
     jobs = _jobs(study)
     n = workers if workers else (study.workers or min(len(jobs), os.cpu_count() or 1))
-    args = [(str(study.base), ov, None) for _, ov in jobs]
+    args = [(str(study.base), ov, None, study.stability) for _, ov in jobs]
     from tqdm import tqdm
 
     results = []
@@ -250,7 +253,7 @@ def write_study(study: Study, out, collected: dict) -> dict:
             fig, ax = plt.subplots(figsize=(7.5, 4.5))
             drawn = False
             for ((ci, _), _), res in zip(jobs, results):
-                if not res["ok"] or q not in res["table"]:
+                if not res["ok"] or q not in res["table"] or len(res["table"][q]) == 0:
                     continue
                 t = res["table"]
                 x = t[study.x]
@@ -258,7 +261,7 @@ def write_study(study: Study, out, collected: dict) -> dict:
                 seg = t.get("segment")
                 stable = t.get("stable")
                 case = study.cases[ci]
-                color = None
+                color = f"C{ci % 10}"  # same colour for a case in every figure (cases lacking q skip)
                 # break the line at continuation gaps; unstable parts dashed
                 idx = np.arange(len(x))
                 pieces = np.split(idx, np.nonzero(np.diff(seg))[0] + 1) if seg is not None else [idx]

@@ -1,0 +1,53 @@
+"""The chain-rule HB Jacobian equals AD of the whole assembled residual and finite differences."""
+import numpy as np
+import pytest
+
+from wm_casadi import HarmonicBalance, HBSettings, build_model
+
+CASES = [
+    ("oscillator", dict(kd=1.0, muN=0.1, F=0.3, c=0.02), {}, 5, 64, "uniform"),
+    ("2d", {}, dict(damper="jenkins", gravity=True), 3, 64, "uniform"),
+    ("2d", {}, dict(damper="both", gravity=False), 2, 33, "gauss"),
+    ("2d-linear", {}, dict(damper="jenkins", gravity=True), 2, 32, "uniform"),
+    ("3d", {"e1": 0.1}, dict(damper="jenkins", gravity=True), 1, 16, "uniform"),
+]
+
+
+@pytest.mark.parametrize("kind,params,opts,H,N,quad", CASES, ids=[f"{c[0]}-{c[2].get('damper', '')}-{c[5]}" for c in CASES])
+@pytest.mark.parametrize("mean", [True, False])
+def test_chain_equals_ad(kind, params, opts, H, N, quad, mean):
+    definition, model = build_model(kind, params, opts)
+    chain = HarmonicBalance(model, HBSettings(harmonics=H, points=N, quadrature=quad, mean=mean, jacobian="chain"))
+    ad = HarmonicBalance(model, HBSettings(harmonics=H, points=N, quadrature=quad, mean=mean, jacobian="ad"))
+    rng = np.random.default_rng(3)
+    slipping = 0
+    for _ in range(3):
+        # amplitudes of several scale units: the Jenkins elements stick over part of the period
+        x = rng.normal(size=chain.n_x) * 2.0
+        om = rng.uniform(0.5, 2.0) if kind == "oscillator" else rng.uniform(5.0, 60.0)
+        Rc, Jc, Joc = (a.copy() for a in chain.jacobian(x, om))
+        Ra, Ja, Joa = (a.copy() for a in ad.jacobian(x, om))
+        np.testing.assert_allclose(Rc, Ra, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Jc, Ja, rtol=0, atol=1e-10 * max(1.0, abs(Ja).max()))
+        np.testing.assert_allclose(Joc, Joa, rtol=0, atol=1e-10 * max(1.0, abs(Joa).max()))
+        if model.n_hyst:
+            f = np.abs(chain.sample(x, om, n_fine=N)["f_h"])
+            at_limit = np.isclose(f, definition.values["muN"], rtol=1e-12)
+            slipping += int(at_limit.any() and not at_limit.all())
+    if model.n_hyst:
+        assert slipping  # both branches of the return map (stick and slip) were exercised
+
+
+def test_chain_matches_finite_differences_2d_jenkins():
+    _, model = build_model("2d", {"muN": 30.0}, dict(damper="jenkins", gravity=True))
+    hb = HarmonicBalance(model, HBSettings(harmonics=2, points=64, jacobian="chain"))
+    x = np.random.default_rng(5).normal(size=hb.n_x) * 2.0
+    om = 20.0
+    R, J, Jo = (a.copy() for a in hb.jacobian(x, om))
+    h = 1e-7
+    Jfd = np.array([(hb.residual(x + h * e, om) - hb.residual(x - h * e, om)) / (2 * h) for e in np.eye(hb.n_x)]).T
+    # a central difference straddles a stick/slip switch only rarely; compare the columns it does not
+    err = np.abs(J - Jfd).max(axis=0)
+    assert np.median(err) < 1e-5 * max(1.0, np.abs(J).max())
+    Jo_fd = (hb.residual(x, om + 1e-5) - hb.residual(x, om - 1e-5)) / 2e-5
+    np.testing.assert_allclose(Jo, Jo_fd, rtol=1e-5, atol=1e-6 * max(1.0, abs(Jo).max()))

@@ -194,6 +194,73 @@ def cmd_study(args) -> int:
     return 1 if failed else 0
 
 
+def cmd_draw(args) -> int:
+    from .config import load_config
+    from .draw import draw_config
+
+    cfg = load_config(args.config, args.set)
+    out = Path(args.out) if args.out else _default_out(args.config)
+    d = draw_config(cfg, out / "geometry.png")
+    print(f"draw: {d.kind} geometry, {len(d.elements)} elements -> {d.path}")
+    return 0
+
+
+def cmd_optimize(args) -> int:
+    from .design import load_design_config, run_design
+
+    cfg = load_design_config(args.config, args.set)
+    from .design import parse_design
+
+    parse_design(cfg)  # validate [design] before anything is written
+    if args.starts < 1:
+        raise ConfigError(f"--starts {args.starts}: must be >= 1")
+    for v in args.pareto or ():
+        if v <= 0:
+            raise ConfigError(f"--pareto {v:g}: clearances must be > 0 m")
+    out = Path(args.out) if args.out else _default_out(args.config, "_design")
+    log = (lambda m: print(m, file=sys.stderr)) if args.verbose else None
+    doc = run_design(cfg, out, starts=args.starts, with_baseline=args.baseline,
+                     pareto_clearances=args.pareto, plots=not args.no_plots, log=log)
+    d = ", ".join(f"{k} = {v:.6g}" for k, v in doc["design"].items())
+    print(f"optimize: {d} -> {out}")
+    print(f"  verified max F_total = {doc['max_total_force_N']:.6g} N at {doc['max_total_force_rpm']:.1f} rpm; "
+          f"IPOPT {doc['ipopt']['status']} ({doc['ipopt']['iterations']} it); "
+          f"{doc['model_evaluations']['total']} model evaluations, {doc['wall_time_s']:.1f} s")
+    if "thesis_design" in doc:
+        print(f"  thesis design in the same model: {doc['thesis_design']['max_total_force_N']:.6g} N")
+    if "baseline" in doc:
+        b = doc["baseline"]
+        print(f"  differential evolution: {b['max_total_force_N']:.6g} N, {b['model_evaluations']} model "
+              f"evaluations, {b['wall_time_s']:.1f} s")
+    if doc.get("warning"):
+        print(f"  warning: {doc['warning']}")
+    if not doc["success"]:
+        print(f"wm-casadi: optimize: {doc['message']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from .sweep import load_sweep, percentiles, run_sweep, table_columns
+
+    sweep = load_sweep(args.sweep)
+    out = Path(args.out) if args.out else Path("out") / "sweeps" / Path(args.sweep).stem
+    res = run_sweep(sweep, out, workers=args.workers, backend=args.backend, scheduler=args.scheduler,
+                    resume=args.resume, progress=args.progress, fmt=None if args.format == "auto" else args.format,
+                    plots=not args.no_plots)
+    print(f"sweep: {res.message}; {res.computed} computed in {res.wall_time_s:.1f} s -> {res.table_path}")
+    if sweep.kind == "monte_carlo" and res.rows:
+        cols = table_columns(sweep, res.rows)
+        key = "max_F_total" if sweep.has_force else f"max_{sweep.dofs[0]}"
+        pc = percentiles(cols, key)
+        if pc:
+            print(f"  {key}: " + ", ".join(f"{k} = {v:.5g}" for k, v in pc.items()))
+    for r in res.rows:
+        if r["status"] == "failed":
+            print(f"  case {r['case']} ({r['case_id']}): FAILED {r['error']}")
+    return 0 if res.success else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wm-casadi", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -246,6 +313,38 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--no-hb", action="store_true", help="skip the HB curve")
     u.add_argument("--no-plots", action="store_true", help="skip the PNG plot")
     u.set_defaults(func=cmd_runup)
+
+    dr = sub.add_parser("draw", help="draw the drum geometry of a config (isometric PNG for 3D, drum plane for 2D)")
+    common(dr)
+    dr.add_argument("--out", help="output folder (default out/<config name>); writes geometry.png")
+    dr.set_defaults(func=cmd_draw)
+    op = sub.add_parser("optimize", help="min-max transmitted-force design by IPOPT ([design] section)")
+    common(op)
+    op.add_argument("--out", help="output folder (default out/<config name>_design)")
+    op.add_argument("--starts", type=int, default=1, help="multi-start: number of starts (processes)")
+    op.add_argument("--baseline", action="store_true", help="also run the differential-evolution baseline")
+    op.add_argument("--pareto", type=float, nargs="+", metavar="M",
+                    help="epsilon-constraint sweep over these clearance limits, m")
+    op.add_argument("--no-plots", action="store_true", help="skip PNG plots")
+    op.add_argument("--verbose", action="store_true", help="progress lines on stderr")
+    op.set_defaults(func=cmd_optimize)
+
+    sw = sub.add_parser("sweep", help="grid or Monte-Carlo sweep of frequency responses (local pool or dask)")
+    sw.add_argument("sweep", help="sweep TOML file (sweeps/*.toml)")
+    sw.add_argument("--out", help="output folder (default out/sweeps/<sweep name>)")
+    sw.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    sw.add_argument("--backend", choices=("local", "dask"), default="local",
+                    help="local process pool (default) or dask.distributed")
+    sw.add_argument("--scheduler", default="local", metavar="ADDRESS|local",
+                    help="dask scheduler address, or 'local' for a LocalCluster (default)")
+    sw.add_argument("--resume", action="store_true", help="skip the cases already in the output folder")
+    sw.add_argument("--format", choices=("auto", "parquet", "csv"), default="auto",
+                    help="result table format (auto: Parquet if pyarrow is installed)")
+    sw.add_argument("--no-plots", action="store_true", help="skip PNG plots")
+    gw = sw.add_mutually_exclusive_group()
+    gw.add_argument("--progress", dest="progress", action="store_true", default=None)
+    gw.add_argument("--no-progress", dest="progress", action="store_false")
+    sw.set_defaults(func=cmd_sweep)
     return p
 
 

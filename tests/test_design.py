@@ -1,0 +1,134 @@
+"""Design optimisation (issue 5): IPOPT min-max F_total against an independent closed-form scan."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize_scalar
+
+from wm_casadi.cli import main
+from wm_casadi.design import DesignProblem, _smooth_march_function, load_design_config, optimize, parse_design
+from wm_casadi.errors import ConfigError
+from wm_casadi.jenkins import jenkins_force
+
+ROOT = Path(__file__).resolve().parents[1]
+LIN = ROOT / "configs" / "opt_2d_linear_viscous.toml"
+
+
+def _closed_form_max(c, k=6000.0, m_t=46.0, m2e=0.6, theta=np.pi / 4):
+    """max over 1..150 rad/s of F_total of M x'' + 2c cos^2 x' + 2k cos^2 x = m2 e W^2 sin Wt (and sin^2 for y)."""
+    def ftot(om):
+        s = 0.0
+        for w in (np.cos(theta) ** 2, np.sin(theta) ** 2):
+            kx, cx = 2 * k * w, 2 * c * w
+            X = m2e * om ** 2 / np.sqrt((kx - m_t * om ** 2) ** 2 + (cx * om) ** 2)
+            s = s + (X * np.hypot(kx, cx * om)) ** 2  # transmitted amplitude |k x + c x'|
+        return np.sqrt(s)
+
+    om = np.linspace(1.0, 150.0, 60001)
+    v = ftot(om)
+    i = int(np.argmax(v[:-1]))
+    r = minimize_scalar(lambda w: -ftot(w), bounds=(om[max(i - 1, 0)], om[i + 1]), method="bounded",
+                        options={"xatol": 1e-10})
+    return max(-r.fun, v[-1])
+
+
+@pytest.fixture(scope="module")
+def linear_result():
+    prob = DesignProblem(load_design_config(LIN))
+    return prob, optimize(prob)
+
+
+def test_linear_viscous_matches_closed_form_scan(linear_result):
+    prob, res = linear_result
+    cs = np.linspace(100.0, 200.0, 201)
+    vals = [_closed_form_max(c) for c in cs]
+    j = int(np.argmin(vals))
+    ref = minimize_scalar(_closed_form_max, bounds=(cs[j - 1], cs[j + 1]), method="bounded",
+                          options={"xatol": 1e-6})
+    assert res.success, res.message
+    assert res.design["k"] == pytest.approx(6000.0, rel=1e-6)  # k at its lower bound
+    assert res.design["c"] == pytest.approx(ref.x, rel=2e-3)
+    assert res.verified.max_total_force_N == pytest.approx(ref.fun, rel=2e-3)
+    # and the thesis's figures (c = 145.2, 419.2 N) to the same tolerance
+    assert res.design["c"] == pytest.approx(145.2, rel=2e-3)
+    assert res.verified.max_total_force_N == pytest.approx(419.2, rel=2e-3)
+    assert res.verified.feasible and res.verified.complete
+
+
+def test_kkt_sanity_perturbations_do_not_improve(linear_result):
+    prob, res = linear_result
+    best = res.verified.max_total_force_N
+    d0 = res.design
+    for dk, dc in ((0.0, 0.01), (0.0, -0.01), (0.02, 0.0), (0.02, 0.01), (0.02, -0.01)):
+        d = {"k": min(d0["k"] * (1 + dk), 20000.0), "c": d0["c"] * (1 + dc)}
+        v = prob.verify(d)
+        assert v.max_total_force_N >= best * (1 - 1e-6), (d, v.max_total_force_N, best)
+
+
+def test_smoothed_jenkins_map_tends_to_exact():
+    tau = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    s = 0.1 * np.sin(tau) + 0.2 * np.cos(tau) + 0.3 * np.sin(2 * tau) + 0.4 * np.cos(2 * tau)
+    exact = jenkins_force(s, 500.0, 100.0)
+    f = _smooth_march_function(64, None)
+    errs = [float(np.max(np.abs(np.asarray(f(s, 500.0, 100.0, eps)).ravel() - exact))) for eps in (0.1, 0.01, 1e-4)]
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[2] < 1e-2 and errs[0] > 0.1
+
+
+def _doc_with(tmp_path, extra: str, name="c.toml"):
+    text = LIN.read_text() + extra
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_unknown_design_key(tmp_path):
+    cfg = load_design_config(_doc_with(tmp_path, "\n[design.ipopt]\nx = 1\n"))
+    with pytest.raises(ConfigError, match="design.ipopt: unknown key"):
+        parse_design(cfg)
+
+
+def test_design_validation_messages(tmp_path):
+    base = load_design_config(LIN)
+    cases = [
+        ({"free": {"c": [500.0, 100.0]}}, "lower > upper"),
+        ({"free": {"m1": [1.0, 2.0]}}, "design.free.m1"),
+        ({"limits": {"z": 0.1}}, "design.limits.z"),
+        ({"limits": {"x": -1.0}}, "design.limits.x"),
+        ({"start": {"c": 5000.0}}, "design.start.c"),
+        ({"surrogate": "max"}, "design.surrogate"),
+    ]
+    import copy
+
+    from wm_casadi.config import from_dict
+
+    for patch, msg in cases:
+        doc = copy.deepcopy(base.raw)
+        for k, v in patch.items():
+            doc["design"][k] = v
+        with pytest.raises(ConfigError, match=msg):
+            parse_design(from_dict(doc))
+
+
+def test_cli_bad_bounds_exit_2_nothing_written(tmp_path, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text(LIN.read_text().replace("c = [10.0, 1000.0]", "c = [1000.0, 10.0]"))
+    out = tmp_path / "out"
+    assert main(["optimize", str(p), "--out", str(out), "--no-plots"]) == 2
+    assert "infeasible bounds" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_impossible_limit_nonzero_exit_best_design_written(tmp_path, capsys):
+    # at high speed max|x| -> m2 e / M_t = 0.013 m whatever the suspension: 5 mm is impossible
+    p = tmp_path / "tight.toml"
+    p.write_text(LIN.read_text().replace("x = 0.06", "x = 0.005"))
+    out = tmp_path / "out"
+    rc = main(["optimize", str(p), "--out", str(out), "--no-plots"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "optimize:" in err
+    doc = json.loads((out / "design.json").read_text())
+    assert doc["success"] is False and doc["feasible"] is False
+    assert set(doc["design"]) == {"k", "c"} and np.isfinite(doc["max_total_force_N"])

@@ -1,0 +1,1156 @@
+"""Optimal suspension design: min over the design of max over speed of F_total (MODEL.md section 7).
+
+Formulation (simultaneous, on a speed grid)
+-------------------------------------------
+One NLP, solved by IPOPT (MUMPS) through ``casadi.nlpsol``, whose unknowns are
+the free design parameters (normalised to [0, 1] within their bounds), an
+epigraph variable t for the objective and the harmonic-balance coefficients
+X_i at every speed Omega_i of a grid:
+
+    min  t
+    s.t. R(X_i, Omega_i, p) = 0                       HB equations at every grid speed
+         F_total(X_i, Omega_i, p) <= t                 epigraph of the max over speed
+         |q_j(tau_k; X_i)| <= limit_j                  displacement limits (samples, incl. the mean)
+
+The simultaneous form was chosen over nesting ``rootfinder`` because the
+gravity-free drum models have near-singular HB Jacobians (a mechanism,
+MODEL.md section 1) and friction residuals with kinks: a nested Newton solve
+can fail in the middle of a line search, whereas IPOPT only needs the
+residual to vanish at its solution; the NLP stays sparse (one block per grid
+speed, coupled only by p and t) and every derivative comes from CasADi's AD.
+
+F_total = sqrt(sum_c A(F_c)^2) uses the amplitude A = max_tau |F - mean|,
+which is not smooth. Two smooth surrogates: ``"harmonic"`` (first-harmonic
+amplitude, exact for linear models with one harmonic) and ``"samples"``
+(epigraph variables a_c >= +-(F_c(tau_k) - mean) on a fine uniform phase
+grid, the sampled max; for Jenkins elements the force is re-marched there).
+
+The peak must not fall between grid points: after every NLP solve the
+optimum is verified by a full continuation with the exact model
+(:func:`wm_casadi.continuation.frequency_response`); while the verified
+max F_total exceeds the NLP's t by more than ``verify_tol`` (or a verified
+displacement breaks its limit) speeds around the verified peaks are added and
+the NLP is re-solved, warm-started from the verified branch. Reported numbers
+are always the verified ones.
+
+Dry friction: the Jenkins return map clip(z, -muN, muN) is non-smooth. Inside
+the NLP it may be replaced by the smooth saturation
+0.5 (sqrt((z + muN)^2 + d^2) - sqrt((z - muN)^2 + d^2)), d = eps muN, which
+is exact for eps -> 0; the homotopy ``smoothing = [eps_1, ..., eps_n]`` solves
+in that order, each warm-started from the previous, then (``exact_final``)
+once more with the exact element. The verification always uses the exact one.
+
+Model evaluations (the currency of the benchmark): one evaluation of the HB
+equations (residual and/or their derivatives) at one design and one speed.
+IPOPT: grid points x (constraint + Jacobian + Hessian calls); continuation:
+its residual-and-Jacobian evaluations.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .config import RunConfig, from_dict, read_toml, apply_overrides
+from .continuation import RPM, ContinuationSettings, frequency_response, solve_fixed
+from .errors import ConfigError
+from .hb import HarmonicBalance, basis, quadrature
+from .jenkins import _march
+from .postprocess import local_maxima, response_table
+
+#: parameters that may be design variables (MODEL.md section 7)
+DESIGNABLE = ("k", "c", "kd", "muN", "theta_k", "theta_c", "kg1", "kg2", "kg3")
+
+
+# ---------------------------------------------------------------- settings
+@dataclass
+class DesignSettings:
+    """The ``[design]`` section of a config.
+
+    Attributes
+    ----------
+    free : dict
+        Free parameter -> (lower, upper) bound, in the parameter's unit
+        (``[design.free] c = [10.0, 1000.0]``).
+    start : dict
+        Starting value of each free parameter (default: ``[params]``, clipped into the bounds).
+    thesis : dict
+        A reference design (parameter -> value) evaluated and plotted for comparison.
+    limits : dict
+        DOF name -> limit on max_tau |q_j(tau)| including the mean (m or rad).
+    omega_min, omega_max : float
+        Speed range of the max, rad/s.
+    grid_points : int
+        Uniform speeds of the first grid (>= 3); windows around the start's peaks are added.
+    peak_points : int
+        Speeds added in a window around every (verified) peak (>= 1).
+    peak_width : float
+        Relative half width of a peak window (halved at every refinement).
+    surrogate : str
+        ``"harmonic"`` or ``"samples"`` (see the module doc).
+    surrogate_points : int
+        Uniform phases of the sampled surrogates and displacement limits (>= 8); 0: the
+        collocation points (uniform quadrature; no extra march), else 64 H.
+    smoothing : list of float
+        Homotopy of the Jenkins smoothing eps (fractions of muN), in order; empty: exact only.
+    exact_final : bool
+        After the smoothing homotopy, solve once more with the exact Jenkins element.
+    verify_tol : float
+        Relative excess of the verified max F_total over the NLP's value that triggers a refinement.
+    feasibility_tol : float
+        Relative excess of a verified displacement over its limit still counted feasible.
+    max_refinements : int
+        Grid refinements (re-solves) after the first NLP.
+    verify_max_points : int
+        Cap on the points of a verification continuation (an unbounded resonance of an
+        underdamped design would otherwise run to ``continuation.max_points``).
+    max_iter : int
+        IPOPT iterations per solve.
+    tol : float
+        IPOPT tolerance.
+    hessian : str
+        ``"exact"`` (AD) or ``"limited-memory"``.
+    print_level : int
+        IPOPT print level (0 silent .. 12).
+    seed : int
+        Seed of the multi-start points and of the baseline.
+    baseline_maxiter, baseline_popsize : int
+        Differential evolution generations and population multiplier (kept small: each
+        member costs a full continuation).
+    pareto_dofs : list of str
+        DOFs whose limit the Pareto sweep replaces by the swept clearance (default: the
+        DOFs with the largest limit).
+    """
+
+    free: dict
+    limits: dict
+    start: dict = field(default_factory=dict)
+    thesis: dict = field(default_factory=dict)
+    omega_min: float = 1.0
+    omega_max: float = 150.0
+    grid_points: int = 30
+    peak_points: int = 9
+    peak_width: float = 0.08
+    surrogate: str = "samples"
+    surrogate_points: int = 0
+    smoothing: list = field(default_factory=list)
+    exact_final: bool = True
+    verify_tol: float = 0.005
+    feasibility_tol: float = 1e-3
+    max_refinements: int = 4
+    verify_max_points: int = 5000
+    max_iter: int = 300
+    tol: float = 1e-8
+    hessian: str = "exact"
+    print_level: int = 0
+    seed: int = 1
+    baseline_maxiter: int = 8
+    baseline_popsize: int = 6
+    pareto_dofs: list = field(default_factory=list)
+
+    def to_dict(self):
+        return asdict(self)
+
+
+_SCALARS = {
+    "omega_min": float, "omega_max": float, "grid_points": int, "peak_points": int, "peak_width": float,
+    "surrogate": str, "surrogate_points": int, "exact_final": bool, "verify_tol": float,
+    "feasibility_tol": float, "max_refinements": int, "verify_max_points": int, "max_iter": int, "tol": float, "hessian": str,
+    "print_level": int, "seed": int, "baseline_maxiter": int, "baseline_popsize": int,
+}
+_TABLES = ("free", "limits", "start", "thesis")
+_LISTS = ("smoothing", "pareto_dofs")
+
+
+def _num(key, v, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not float(v).is_integer()):
+        raise ConfigError(f"design.{key} = {v!r}: must be {'an integer' if integer else 'a number'}")
+    if not math.isfinite(float(v)):
+        raise ConfigError(f"design.{key} = {v!r}: must be finite")
+    return int(v) if integer else float(v)
+
+
+def parse_design(config: RunConfig) -> DesignSettings:
+    """Validate the ``[design]`` section of ``config`` (ConfigError naming the key)."""
+    doc = config.raw.get("design")
+    if not doc:
+        raise ConfigError("design: missing [design] section (free parameters, limits, speed range)")
+    definition, model = config.build()
+    allowed = set(_SCALARS) | set(_TABLES) | set(_LISTS)
+    for key in doc:
+        if key not in allowed:
+            raise ConfigError(f"design.{key}: unknown key; allowed: {', '.join(sorted(allowed))}")
+    out = {}
+    for key, typ in _SCALARS.items():
+        if key not in doc:
+            continue
+        v = doc[key]
+        if typ is str:
+            if not isinstance(v, str):
+                raise ConfigError(f"design.{key} = {v!r}: must be a string")
+        elif typ is bool:
+            if not isinstance(v, bool):
+                raise ConfigError(f"design.{key} = {v!r}: must be true or false")
+        else:
+            v = _num(key, v, integer=typ is int)
+        out[key] = v
+    for key in _TABLES + _LISTS:
+        if key in doc:
+            ok = isinstance(doc[key], dict) if key in _TABLES else isinstance(doc[key], list)
+            if not ok:
+                raise ConfigError(f"design.{key}: must be a {'table' if key in _TABLES else 'list'}")
+    free = {}
+    specs = definition.params
+    for name, b in doc.get("free", {}).items():
+        if name not in specs or name not in DESIGNABLE:
+            cand = [n for n in DESIGNABLE if n in specs]
+            raise ConfigError(f"design.free.{name}: not a design parameter of model kind "
+                              f"{config.kind!r}; allowed: {', '.join(cand)}")
+        if not isinstance(b, list) or len(b) != 2:
+            raise ConfigError(f"design.free.{name} = {b!r}: must be [lower, upper]")
+        lo = specs[name].check(_num(f"free.{name}", b[0]), "design.free")
+        hi = specs[name].check(_num(f"free.{name}", b[1]), "design.free")
+        if lo > hi:
+            raise ConfigError(f"design.free.{name} = [{lo:g}, {hi:g}]: infeasible bounds, lower > upper")
+        free[name] = (lo, hi)
+    if not free:
+        raise ConfigError("design.free: no free parameter; give e.g. c = [10.0, 1000.0]")
+    limits = {}
+    for d, v in doc.get("limits", {}).items():
+        if d not in model.dofs:
+            raise ConfigError(f"design.limits.{d}: unknown DOF; the model's DOFs are {', '.join(model.dofs)}")
+        v = _num(f"limits.{d}", v)
+        if v <= 0:
+            raise ConfigError(f"design.limits.{d} = {v:g}: must be > 0")
+        limits[d] = v
+    start = {}
+    for name, v in doc.get("start", {}).items():
+        if name not in free:
+            raise ConfigError(f"design.start.{name}: not a free parameter ({', '.join(free)})")
+        v = _num(f"start.{name}", v)
+        lo, hi = free[name]
+        if not lo <= v <= hi:
+            raise ConfigError(f"design.start.{name} = {v:g}: outside its bounds [{lo:g}, {hi:g}]")
+        start[name] = v
+    for name, (lo, hi) in free.items():
+        start.setdefault(name, float(min(max(definition.values[name], lo), hi)))
+    thesis = {}
+    for name, v in doc.get("thesis", {}).items():
+        if name not in specs:
+            raise ConfigError(f"design.thesis.{name}: unknown parameter of model kind {config.kind!r}")
+        thesis[name] = specs[name].check(_num(f"thesis.{name}", v), "design.thesis")
+    smoothing = []
+    for i, v in enumerate(doc.get("smoothing", [])):
+        v = _num(f"smoothing[{i}]", v)
+        if v <= 0:
+            raise ConfigError(f"design.smoothing[{i}] = {v:g}: must be > 0 (the exact element is exact_final)")
+        smoothing.append(v)
+    pareto_dofs = []
+    for d in doc.get("pareto_dofs", []):
+        if d not in limits:
+            raise ConfigError(f"design.pareto_dofs: {d!r} has no limit in design.limits")
+        pareto_dofs.append(d)
+    s = DesignSettings(free=free, limits=limits, start=start, thesis=thesis, smoothing=smoothing,
+                       pareto_dofs=pareto_dofs, **out)
+    _check_settings(s, model)
+    return s
+
+
+def _check_settings(s: DesignSettings, model) -> None:
+    if not 0 < s.omega_min < s.omega_max:
+        raise ConfigError(f"design.omega_min = {s.omega_min:g}, design.omega_max = {s.omega_max:g}: "
+                          "need 0 < omega_min < omega_max (rad/s)")
+    for key, lo in (("grid_points", 3), ("peak_points", 1), ("max_iter", 1), ("baseline_maxiter", 1),
+                    ("baseline_popsize", 2)):
+        if getattr(s, key) < lo:
+            raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= {lo}")
+    for key in ("max_refinements", "print_level", "seed"):
+        if getattr(s, key) < 0:
+            raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= 0")
+    if s.surrogate_points and s.surrogate_points < 8:
+        raise ConfigError(f"design.surrogate_points = {s.surrogate_points}: must be >= 8 (or 0 for automatic)")
+    for key in ("peak_width", "verify_tol", "feasibility_tol", "tol"):
+        if getattr(s, key) <= 0:
+            raise ConfigError(f"design.{key} = {getattr(s, key):g}: must be > 0")
+    if s.surrogate not in ("harmonic", "samples"):
+        raise ConfigError(f"design.surrogate = {s.surrogate!r}: must be 'harmonic' or 'samples'")
+    if s.hessian not in ("exact", "limited-memory"):
+        raise ConfigError(f"design.hessian = {s.hessian!r}: must be 'exact' or 'limited-memory'")
+    if not model.n_force:
+        raise ConfigError(f"model {model.name!r} has no cabinet force: nothing to optimise")
+
+
+# ------------------------------------------------------------------ problem
+@dataclass
+class Verification:
+    """A design evaluated by a full continuation with the exact model.
+
+    Attributes
+    ----------
+    design : dict
+        Free parameter -> value.
+    max_total_force_N, max_total_force_rpm : float
+        Verified max F_total over the branch and where it occurs.
+    max_peak_force_N : float
+        Verified max of the peak resultant max_tau |F(tau)|, N.
+    max_displacement : dict
+        DOF -> verified max_tau |q| over the branch (m or rad).
+    max_mean : dict
+        DOF -> largest |mean| over the branch.
+    feasible : bool
+        Complete branch and every displacement within limit (1 + feasibility_tol).
+    complete : bool
+        The continuation reached omega_max.
+    message : str
+        Continuation message plus infeasibility reasons.
+    evaluations : int
+        Model evaluations of the continuation.
+    response, table : FrequencyResponse, dict
+        Branch and output columns.
+    """
+
+    design: dict
+    max_total_force_N: float
+    max_total_force_rpm: float
+    max_peak_force_N: float
+    max_displacement: dict
+    max_mean: dict
+    feasible: bool
+    complete: bool
+    message: str
+    evaluations: int
+    wall_time: float
+    response: object = None
+    table: dict = None
+
+    def violation(self, limits) -> float:
+        """Largest relative excess of a displacement over its limit (0 if none)."""
+        return max([0.0] + [self.max_displacement[d] / v - 1.0 for d, v in limits.items()])
+
+    def summary(self, limits) -> dict:
+        return {
+            "design": dict(self.design), "max_total_force_N": self.max_total_force_N,
+            "max_total_force_rpm": self.max_total_force_rpm, "max_peak_force_N": self.max_peak_force_N,
+            "max_displacement": {d: {"value": self.max_displacement[d], "limit": limits.get(d),
+                                     "max_abs_mean": self.max_mean[d]} for d in self.max_displacement},
+            "feasible": self.feasible, "branch_complete": self.complete, "message": self.message,
+            "continuation_evaluations": self.evaluations, "continuation_time_s": self.wall_time,
+        }
+
+
+class DesignProblem:
+    """A design problem: the model, its HB discretisation and the ``[design]`` settings.
+
+    Parameters
+    ----------
+    config : RunConfig
+        Model, HB and continuation settings; ``raw["design"]`` is parsed here.
+    settings : DesignSettings, optional
+        Overrides the parsed ``[design]`` section.
+    """
+
+    def __init__(self, config: RunConfig, settings: DesignSettings | None = None):
+        self.config = config
+        self.settings = settings or parse_design(config)
+        self.definition, self.model = config.build()
+        self.hb = HarmonicBalance(self.model, config.hb)
+        s = self.settings
+        self.free = list(s.free)
+        self.lo = np.array([s.free[n][0] for n in self.free])
+        self.hi = np.array([s.free[n][1] for n in self.free])
+        self.idx = [self.model.param_index(n) for n in self.free]
+        self.cont = ContinuationSettings(**{**asdict(config.continuation), "omega_min": s.omega_min,
+                                            "omega_max": s.omega_max,
+                                            "max_points": min(config.continuation.max_points,
+                                                              max(s.verify_max_points, 2))})
+        self.mechanism = "mechanism" in str(self.model.info.get("warning", ""))
+        self.n_s = s.surrogate_points or (self.hb.N if config.hb.quadrature == "uniform" else 64 * self.hb.H)
+        self.fine = config.output.fine_points
+        self._funcs = {}
+        self.evaluations = 0  # continuation evaluations spent by verify()
+
+    # -------------------------------------------------------- parameters
+    def p_of(self, design: dict) -> np.ndarray:
+        return self.model.with_params(**design)
+
+    def to_u(self, design: dict) -> np.ndarray:
+        v = np.array([design[n] for n in self.free])
+        span = np.where(self.hi > self.lo, self.hi - self.lo, 1.0)
+        return (v - self.lo) / span
+
+    def from_u(self, u) -> dict:
+        u = np.clip(np.asarray(u, float), 0.0, 1.0)
+        return {n: float(self.lo[i] + u[i] * (self.hi[i] - self.lo[i])) for i, n in enumerate(self.free)}
+
+    # -------------------------------------------------------- verification
+    def verify(self, design: dict, limits: dict | None = None) -> Verification:
+        """Full continuation of ``design`` with the exact model; verified maxima and feasibility."""
+        limits = self.settings.limits if limits is None else limits
+        t0 = time.perf_counter()
+        fr = frequency_response(self.hb, self.cont, p=self.p_of(design))
+        self.evaluations += fr.n_evaluations
+        tab = response_table(fr, self.fine)
+        m = self.model
+        if len(fr):
+            i = int(np.argmax(tab["F_total"]))
+            fmax, frpm, fpk = float(tab["F_total"][i]), float(tab["rpm"][i]), float(np.max(tab["F_peak"]))
+        else:
+            fmax = frpm = fpk = float("nan")
+        maxd = {d: float(np.max(tab[f"max_{d}"])) if len(fr) else float("nan") for d in m.dofs}
+        maxm = {d: float(np.max(np.abs(tab[f"mean_{d}"]))) if len(fr) else float("nan") for d in m.dofs}
+        msgs = [fr.message]
+        complete = bool(fr.success)
+        if not complete:
+            reached = float(np.max(fr.omega)) if len(fr) else self.cont.omega_min
+            why = ("the gravity-free nonlinear suspension is a mechanism, MODEL.md section 1" if self.mechanism
+                   else "e.g. an unbounded resonance of an underdamped design")
+            msgs.append(f"the branch could not be continued over the whole speed range (reached "
+                        f"{reached:.5g} rad/s = {reached * RPM:.1f} rpm; {why}): the design is NOT "
+                        "verified beyond the speed reached and counts as infeasible")
+        elif fr.gaps:
+            msgs.append(f"{len(fr.gaps)} gap(s) in the branch: the maxima exclude the skipped stretches")
+        tol = self.settings.feasibility_tol
+        for d, v in limits.items():
+            if not maxd[d] <= v * (1 + tol):
+                why = "mean offset" if maxm[d] > v else "displacement"
+                msgs.append(f"max |{d}| = {maxd[d]:.5g} exceeds its limit {v:g} ({why})")
+        feasible = complete and all(maxd[d] <= v * (1 + tol) for d, v in limits.items())
+        return Verification(dict(design), fmax, frpm, fpk, maxd, maxm, feasible, complete,
+                            "; ".join(msgs), fr.n_evaluations, time.perf_counter() - t0, fr, tab)
+
+    # ------------------------------------------------------------- grids
+    def initial_grid(self, ver: Verification) -> np.ndarray:
+        s = self.settings
+        g = list(np.linspace(s.omega_min, s.omega_max, s.grid_points))
+        if ver is not None and ver.table is not None and len(ver.table["omega"]):
+            g += self._windows(ver, s.peak_width)
+        return _unique(g, s.omega_min, s.omega_max)
+
+    def _windows(self, ver: Verification, width: float) -> list:
+        s = self.settings
+        tab = ver.table
+        cols = ["F_total"] + [f"max_{d}" for d in s.limits]
+        centres = []
+        for c in cols:
+            for pk in local_maxima(tab, c, min_rel=0.5)[:3]:
+                centres.append(pk["omega"])
+        out = []
+        for om in centres:
+            out += list(om * (1.0 + np.linspace(-width, width, s.peak_points)))
+        return out
+
+    def refine(self, grid: np.ndarray, ver: Verification, level: int) -> np.ndarray:
+        """Grid plus windows (narrowed with ``level``) around the verified peaks and the peak speeds."""
+        s = self.settings
+        g = list(grid) + self._windows(ver, s.peak_width / 2 ** level)
+        tab = ver.table
+        for c in ["F_total"] + [f"max_{d}" for d in s.limits]:
+            for pk in local_maxima(tab, c, min_rel=0.5)[:3]:
+                g.append(pk["omega"])
+        return _unique(g, s.omega_min, s.omega_max)
+
+    def warm_start(self, fr, grid, design) -> tuple:
+        """HB coefficients on the grid from a branch (interpolated, then Newton-polished).
+
+        Returns (X (n_x x n_grid), evaluations).
+        """
+        p = self.p_of(design)
+        om, xs = fr.omega, fr.x
+        X = np.zeros((self.hb.n_x, len(grid)))
+        evals = 0
+        for i, w in enumerate(grid):
+            x0 = None
+            for j in range(len(om) - 1):
+                a, b = om[j], om[j + 1]
+                if min(a, b) <= w <= max(a, b) and a != b:
+                    f = (w - a) / (b - a)
+                    x0 = (1 - f) * xs[j] + f * xs[j + 1]
+                    break
+            if x0 is None:
+                x0 = xs[int(np.argmin(np.abs(om - w)))] if len(om) else self.hb.zero()
+            r = solve_fixed(self.hb, float(w), x0, p)
+            evals += r.iterations + 1
+            X[:, i] = r.x if r.success else x0
+        return X, evals
+
+    # ------------------------------------------------------------- the NLP
+    def point_function(self, smooth: bool) -> ca.Function:
+        """SX Function (X, Omega, p, eps) -> (R, qs, Fs): residual, limited-DOF samples, force surrogate data.
+
+        ``Fs`` is the (n_c x 2) first-harmonic coefficients (``harmonic``) or the
+        (n_c x n_s) deviations from the mean (``samples``).
+        """
+        key = bool(smooth)
+        if key in self._funcs:
+            return self._funcs[key]
+        hb, m = self.hb, self.model
+        x = ca.SX.sym("X", hb.n_x)
+        om = ca.SX.sym("Omega")
+        p = ca.SX.sym("p", hb.n_p)
+        eps = ca.SX.sym("eps")
+        weights = None if hb.settings.quadrature == "uniform" else hb.weights
+        sig = _signals(hb, x, om, p, hb.tau, weights, eps if smooth else None)
+        R = ca.vec(ca.mtimes(sig["r"], ca.DM(hb._projection()))) / ca.DM(hb.r_scale)
+        if self.n_s == hb.N and hb.settings.quadrature == "uniform":
+            fine = sig  # the collocation samples themselves: no second march of the friction forces
+        else:
+            tau_s = quadrature(self.n_s, "uniform")[0]
+            fine = _signals(hb, x, om, p, tau_s, None, eps if smooth else None)
+        rows = [m.dofs.index(d) for d in self.settings.limits]
+        qs = fine["q"][rows, :] if rows else ca.SX(0, self.n_s)
+        if self.settings.surrogate == "harmonic":
+            E0, _, _ = basis(1, hb.tau)
+            w = hb.weights / np.pi
+            P1 = np.vstack([E0[1] * w, E0[2] * w]).T  # (N x 2): s1, c1 projections
+            Fs = ca.mtimes(sig["F"], ca.DM(P1))
+        else:
+            F = fine["F"]
+            Fs = F - ca.repmat(ca.sum2(F) / self.n_s, 1, self.n_s)
+        f = ca.Function("design_point", [x, om, p, eps], [R, qs, Fs], ["X", "Omega", "p", "eps"],
+                        ["R", "q", "F"])
+        self._funcs[key] = f
+        return f
+
+    def solve_nlp(self, grid, X0, design0, limits=None, t_scale=None, eps=None) -> dict:
+        """One IPOPT solve on ``grid`` (rad/s) from coefficients ``X0`` and ``design0``.
+
+        Parameters
+        ----------
+        eps : float or None
+            Jenkins smoothing (fraction of muN); None: exact element.
+
+        Returns
+        -------
+        dict with design, t (N), X, status, success, iterations, time, evaluations, active.
+        """
+        s = self.settings
+        limits = s.limits if limits is None else limits
+        hb, m = self.hb, self.model
+        ng = len(grid)
+        nx, nf, nc = hb.n_x, len(self.free), m.n_force
+        F_ref = float(t_scale or 1.0)
+        smooth = eps is not None and m.n_hyst > 0
+        fp = self.point_function(smooth)
+        fmap = fp.map(ng, "serial")
+        u = ca.MX.sym("u", nf)
+        t = ca.MX.sym("t")
+        X = ca.MX.sym("X", nx, ng)
+        samples = s.surrogate == "samples"
+        A = ca.MX.sym("A", nc, ng) if samples else ca.MX(0, ng)
+        Sel = np.zeros((hb.n_p, nf))
+        for j, i in enumerate(self.idx):
+            Sel[i, j] = 1.0
+        base = np.array(self.model.param_values, float)
+        base[self.idx] = 0.0
+        p = ca.DM(base) + ca.mtimes(ca.DM(Sel), ca.DM(self.lo) + ca.DM(self.hi - self.lo) * u)
+        Om = ca.DM(np.asarray(grid, float)).T
+        R, Q, Fs = fmap(X, Om, p, 0.0 if eps is None else float(eps))
+        g, lbg, ubg, kinds = [], [], [], []
+
+        def add(expr, lb, ub, kind):
+            expr = ca.vec(expr)
+            n = expr.numel()
+            g.append(expr)
+            lbg.append(np.broadcast_to(lb, n).astype(float) if np.ndim(lb) else np.full(n, lb, float))
+            ubg.append(np.broadcast_to(ub, n).astype(float) if np.ndim(ub) else np.full(n, ub, float))
+            kinds.append((kind, n))
+
+        add(R, 0.0, 0.0, "hb")
+        nl = len(limits)
+        if nl:
+            # sampled max underestimates a harmonic of order H by up to 1 - cos(pi H / n_s): tighten by it
+            shrink = math.cos(math.pi * hb.H / self.n_s)
+            lim = np.array([limits[d] for d in limits]) * shrink
+            Qr = ca.reshape(Q, nl, self.n_s * ng)
+            scaled = Qr / ca.repmat(ca.DM(lim), 1, self.n_s * ng)
+            add(scaled, -1.0, 1.0, "limit")
+        if samples:
+            Fr = ca.reshape(Fs, nc, self.n_s * ng) / F_ref
+            Arep = ca.kron(A, ca.DM.ones(1, self.n_s))
+            add(Arep - Fr, 0.0, np.inf, "amp")
+            add(Arep + Fr, 0.0, np.inf, "amp")
+            tot = ca.sum1(A ** 2)
+        else:
+            Fh = ca.reshape(Fs, nc * 2, ng) / F_ref
+            tot = ca.sum1(Fh ** 2)
+        add(t ** 2 - tot, 0.0, np.inf, "objective")
+        w = ca.vertcat(u, t, ca.vec(A), ca.vec(X))
+        nw = w.numel()
+        lbw = np.full(nw, -np.inf)
+        ubw = np.full(nw, np.inf)
+        lbw[:nf], ubw[:nf] = 0.0, 1.0
+        lbw[nf] = 0.0
+        nlp = {"x": w, "f": t, "g": ca.vertcat(*g)}
+        opts = {"ipopt.linear_solver": "mumps", "ipopt.tol": s.tol, "ipopt.max_iter": s.max_iter,
+                "ipopt.print_level": s.print_level, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.hessian_approximation": s.hessian, "ipopt.mu_strategy": "adaptive",
+                "ipopt.acceptable_tol": 1e-6, "ipopt.acceptable_iter": 10}
+        solver = ca.nlpsol("design", "ipopt", nlp, opts)
+        # warm start: the surrogate at the start defines t and A
+        fs0 = [np.asarray(v) for v in fmap(X0, Om, self.p_of(design0), 0.0 if eps is None else float(eps))]
+        if samples:
+            A0 = _amp_from(fs0[2], nc, ng, self.n_s) / F_ref
+            t0v = float(np.sqrt(np.max(np.sum(A0 ** 2, axis=0))))
+        else:
+            Fh0 = fs0[2].reshape(nc * 2, ng, order="F") / F_ref
+            A0 = np.zeros((0, ng))
+            t0v = float(np.sqrt(np.max(np.sum(Fh0 ** 2, axis=0))))
+        w0 = np.concatenate([self.to_u(design0), [t0v * 1.001], A0.ravel(order="F"), np.asarray(X0).ravel(order="F")])
+        t_start = time.perf_counter()
+        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
+        wall = time.perf_counter() - t_start
+        st = solver.stats()
+        wv = np.asarray(sol["x"]).ravel()
+        gv = np.asarray(sol["g"]).ravel()
+        design = self.from_u(wv[:nf])
+        calls = sum(int(st.get(k, 0) or 0) for k in ("n_call_nlp_g", "n_call_nlp_jac_g", "n_call_nlp_hess_l"))
+        # which constraints are active at the solution
+        active = []
+        for j, n in enumerate(self.free):
+            if wv[j] <= 1e-6:
+                active.append(f"{n} at lower bound {self.lo[j]:g}")
+            elif wv[j] >= 1 - 1e-6:
+                active.append(f"{n} at upper bound {self.hi[j]:g}")
+        off = 0
+        for kind, n in kinds:
+            if kind == "limit":
+                vals = np.abs(gv[off:off + n]).reshape(nl, self.n_s * ng, order="F")
+                for r, d in enumerate(limits):
+                    if vals[r].max() >= 1 - 1e-4:
+                        k = int(np.argmax(vals[r])) // self.n_s
+                        active.append(f"|{d}| <= {limits[d]:g} at {grid[k] * RPM:.1f} rpm")
+            off += n
+        tv = wv[nf] * F_ref
+        Xo = wv[nf + 1 + A.numel():].reshape(nx, ng, order="F")
+        # speeds where the epigraph is active (the peaks the design balances)
+        if samples:
+            Ao = wv[nf + 1:nf + 1 + A.numel()].reshape(nc, ng, order="F")
+            Ft = np.sqrt(np.sum(Ao ** 2, axis=0)) * F_ref
+        else:
+            Fh = np.asarray(fmap(Xo, Om, self.p_of(design), 0.0 if eps is None else float(eps))[2])
+            Ft = np.sqrt(np.sum(Fh.reshape(nc * 2, ng, order="F") ** 2, axis=0))
+        peaks = [float(grid[k] * RPM) for k in np.where(Ft >= tv * (1 - 1e-4))[0]]
+        active += [f"F_total = max at {r:.1f} rpm" for r in peaks]
+        status = st.get("return_status", "unknown")
+        return {"design": design, "t": float(tv), "X": Xo, "status": status, "success": bool(st.get("success")),
+                "iterations": int(st.get("iter_count", 0)), "time_s": wall,
+                "evaluations": int(calls) * ng, "active": active, "grid_points": ng,
+                "F_total_grid": Ft, "eps": eps}
+
+
+def _amp_from(Fs, nc, ng, ns):
+    """max_k |F_c(tau_k) - mean| per component and grid point from the mapped output."""
+    # map stacks each point's (nc x ns) block horizontally: column i ns + k
+    F = np.asarray(Fs).reshape(nc, ng, ns)
+    return np.max(np.abs(F), axis=2)
+
+
+def _unique(g, lo, hi, rel=1e-6):
+    g = np.sort(np.clip(np.asarray(g, float), lo, hi))
+    keep = [g[0]]
+    for v in g[1:]:
+        if v - keep[-1] > rel * max(1.0, abs(v)):
+            keep.append(v)
+    return np.array(keep)
+
+
+def _smooth_march_function(n: int, weights) -> ca.Function:
+    """SX Function (s[N], kd, muN, eps) -> f[N]: the Jenkins return map with a smooth saturation.
+
+    clip(z, -m, m) becomes smin(smax(z, -m), m) with smax(a, b) = (a + b + sqrt((a - b)^2 + d^2)) / 2,
+    d = eps m: exact as eps -> 0, and C-infinity for eps > 0.
+    """
+    s = ca.SX.sym("s", n)
+    kd, mu, eps = ca.SX.sym("kd"), ca.SX.sym("muN"), ca.SX.sym("eps")
+    d2 = (eps * mu) ** 2
+    smax = lambda a, b: 0.5 * (a + b + ca.sqrt((a - b) ** 2 + d2))  # noqa: E731
+    smin = lambda a, b: 0.5 * (a + b - ca.sqrt((a - b) ** 2 + d2))  # noqa: E731
+    if weights is None:
+        mean = ca.sum1(s) / n
+    else:
+        w = np.asarray(weights, float)
+        mean = ca.dot(ca.DM(w / w.sum()), s)
+    f = _march([s[j] for j in range(n)], kd, mu, smin, smax, mean)
+    return ca.Function("jenkins_march_smooth", [s, kd, mu, eps], [ca.vertcat(*f)])
+
+
+def _signals(hb: HarmonicBalance, x, omega, p, tau, weights, eps):
+    """Signals like :meth:`HarmonicBalance.signals`, optionally with the smoothed Jenkins map."""
+    if eps is None:
+        return hb.signals(x, omega, p, tau, weights)
+    m = hb.model
+    n = len(tau)
+    E0, E1, E2 = basis(hb.H, np.asarray(tau, float))
+    Xm = hb.coefficient_matrix(x)
+    Q = ca.mtimes(Xm, ca.DM(E0))
+    Qd = omega * ca.mtimes(Xm, ca.DM(E1))
+    Qdd = omega ** 2 * ca.mtimes(Xm, ca.DM(E2))
+    S, KD, MU = hb._hyst.map(n)(Q, p)
+    march = _smooth_march_function(n, weights)
+    FH = ca.vertcat(*[ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0], eps))
+                      for i in range(m.n_hyst)])
+    Rs, Fs = hb._sample.map(n)(Q, Qd, Qdd, ca.DM(np.asarray(tau, float)).T, omega, p, FH)
+    return {"q": Q, "r": Rs, "F": Fs}
+
+
+# ------------------------------------------------------------------ driver
+@dataclass
+class DesignResult:
+    """Outcome of :func:`optimize`.
+
+    Attributes
+    ----------
+    success : bool
+        IPOPT converged, the verified peak agrees with the NLP's to ``verify_tol``
+        and the verified design is feasible.
+    message : str
+        What happened (IPOPT status, refinements, verification, infeasibility).
+    design : dict
+        The best verified design (free parameter -> value); the start if nothing better.
+    verified : Verification
+        Its full-continuation verification (the reported numbers).
+    start : Verification
+        The starting design, verified.
+    solves : list of dict
+        Every IPOPT solve: status, iterations, time, grid size, eps, NLP objective.
+    evaluations : dict
+        Model evaluations: ``nlp`` (IPOPT calls x grid points), ``continuation``
+        (warm starts and verifications), ``total``.
+    wall_time : float
+        Seconds.
+    limits : dict
+        Displacement limits used.
+    """
+
+    success: bool
+    message: str
+    design: dict
+    verified: Verification
+    start: Verification
+    solves: list
+    evaluations: dict
+    wall_time: float
+    limits: dict
+
+    def to_dict(self) -> dict:
+        v = self.verified
+        last = self.solves[-1] if self.solves else {}
+        return {
+            "success": self.success, "message": self.message, "design": dict(self.design),
+            "max_total_force_N": v.max_total_force_N, "max_total_force_rpm": v.max_total_force_rpm,
+            "max_peak_force_N": v.max_peak_force_N,
+            "max_displacement": {d: {"value": v.max_displacement[d], "limit": self.limits.get(d),
+                                     "max_abs_mean": v.max_mean[d],
+                                     "active": (d in self.limits and v.max_displacement[d]
+                                                >= self.limits[d] * (1 - 1e-3))}
+                                 for d in v.max_displacement},
+            "feasible": v.feasible, "verified_over_whole_range": v.complete, "verification": v.message,
+            "active_constraints": last.get("active", []),
+            "nlp_max_total_force_N": last.get("t"),
+            "ipopt": {"status": last.get("status"), "iterations": sum(s["iterations"] for s in self.solves),
+                      "time_s": sum(s["time_s"] for s in self.solves), "solves": len(self.solves)},
+            "solves": [{k: s[k] for k in ("status", "iterations", "time_s", "grid_points", "eps", "t",
+                                          "evaluations")} for s in self.solves],
+            "model_evaluations": dict(self.evaluations),
+            "wall_time_s": self.wall_time,
+            "start": self.start.summary(self.limits),
+        }
+
+
+def _best(cands, limits):
+    feas = [c for c in cands if c.feasible and math.isfinite(c.max_total_force_N)]
+    if feas:
+        return min(feas, key=lambda c: c.max_total_force_N)
+    ok = [c for c in cands if math.isfinite(c.max_total_force_N)] or cands
+    return min(ok, key=lambda c: (not c.complete, c.violation(limits), c.max_total_force_N))
+
+
+def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | None = None,
+             log=None) -> DesignResult:
+    """Solve the min-max design NLP with grid refinement until the verified peak agrees.
+
+    Parameters
+    ----------
+    problem : DesignProblem
+    start : dict, optional
+        Starting design (default ``settings.start``).
+    limits : dict, optional
+        Displacement limits (default ``settings.limits``), e.g. for the Pareto sweep.
+    log : callable, optional
+        Called with progress lines.
+    """
+    t0 = time.perf_counter()
+    s = problem.settings
+    limits = dict(s.limits if limits is None else limits)
+    say = log or (lambda msg: None)
+    ev0 = problem.evaluations
+    design = dict(s.start if start is None else start)
+    ver0 = problem.verify(design, limits)
+    say(f"start {_fmt(design)}: max F_total {ver0.max_total_force_N:.6g} N ({ver0.message[:60]})")
+    cands = [ver0]
+    solves = []
+    nlp_evals = 0
+    ws_evals = 0
+
+    def result(success, message):
+        best = _best(cands, limits)
+        ev = {"nlp": nlp_evals, "continuation": problem.evaluations - ev0 + ws_evals}
+        ev["total"] = ev["nlp"] + ev["continuation"]
+        return DesignResult(success, message, dict(best.design), best, ver0, solves, ev,
+                            time.perf_counter() - t0, limits)
+
+    if not len(ver0.response.omega):
+        return result(False, f"no solution at the starting design: {ver0.message}")
+    if problem.mechanism and not ver0.complete:
+        # an optimum could never be verified over the range: do not spend an NLP on it
+        return result(False, "the starting design cannot be verified: " + ver0.message + "; the NLP is not "
+                      "attempted because no design of this gravity-free nonlinear model can be verified over "
+                      "the speed range (use the linearised model, which the thesis's numbers match, or "
+                      "gravity = true)")
+    F_ref = ver0.max_total_force_N if math.isfinite(ver0.max_total_force_N) and ver0.max_total_force_N > 0 else 1.0
+    grid = problem.initial_grid(ver0)
+    X, e = problem.warm_start(ver0.response, grid, design)
+    ws_evals += e
+    hyst = problem.model.n_hyst > 0
+    seq = list(s.smoothing) if hyst else []
+    if not seq or s.exact_final:
+        seq.append(None)
+    msg = []
+    full = True  # run the whole smoothing homotopy (first solve, and restarts from the start design)
+    for level in range(s.max_refinements + 1):
+        sol = None
+        for eps in (seq if full else seq[-1:]):
+            sol = problem.solve_nlp(grid, X, design, limits, F_ref, eps)
+            nlp_evals += sol["evaluations"]
+            solves.append(sol)
+            say(f"  IPOPT {sol['status']} ({sol['iterations']} it, {sol['time_s']:.2f} s, {len(grid)} speeds"
+                f"{'' if eps is None else f', eps {eps:g}'}): {_fmt(sol['design'])} t = {sol['t']:.6g} N")
+            if sol["status"] in ("Infeasible_Problem_Detected", "Restoration_Failed", "Invalid_Number_Detected"):
+                break
+            X, design = sol["X"], sol["design"]
+        ver = problem.verify(sol["design"], limits)
+        cands.append(ver)
+        gap = ver.max_total_force_N / sol["t"] - 1.0 if sol["t"] > 0 else float("inf")
+        say(f"  verified: max F_total {ver.max_total_force_N:.6g} N at {ver.max_total_force_rpm:.1f} rpm "
+            f"(gap {100 * gap:+.3f} %), feasible {ver.feasible}")
+        if sol["status"] == "Infeasible_Problem_Detected":
+            return result(False, "IPOPT: infeasible problem detected: no design within the bounds satisfies "
+                                 "the displacement limits " + _fmt(limits) + "; best verified design written")
+        if not sol["success"] and sol["status"] != "Solved_To_Acceptable_Level":
+            return result(False, f"IPOPT failed ({sol['status']}); best verified design written")
+        if not ver.complete and problem.mechanism:
+            return result(False, "optimum found by the NLP on the speed grid, but " + ver.message)
+        if not ver.complete and len(ver.response.omega):
+            # the branch stops where the design fails (e.g. unbounded resonance): resolve that speed
+            top = float(np.max(ver.response.omega))
+            if any(abs(top - w) <= 1e-6 * top for w in grid) and level:
+                return result(False, "the verified branch of the NLP optimum stops at a grid speed "
+                                     f"({top:.5g} rad/s): " + ver.message + "; best verified design written")
+            grid = _unique(list(grid) + list(top * (1 + np.linspace(-0.01, 0.01, s.peak_points))),
+                           s.omega_min, s.omega_max)
+            X, e = problem.warm_start(ver0.response, grid, ver0.design)
+            ws_evals += e
+            design = dict(ver0.design)
+            full = True
+            continue
+        if gap <= s.verify_tol and ver.violation(limits) <= s.feasibility_tol:
+            msg.append(f"converged after {level} refinement(s): verified peak within "
+                       f"{100 * max(gap, 0):.3f} % of the NLP's")
+            best = _best(cands, limits)
+            ok = best.feasible
+            if not ok:
+                msg.append("but the verified design is infeasible: " + best.message)
+            return result(ok, "; ".join(msg))
+        grid = problem.refine(grid, ver, level + 1)
+        full = False
+        X, e = problem.warm_start(ver.response, grid, sol["design"])
+        ws_evals += e
+        design = sol["design"]
+    if not cands[-1].complete:
+        return result(False, "the verified branch of the last NLP optimum is incomplete: " + cands[-1].message)
+    return result(False, f"verified peak still {100 * gap:.3f} % above the NLP's after "
+                         f"{s.max_refinements} refinements; best verified design written")
+
+
+def _fmt(d: dict) -> str:
+    return ", ".join(f"{k} = {v:.6g}" for k, v in d.items())
+
+
+# --------------------------------------------------------------- baseline
+@dataclass
+class BaselineResult:
+    """Differential evolution on continuation-evaluated max F_total (the thesis used a GA).
+
+    Attributes
+    ----------
+    design : dict
+        Best member.
+    objective : float
+        Its penalised objective, N.
+    verified : Verification
+        Its verification (the same continuation, repeated for the record).
+    evaluations : int
+        Model evaluations (sum over the continuations of all members).
+    continuations : int
+        Members evaluated.
+    wall_time : float
+        Seconds.
+    message : str
+        scipy's message and the cost bound used.
+    """
+
+    design: dict
+    objective: float
+    verified: Verification
+    evaluations: int
+    continuations: int
+    wall_time: float
+    message: str
+
+    def to_dict(self, limits) -> dict:
+        return {"design": self.design, "objective_N": self.objective,
+                "max_total_force_N": self.verified.max_total_force_N,
+                "max_total_force_rpm": self.verified.max_total_force_rpm, "feasible": self.verified.feasible,
+                "model_evaluations": self.evaluations, "continuations": self.continuations,
+                "wall_time_s": self.wall_time, "message": self.message}
+
+
+def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | None = None,
+             popsize: int | None = None, seed: int | None = None) -> BaselineResult:
+    """``scipy.optimize.differential_evolution`` with a displacement penalty.
+
+    The cost is bounded: ``maxiter`` generations of ``popsize * n_free`` members
+    (``baseline_maxiter``, ``baseline_popsize`` of the settings), no polishing,
+    one process. Penalty: F_ref (10 v + 100 incomplete), v the largest relative
+    displacement excess.
+    """
+    from scipy.optimize import differential_evolution
+
+    s = problem.settings
+    limits = s.limits if limits is None else limits
+    maxiter = s.baseline_maxiter if maxiter is None else maxiter
+    popsize = s.baseline_popsize if popsize is None else popsize
+    seed = s.seed if seed is None else seed
+    t0 = time.perf_counter()
+    ev0 = problem.evaluations
+    count = {"n": 0}
+    ref = {"F": None}
+
+    def obj(u):
+        count["n"] += 1
+        ver = problem.verify(problem.from_u(u), limits)
+        F = ver.max_total_force_N if math.isfinite(ver.max_total_force_N) else 1e6
+        if ref["F"] is None:
+            ref["F"] = F
+        pen = ref["F"] * (10.0 * ver.violation(limits) + (0.0 if ver.complete else 100.0))
+        return F + pen
+
+    n = len(problem.free)
+    x0 = problem.to_u(s.start)
+    res = differential_evolution(obj, [(0.0, 1.0)] * n, maxiter=maxiter, popsize=popsize, seed=seed,
+                                 polish=False, tol=1e-6, x0=x0, init="sobol" if n > 1 else "latinhypercube",
+                                 updating="immediate", workers=1)
+    evals = problem.evaluations - ev0
+    wall = time.perf_counter() - t0
+    design = problem.from_u(res.x)
+    ver = problem.verify(design, limits)
+    return BaselineResult(design, float(res.fun), ver, evals, count["n"], wall,
+                          f"{res.message} (bounded: maxiter = {maxiter}, popsize = {popsize} x {n} free, "
+                          "no polishing, one process)")
+
+
+# ------------------------------------------------------------- multi-start
+def _worker(doc, source, start, limits):
+    cfg = from_dict(doc, source=source)
+    prob = DesignProblem(cfg)
+    r = optimize(prob, start=start, limits=limits)
+    d = r.to_dict()
+    d["start_design"] = start
+    return d
+
+
+def start_points(problem: DesignProblem, n: int) -> list:
+    """The configured start plus n - 1 scrambled-Sobol points inside the bounds (seeded)."""
+    from scipy.stats import qmc
+
+    pts = [dict(problem.settings.start)]
+    if n > 1:
+        u = qmc.Sobol(len(problem.free), scramble=True, seed=problem.settings.seed).random(n - 1)
+        pts += [problem.from_u(0.05 + 0.9 * ui) for ui in u]
+    return pts
+
+
+def multistart(problem: DesignProblem, n: int, workers: int | None = None, limits=None) -> tuple:
+    """Run :func:`optimize` from ``n`` starts in separate processes (CasADi/IPOPT are not thread-safe).
+
+    Returns (best DesignResult re-verified here, list of per-start dicts).
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    import multiprocessing as mp
+
+    pts = start_points(problem, n)
+    workers = max(1, min(len(pts), workers or os.cpu_count() or 1))
+    doc, src = problem.config.raw, problem.config.source
+    lim = problem.settings.limits if limits is None else limits
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+        runs = list(ex.map(_worker, [doc] * len(pts), [src] * len(pts), pts, [lim] * len(pts)))
+    ok = [r for r in runs if r["feasible"] and math.isfinite(r["max_total_force_N"] or math.nan)]
+    pick = min(ok or runs, key=lambda r: r["max_total_force_N"] if r["max_total_force_N"] is not None else math.inf)
+    return pick, runs
+
+
+# ------------------------------------------------------------------ Pareto
+def pareto(problem: DesignProblem, clearances, start: dict | None = None, log=None) -> list:
+    """epsilon-constraint sweep: the optimum for each clearance (m) of the ``pareto_dofs``.
+
+    Sequential, each solve warm-started from the previous optimum.
+    """
+    s = problem.settings
+    dofs = s.pareto_dofs or [d for d, v in s.limits.items() if v == max(s.limits.values())]
+    out = []
+    cur = dict(s.start if start is None else start)
+    for L in sorted(clearances, reverse=True):
+        lim = dict(s.limits)
+        for d in dofs:
+            lim[d] = float(L)
+        r = optimize(problem, start=cur, limits=lim, log=log)
+        out.append({"clearance_m": float(L), "dofs": dofs, "success": r.success, "message": r.message,
+                    "design": r.design, "max_total_force_N": r.verified.max_total_force_N,
+                    "max_total_force_rpm": r.verified.max_total_force_rpm, "feasible": r.verified.feasible,
+                    "max_displacement": r.verified.max_displacement, "evaluations": r.evaluations["total"]})
+        if r.verified.feasible:
+            cur = dict(r.design)
+    return out
+
+
+# ------------------------------------------------------------------ output
+def plot_design(path, curves, limits, dofs, title=""):
+    """Displacement maxima and F_total vs rpm for labelled verifications ``curves``: [(label, Verification)]."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io import save_figure
+
+    lim_dofs = [d for d in dofs if d in limits] or list(dofs[:2])
+    fig, axes = plt.subplots(1, len(lim_dofs) + 1, figsize=(4.2 * (len(lim_dofs) + 1), 3.8))
+    styles = ["-", "--", ":", "-."]
+    for k, (label, v) in enumerate(curves):
+        if v is None or v.table is None or not len(v.table["omega"]):
+            continue
+        tab = v.table
+        for a, d in zip(axes[:-1], lim_dofs):
+            a.plot(tab["rpm"], tab[f"max_{d}"] * 1e3, styles[k % 4], label=label)
+        axes[-1].plot(tab["rpm"], tab["F_total"], styles[k % 4],
+                      label=f"{label}: max {v.max_total_force_N:.1f} N")
+    for a, d in zip(axes[:-1], lim_dofs):
+        if d in limits:
+            a.axhline(limits[d] * 1e3, color="k", lw=0.8, label="limit")
+        a.set_xlabel("speed, rpm")
+        a.set_ylabel(f"max |{d}|, mm")
+        a.legend(fontsize=7)
+    axes[-1].set_xlabel("speed, rpm")
+    axes[-1].set_ylabel("F_total, N")
+    axes[-1].legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    p = save_figure(fig, path)
+    plt.close(fig)
+    return p
+
+
+def plot_pareto(path, points, title=""):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io import save_figure
+
+    fig, ax = plt.subplots(figsize=(5, 3.8))
+    L = [p["clearance_m"] * 1e3 for p in points]
+    F = [p["max_total_force_N"] for p in points]
+    ax.plot(L, F, "o-")
+    for p, x, y in zip(points, L, F):
+        if not p["feasible"]:
+            ax.plot(x, y, "rx", ms=10)
+    ax.set_xlabel("clearance limit, mm")
+    ax.set_ylabel("verified min max F_total, N")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    pth = save_figure(fig, path)
+    plt.close(fig)
+    return pth
+
+
+def load_design_config(path, overrides=()) -> RunConfig:
+    """Read a config with a ``[design]`` section (the run loader ignores that section)."""
+    doc = apply_overrides(read_toml(path), overrides)
+    return from_dict(doc, source=str(path))
+
+
+def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool = False,
+               pareto_clearances=None, plots: bool = True, log=None) -> dict:
+    """Everything ``wm-casadi optimize`` does; writes ``design.json`` (+ plots) into ``out_dir``.
+
+    Returns the design.json document; its ``success`` decides the exit code.
+    """
+    from .io import write_json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    prob = DesignProblem(config)
+    s = prob.settings
+    t0 = time.perf_counter()
+    res = optimize(prob, log=log)
+    doc = res.to_dict()
+    if starts > 1:
+        pick, runs = multistart(prob, starts)
+        doc["multistart"] = [{"start": r["start_design"], "design": r["design"], "success": r["success"],
+                              "max_total_force_N": r["max_total_force_N"], "feasible": r["feasible"],
+                              "model_evaluations": r["model_evaluations"]["total"]} for r in runs]
+        if (pick["feasible"] and pick["max_total_force_N"] < res.verified.max_total_force_N * (1 - 1e-6)
+                or not res.verified.feasible and pick["feasible"]):
+            ver = prob.verify(pick["design"])
+            res = DesignResult(pick["success"], pick["message"] + f" (best of {starts} starts)", ver.design,
+                               ver, res.start, res.solves, res.evaluations, res.wall_time, res.limits)
+            doc.update({k: v for k, v in pick.items() if k not in ("start_design", "start")})
+            doc["message"] = res.message
+    thesis = prob.verify(s.thesis) if s.thesis else None
+    if thesis is not None:
+        doc["thesis_design"] = thesis.summary(s.limits)
+        doc["optimum_vs_thesis_N"] = res.verified.max_total_force_N - thesis.max_total_force_N
+    if with_baseline:
+        b = baseline(prob)
+        doc["baseline"] = b.to_dict(s.limits)
+        doc["comparison"] = {
+            "ipopt": {"max_total_force_N": doc["max_total_force_N"], "wall_time_s": doc["wall_time_s"],
+                      "model_evaluations": doc["model_evaluations"]["total"]},
+            "differential_evolution": {"max_total_force_N": b.verified.max_total_force_N,
+                                       "wall_time_s": b.wall_time, "model_evaluations": b.evaluations}}
+    if pareto_clearances:
+        pts = pareto(prob, pareto_clearances, start=res.design, log=log)
+        doc["pareto"] = pts
+        if plots:
+            plot_pareto(out / "pareto.png", pts, f"{Path(config.source).name}: Pareto front (epsilon-constraint)")
+    if not res.verified.complete and prob.mechanism:
+        doc["warning"] = ("NOT VERIFIED over the whole speed range: the gravity-free nonlinear model is a "
+                          "mechanism whose branch cannot be continued; numbers cover the speeds reached only")
+    doc["model"] = {"kind": config.kind, **prob.definition.opts}
+    doc["hb"] = asdict(config.hb)
+    doc["settings"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.to_dict().items()}
+    doc["evaluation_unit"] = ("one evaluation of the HB equations (residual and/or derivatives) at one "
+                              "design and one speed; IPOPT: grid points x (g + jac_g + hess_l calls)")
+    doc["total_wall_time_s"] = time.perf_counter() - t0
+    if plots:
+        curves = [("optimum", res.verified), ("start", res.start)] + ([("thesis", thesis)] if thesis else [])
+        plot_design(out / "design.png", curves, s.limits, prob.model.dofs,
+                    f"{Path(config.source).name}: verified responses (optimum vs start vs thesis design)")
+    write_json(out / "design.json", doc)
+    return doc

@@ -40,8 +40,13 @@ class RunResult:
     extra: dict = field(default_factory=dict)
 
 
-def drift_warnings(table: dict, dofs, units, clearance: float, max_angle: float) -> list:
-    """Warnings for mean offsets beyond the clearance (m) or mean angles beyond ``max_angle`` (rad)."""
+def drift_warnings(table: dict, dofs, units, clearance: float, max_angle: float,
+                   mechanism: bool = True) -> list:
+    """Warnings for mean offsets beyond the clearance (m) or mean angles beyond ``max_angle`` (rad).
+
+    ``mechanism`` says whether the model has zero-stiffness directions (gravity off), which
+    is then named as the cause.
+    """
     out = []
     for d, u in zip(dofs, units):
         v = np.abs(table[f"mean_{d}"])
@@ -51,8 +56,9 @@ def drift_warnings(table: dict, dofs, units, clearance: float, max_angle: float)
         limit = clearance if u == "m" else max_angle
         if v[i] > limit:
             out.append(f"mean {d} reaches {table[f'mean_{d}'][i]:+.4g} {u} at {table['rpm'][i]:.1f} rpm, "
-                       f"beyond the {'clearance' if u == 'm' else 'mean-angle limit'} {limit:g} {u}: "
-                       "the suspension drifts along a zero-stiffness path (mechanism)")
+                       f"beyond the {'clearance' if u == 'm' else 'mean-angle limit'} {limit:g} {u}"
+                       + (": the suspension drifts along a zero-stiffness path (mechanism)" if mechanism
+                          else ": large-amplitude mean shift (second-order forces of the elements)"))
     return out
 
 
@@ -114,7 +120,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     warnings = []
     if model.n_force:
         warnings += drift_warnings(table, model.dofs, model.dof_units, config.output.clearance,
-                                   config.output.max_mean_angle)
+                                   config.output.max_mean_angle,
+                                   mechanism=not config.options.get("gravity", True))
     if not config.hb.mean:
         warnings.append("hb.mean = false: the zeroth harmonic is dropped; this is NON-PHYSICAL and hides "
                         "mean drift (offered only for comparison with the thesis)")

@@ -429,10 +429,18 @@ class TimeIntegrator:
             te_seg = None
             if te_all is not None:
                 te_seg = te_all[(te_all >= t) & (te_all <= t_end)]
+                # t_end is always evaluated so the final state exists even when no requested
+                # sample falls in this segment; it is dropped from the output below
+                extra_end = not (te_seg.size and te_seg[-1] == t_end)
+                if extra_end:
+                    te_seg = np.append(te_seg, t_end)
             sol = solve_ivp(rhs, (t, t_end), y, method=method, t_eval=te_seg, events=evs or None,
                             rtol=rtol, atol=atol, max_step=max_step)
             n_seg += 1
             sol_t, sol_y = np.asarray(sol.t, float), np.asarray(sol.y, float).reshape(y.size, -1)
+            y_last = sol_y[:, -1].copy() if sol_t.size else None
+            if te_all is not None and extra_end and sol_t.size and sol_t[-1] == t_end:
+                sol_t, sol_y = sol_t[:-1], sol_y[:, :-1]
             if te_all is not None:
                 if sol_t.size:
                     T.append(sol_t)
@@ -444,13 +452,13 @@ class TimeIntegrator:
                 Y.append(sol_y[:, k0:])
                 MODE.append(np.repeat(mode[:, None], sol_t.size - k0, axis=1))
             if sol.status == -1:
-                success, message = False, f"solve_ivp failed at t = {sol.t[-1]:.6g}: {sol.message}"
-                y = sol.y[:, -1].copy()
-                t = float(sol.t[-1])
+                success, message = False, f"solve_ivp failed: {sol.message}"
+                if y_last is not None:
+                    y = y_last
                 break
             if sol.status == 0:
-                y = sol.y[:, -1].copy()
-                t = float(sol.t[-1])
+                y = y_last if y_last is not None else y
+                t = t_end
                 break
             # terminal event: exactly one event list entry holds the stopping root
             k = max((j for j in range(len(evs)) if len(sol.t_events[j])), key=lambda j: sol.t_events[j][-1])

@@ -4,6 +4,15 @@ Pipeline: model (symbolic per-sample equations of motion) -> HarmonicBalance
 (frequency-domain equations with AD Jacobians) -> continuation (frequency
 response) -> postprocess / plots. See README.md.
 """
+import os as _os
+
+from threadpoolctl import threadpool_limits as _threadpool_limits
+
+# The dense matrices here are small (at most a few hundred rows), where a multi-threaded BLAS
+# only adds synchronisation: on a busy 2-core machine a 36x512 @ 512x625 product took 90 ms
+# with two OpenBLAS threads and 0.45 ms with one. WM_CASADI_BLAS_THREADS overrides.
+_threadpool_limits(limits=int(_os.environ.get("WM_CASADI_BLAS_THREADS", "1")), user_api="blas")
+
 from .continuation import (ContinuationSettings, Fold, FrequencyResponse, NewtonResult, frequency_response,
                            newton, solve_fixed)
 from .config import RunConfig, load_config

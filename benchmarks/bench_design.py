@@ -6,7 +6,8 @@ Usage: python benchmarks/bench_design.py [CONFIG ...] [--json out.json]
 
 Model evaluation = one evaluation of the HB equations (residual and/or derivatives) at one design
 and one speed. IPOPT's count includes its warm-start and verification continuations. DE is bounded
-(maxiter, popsize from [design]; no polishing; one process), so its objective is what that budget buys.
+(maxiter, popsize and the per-member continuation point cap baseline_max_points from [design]; no
+polishing; one process), so its objective is what that budget buys.
 """
 from __future__ import annotations
 

@@ -132,3 +132,29 @@ def test_cli_impossible_limit_nonzero_exit_best_design_written(tmp_path, capsys)
     doc = json.loads((out / "design.json").read_text())
     assert doc["success"] is False and doc["feasible"] is False
     assert set(doc["design"]) == {"k", "c"} and np.isfinite(doc["max_total_force_N"])
+
+
+def test_cli_mechanism_skips_nlp_and_says_so(tmp_path, capsys):
+    # exact-geometry 2D model without gravity: a mechanism, the start cannot be verified over the range
+    out = tmp_path / "out"
+    rc = main(["optimize", str(ROOT / "configs" / "opt_2d_viscous.toml"), "--out", str(out), "--no-plots"])
+    assert rc == 1
+    cap = capsys.readouterr()
+    assert "IPOPT not run (NLP skipped)" in cap.out and "None" not in cap.out
+    assert "mechanism" in cap.err
+    doc = json.loads((out / "design.json").read_text())
+    assert doc["ipopt"] == {"status": "not run", "iterations": 0, "time_s": 0, "solves": 0}
+    assert doc["verified_over_whole_range"] is False and "NOT VERIFIED" in doc["warning"]
+
+
+def test_baseline_member_point_cap():
+    # muN = 20 N is under-damped: the Coulomb resonance is unbounded and its branch runs into any cap
+    cfg = load_design_config(ROOT / "configs" / "opt_2d_friction.toml", ["design.baseline_max_points=40"])
+    prob = DesignProblem(cfg)
+    assert prob.settings.baseline_max_points == 40
+    v = prob.verify({"k": 6000.0, "muN": 20.0, "kd": 50000.0}, max_points=40)
+    assert len(v.response.omega) <= 40
+    assert not v.complete and not v.feasible and "max_points = 40" in v.message
+    with pytest.raises(ConfigError, match="design.baseline_max_points"):
+        parse_design(load_design_config(ROOT / "configs" / "opt_2d_friction.toml",
+                                        ["design.baseline_max_points=-1"]))

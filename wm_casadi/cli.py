@@ -224,10 +224,13 @@ def cmd_optimize(args) -> int:
     d = ", ".join(f"{k} = {v:.6g}" for k, v in doc["design"].items())
     print(f"optimize: {d} -> {out}")
     print(f"  verified max F_total = {doc['max_total_force_N']:.6g} N at {doc['max_total_force_rpm']:.1f} rpm; "
-          f"IPOPT {doc['ipopt']['status']} ({doc['ipopt']['iterations']} it); "
-          f"{doc['model_evaluations']['total']} model evaluations, {doc['wall_time_s']:.1f} s")
+          + (f"IPOPT {doc['ipopt']['status']} ({doc['ipopt']['iterations']} it); " if doc["ipopt"]["solves"]
+             else "IPOPT not run (NLP skipped); ")
+          + f"{doc['model_evaluations']['total']} model evaluations, {doc['wall_time_s']:.1f} s")
     if "thesis_design" in doc:
-        print(f"  thesis design in the same model: {doc['thesis_design']['max_total_force_N']:.6g} N")
+        th = doc["thesis_design"]
+        print(f"  thesis design in the same model: {th['max_total_force_N']:.6g} N"
+              + ("" if th["branch_complete"] else " (NOT verified over the whole speed range: speeds reached only)"))
     if "baseline" in doc:
         b = doc["baseline"]
         print(f"  differential evolution: {b['max_total_force_N']:.6g} N, {b['model_evaluations']} model "

@@ -123,6 +123,10 @@ class DesignSettings:
     baseline_maxiter, baseline_popsize : int
         Differential evolution generations and population multiplier (kept small: each
         member costs a full continuation).
+    baseline_max_points : int
+        Cap on the continuation points of one DE member (0: ``verify_max_points``). An
+        under-damped member's unbounded resonance otherwise runs to the cap; a member stopped
+        by it counts as incomplete (penalised). The DE's best is verified with the full cap.
     pareto_dofs : list of str
         DOFs whose limit the Pareto sweep replaces by the swept clearance (default: the
         DOFs with the largest limit).
@@ -152,6 +156,7 @@ class DesignSettings:
     seed: int = 1
     baseline_maxiter: int = 8
     baseline_popsize: int = 6
+    baseline_max_points: int = 0
     pareto_dofs: list = field(default_factory=list)
 
     def to_dict(self):
@@ -163,6 +168,7 @@ _SCALARS = {
     "surrogate": str, "surrogate_points": int, "exact_final": bool, "verify_tol": float,
     "feasibility_tol": float, "max_refinements": int, "verify_max_points": int, "max_iter": int, "tol": float, "hessian": str,
     "print_level": int, "seed": int, "baseline_maxiter": int, "baseline_popsize": int,
+    "baseline_max_points": int,
 }
 _TABLES = ("free", "limits", "start", "thesis")
 _LISTS = ("smoothing", "pareto_dofs")
@@ -270,7 +276,7 @@ def _check_settings(s: DesignSettings, model) -> None:
                     ("baseline_popsize", 2)):
         if getattr(s, key) < lo:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= {lo}")
-    for key in ("max_refinements", "print_level", "seed"):
+    for key in ("max_refinements", "print_level", "seed", "baseline_max_points"):
         if getattr(s, key) < 0:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= 0")
     if s.surrogate_points and s.surrogate_points < 8:
@@ -389,11 +395,18 @@ class DesignProblem:
         return {n: float(self.lo[i] + u[i] * (self.hi[i] - self.lo[i])) for i, n in enumerate(self.free)}
 
     # -------------------------------------------------------- verification
-    def verify(self, design: dict, limits: dict | None = None) -> Verification:
-        """Full continuation of ``design`` with the exact model; verified maxima and feasibility."""
+    def verify(self, design: dict, limits: dict | None = None, max_points: int | None = None) -> Verification:
+        """Full continuation of ``design`` with the exact model; verified maxima and feasibility.
+
+        ``max_points`` (optional) lowers the point cap of this continuation (DE members).
+        """
         limits = self.settings.limits if limits is None else limits
         t0 = time.perf_counter()
-        fr = frequency_response(self.hb, self.cont, p=self.p_of(design))
+        cont = self.cont
+        if max_points:
+            cont = copy.copy(cont)
+            cont.max_points = max(2, min(int(max_points), cont.max_points))
+        fr = frequency_response(self.hb, cont, p=self.p_of(design))
         self.evaluations += fr.n_evaluations
         tab = response_table(fr, self.fine)
         m = self.model
@@ -753,7 +766,9 @@ class DesignResult:
             "feasible": v.feasible, "verified_over_whole_range": v.complete, "verification": v.message,
             "active_constraints": last.get("active", []),
             "nlp_max_total_force_N": last.get("t"),
-            "ipopt": {"status": last.get("status"), "iterations": sum(s["iterations"] for s in self.solves),
+            # no solve: the NLP was skipped (unverifiable start), which is not an IPOPT status
+            "ipopt": {"status": last.get("status", "not run"),
+                      "iterations": sum(s["iterations"] for s in self.solves),
                       "time_s": sum(s["time_s"] for s in self.solves), "solves": len(self.solves)},
             "solves": [{k: s[k] for k in ("status", "iterations", "time_s", "grid_points", "eps", "t",
                                           "evaluations")} for s in self.solves],
@@ -927,8 +942,8 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
 
     The cost is bounded: ``maxiter`` generations of ``popsize * n_free`` members
     (``baseline_maxiter``, ``baseline_popsize`` of the settings), no polishing,
-    one process. Penalty: F_ref (10 v + 100 incomplete), v the largest relative
-    displacement excess.
+    one process, and at most ``baseline_max_points`` continuation points per member.
+    Penalty: F_ref (10 v + 100 incomplete), v the largest relative displacement excess.
     """
     from scipy.optimize import differential_evolution
 
@@ -941,10 +956,11 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
     ev0 = problem.evaluations
     count = {"n": 0}
     ref = {"F": None}
+    cap = s.baseline_max_points or None
 
     def obj(u):
         count["n"] += 1
-        ver = problem.verify(problem.from_u(u), limits)
+        ver = problem.verify(problem.from_u(u), limits, max_points=cap)
         F = ver.max_total_force_N if math.isfinite(ver.max_total_force_N) else 1e6
         if ref["F"] is None:
             ref["F"] = F
@@ -962,7 +978,8 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
     ver = problem.verify(design, limits)
     return BaselineResult(design, float(res.fun), ver, evals, count["n"], wall,
                           f"{res.message} (bounded: maxiter = {maxiter}, popsize = {popsize} x {n} free, "
-                          "no polishing, one process)")
+                          f"no polishing, one process, <= {cap or problem.cont.max_points} continuation points "
+                          "per member)")
 
 
 # ------------------------------------------------------------- multi-start

@@ -33,6 +33,14 @@ def _march(s, kd, muN, fmin, fmax, mean):
     return out
 
 
+def _period_mean(s, n_points: int, weights):
+    """Quadrature mean of the SX samples ``s`` (uniform if ``weights`` is None)."""
+    if weights is None:
+        return ca.sum1(s) / n_points
+    w = np.asarray(weights, dtype=float)
+    return ca.dot(ca.DM(w / w.sum()), s)
+
+
 @lru_cache(maxsize=64)
 def jenkins_march_function(n_points: int, weights: tuple | None = None) -> ca.Function:
     """SX Function ``(s[N], kd, muN) -> f[N]``: steady-state Jenkins force samples.
@@ -47,11 +55,7 @@ def jenkins_march_function(n_points: int, weights: tuple | None = None) -> ca.Fu
     s = ca.SX.sym("s", n_points)
     kd = ca.SX.sym("kd")
     muN = ca.SX.sym("muN")
-    if weights is None:
-        mean = ca.sum1(s) / n_points
-    else:
-        w = np.asarray(weights, dtype=float)
-        mean = ca.dot(ca.DM(w / w.sum()), s)
+    mean = _period_mean(s, n_points, weights)
     f = _march([s[j] for j in range(n_points)], kd, muN, ca.fmin, ca.fmax, mean)
     return ca.Function("jenkins_march", [s, kd, muN], [ca.vertcat(*f)],
                        ["s", "kd", "muN"], ["f"])
@@ -69,11 +73,7 @@ def jenkins_clip_function(n_points: int, weights: tuple | None = None) -> ca.Fun
     s = ca.SX.sym("s", n_points)
     kd = ca.SX.sym("kd")
     muN = ca.SX.sym("muN")
-    if weights is None:
-        mean = ca.sum1(s) / n_points
-    else:
-        w = np.asarray(weights, dtype=float)
-        mean = ca.dot(ca.DM(w / w.sum()), s)
+    mean = _period_mean(s, n_points, weights)
     flags = []
     f = None
     for sweep in range(2):

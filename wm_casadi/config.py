@@ -124,6 +124,26 @@ def parse_value(text: str) -> Any:
         return text
 
 
+def format_value(v) -> str:
+    """A value as TOML text for a ``section.key=value`` override."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace('"', '\\"') + '"'
+    return repr(v)
+
+
+def override_list(obj, where: str) -> list:
+    """Overrides given as a TOML table ``{"section.key" = value}`` or a list of strings -> list of strings."""
+    if obj is None:
+        return []
+    if isinstance(obj, dict):
+        return [f"{k}={format_value(v)}" for k, v in obj.items()]
+    if isinstance(obj, list) and all(isinstance(s, str) for s in obj):
+        return list(obj)
+    raise ConfigError(f"{where}: must be a table of section.key = value or a list of 'section.key=value'")
+
+
 def apply_overrides(doc: dict, overrides: Iterable[str]) -> dict:
     """Apply ``section.key=value`` overrides to a config document (copied)."""
     doc = copy.deepcopy(doc)

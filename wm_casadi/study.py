@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import apply_overrides, from_dict, read_toml
+from .config import format_value as _fmt, override_list as _override_list
 from .errors import ConfigError
 from .io import save_figure, write_csv, write_json
 
@@ -81,24 +82,6 @@ class Study:
     source: str = ""
     workers: int = 0
     stability: bool = True
-
-
-def _fmt(v):
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace('"', '\\"') + '"'
-    return repr(v)
-
-
-def _override_list(obj, where):
-    if obj is None:
-        return []
-    if isinstance(obj, dict):
-        return [f"{k}={_fmt(v)}" for k, v in obj.items()]
-    if isinstance(obj, list) and all(isinstance(s, str) for s in obj):
-        return list(obj)
-    raise ConfigError(f"{where}: must be a table of section.key = value or a list of 'section.key=value'")
 
 
 def load_study(path) -> Study:

@@ -54,6 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import apply_overrides, from_dict, read_toml
+from .config import format_value as _fmt, override_list as _override_list
 from .errors import ConfigError
 from .io import atomic_write_bytes, write_csv, write_json
 
@@ -179,24 +180,6 @@ class SweepResult:
 
 
 # ------------------------------------------------------------------ loading
-def _fmt(v):
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace('"', '\\"') + '"'
-    return repr(v)
-
-
-def _override_list(obj, where):
-    if obj is None:
-        return []
-    if isinstance(obj, dict):
-        return [f"{k}={_fmt(v)}" for k, v in obj.items()]
-    if isinstance(obj, list) and all(isinstance(s, str) for s in obj):
-        return list(obj)
-    raise ConfigError(f"{where}: must be a table of section.key = value or a list of 'section.key=value'")
-
-
 def _number(v):
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 

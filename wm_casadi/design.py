@@ -61,7 +61,7 @@ from .config import RunConfig, from_dict, read_toml, apply_overrides
 from .continuation import RPM, ContinuationSettings, frequency_response, solve_fixed
 from .errors import ConfigError
 from .hb import HarmonicBalance, basis, quadrature
-from .jenkins import _march
+from .jenkins import _march, _period_mean
 from .postprocess import local_maxima, response_table
 
 #: parameters that may be design variables (MODEL.md section 7)
@@ -684,32 +684,17 @@ def _smooth_march_function(n: int, weights) -> ca.Function:
     d2 = (eps * mu) ** 2
     smax = lambda a, b: 0.5 * (a + b + ca.sqrt((a - b) ** 2 + d2))  # noqa: E731
     smin = lambda a, b: 0.5 * (a + b - ca.sqrt((a - b) ** 2 + d2))  # noqa: E731
-    if weights is None:
-        mean = ca.sum1(s) / n
-    else:
-        w = np.asarray(weights, float)
-        mean = ca.dot(ca.DM(w / w.sum()), s)
+    mean = _period_mean(s, n, weights)
     f = _march([s[j] for j in range(n)], kd, mu, smin, smax, mean)
     return ca.Function("jenkins_march_smooth", [s, kd, mu, eps], [ca.vertcat(*f)])
 
 
 def _signals(hb: HarmonicBalance, x, omega, p, tau, weights, eps):
-    """Signals like :meth:`HarmonicBalance.signals`, optionally with the smoothed Jenkins map."""
+    """Signals of :meth:`HarmonicBalance.signals`, with the smoothed Jenkins map when eps is given."""
     if eps is None:
         return hb.signals(x, omega, p, tau, weights)
-    m = hb.model
-    n = len(tau)
-    E0, E1, E2 = basis(hb.H, np.asarray(tau, float))
-    Xm = hb.coefficient_matrix(x)
-    Q = ca.mtimes(Xm, ca.DM(E0))
-    Qd = omega * ca.mtimes(Xm, ca.DM(E1))
-    Qdd = omega ** 2 * ca.mtimes(Xm, ca.DM(E2))
-    S, KD, MU = hb._hyst.map(n)(Q, p)
-    march = _smooth_march_function(n, weights)
-    FH = ca.vertcat(*[ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0], eps))
-                      for i in range(m.n_hyst)])
-    Rs, Fs = hb._sample.map(n)(Q, Qd, Qdd, ca.DM(np.asarray(tau, float)).T, omega, p, FH)
-    return {"q": Q, "r": Rs, "F": Fs}
+    smooth = _smooth_march_function(len(tau), weights)
+    return hb.signals(x, omega, p, tau, weights, march=lambda s, kd, mu: smooth(s, kd, mu, eps))
 
 
 # ------------------------------------------------------------------ driver

@@ -203,8 +203,11 @@ class HarmonicBalance:
             Xm = ca.horzcat(ca.DM.zeros(self.n_dof, 1), Xm)
         return Xm
 
-    def signals(self, x, omega, p, tau, weights=None):
+    def signals(self, x, omega, p, tau, weights=None, march=None):
         """Symbolic signals on the phases ``tau`` (time order).
+
+        ``march(s, kd, muN) -> f`` (columns of N samples) replaces the exact Jenkins
+        return map, e.g. by a smoothed one inside an NLP.
 
         Returns a dict with q, qd, qdd (n_dof x N), s_h, f_h (n_h x N),
         r (n_dof x N), F (n_c x N).
@@ -219,8 +222,8 @@ class HarmonicBalance:
         nh = m.n_hyst
         if nh:
             S, KD, MU = self._hyst.map(n)(Q, p)
-            wkey = None if weights is None else tuple(float(v) for v in weights)
-            march = jenkins_march_function(n, wkey)
+            if march is None:
+                march = jenkins_march_function(n, None if weights is None else tuple(float(v) for v in weights))
             rows = [ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0])) for i in range(nh)]
             FH = ca.vertcat(*rows)
         else:

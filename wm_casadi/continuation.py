@@ -77,8 +77,9 @@ class ContinuationSettings:
     broyden : bool
         Corrector iterations after the first use Broyden updates of the Jacobian
         and residual-only evaluations while they contract fast (an HB Jacobian
-        costs 5-30 residuals); otherwise full Newton. The tangent is then taken
-        from the updated Jacobian.
+        costs 5-30 residuals); otherwise full Newton. The tangent at each new
+        point is taken from an exact Jacobian (the corrector's own when its last
+        step was a Newton step).
     """
 
     omega_min: float = 0.1
@@ -162,6 +163,8 @@ class NewtonResult:
         Jacobian at the final iterate (saves an evaluation for the tangent).
     broyden_steps : int
         Iterations done as residual-only Broyden steps (included in ``iterations``).
+    jac_exact : bool
+        ``jac`` was evaluated at ``x`` (False: a Broyden update or a stale start).
     """
 
     x: np.ndarray
@@ -172,6 +175,7 @@ class NewtonResult:
     lm_steps: int = 0
     jac: np.ndarray | None = None
     broyden_steps: int = 0
+    jac_exact: bool = False
 
 
 def _solve(A, b):
@@ -214,10 +218,21 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
         Jacobian evaluation, e.g. the exact Jacobian at the last branch point.
     """
     y = np.array(y0, dtype=float)
+
+    def trial(z, need_jac):
+        # a rejected trial point needs only its residual: with fun_r the Jacobian (worth
+        # 5-30 residuals) is evaluated once a point is accepted, or when asked for
+        if fun_r is not None and not need_jac:
+            return np.array(fun_r(z)), None
+        Gz, Az = fun(z)
+        return np.array(Gz), np.array(Az)
+
     if jac0 is not None and fun_r is not None:
         G, A = np.array(fun_r(y)), np.array(jac0, dtype=float)
+        exact = False
     else:
         G, A = (np.array(v) for v in fun(y))
+        exact = True
     r = float(np.linalg.norm(G))
     lam = None  # None: plain (damped) Newton; a number: Levenberg-Marquardt
     lm = 0
@@ -228,11 +243,11 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
         if not np.isfinite(r):
             return NewtonResult(y, False, "residual is not finite", it - 1, r, lm)
         if r <= tol:
-            return NewtonResult(y, True, "converged", it - 1, r, lm, A, n_broyden)
+            return NewtonResult(y, True, "converged", it - 1, r, lm, A, n_broyden, exact)
         if reject_slow and it > 3 and lam is None and r > (0.5 if broyden_ok else 0.25) * r_hist[-1]:
             # no longer contracting like Newton: a smaller continuation step is cheaper
             if reject_slow:
-                return NewtonResult(y, False, f"not contracting (residual {r:.3e})", it - 1, r, lm, A, n_broyden)
+                return NewtonResult(y, False, f"not contracting (residual {r:.3e})", it - 1, r, lm, A, n_broyden, exact)
         r_hist.append(r)
         accepted = False
         if lam is None and fun_r is not None and broyden_ok:
@@ -247,28 +262,31 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
                     A = A + np.outer(Gn - G - A @ d, d) / dd  # Broyden's good update
                 y, G, r = y + d, Gn, rn
                 n_broyden += 1
+                exact = False
                 continue
             broyden_ok = False  # this solve needs true Jacobians from here on
             G, A = (np.array(v) for v in fun(y))
+            exact = True
         if lam is None:
             d = _solve(A, -G)
             if r <= 1e3 * tol and np.linalg.norm(d) <= 1e-10 * (1.0 + np.linalg.norm(y)):
                 # a piecewise-smooth residual (a friction sample on its kink) can stall Newton
                 # just above tol although the iterate no longer moves: that is converged
-                return NewtonResult(y, True, "converged (step below round-off)", it - 1, r, lm, A, n_broyden)
+                return NewtonResult(y, True, "converged (step below round-off)", it - 1, r, lm, A, n_broyden, exact)
             if max_step is not None and np.linalg.norm(d) > max_step:
                 d *= max_step / np.linalg.norm(d)
             alpha = 1.0
             A_far = None
             for _ in range(3 if reject_slow else 5):
-                Gn, An = fun(y + alpha * d)
+                Gn, An = trial(y + alpha * d, A_far is None)
                 rn = float(np.linalg.norm(Gn))
                 if np.isfinite(rn) and rn < r:
-                    y, G, A, r = y + alpha * d, np.array(Gn), np.array(An), rn
+                    y, G, r = y + alpha * d, Gn, rn
+                    A = An if An is not None else np.array(fun(y)[1])
                     accepted = True
                     break
                 if A_far is None:
-                    A_far = np.array(An)
+                    A_far = An
                 alpha *= 0.5
             if not accepted and A_far is not None:
                 # a root across a kink of a piecewise-smooth residual (stick-slip): Newton
@@ -285,26 +303,29 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
         if not accepted:
             if reject_slow and lm >= 2:
                 # LM creeps at a corner; in continuation a shorter step is the cheaper cure
-                return NewtonResult(y, False, f"Levenberg-Marquardt too slow (residual {r:.3e})", it - 1, r, lm, A, n_broyden)
+                return NewtonResult(y, False, f"Levenberg-Marquardt too slow (residual {r:.3e})", it - 1, r, lm,
+                                    A, n_broyden, exact)
             lm += 1
             AtA, g = A.T @ A, A.T @ G
             I = np.eye(len(y))
             for _ in range(14):
                 d = _solve(AtA + lam * I, -g)
-                Gn, An = fun(y + d)
+                Gn, An = trial(y + d, False)
                 rn = float(np.linalg.norm(Gn))
                 if np.isfinite(rn) and rn < r:
-                    y, G, A, r = y + d, np.array(Gn), np.array(An), rn
+                    y, G, r = y + d, Gn, rn
+                    A = An if An is not None else np.array(fun(y)[1])
                     lam /= 10.0
                     if lam < 1e-12:
                         lam = None  # well-conditioned again: back to Newton
                     break
                 lam *= 10.0
             else:
-                return NewtonResult(y, False, f"no descent step (residual {r:.3e})", it, r, lm, A, n_broyden)
+                return NewtonResult(y, False, f"no descent step (residual {r:.3e})", it, r, lm, A, n_broyden, exact)
     ok = r <= tol
     return NewtonResult(y, ok, "converged" if ok else
-                        f"no convergence in {max_iters} iterations (residual {r:.3e})", max_iters, r, lm, A, n_broyden)
+                        f"no convergence in {max_iters} iterations (residual {r:.3e})", max_iters, r, lm, A,
+                        n_broyden, exact)
 
 
 def solve_fixed(hb: HarmonicBalance, omega: float, x0=None, p=None, tol: float = 1e-9,
@@ -748,8 +769,10 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             if G is G_sphere and float(sec @ tk) < -0.9 * ds:
                 continue  # the sphere's other root: the branch we came along
             # the exact Jacobian at the new point gives an exact tangent (folds are located
-            # by its sign) and starts the next corrector's Broyden iteration
-            jac_n = rc.jac if not s.broyden else None
+            # by its sign) and starts the next corrector's Broyden iteration; the corrector's
+            # own is exact there if its last step was a Newton step (a Broyden-updated one
+            # would save the evaluation but mislead the predictor at stick-slip kinks)
+            jac_n = rc.jac if rc.jac_exact else None
             if jac_n is None:
                 _, Jx_n, Jo_n = F(yn)
                 jac_n = np.hstack([Jx_n, Jo_n[:, None]])

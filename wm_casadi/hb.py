@@ -300,8 +300,9 @@ class HarmonicBalance:
         local = ca.Function(
             "hb_local_jac", m.sample_inputs(),
             [ca.jacobian(m.residual, m.q), ca.jacobian(m.residual, m.qd), ca.jacobian(m.residual, m.qdd),
-             ca.jacobian(m.residual, m.omega), ca.jacobian(m.residual, m.fh)])
-        hyst = ca.Function("hb_local_hyst", [m.q, m.p], [ca.jacobian(m.s_h, m.q)])
+             ca.jacobian(m.residual, m.omega), ca.jacobian(m.residual, m.fh)],
+            {"cse": True})  # the three Jacobians share most subexpressions: ~20 % fewer nodes per sample
+        hyst = ca.Function("hb_local_hyst", [m.q, m.p], [ca.jacobian(m.s_h, m.q)], {"cse": True})
         x, om, p = self._sym
         E0, E1, E2 = basis(self.H, self.tau)
         Xm = self.coefficient_matrix(x)

@@ -186,7 +186,11 @@ class HarmonicBalance:
         self.x_scale = np.tile(dof_scale, self.n_harm)
         self.r_scale = np.tile(force_scale, self.n_harm)
         self.labels = harmonic_labels(self.H, s.mean)
-        self._sample = model.sample_function()
+        f = model.sample_function()
+        # the equations written term by term repeat subexpressions (rotation entries):
+        # common-subexpression elimination takes ~20 % of the nodes every sample evaluates
+        self._sample = ca.Function(f.name(), f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
+                                   {"cse": True}) if f.is_a("SXFunction") else f
         self._hyst = model.hysteresis_function()
         self._build()
 
@@ -257,6 +261,7 @@ class HarmonicBalance:
         self.graph = graph
         self.f_residual = f_R
         self._R_mx = R
+        self._sig_mx = sig
         self._sym = (x, om, p)
         self._buf_r = _Buffered(f_R, [self.n_x, 1, self.n_p], [(self.n_x,)])
         mode = self.settings.jacobian
@@ -297,20 +302,25 @@ class HarmonicBalance:
         """Per-sample AD Jacobians on the collocation grid, for the chain-rule assembly."""
         m = self.model
         n, ne, N = self.n_dof, m.n_hyst, self.N
+        # the residual and its Jacobians share most subexpressions: with CSE one per-sample
+        # function costs about 30 % fewer nodes than the residual and the Jacobians apart
         local = ca.Function(
             "hb_local_jac", m.sample_inputs(),
-            [ca.jacobian(m.residual, m.q), ca.jacobian(m.residual, m.qd), ca.jacobian(m.residual, m.qdd),
-             ca.jacobian(m.residual, m.omega), ca.jacobian(m.residual, m.fh)],
-            {"cse": True})  # the three Jacobians share most subexpressions: ~20 % fewer nodes per sample
+            [m.residual, ca.jacobian(m.residual, m.q), ca.jacobian(m.residual, m.qd),
+             ca.jacobian(m.residual, m.qdd), ca.jacobian(m.residual, m.omega), ca.jacobian(m.residual, m.fh)],
+            {"cse": True})
         hyst = ca.Function("hb_local_hyst", [m.q, m.p], [ca.jacobian(m.s_h, m.q)], {"cse": True})
         x, om, p = self._sym
         E0, E1, E2 = basis(self.H, self.tau)
         Xm = self.coefficient_matrix(x)
         Q, Qp, Qpp = (ca.mtimes(Xm, ca.DM(E)) for E in (E0, E1, E2))
         wts = None if self.settings.quadrature == "uniform" else self.weights
-        sig = self.signals(x, om, p, self.tau, wts)
-        A, B, C, W, D = local.map(N)(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p, sig["f_h"])
-        outs = [self._R_mx, A, B, C, W, D, Qp, Qpp]
+        # the residual's signals (the march): a second signals() graph would be evaluated
+        # twice, expanding to SX does not merge duplicates
+        sig = self._sig_mx
+        Rs, A, B, C, W, D = local.map(N)(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p, sig["f_h"])
+        R = ca.vec(ca.mtimes(Rs, ca.DM(self._projection()))) / ca.DM(self.r_scale)
+        outs = [R, A, B, C, W, D, Qp, Qpp]
         shapes = [(self.n_x,), (n, n, N), (n, n, N), (n, n, N), (n, N), (n, ne, N), (n, N), (n, N)]
         if ne:
             S = hyst.map(N)(Q, p)
@@ -349,27 +359,26 @@ class HarmonicBalance:
         if self.model.n_hyst:
             # The kept pass of the march has d f_j / d s = kd (e_j - e_c), c the last saturated
             # step (or kd (e_j - mean) if none), and zero where step j saturates itself.
-            S, flags, KD = out[8:]
-            seq = np.arange(2 * N)
+            # All elements at once (a Python loop over them costs more than the arithmetic).
+            S, flags, KD = out[8:]                                # (ne, n, N), (2N, ne), (ne,)
             E0 = self._E[0]
-            L = np.zeros((n, n, N))
-            for e in range(self.model.n_hyst):
-                last = np.maximum.accumulate(np.where(flags[:, e] > 0.5, seq, -1))[N:]
-                moving = last != seq[N:]
-                kD = KD[e] * D[:, e, :] * moving                 # (n, N)
-                L += kD[:, None, :] * S[e][None, :, :]
-                clip = moving & (last >= 0)
-                if clip.any():
-                    c = last[clip] % N
-                    U = kD[:, None, clip] * S[e][None, :, c]      # (n, n, m)
-                    Zc = (P[clip][:, :, None] * E0[:, c].T[:, None, :]).reshape(len(c), nh * nh)
-                    M -= U.reshape(n * n, -1) @ Zc
-                mean = moving & (last < 0)
-                if mean.any():
-                    PD = P[mean].T @ kD[:, mean].T                 # (nh, n)  [h, a]
-                    SW = (S[e] * self._wmean[None, :]) @ E0.T      # (n, nh)  [b, k]
-                    M -= np.einsum("ha,bk->abhk", PD, SW).reshape(n * n, nh * nh)
-            M += L.reshape(n * n, N) @ Z0
+            seq = np.arange(2 * N)[:, None]
+            last = np.maximum.accumulate(np.where(flags > 0.5, seq, -1), axis=0)[N:]   # (N, ne)
+            moving = last != seq[N:]
+            kD = KD[:, None, None] * D.transpose(1, 0, 2) * moving.T[:, None, :]    # (ne, n, N)
+            M += np.einsum("eaj,ebj->abj", kD, S).reshape(n * n, N) @ Z0
+            jj, ee = np.nonzero(moving & (last >= 0))
+            if len(jj):
+                c = last[jj, ee] % N
+                U = kD[ee, :, jj][:, :, None] * S[ee, :, c][:, None, :]          # (m, n, n)
+                Zc = (P[jj][:, :, None] * E0[:, c].T[:, None, :]).reshape(len(c), nh * nh)
+                M -= U.reshape(len(c), n * n).T @ Zc
+            mean = moving & (last < 0)
+            for e in np.nonzero(mean.any(axis=0))[0]:
+                me = mean[:, e]
+                PD = P[me].T @ kD[e][:, me].T                      # (nh, n)  [h, a]
+                SW = (S[e] * self._wmean[None, :]) @ E0.T          # (n, nh)  [b, k]
+                M -= np.einsum("ha,bk->abhk", PD, SW).reshape(n * n, nh * nh)
         J = M.reshape(n, n, nh, nh).transpose(2, 0, 3, 1).reshape(nh * n, nh * n)
         J *= self._scale_J
         Jo = (v @ P).T.reshape(nh * n) / self.r_scale

@@ -4,6 +4,10 @@ scipy's differential evolution on continuation-evaluated max F_total.
 Usage: python benchmarks/bench_design.py [CONFIG ...] [--json out.json]
 (default: the shipped 2D problems). Prints a Markdown table for BENCHMARKS.md.
 
+DE runs at most ``--de-maxiter`` generations of ``baseline_popsize x n_free`` members and stops
+at the first generation whose best objective is within ``--target`` (relative) of IPOPT's
+verified optimum: the table gives its cost to reach IPOPT's objective, or a lower bound.
+
 Model evaluation = one evaluation of the HB equations (residual and/or derivatives) at one design
 and one speed. IPOPT's count includes its warm-start and verification continuations. DE is bounded
 (maxiter, popsize and the per-member continuation point cap baseline_max_points from [design]; no
@@ -25,7 +29,7 @@ from wm_casadi.design import DesignProblem, baseline, load_design_config, optimi
 DEFAULT = ["configs/opt_2d_linear_viscous.toml", "configs/opt_2d_friction.toml"]
 
 
-def bench(path: str) -> dict:
+def bench(path: str, de_maxiter: int, target_rel: float) -> dict:
     cfg = load_design_config(ROOT / path)
     prob = DesignProblem(cfg)
     t = time.perf_counter()
@@ -33,7 +37,9 @@ def bench(path: str) -> dict:
     t_ip = time.perf_counter() - t
     th = prob.verify(prob.settings.thesis) if prob.settings.thesis else None
     prob2 = DesignProblem(cfg)
-    b = baseline(prob2)
+    # DE until its best (penalised) objective is within target_rel of IPOPT's verified optimum
+    target = r.verified.max_total_force_N * (1 + target_rel) if r.verified.feasible else None
+    b = baseline(prob2, maxiter=de_maxiter, target=target)
     return {
         "config": path,
         "ipopt": {"design": r.design, "max_total_force_N": r.verified.max_total_force_N,
@@ -45,7 +51,8 @@ def bench(path: str) -> dict:
                                             "rpm": th.max_total_force_rpm, "feasible": th.feasible},
         "de": {"design": b.design, "max_total_force_N": b.verified.max_total_force_N,
                "feasible": b.verified.feasible, "wall_time_s": b.wall_time, "model_evaluations": b.evaluations,
-               "continuations": b.continuations, "message": b.message},
+               "continuations": b.continuations, "message": b.message, "target_N": target,
+               "target_reached": b.target_reached, "maxiter": de_maxiter},
     }
 
 
@@ -63,8 +70,16 @@ def table(rows) -> str:
         if r["thesis"]:
             t = r["thesis"]
             lines.append(f"| | thesis design | {f(t['design'])} | {t['max_total_force_N']:.2f} | {t['feasible']} | | |")
-        lines.append(f"| | ratio DE/IPOPT | | | | {d['wall_time_s'] / i['wall_time_s']:.1f}x | "
-                     f"{d['model_evaluations'] / max(i['model_evaluations'], 1):.1f}x |")
+        hit = d.get("target_reached")
+        if hit:
+            lines.append(f"| | DE at {d['target_N']:.2f} N (first generation within target) | | | | "
+                         f"{hit['wall_time_s']:.1f} | {hit['model_evaluations']} |")
+            lines.append(f"| | ratio DE-to-target/IPOPT | | | | {hit['wall_time_s'] / i['wall_time_s']:.1f}x | "
+                         f"{hit['model_evaluations'] / max(i['model_evaluations'], 1):.1f}x |")
+        else:
+            lines.append(f"| | DE did not reach {d.get('target_N') or float('nan'):.2f} N in {d.get('maxiter')} "
+                         f"generations | | | | >= {d['wall_time_s'] / i['wall_time_s']:.1f}x | "
+                         f">= {d['model_evaluations'] / max(i['model_evaluations'], 1):.1f}x |")
     return "\n".join(lines)
 
 
@@ -72,10 +87,13 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("configs", nargs="*", default=DEFAULT)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--de-maxiter", type=int, default=40, help="DE generations at most")
+    ap.add_argument("--target", type=float, default=0.005,
+                    help="DE stops within this relative excess over IPOPT's verified optimum")
     a = ap.parse_args()
     rows = []
     for c in a.configs:
-        rows.append(bench(c))
+        rows.append(bench(c, a.de_maxiter, a.target))
         print(json.dumps(rows[-1], indent=1, default=str), file=sys.stderr)
         if a.json:
             Path(a.json).write_text(json.dumps(rows, indent=1, default=str))

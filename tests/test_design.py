@@ -158,3 +158,25 @@ def test_baseline_member_point_cap():
     with pytest.raises(ConfigError, match="design.baseline_max_points"):
         parse_design(load_design_config(ROOT / "configs" / "opt_2d_friction.toml",
                                         ["design.baseline_max_points=-1"]))
+
+
+def test_refine_peaks_between_coarse_continuation_points():
+    """A coarse branch misses the resonance peak; the bounded search recovers the closed-form max."""
+    import dataclasses
+
+    from wm_casadi.continuation import frequency_response
+    from wm_casadi.postprocess import refine_peaks, response_table
+
+    prob = DesignProblem(load_design_config(LIN))
+    fr = frequency_response(prob.hb, prob.cont, p=prob.p_of({"k": 6000.0, "c": 60.0}))
+    # a coarse branch: the points nearest to 40 uniform speeds (about 3.8 rad/s apart)
+    keep = np.unique(np.clip(np.searchsorted(fr.omega, np.linspace(1.0, 150.0, 40)), 0, len(fr) - 1))
+    coarse = dataclasses.replace(fr, omega=fr.omega[keep], x=fr.x[keep], residual=fr.residual[keep],
+                                 newton_iters=fr.newton_iters[keep], segment=None)
+    tab = response_table(coarse, prob.fine)
+    ref = _closed_form_max(60.0)
+    raw = float(np.max(tab["F_total"]))
+    assert raw < ref * (1 - 1e-3)  # the coarse branch really misses the peak
+    rp = refine_peaks(coarse, tab, "F_total", prob.fine)
+    assert rp and rp[0].value == pytest.approx(ref, rel=1e-5)
+    assert rp[0].value > raw and rp[0].evaluations > 0

@@ -56,13 +56,15 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+import scipy.linalg
 
 from .config import RunConfig, from_dict, read_toml, apply_overrides
 from .continuation import RPM, ContinuationSettings, frequency_response, solve_fixed
-from .errors import ConfigError
+from .errors import ConfigError, ConvergenceError
 from .hb import HarmonicBalance, basis, quadrature
 from .jenkins import _march, _period_mean
-from .postprocess import local_maxima, response_table
+from .linearize import linearize
+from .postprocess import local_maxima, refine_peaks, response_table
 
 #: parameters that may be design variables (MODEL.md section 7)
 DESIGNABLE = ("k", "c", "kd", "muN", "theta_k", "theta_c", "kg1", "kg2", "kg3")
@@ -92,6 +94,13 @@ class DesignSettings:
         Speeds added in a window around every (verified) peak (>= 1).
     peak_width : float
         Relative half width of a peak window (halved at every refinement).
+    resonance_width : float
+        Relative half width of the 3-speed window put on every undamped natural frequency
+        of the linearised suspension, Jenkins elements slipping and stuck (0: none). The
+        fully slipping resonances are where an under-damped friction design's response is
+        unbounded; they are narrow, move with the design and would fall between grid speeds.
+        Put on the first grid for the start design and the corners of the design box, and
+        after every NLP solve for its design (re-solved when they were missing).
     surrogate : str
         ``"harmonic"`` or ``"samples"`` (see the module doc).
     surrogate_points : int
@@ -101,6 +110,16 @@ class DesignSettings:
         Homotopy of the Jenkins smoothing eps (fractions of muN), in order; empty: exact only.
     exact_final : bool
         After the smoothing homotopy, solve once more with the exact Jenkins element.
+    refine_peaks : bool
+        Search the verified maxima of F_total and of the limited displacements between
+        continuation points (bounded scalar search in Omega with the HB re-solved).
+    polish : int
+        After the NLP loop, at most this many verified evaluations of a bounded
+        Nelder-Mead search on the verified objective from the NLP's design (0: none). The
+        exact friction model's max over speed is rippled at the 0.1-1 % level (the AFT
+        quantises the stick/slip instants) and the NLP grid adds its own ripple, so the NLP
+        can stop short of the verified optimum; the polish only keeps a design that verifies
+        better and feasible.
     verify_tol : float
         Relative excess of the verified max F_total over the NLP's value that triggers a refinement.
     feasibility_tol : float
@@ -141,10 +160,13 @@ class DesignSettings:
     grid_points: int = 30
     peak_points: int = 9
     peak_width: float = 0.08
+    resonance_width: float = 0.005
     surrogate: str = "samples"
     surrogate_points: int = 0
     smoothing: list = field(default_factory=list)
     exact_final: bool = True
+    refine_peaks: bool = True
+    polish: int = 0
     verify_tol: float = 0.005
     feasibility_tol: float = 1e-3
     max_refinements: int = 4
@@ -165,7 +187,8 @@ class DesignSettings:
 
 _SCALARS = {
     "omega_min": float, "omega_max": float, "grid_points": int, "peak_points": int, "peak_width": float,
-    "surrogate": str, "surrogate_points": int, "exact_final": bool, "verify_tol": float,
+    "resonance_width": float, "surrogate": str, "surrogate_points": int, "exact_final": bool,
+    "refine_peaks": bool, "polish": int, "verify_tol": float,
     "feasibility_tol": float, "max_refinements": int, "verify_max_points": int, "max_iter": int, "tol": float, "hessian": str,
     "print_level": int, "seed": int, "baseline_maxiter": int, "baseline_popsize": int,
     "baseline_max_points": int,
@@ -276,7 +299,7 @@ def _check_settings(s: DesignSettings, model) -> None:
                     ("baseline_popsize", 2)):
         if getattr(s, key) < lo:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= {lo}")
-    for key in ("max_refinements", "print_level", "seed", "baseline_max_points"):
+    for key in ("max_refinements", "print_level", "seed", "baseline_max_points", "polish"):
         if getattr(s, key) < 0:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= 0")
     if s.surrogate_points and s.surrogate_points < 8:
@@ -284,6 +307,8 @@ def _check_settings(s: DesignSettings, model) -> None:
     for key in ("peak_width", "verify_tol", "feasibility_tol", "tol"):
         if getattr(s, key) <= 0:
             raise ConfigError(f"design.{key} = {getattr(s, key):g}: must be > 0")
+    if not 0 <= s.resonance_width < 0.5:
+        raise ConfigError(f"design.resonance_width = {s.resonance_width:g}: must be in [0, 0.5)")
     if s.surrogate not in ("harmonic", "samples"):
         raise ConfigError(f"design.surrogate = {s.surrogate!r}: must be 'harmonic' or 'samples'")
     if s.hessian not in ("exact", "limited-memory"):
@@ -319,6 +344,9 @@ class Verification:
         Model evaluations of the continuation.
     response, table : FrequencyResponse, dict
         Branch and output columns.
+    refined_peaks : list of RefinedPeak
+        Maxima of F_total and of the limited displacements searched between
+        continuation points (``refine_peaks``); the maxima above include them.
     """
 
     design: dict
@@ -334,6 +362,7 @@ class Verification:
     wall_time: float
     response: object = None
     table: dict = None
+    refined_peaks: list = field(default_factory=list)
 
     def violation(self, limits) -> float:
         """Largest relative excess of a displacement over its limit (0 if none)."""
@@ -416,6 +445,19 @@ class DesignProblem:
         else:
             fmax = frpm = fpk = float("nan")
         maxd = {d: float(np.max(tab[f"max_{d}"])) if len(fr) else float("nan") for d in m.dofs}
+        # the continuation resolves a sharp (stick/slip) peak only to its step: search between its points
+        refined = []
+        if len(fr) and self.settings.refine_peaks:
+            for col in ["F_total"] + [f"max_{d}" for d in limits]:
+                rp = refine_peaks(fr, tab, col, self.fine)
+                self.evaluations += sum(r.evaluations for r in rp)
+                refined += rp
+            for r in refined:
+                if r.column == "F_total" and r.value > fmax:
+                    fmax, frpm = r.value, r.rpm
+                elif r.column != "F_total":
+                    d = r.column[4:]
+                    maxd[d] = max(maxd[d], r.value)
         maxm = {d: float(np.max(np.abs(tab[f"mean_{d}"]))) if len(fr) else float("nan") for d in m.dofs}
         msgs = [fr.message]
         complete = bool(fr.success)
@@ -435,14 +477,67 @@ class DesignProblem:
                 msgs.append(f"max |{d}| = {maxd[d]:.5g} exceeds its limit {v:g} ({why})")
         feasible = complete and all(maxd[d] <= v * (1 + tol) for d, v in limits.items())
         return Verification(dict(design), fmax, frpm, fpk, maxd, maxm, feasible, complete,
-                            "; ".join(msgs), fr.n_evaluations, time.perf_counter() - t0, fr, tab)
+                            "; ".join(msgs), fr.n_evaluations + sum(r.evaluations for r in refined),
+                            time.perf_counter() - t0, fr, tab, refined)
 
     # ------------------------------------------------------------- grids
+    def natural_frequencies(self, design: dict) -> np.ndarray:
+        """Undamped natural frequencies (rad/s) of the linearised suspension at ``design``.
+
+        Jenkins elements slipping (stiffness K) and stuck (K_stuck), about the static
+        equilibrium (or q = 0 when there is none: a gravity-free mechanism); zero modes
+        and frequencies outside the design speed range are dropped.
+        """
+        m = self.model
+        p = self.p_of(design)
+        try:
+            lin = linearize(m, p=p)
+        except ConvergenceError:
+            lin = linearize(m, q0=np.zeros(m.n_dof), p=p)
+        out = []
+        for K in ([lin.K, lin.K_stuck] if lin.has_hysteresis else [lin.K]):
+            lam = scipy.linalg.eigvals(K, lin.M).real
+            scale = max(float(np.max(np.abs(lam))), 1e-300)
+            out += [math.sqrt(v) for v in lam if v > 1e-9 * scale]
+        s = self.settings
+        return np.array(sorted(w for w in out if s.omega_min <= w <= s.omega_max))
+
+    def resonance_speeds(self, designs) -> list:
+        """Windows of ``resonance_width`` around the natural frequencies of each design."""
+        w = self.settings.resonance_width
+        if w <= 0:
+            return []
+        out = []
+        for d in designs:
+            for f in self.natural_frequencies(d):
+                out += [f * (1 - w), f, f * (1 + w)]
+        return out
+
+    def corners(self) -> list:
+        """The corners of the design box (at most 64; beyond, the start design only)."""
+        nf = len(self.free)
+        if nf > 6:
+            return []
+        out = []
+        for bits in range(2 ** nf):
+            out.append({n: float(self.hi[i] if bits >> i & 1 else self.lo[i]) for i, n in enumerate(self.free)})
+        return out
+
+    def missing_resonances(self, grid, design: dict) -> list:
+        """Natural frequencies of ``design`` not within resonance_width / 10 of a grid speed."""
+        w = self.settings.resonance_width
+        if w <= 0:
+            return []
+        g = np.asarray(grid, float)
+        return [f for f in self.natural_frequencies(design) if np.min(np.abs(g - f)) > 0.1 * w * f]
+
     def initial_grid(self, ver: Verification) -> np.ndarray:
         s = self.settings
         g = list(np.linspace(s.omega_min, s.omega_max, s.grid_points))
         if ver is not None and ver.table is not None and len(ver.table["omega"]):
             g += self._windows(ver, s.peak_width)
+        if ver is not None:
+            g += self.resonance_speeds([ver.design] + self.corners())
         return _unique(g, s.omega_min, s.omega_max)
 
     def _windows(self, ver: Verification, width: float) -> list:
@@ -466,6 +561,7 @@ class DesignProblem:
         for c in ["F_total"] + [f"max_{d}" for d in s.limits]:
             for pk in local_maxima(tab, c, min_rel=0.5)[:3]:
                 g.append(pk["omega"])
+        g += [r.omega for r in ver.refined_peaks]
         return _unique(g, s.omega_min, s.omega_max)
 
     def warm_start(self, fr, grid, design) -> tuple:
@@ -664,6 +760,12 @@ def _amp_from(Fs, nc, ng, ns):
     return np.max(np.abs(F), axis=2)
 
 
+def _interp_columns(grid, X, new):
+    """Columns of X (one per speed of the sorted ``grid``) interpolated linearly onto ``new``."""
+    g = np.asarray(grid, float)
+    return np.vstack([np.interp(new, g, row) for row in np.asarray(X)])
+
+
 def _unique(g, lo, hi, rel=1e-6):
     g = np.sort(np.clip(np.asarray(g, float), lo, hi))
     keep = [g[0]]
@@ -800,8 +902,22 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
 
     def result(success, message):
         best = _best(cands, limits)
+        n = 0
+        if s.polish and best.complete and solves:
+            found, n = polish(problem, best, limits, s.polish)
+            cands.extend(found)
+            new = _best(cands, limits)
+            if new is not best and new.feasible:
+                say(f"  polish ({n} verified evaluations): {_fmt(new.design)} max F_total "
+                    f"{new.max_total_force_N:.6g} N (NLP design {best.max_total_force_N:.6g} N)")
+                message += (f"; polished by {n} verified evaluations (Nelder-Mead): "
+                            f"{best.max_total_force_N:.6g} -> {new.max_total_force_N:.6g} N")
+            else:
+                message += f"; polish ({n} verified evaluations) found no better feasible design"
+            best = new
         ev = {"nlp": nlp_evals, "continuation": problem.evaluations - ev0 + ws_evals}
         ev["total"] = ev["nlp"] + ev["continuation"]
+        ev["polish_verifications"] = n
         return DesignResult(success, message, dict(best.design), best, ver0, solves, ev,
                             time.perf_counter() - t0, limits)
 
@@ -834,6 +950,16 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
             if sol["status"] in ("Infeasible_Problem_Detected", "Restoration_Failed", "Invalid_Number_Detected"):
                 break
             X, design = sol["X"], sol["design"]
+        miss = problem.missing_resonances(grid, sol["design"]) if sol["success"] else []
+        if miss and level < s.max_refinements:
+            # the NLP moved a (narrow, possibly unbounded) resonance off the grid: put it on and re-solve
+            say("  natural frequencies of the NLP design off the grid: "
+                + ", ".join(f"{w:.4g}" for w in miss) + " rad/s; re-solving with them")
+            new = _unique(list(grid) + problem.resonance_speeds([sol["design"]]), s.omega_min, s.omega_max)
+            X, grid = _interp_columns(grid, sol["X"], new), new
+            design = sol["design"]
+            full = False
+            continue
         ver = problem.verify(sol["design"], limits)
         cands.append(ver)
         gap = ver.max_total_force_N / sol["t"] - 1.0 if sol["t"] > 0 else float("inf")
@@ -878,6 +1004,42 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                          f"{s.max_refinements} refinements; best verified design written")
 
 
+def polish(problem: DesignProblem, start: Verification, limits: dict, budget: int) -> tuple:
+    """Bounded Nelder-Mead on the verified objective from ``start`` (at most ``budget`` verifications).
+
+    The objective is the verified max F_total plus the baseline's penalty
+    F_start (10 v + 100 incomplete), v the largest relative displacement excess.
+
+    Returns
+    -------
+    (list of Verification, int)
+        Every design verified, and their number.
+    """
+    from scipy.optimize import minimize
+
+    F0 = start.max_total_force_N
+    found = []
+
+    def obj(u):
+        ver = problem.verify(problem.from_u(u), limits)
+        found.append(ver)
+        F = ver.max_total_force_N if math.isfinite(ver.max_total_force_N) else 1e6
+        return F + F0 * (10.0 * ver.violation(limits) + (0.0 if ver.complete else 100.0))
+
+    u0 = problem.to_u(start.design)
+    n = len(u0)
+    simplex = [u0]
+    for i in range(n):
+        u = u0.copy()
+        # 5 % of the box, inward from a bound
+        u[i] += 0.05 if u[i] <= 0.5 else -0.05
+        simplex.append(u)
+    minimize(obj, u0, method="Nelder-Mead", bounds=[(0.0, 1.0)] * n,
+             options={"maxfev": int(budget), "initial_simplex": np.array(simplex), "xatol": 1e-4,
+                      "fatol": 1e-4 * max(F0, 1e-12)})
+    return found, len(found)
+
+
 def _fmt(d: dict) -> str:
     return ", ".join(f"{k} = {v:.6g}" for k, v in d.items())
 
@@ -903,6 +1065,11 @@ class BaselineResult:
         Seconds.
     message : str
         scipy's message and the cost bound used.
+    trace : list of dict
+        Per generation: continuations, model evaluations and seconds so far, best objective (N).
+    target_reached : dict or None
+        With a ``target``: the trace entry of the first generation whose best objective was
+        at or below it (None if never).
     """
 
     design: dict
@@ -912,23 +1079,29 @@ class BaselineResult:
     continuations: int
     wall_time: float
     message: str
+    trace: list = field(default_factory=list)
+    target_reached: dict | None = None
 
     def to_dict(self, limits) -> dict:
         return {"design": self.design, "objective_N": self.objective,
                 "max_total_force_N": self.verified.max_total_force_N,
                 "max_total_force_rpm": self.verified.max_total_force_rpm, "feasible": self.verified.feasible,
                 "model_evaluations": self.evaluations, "continuations": self.continuations,
-                "wall_time_s": self.wall_time, "message": self.message}
+                "wall_time_s": self.wall_time, "message": self.message, "target_reached": self.target_reached}
 
 
 def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | None = None,
-             popsize: int | None = None, seed: int | None = None) -> BaselineResult:
+             popsize: int | None = None, seed: int | None = None, target: float | None = None,
+             max_points: int | None = None) -> BaselineResult:
     """``scipy.optimize.differential_evolution`` with a displacement penalty.
 
     The cost is bounded: ``maxiter`` generations of ``popsize * n_free`` members
     (``baseline_maxiter``, ``baseline_popsize`` of the settings), no polishing,
     one process, and at most ``baseline_max_points`` continuation points per member.
     Penalty: F_ref (10 v + 100 incomplete), v the largest relative displacement excess.
+    With ``target`` (N) the search stops at the first generation whose best objective is
+    at or below it (evaluations-to-target, for the benchmark). ``max_points`` overrides
+    ``baseline_max_points``.
     """
     from scipy.optimize import differential_evolution
 
@@ -941,7 +1114,9 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
     ev0 = problem.evaluations
     count = {"n": 0}
     ref = {"F": None}
-    cap = s.baseline_max_points or None
+    cap = (s.baseline_max_points if max_points is None else max_points) or None
+    trace = []
+    hit = {"at": None}
 
     def obj(u):
         count["n"] += 1
@@ -954,9 +1129,18 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
 
     n = len(problem.free)
     x0 = problem.to_u(s.start)
+    def generation(intermediate_result):
+        e = {"continuations": count["n"], "model_evaluations": problem.evaluations - ev0,
+             "wall_time_s": time.perf_counter() - t0, "best_objective_N": float(intermediate_result.fun)}
+        trace.append(e)
+        if target is not None and e["best_objective_N"] <= target and hit["at"] is None:
+            hit["at"] = e
+            return True
+        return False
+
     res = differential_evolution(obj, [(0.0, 1.0)] * n, maxiter=maxiter, popsize=popsize, seed=seed,
                                  polish=False, tol=1e-6, x0=x0, init="sobol" if n > 1 else "latinhypercube",
-                                 updating="immediate", workers=1)
+                                 updating="immediate", workers=1, callback=generation)
     evals = problem.evaluations - ev0
     wall = time.perf_counter() - t0
     design = problem.from_u(res.x)
@@ -964,7 +1148,9 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
     return BaselineResult(design, float(res.fun), ver, evals, count["n"], wall,
                           f"{res.message} (bounded: maxiter = {maxiter}, popsize = {popsize} x {n} free, "
                           f"no polishing, one process, <= {cap or problem.cont.max_points} continuation points "
-                          "per member)")
+                          "per member)"
+                          + ("" if target is None else f"; target {target:.6g} N "
+                             + ("reached" if hit["at"] else "not reached")), trace, hit["at"])
 
 
 # ------------------------------------------------------------- multi-start

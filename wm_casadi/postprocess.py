@@ -13,10 +13,12 @@ samples around the largest one, so values do not depend on the collocation grid.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
-from .continuation import RPM, FrequencyResponse
+from .continuation import RPM, FrequencyResponse, solve_fixed
 
 
 def refined_max(a: np.ndarray) -> np.ndarray:
@@ -123,3 +125,102 @@ def local_maxima(cols: dict, name: str, min_rel: float = 0.02) -> list:
     top = max((o["value"] for o in out), default=0.0)
     out = [o for o in out if o["value"] >= min_rel * top]
     return sorted(out, key=lambda o: -o["value"])
+
+
+def point_columns(hb, x, omega: float, p, fine_points: int = 512) -> dict:
+    """The output columns of :func:`response_table` for one solution ``x`` at ``omega`` (rad/s)."""
+    m = hb.model
+    q, qd, s_h, f_h, F = (np.asarray(v) for v in hb.sampler(fine_points)(x, omega, p))
+    X0 = hb.coefficient_matrix(np.asarray(x, float).ravel())[:, 0]
+    out = {}
+    for j, d in enumerate(m.dofs):
+        out[f"max_{d}"] = float(refined_max(np.abs(q[j])))
+        out[f"amp_{d}"] = float(amplitude(q[j], np.asarray(X0[j])))
+    if m.n_force:
+        amps = [float(amplitude(F[j])) for j in range(m.n_force)]
+        out["F_total"] = math.sqrt(sum(a * a for a in amps))
+        out["F_peak"] = float(refined_max(np.sqrt(np.sum(F ** 2, axis=0))))
+    return out
+
+
+@dataclass
+class RefinedPeak:
+    """A local maximum of an output column located between continuation points.
+
+    Attributes
+    ----------
+    column : str
+        Column name (e.g. ``F_total``, ``max_x``).
+    value : float
+        Refined maximum (the column's unit).
+    omega, rpm : float
+        Where it occurs (rad/s, rpm).
+    table_value : float
+        The largest value at the continuation points around it.
+    x : np.ndarray
+        HB coefficients of the solution there (scaled, as in ``FrequencyResponse.x``).
+    evaluations : int
+        Newton iterations spent (one HB residual + Jacobian each).
+    """
+
+    column: str
+    value: float
+    omega: float
+    rpm: float
+    table_value: float
+    x: np.ndarray
+    evaluations: int
+
+
+def refine_peaks(fr: FrequencyResponse, cols: dict, column: str, fine_points: int = 512,
+                 count: int = 3, within: float = 0.05, xtol: float = 1e-5) -> list:
+    """Maxima of ``column`` between continuation points, by a bounded scalar search in Omega.
+
+    The continuation resolves a sharp peak (e.g. a stick/slip resonance) only to its
+    step size; here each of the ``count`` largest interior local maxima within
+    ``within`` (relative) of the column's maximum is searched on [Omega_(i-1), Omega_(i+1)]
+    (Brent, relative tolerance ``xtol``), the HB equations re-solved at every trial
+    speed from the branch interpolated there. Stretches where the branch turns (a fold)
+    are skipped: there the peak is the continuation point itself.
+
+    Returns
+    -------
+    list of RefinedPeak
+        Largest first; empty when there is nothing to refine.
+    """
+    hb = fr.hb
+    v = np.asarray(cols.get(column, ()), float)
+    n = len(v)
+    if n < 3:
+        return []
+    om = fr.omega
+    top = float(np.nanmax(v))
+    idx = [i for i in range(1, n - 1) if v[i] >= v[i - 1] and v[i] >= v[i + 1] and v[i] >= (1 - within) * top]
+    idx = sorted(idx, key=lambda i: -v[i])[:count]
+    out = []
+    for i in idx:
+        a, b, c = om[i - 1], om[i], om[i + 1]
+        if not (a < b < c or a > b > c):
+            continue
+        lo, hi = min(a, c), max(a, c)
+        order = [i - 1, i, i + 1] if a < c else [i + 1, i, i - 1]
+        w_pts = om[order]
+        x_pts = fr.x[order]
+        evals = [0]
+        best = {"value": v[i], "omega": b, "x": fr.x[i].copy()}
+
+        def f(w):
+            x0 = np.array([np.interp(w, w_pts, x_pts[:, k]) for k in range(x_pts.shape[1])])
+            r = solve_fixed(hb, float(w), x0, fr.p)
+            evals[0] += r.iterations + 1
+            if not r.success:
+                return np.inf
+            val = point_columns(hb, r.x, float(w), fr.p, fine_points)[column]
+            if val > best["value"]:
+                best.update(value=val, omega=float(w), x=np.array(r.x, float))
+            return -val
+
+        minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": xtol * hi})
+        out.append(RefinedPeak(column, float(best["value"]), float(best["omega"]), float(best["omega"] * RPM),
+                               float(v[i]), best["x"], evals[0]))
+    return sorted(out, key=lambda r: -r.value)

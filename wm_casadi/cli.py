@@ -190,6 +190,8 @@ def cmd_study(args) -> int:
         if pk:
             print(f"  {tag}: max {'F_total' if 'F_total' in c['peaks'] else next(iter(c['peaks']))} = "
                   f"{pk['value']:.4g} at {pk['rpm']:.1f} rpm ({c['folds']} folds{extra})")
+        if not c.get("success"):  # the reason for the exit status 1
+            print(f"  {tag}: INCOMPLETE {c['message']}")
     print(f"{len(summary['cases'])} runs -> {out}")
     return 1 if failed else 0
 

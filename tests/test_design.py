@@ -180,3 +180,16 @@ def test_refine_peaks_between_coarse_continuation_points():
     rp = refine_peaks(coarse, tab, "F_total", prob.fine)
     assert rp and rp[0].value == pytest.approx(ref, rel=1e-5)
     assert rp[0].value > raw and rp[0].evaluations > 0
+
+
+def test_nlp_in_a_cheaper_discretisation_than_the_verification():
+    """NLP at H = 1 / 16 points, verification at H = 3 / 32: a linear model has no higher harmonics,
+    so the optimum is the closed-form one and the warm start truncates the richer branch correctly."""
+    cfg = load_design_config(LIN, ["hb.harmonics=3", "hb.points=32", "design.nlp_harmonics=1",
+                                   "design.nlp_points=16"])
+    prob = DesignProblem(cfg)
+    assert prob.hb.H == 3 and prob.hb_nlp.H == 1 and prob.hb_nlp.N == 16
+    res = optimize(prob)
+    assert res.success, res.message
+    assert res.design["c"] == pytest.approx(145.394, rel=2e-3)
+    assert res.verified.max_total_force_N == pytest.approx(_closed_form_max(res.design["c"]), rel=1e-4)

@@ -31,7 +31,21 @@ optimum is verified by a full continuation with the exact model
 max F_total exceeds the NLP's t by more than ``verify_tol`` (or a verified
 displacement breaks its limit) speeds around the verified peaks are added and
 the NLP is re-solved, warm-started from the verified branch. Reported numbers
-are always the verified ones.
+are always the verified ones, and the verified maxima are searched between the
+continuation's points (:func:`wm_casadi.postprocess.refine_peaks`).
+
+Narrow resonances: the undamped natural frequencies of the linearised
+suspension with the Jenkins elements slipping (and stuck) are put on the grid
+(for the start design, the slipping ones for every corner of the design box, and
+after every solve for its design). An under-damped friction design has an
+unbounded fully-slipping resonance there; off the grid the NLP would walk into it.
+
+Polish: the exact friction model's max over speed is rippled (the AFT quantises
+the stick/slip instants to the collocation points) and a speed grid adds its own
+ripple, so the NLP may stop a few per cent short of the verified optimum. With
+``polish = n`` a bounded Nelder-Mead on the verified objective (at most n full
+continuations) starts from the NLP's design; it only replaces it by a design
+that verifies better and feasible, and its evaluations are counted.
 
 Dry friction: the Jenkins return map clip(z, -muN, muN) is non-smooth. Inside
 the NLP it may be replaced by the smooth saturation
@@ -48,6 +62,7 @@ its residual-and-Jacobian evaluations.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import os
 import time
@@ -103,6 +118,12 @@ class DesignSettings:
         after every NLP solve for its design (re-solved when they were missing).
     surrogate : str
         ``"harmonic"`` or ``"samples"`` (see the module doc).
+    nlp_harmonics, nlp_points : int
+        Harmonics and collocation points of the HB inside the NLP (0: those of ``[hb]``).
+        Fewer make a much cheaper NLP (the 3-DOF exact-geometry model at H = 3 with 64
+        points needs gigabytes and tens of minutes per IPOPT solve; at H = 1, 32 points,
+        seconds); the verification and the polish always use ``[hb]``, and the NLP's
+        grid is refined against a verification in its own discretisation.
     surrogate_points : int
         Uniform phases of the sampled surrogates and displacement limits (>= 8); 0: the
         collocation points (uniform quadrature; no extra march), else 64 H.
@@ -162,6 +183,8 @@ class DesignSettings:
     peak_width: float = 0.08
     resonance_width: float = 0.005
     surrogate: str = "samples"
+    nlp_harmonics: int = 0
+    nlp_points: int = 0
     surrogate_points: int = 0
     smoothing: list = field(default_factory=list)
     exact_final: bool = True
@@ -188,6 +211,7 @@ class DesignSettings:
 _SCALARS = {
     "omega_min": float, "omega_max": float, "grid_points": int, "peak_points": int, "peak_width": float,
     "resonance_width": float, "surrogate": str, "surrogate_points": int, "exact_final": bool,
+    "nlp_harmonics": int, "nlp_points": int,
     "refine_peaks": bool, "polish": int, "verify_tol": float,
     "feasibility_tol": float, "max_refinements": int, "verify_max_points": int, "max_iter": int, "tol": float, "hessian": str,
     "print_level": int, "seed": int, "baseline_maxiter": int, "baseline_popsize": int,
@@ -299,7 +323,8 @@ def _check_settings(s: DesignSettings, model) -> None:
                     ("baseline_popsize", 2)):
         if getattr(s, key) < lo:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= {lo}")
-    for key in ("max_refinements", "print_level", "seed", "baseline_max_points", "polish"):
+    for key in ("max_refinements", "print_level", "seed", "baseline_max_points", "polish", "nlp_harmonics",
+                "nlp_points"):
         if getattr(s, key) < 0:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= 0")
     if s.surrogate_points and s.surrogate_points < 8:
@@ -396,6 +421,13 @@ class DesignProblem:
         self.definition, self.model = config.build()
         self.hb = HarmonicBalance(self.model, config.hb)
         s = self.settings
+        hs = config.hb
+        if (s.nlp_harmonics and s.nlp_harmonics != hs.harmonics) or (s.nlp_points and s.nlp_points != hs.points):
+            hs = dataclasses.replace(hs, harmonics=s.nlp_harmonics or hs.harmonics, points=s.nlp_points or hs.points)
+            self.hb_nlp = HarmonicBalance(self.model, hs)
+        else:
+            self.hb_nlp = self.hb
+        s = self.settings
         self.free = list(s.free)
         self.lo = np.array([s.free[n][0] for n in self.free])
         self.hi = np.array([s.free[n][1] for n in self.free])
@@ -405,7 +437,8 @@ class DesignProblem:
                                             "max_points": min(config.continuation.max_points,
                                                               max(s.verify_max_points, 2))})
         self.mechanism = "mechanism" in str(self.model.info.get("warning", ""))
-        self.n_s = s.surrogate_points or (self.hb.N if config.hb.quadrature == "uniform" else 64 * self.hb.H)
+        h = self.hb_nlp
+        self.n_s = s.surrogate_points or (h.N if h.settings.quadrature == "uniform" else 64 * h.H)
         self.fine = config.output.fine_points
         self._funcs = {}
         self.evaluations = 0  # continuation evaluations spent by verify()
@@ -424,10 +457,12 @@ class DesignProblem:
         return {n: float(self.lo[i] + u[i] * (self.hi[i] - self.lo[i])) for i, n in enumerate(self.free)}
 
     # -------------------------------------------------------- verification
-    def verify(self, design: dict, limits: dict | None = None, max_points: int | None = None) -> Verification:
+    def verify(self, design: dict, limits: dict | None = None, max_points: int | None = None,
+               hb: HarmonicBalance | None = None) -> Verification:
         """Full continuation of ``design`` with the exact model; verified maxima and feasibility.
 
-        ``max_points`` (optional) lowers the point cap of this continuation (DE members).
+        ``max_points`` (optional) lowers the point cap of this continuation (DE members);
+        ``hb`` replaces the ``[hb]`` discretisation (the NLP's own, for its grid refinement).
         """
         limits = self.settings.limits if limits is None else limits
         t0 = time.perf_counter()
@@ -435,7 +470,7 @@ class DesignProblem:
         if max_points:
             cont = copy.copy(cont)
             cont.max_points = max(2, min(int(max_points), cont.max_points))
-        fr = frequency_response(self.hb, cont, p=self.p_of(design))
+        fr = frequency_response(hb or self.hb, cont, p=self.p_of(design))
         self.evaluations += fr.n_evaluations
         tab = response_table(fr, self.fine)
         m = self.model
@@ -481,12 +516,12 @@ class DesignProblem:
                             time.perf_counter() - t0, fr, tab, refined)
 
     # ------------------------------------------------------------- grids
-    def natural_frequencies(self, design: dict) -> np.ndarray:
+    def natural_frequencies(self, design: dict, stuck: bool = True) -> np.ndarray:
         """Undamped natural frequencies (rad/s) of the linearised suspension at ``design``.
 
-        Jenkins elements slipping (stiffness K) and stuck (K_stuck), about the static
-        equilibrium (or q = 0 when there is none: a gravity-free mechanism); zero modes
-        and frequencies outside the design speed range are dropped.
+        Jenkins elements slipping (stiffness K) and, with ``stuck``, stuck (K_stuck),
+        about the static equilibrium (or q = 0 when there is none: a gravity-free
+        mechanism); zero modes and frequencies outside the design speed range are dropped.
         """
         m = self.model
         p = self.p_of(design)
@@ -495,23 +530,23 @@ class DesignProblem:
         except ConvergenceError:
             lin = linearize(m, q0=np.zeros(m.n_dof), p=p)
         out = []
-        for K in ([lin.K, lin.K_stuck] if lin.has_hysteresis else [lin.K]):
+        for K in ([lin.K, lin.K_stuck] if lin.has_hysteresis and stuck else [lin.K]):
             lam = scipy.linalg.eigvals(K, lin.M).real
             scale = max(float(np.max(np.abs(lam))), 1e-300)
             out += [math.sqrt(v) for v in lam if v > 1e-9 * scale]
         s = self.settings
         return np.array(sorted(w for w in out if s.omega_min <= w <= s.omega_max))
 
-    def resonance_speeds(self, designs) -> list:
+    def resonance_speeds(self, designs, stuck: bool = True) -> list:
         """Windows of ``resonance_width`` around the natural frequencies of each design."""
         w = self.settings.resonance_width
         if w <= 0:
             return []
         out = []
         for d in designs:
-            for f in self.natural_frequencies(d):
+            for f in self.natural_frequencies(d, stuck):
                 out += [f * (1 - w), f, f * (1 + w)]
-        return out
+        return _unique(out, 0.0, np.inf, 1e-9).tolist() if out else []
 
     def corners(self) -> list:
         """The corners of the design box (at most 64; beyond, the start design only)."""
@@ -537,7 +572,9 @@ class DesignProblem:
         if ver is not None and ver.table is not None and len(ver.table["omega"]):
             g += self._windows(ver, s.peak_width)
         if ver is not None:
-            g += self.resonance_speeds([ver.design] + self.corners())
+            # the start's resonances, and the corners' fully slipping ones: where an
+            # under-damped design's response is unbounded (the stuck ones are damped by slip)
+            g += self.resonance_speeds([ver.design]) + self.resonance_speeds(self.corners(), stuck=False)
         return _unique(g, s.omega_min, s.omega_max)
 
     def _windows(self, ver: Verification, width: float) -> list:
@@ -570,8 +607,13 @@ class DesignProblem:
         Returns (X (n_x x n_grid), evaluations).
         """
         p = self.p_of(design)
-        om, xs = fr.omega, fr.x
-        X = np.zeros((self.hb.n_x, len(grid)))
+        hb = self.hb_nlp
+        # harmonic-major layout: the first n_x entries of a richer branch are its lower harmonics
+        xs = fr.x[:, :hb.n_x]
+        if xs.shape[1] < hb.n_x:
+            xs = np.hstack([xs, np.zeros((xs.shape[0], hb.n_x - xs.shape[1]))])
+        om = fr.omega
+        X = np.zeros((hb.n_x, len(grid)))
         evals = 0
         for i, w in enumerate(grid):
             x0 = None
@@ -582,8 +624,8 @@ class DesignProblem:
                     x0 = (1 - f) * xs[j] + f * xs[j + 1]
                     break
             if x0 is None:
-                x0 = xs[int(np.argmin(np.abs(om - w)))] if len(om) else self.hb.zero()
-            r = solve_fixed(self.hb, float(w), x0, p)
+                x0 = xs[int(np.argmin(np.abs(om - w)))] if len(om) else hb.zero()
+            r = solve_fixed(hb, float(w), x0, p)
             evals += r.iterations + 1
             X[:, i] = r.x if r.success else x0
         return X, evals
@@ -598,7 +640,7 @@ class DesignProblem:
         key = bool(smooth)
         if key in self._funcs:
             return self._funcs[key]
-        hb, m = self.hb, self.model
+        hb, m = self.hb_nlp, self.model
         x = ca.SX.sym("X", hb.n_x)
         om = ca.SX.sym("Omega")
         p = ca.SX.sym("p", hb.n_p)
@@ -640,7 +682,7 @@ class DesignProblem:
         """
         s = self.settings
         limits = s.limits if limits is None else limits
-        hb, m = self.hb, self.model
+        hb, m = self.hb_nlp, self.model
         ng = len(grid)
         nx, nf, nc = hb.n_x, len(self.free), m.n_force
         F_ref = float(t_scale or 1.0)
@@ -758,6 +800,18 @@ def _amp_from(Fs, nc, ng, ns):
     # map stacks each point's (nc x ns) block horizontally: column i ns + k
     F = np.asarray(Fs).reshape(nc, ng, ns)
     return np.max(np.abs(F), axis=2)
+
+
+def _fold_note(ver: Verification, width: float = 0.05) -> str:
+    """Why a refined grid may not close the gap: the response folds near its verified peak."""
+    fr = ver.response
+    if fr is None or not fr.folds or not math.isfinite(ver.max_total_force_rpm):
+        return ""
+    near = [f for f in fr.folds if abs(f.rpm / ver.max_total_force_rpm - 1.0) <= width]
+    if not near:
+        return ""
+    return (f" (the verified response folds near its peak, e.g. at {near[0].rpm:.1f} rpm: there are two "
+            "solutions at those speeds and the NLP may sit on the lower one)")
 
 
 def _interp_columns(grid, X, new):
@@ -930,8 +984,11 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                       "the speed range (use the linearised model, which the thesis's numbers match, or "
                       "gravity = true)")
     F_ref = ver0.max_total_force_N if math.isfinite(ver0.max_total_force_N) and ver0.max_total_force_N > 0 else 1.0
-    grid = problem.initial_grid(ver0)
-    X, e = problem.warm_start(ver0.response, grid, design)
+    # grid windows and warm start in the NLP's own discretisation (a richer branch truncated
+    # to fewer harmonics is not a solution of the poorer one)
+    ver0_g = ver0 if problem.hb_nlp is problem.hb else problem.verify(design, limits, hb=problem.hb_nlp)
+    grid = problem.initial_grid(ver0_g)
+    X, e = problem.warm_start(ver0_g.response, grid, design)
     ws_evals += e
     hyst = problem.model.n_hyst > 0
     seq = list(s.smoothing) if hyst else []
@@ -962,9 +1019,12 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
             continue
         ver = problem.verify(sol["design"], limits)
         cands.append(ver)
-        gap = ver.max_total_force_N / sol["t"] - 1.0 if sol["t"] > 0 else float("inf")
-        say(f"  verified: max F_total {ver.max_total_force_N:.6g} N at {ver.max_total_force_rpm:.1f} rpm "
-            f"(gap {100 * gap:+.3f} %), feasible {ver.feasible}")
+        # the grid is judged in the NLP's own discretisation (nlp_harmonics / nlp_points)
+        ver_g = ver if problem.hb_nlp is problem.hb else problem.verify(sol["design"], limits, hb=problem.hb_nlp)
+        gap = ver_g.max_total_force_N / sol["t"] - 1.0 if sol["t"] > 0 else float("inf")
+        say(f"  verified: max F_total {ver.max_total_force_N:.6g} N at {ver.max_total_force_rpm:.1f} rpm"
+            + ("" if ver_g is ver else f" (NLP's H = {problem.hb_nlp.H}: {ver_g.max_total_force_N:.6g} N)")
+            + f" (gap {100 * gap:+.3f} %), feasible {ver.feasible}")
         if sol["status"] == "Infeasible_Problem_Detected":
             return result(False, "IPOPT: infeasible problem detected: no design within the bounds satisfies "
                                  "the displacement limits " + _fmt(limits) + "; best verified design written")
@@ -980,12 +1040,12 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                                      f"({top:.5g} rad/s): " + ver.message + "; best verified design written")
             grid = _unique(list(grid) + list(top * (1 + np.linspace(-0.01, 0.01, s.peak_points))),
                            s.omega_min, s.omega_max)
-            X, e = problem.warm_start(ver0.response, grid, ver0.design)
+            X, e = problem.warm_start(ver0_g.response, grid, ver0.design)
             ws_evals += e
             design = dict(ver0.design)
             full = True
             continue
-        if gap <= s.verify_tol and ver.violation(limits) <= s.feasibility_tol:
+        if gap <= s.verify_tol and ver_g.violation(limits) <= s.feasibility_tol:
             msg.append(f"converged after {level} refinement(s): verified peak within "
                        f"{100 * max(gap, 0):.3f} % of the NLP's")
             best = _best(cands, limits)
@@ -993,15 +1053,15 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
             if not ok:
                 msg.append("but the verified design is infeasible: " + best.message)
             return result(ok, "; ".join(msg))
-        grid = problem.refine(grid, ver, level + 1)
+        grid = problem.refine(grid, ver_g, level + 1)
         full = False
-        X, e = problem.warm_start(ver.response, grid, sol["design"])
+        X, e = problem.warm_start(ver_g.response, grid, sol["design"])
         ws_evals += e
         design = sol["design"]
     if not cands[-1].complete:
         return result(False, "the verified branch of the last NLP optimum is incomplete: " + cands[-1].message)
     return result(False, f"verified peak still {100 * gap:.3f} % above the NLP's after "
-                         f"{s.max_refinements} refinements; best verified design written")
+                         f"{s.max_refinements} refinements" + _fold_note(ver_g) + "; best verified design written")
 
 
 def polish(problem: DesignProblem, start: Verification, limits: dict, budget: int) -> tuple:

@@ -263,7 +263,7 @@ class HarmonicBalance:
         self._R_mx = R
         self._sig_mx = sig
         self._sym = (x, om, p)
-        self._buf_r = _Buffered(f_R, [self.n_x, 1, self.n_p], [(self.n_x,)])
+        self._buf_r = Buffered(f_R, [self.n_x, 1, self.n_p], [(self.n_x,)])
         mode = self.settings.jacobian
         # the chain rule saves (2H+1)-fold directional derivatives but adds numpy work that
         # only pays off beyond one DOF
@@ -284,7 +284,7 @@ class HarmonicBalance:
             if self.graph == "sx":
                 f_J, f_Jp = f_J.expand(), f_Jp.expand()
             self._f_jacobian, self._f_jacobian_p = f_J, f_Jp
-            self._buf = _Buffered(f_J, [self.n_x, 1, self.n_p],
+            self._buf = Buffered(f_J, [self.n_x, 1, self.n_p],
                                   [(self.n_x,), (self.n_x, self.n_x), (self.n_x,)])
         return getattr(self, name)
 
@@ -335,7 +335,7 @@ class HarmonicBalance:
         if self.graph == "sx":
             f = f.expand()
         self.f_chain = f
-        self._buf_chain = _Buffered(f, [self.n_x, 1, self.n_p], shapes)
+        self._buf_chain = Buffered(f, [self.n_x, 1, self.n_p], shapes)
         # constant tensors of the assembly, harmonic rows in the layout of X
         rows = slice(0, None) if self.settings.mean else slice(1, None)
         self._P = self._projection()                         # (N, n_harm)
@@ -452,8 +452,17 @@ class HarmonicBalance:
         return out
 
 
-class _Buffered:
-    """Evaluate a CasADi Function into preallocated numpy arrays (about 1 us overhead)."""
+class Buffered:
+    """Evaluate a CasADi Function into preallocated numpy arrays (about 1 us overhead).
+
+    Parameters
+    ----------
+    f : casadi.Function
+    in_sizes : list of int
+        Number of entries of each input (filled from ``np.ravel`` of the argument).
+    out_shapes : list of tuple
+        Shape of each output; the call returns column-major views of reused buffers.
+    """
 
     def __init__(self, f: ca.Function, in_sizes, out_shapes):
         self.f = f

@@ -53,6 +53,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from .model import SymbolicModel
+from .hb import Buffered
 
 __all__ = [
     "JenkinsEvent", "SimState", "TimeResponse", "SteadyStateResult", "TimeIntegrator",
@@ -230,24 +231,9 @@ class SteadyStateResult:
 
 
 # ------------------------------------------------------------------------- integrator
-class _Buffer:
-    """Evaluate a CasADi Function into preallocated numpy arrays."""
-
-    def __init__(self, f: ca.Function):
-        self.f = f
-        self.buf, self.trigger = f.buffer()
-        self.args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
-        self.outs = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
-        for i, a in enumerate(self.args):
-            self.buf.set_arg(i, memoryview(a))
-        for i, o in enumerate(self.outs):
-            self.buf.set_res(i, memoryview(o))
-
-    def __call__(self, *args):
-        for a, v in zip(self.args, args):
-            a[:] = v
-        self.trigger()
-        return self.outs
+def _Buffer(f: ca.Function) -> Buffered:
+    """Zero-copy evaluation of ``f`` with flat numpy inputs and outputs."""
+    return Buffered(f, [f.nnz_in(i) for i in range(f.n_in())], [(f.nnz_out(i),) for i in range(f.n_out())])
 
 
 class TimeIntegrator:

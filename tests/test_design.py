@@ -193,3 +193,19 @@ def test_nlp_in_a_cheaper_discretisation_than_the_verification():
     assert res.success, res.message
     assert res.design["c"] == pytest.approx(145.394, rel=2e-3)
     assert res.verified.max_total_force_N == pytest.approx(_closed_form_max(res.design["c"]), rel=1e-4)
+
+
+def test_polish_improves_the_verified_objective_towards_the_closed_form_optimum():
+    from wm_casadi.design import polish
+
+    prob = DesignProblem(load_design_config(LIN))
+    start = prob.verify({"k": 7000.0, "c": 180.0})
+    found, n = polish(prob, start, prob.settings.limits, 30)
+    assert n == len(found) and 0 < n <= 31  # scipy may overrun maxfev by one simplex step
+    best = min((v for v in found if v.feasible), key=lambda v: v.max_total_force_N)
+    ref = _closed_form_max(145.396)
+    assert best.max_total_force_N < start.max_total_force_N
+    assert best.max_total_force_N == pytest.approx(ref, rel=1e-2)
+    # every number it reports is a verified one: the closed form at the same design agrees
+    cf = _closed_form_max(best.design["c"], k=best.design["k"])
+    assert best.max_total_force_N == pytest.approx(cf, rel=1e-4)

@@ -972,6 +972,14 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
         ev = {"nlp": nlp_evals, "continuation": problem.evaluations - ev0 + ws_evals}
         ev["total"] = ev["nlp"] + ev["continuation"]
         ev["polish_verifications"] = n
+        if not best.feasible and limits:
+            # is a limit attainable at all? the least any verified design reached
+            low = {d: min(c.max_displacement.get(d, float("inf")) for c in cands) for d in limits}
+            bad = [f"max |{d}| >= {low[d]:.4g} (limit {limits[d]:g})" for d in limits
+                   if low[d] > limits[d] * (1 + s.feasibility_tol)]
+            if bad:
+                message += (f"; of the {len(cands)} designs verified none met " + ", ".join(bad)
+                            + ": the limit may be unattainable within the bounds")
         return DesignResult(success, message, dict(best.design), best, ver0, solves, ev,
                             time.perf_counter() - t0, limits)
 

@@ -209,3 +209,13 @@ def test_polish_improves_the_verified_objective_towards_the_closed_form_optimum(
     # every number it reports is a verified one: the closed form at the same design agrees
     cf = _closed_form_max(best.design["c"], k=best.design["k"])
     assert best.max_total_force_N == pytest.approx(cf, rel=1e-4)
+
+
+def test_nested_overrides_reach_design_tables():
+    cfg = load_design_config(LIN, ["design.limits.x=0.03", "design.free.c=[20.0, 400.0]"])
+    s = parse_design(cfg)
+    assert s.limits["x"] == 0.03 and s.free["c"] == (20.0, 400.0)
+    with pytest.raises(ConfigError, match="design.limits.z: unknown DOF"):
+        parse_design(load_design_config(LIN, ["design.limits.z=0.03"]))
+    with pytest.raises(ConfigError, match="is not a table"):
+        load_design_config(LIN, ["design.omega_min.x=1"])

@@ -145,16 +145,25 @@ def override_list(obj, where: str) -> list:
 
 
 def apply_overrides(doc: dict, overrides: Iterable[str]) -> dict:
-    """Apply ``section.key=value`` overrides to a config document (copied)."""
+    """Apply ``section.key=value`` overrides to a config document (copied).
+
+    Nested tables take more dots: ``design.limits.x=0.06``, ``design.free.k=[3000.0, 8000.0]``.
+    """
     doc = copy.deepcopy(doc)
     for item in overrides or ():
         if "=" not in item or "." not in item.split("=", 1)[0]:
             raise ConfigError(f"--set {item!r}: must look like section.key=value")
         path, value = item.split("=", 1)
-        section, key = path.strip().split(".", 1)
+        parts = [k.strip() for k in path.strip().split(".")]
+        section = parts[0]
         if section not in SECTIONS:
             raise ConfigError(f"--set {item!r}: unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
-        doc.setdefault(section, {})[key.strip()] = parse_value(value.strip())
+        node = doc.setdefault(section, {})
+        for k in parts[1:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: {'.'.join(parts[:parts.index(k) + 1])} is not a table")
+        node[parts[-1]] = parse_value(value.strip())
     return doc
 
 

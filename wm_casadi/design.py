@@ -75,7 +75,7 @@ import scipy.linalg
 
 from .config import RunConfig, from_dict, read_toml, apply_overrides
 from .continuation import RPM, ContinuationSettings, frequency_response, solve_fixed
-from .errors import ConfigError, ConvergenceError
+from .errors import ConfigError
 from .hb import HarmonicBalance, basis, quadrature
 from .jenkins import _march, _period_mean
 from .linearize import linearize
@@ -427,7 +427,6 @@ class DesignProblem:
             self.hb_nlp = HarmonicBalance(self.model, hs)
         else:
             self.hb_nlp = self.hb
-        s = self.settings
         self.free = list(s.free)
         self.lo = np.array([s.free[n][0] for n in self.free])
         self.hi = np.array([s.free[n][1] for n in self.free])
@@ -484,15 +483,15 @@ class DesignProblem:
         refined = []
         if len(fr) and self.settings.refine_peaks:
             for col in ["F_total"] + [f"max_{d}" for d in limits]:
-                rp = refine_peaks(fr, tab, col, self.fine)
-                self.evaluations += sum(r.evaluations for r in rp)
-                refined += rp
-            for r in refined:
-                if r.column == "F_total" and r.value > fmax:
-                    fmax, frpm = r.value, r.rpm
-                elif r.column != "F_total":
-                    d = r.column[4:]
-                    maxd[d] = max(maxd[d], r.value)
+                refined += refine_peaks(fr, tab, col, self.fine)
+        for r in refined:
+            if r.column == "F_total" and r.value > fmax:
+                fmax, frpm = r.value, r.rpm
+            elif r.column != "F_total":
+                d = r.column[4:]
+                maxd[d] = max(maxd[d], r.value)
+        ev_refine = sum(r.evaluations for r in refined)
+        self.evaluations += ev_refine
         maxm = {d: float(np.max(np.abs(tab[f"mean_{d}"]))) if len(fr) else float("nan") for d in m.dofs}
         msgs = [fr.message]
         complete = bool(fr.success)
@@ -512,7 +511,7 @@ class DesignProblem:
                 msgs.append(f"max |{d}| = {maxd[d]:.5g} exceeds its limit {v:g} ({why})")
         feasible = complete and all(maxd[d] <= v * (1 + tol) for d, v in limits.items())
         return Verification(dict(design), fmax, frpm, fpk, maxd, maxm, feasible, complete,
-                            "; ".join(msgs), fr.n_evaluations + sum(r.evaluations for r in refined),
+                            "; ".join(msgs), fr.n_evaluations + ev_refine,
                             time.perf_counter() - t0, fr, tab, refined)
 
     # ------------------------------------------------------------- grids
@@ -520,15 +519,10 @@ class DesignProblem:
         """Undamped natural frequencies (rad/s) of the linearised suspension at ``design``.
 
         Jenkins elements slipping (stiffness K) and, with ``stuck``, stuck (K_stuck),
-        about the static equilibrium (or q = 0 when there is none: a gravity-free
+        about the static equilibrium (its least-squares Newton also serves a gravity-free
         mechanism); zero modes and frequencies outside the design speed range are dropped.
         """
-        m = self.model
-        p = self.p_of(design)
-        try:
-            lin = linearize(m, p=p)
-        except ConvergenceError:
-            lin = linearize(m, q0=np.zeros(m.n_dof), p=p)
+        lin = linearize(self.model, p=self.p_of(design))
         out = []
         for K in ([lin.K, lin.K_stuck] if lin.has_hysteresis and stuck else [lin.K]):
             lam = scipy.linalg.eigvals(K, lin.M).real
@@ -549,7 +543,7 @@ class DesignProblem:
         return _unique(out, 0.0, np.inf, 1e-9).tolist() if out else []
 
     def corners(self) -> list:
-        """The corners of the design box (at most 64; beyond, the start design only)."""
+        """The corners of the design box (none beyond 6 free parameters: 2^n continuations)."""
         nf = len(self.free)
         if nf > 6:
             return []
@@ -1072,6 +1066,16 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                          f"{s.max_refinements} refinements" + _fold_note(ver_g) + "; best verified design written")
 
 
+def _penalised(ver: Verification, limits: dict, F_ref: float) -> float:
+    """Verified max F_total plus F_ref (10 v + 100 incomplete), v the largest relative excess."""
+    return _force(ver) + F_ref * (10.0 * ver.violation(limits) + (0.0 if ver.complete else 100.0))
+
+
+def _force(ver: Verification) -> float:
+    """Verified max F_total, 1e6 N where there is none (no branch)."""
+    return ver.max_total_force_N if math.isfinite(ver.max_total_force_N) else 1e6
+
+
 def polish(problem: DesignProblem, start: Verification, limits: dict, budget: int) -> tuple:
     """Bounded Nelder-Mead on the verified objective from ``start`` (at most ``budget`` verifications).
 
@@ -1091,8 +1095,7 @@ def polish(problem: DesignProblem, start: Verification, limits: dict, budget: in
     def obj(u):
         ver = problem.verify(problem.from_u(u), limits)
         found.append(ver)
-        F = ver.max_total_force_N if math.isfinite(ver.max_total_force_N) else 1e6
-        return F + F0 * (10.0 * ver.violation(limits) + (0.0 if ver.complete else 100.0))
+        return _penalised(ver, limits, F0)
 
     u0 = problem.to_u(start.design)
     n = len(u0)
@@ -1189,14 +1192,13 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
     def obj(u):
         count["n"] += 1
         ver = problem.verify(problem.from_u(u), limits, max_points=cap)
-        F = ver.max_total_force_N if math.isfinite(ver.max_total_force_N) else 1e6
         if ref["F"] is None:
-            ref["F"] = F
-        pen = ref["F"] * (10.0 * ver.violation(limits) + (0.0 if ver.complete else 100.0))
-        return F + pen
+            ref["F"] = _force(ver)
+        return _penalised(ver, limits, ref["F"])
 
     n = len(problem.free)
     x0 = problem.to_u(s.start)
+
     def generation(intermediate_result):
         e = {"continuations": count["n"], "model_evaluations": problem.evaluations - ev0,
              "wall_time_s": time.perf_counter() - t0, "best_objective_N": float(intermediate_result.fun)}

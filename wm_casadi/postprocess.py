@@ -12,7 +12,6 @@ samples around the largest one, so values do not depend on the collocation grid.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,14 +77,24 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
     f = hb.sampler(fine_points).map(n)
     q, qd, s_h, f_h, F = (np.asarray(v) for v in f(fr.x.T, fr.omega[None, :], fr.p))
     M = fine_points
-    q = q.reshape(m.n_dof, n, M)  # map concatenates horizontally: (n_dof, n*M)
     X0 = np.array([fr.coefficients(i)[:, 0] for i in range(n)])  # (n, n_dof)
+    # map concatenates horizontally: (n_dof, n*M)
+    cols.update(_signal_columns(m, q.reshape(m.n_dof, n, M), F.reshape(m.n_force, n, M), X0))
+    cols["residual"] = fr.residual.copy()
+    cols["newton_iters"] = fr.newton_iters.copy()
+    cols["segment"] = (np.zeros(n, int) if fr.segment is None or len(fr.segment) != n
+                       else fr.segment.copy())
+    return cols
+
+
+def _signal_columns(m, q: np.ndarray, F: np.ndarray, X0: np.ndarray) -> dict:
+    """Displacement and force columns from samples q (n_dof, n, M), F (n_force, n, M), means X0 (n, n_dof)."""
+    cols = {}
     for j, d in enumerate(m.dofs):
         cols[f"mean_{d}"] = X0[:, j]
         cols[f"amp_{d}"] = amplitude(q[j], X0[:, j])
         cols[f"max_{d}"] = refined_max(np.abs(q[j]))
     if m.n_force:
-        F = F.reshape(m.n_force, n, M)
         amps = []
         for j, c in enumerate(m.force_components):
             a = amplitude(F[j])
@@ -93,10 +102,6 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
             amps.append(a)
         cols["F_total"] = np.sqrt(np.sum(np.square(amps), axis=0))
         cols["F_peak"] = refined_max(np.sqrt(np.sum(F ** 2, axis=0)))
-    cols["residual"] = fr.residual.copy()
-    cols["newton_iters"] = fr.newton_iters.copy()
-    cols["segment"] = (np.zeros(n, int) if fr.segment is None or len(fr.segment) != n
-                       else fr.segment.copy())
     return cols
 
 
@@ -132,15 +137,8 @@ def point_columns(hb, x, omega: float, p, fine_points: int = 512) -> dict:
     m = hb.model
     q, qd, s_h, f_h, F = (np.asarray(v) for v in hb.sampler(fine_points)(x, omega, p))
     X0 = hb.coefficient_matrix(np.asarray(x, float).ravel())[:, 0]
-    out = {}
-    for j, d in enumerate(m.dofs):
-        out[f"max_{d}"] = float(refined_max(np.abs(q[j])))
-        out[f"amp_{d}"] = float(amplitude(q[j], np.asarray(X0[j])))
-    if m.n_force:
-        amps = [float(amplitude(F[j])) for j in range(m.n_force)]
-        out["F_total"] = math.sqrt(sum(a * a for a in amps))
-        out["F_peak"] = float(refined_max(np.sqrt(np.sum(F ** 2, axis=0))))
-    return out
+    cols = _signal_columns(m, q[:, None, :], F.reshape(m.n_force, 1, q.shape[-1]), X0[None, :])
+    return {k: float(v[0]) for k, v in cols.items()}
 
 
 @dataclass

@@ -230,6 +230,24 @@ def read_toml(path: str | os.PathLike) -> dict:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
 
 
+def read_sectioned(path: str | os.PathLike, kind: str, sections: tuple, keys) -> tuple:
+    """Read a study/sweep-like TOML file whose first section ``[kind]`` has the allowed ``keys``.
+
+    Returns (document, the ``[kind]`` table); ConfigError naming an unknown section or key.
+    """
+    doc = read_toml(path)
+    unknown = sorted(set(doc) - set(sections))
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown section in a {kind} file; allowed: {', '.join(sections)}")
+    table = doc.get(kind)
+    if not isinstance(table, dict):
+        raise ConfigError(f"{kind}: missing [{kind}] section")
+    bad = sorted(set(table) - set(keys))
+    if bad:
+        raise ConfigError(f"{kind}.{bad[0]}: unknown key; allowed: {', '.join(sorted(keys))}")
+    return doc, table
+
+
 def load_config(path: str | os.PathLike, overrides: Iterable[str] = ()) -> RunConfig:
     """Read, override and validate a run config file."""
     doc = apply_overrides(read_toml(path), overrides)

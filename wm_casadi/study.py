@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import apply_overrides, from_dict, read_toml
+from .config import apply_overrides, from_dict, read_sectioned, read_toml
 from .config import format_value as _fmt, override_list as _override_list
 from .errors import ConfigError
 from .io import save_figure, write_csv, write_json
@@ -87,16 +87,7 @@ class Study:
 def load_study(path) -> Study:
     """Read and validate a study file; every case's config is validated too."""
     path = Path(path)
-    doc = read_toml(path)
-    unknown = sorted(set(doc) - {"study", "case", "grid"})
-    if unknown:
-        raise ConfigError(f"{unknown[0]}: unknown section in a study file; allowed: study, case, grid")
-    st = doc.get("study")
-    if not isinstance(st, dict):
-        raise ConfigError("study: missing [study] section")
-    bad = sorted(set(st) - STUDY_KEYS)
-    if bad:
-        raise ConfigError(f"study.{bad[0]}: unknown key; allowed: {', '.join(sorted(STUDY_KEYS))}")
+    doc, st = read_sectioned(path, "study", ("study", "case", "grid"), STUDY_KEYS)
     if "base" not in st:
         raise ConfigError("study.base: missing (path of the base run config, relative to the study file)")
     base = (path.parent / st["base"]).resolve()

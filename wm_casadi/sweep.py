@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import apply_overrides, from_dict, read_toml
+from .config import apply_overrides, from_dict, read_sectioned, read_toml
 from .config import format_value as _fmt, override_list as _override_list
 from .errors import ConfigError
 from .io import atomic_write_bytes, write_csv, write_json
@@ -308,16 +308,7 @@ def _base_value(doc, path):
 def load_sweep(path) -> Sweep:
     """Read and validate a sweep file (ConfigError naming the key on any problem)."""
     path = Path(path)
-    doc = read_toml(path)
-    unknown = sorted(set(doc) - {"sweep", "grid", "monte_carlo"})
-    if unknown:
-        raise ConfigError(f"{unknown[0]}: unknown section in a sweep file; allowed: sweep, grid, monte_carlo")
-    sw = doc.get("sweep")
-    if not isinstance(sw, dict):
-        raise ConfigError("sweep: missing [sweep] section")
-    bad = sorted(set(sw) - SWEEP_KEYS)
-    if bad:
-        raise ConfigError(f"sweep.{bad[0]}: unknown key; allowed: {', '.join(sorted(SWEEP_KEYS))}")
+    doc, sw = read_sectioned(path, "sweep", ("sweep", "grid", "monte_carlo"), SWEEP_KEYS)
     if "base" not in sw or not isinstance(sw["base"], str):
         raise ConfigError("sweep.base: missing (path of the base run config, relative to the sweep file)")
     base = (path.parent / sw["base"]).resolve()

@@ -39,7 +39,7 @@ class Drawing:
     path : Path
         PNG written.
     kind : str
-        Model kind drawn ("3d", "2d", "2d-linear").
+        Model kind drawn ("3d", "3d-linear", "2d", "2d-linear").
     elements : dict
         label -> (kind, drum point, cabinet point) in m (3-vectors in 3D, 2-vectors in 2D).
     """
@@ -210,7 +210,7 @@ def draw_config(config, path, title: str | None = None) -> Drawing:
     Parameters
     ----------
     config : RunConfig
-        A validated run configuration of kind "3d", "2d" or "2d-linear".
+        A validated run configuration of kind "3d", "3d-linear", "2d" or "2d-linear".
     path : str or Path
         PNG file to write (atomically).
     title : str, optional
@@ -237,14 +237,14 @@ def draw_config(config, path, title: str | None = None) -> Drawing:
     v = dict(definition.values)
     opts = dict(definition.opts)
     kind = config.kind
-    if kind == "3d":
+    if kind in ("3d", "3d-linear"):
         elements = _elements_3d(v)
         drawer = _draw_3d
     elif kind in ("2d", "2d-linear"):
         elements = _elements_2d(v)
         drawer = _draw_2d
     else:
-        raise ConfigError(f"model.kind = {kind!r}: draw supports the drum models '3d', '2d' and '2d-linear'")
+        raise ConfigError(f"model.kind = {kind!r}: draw supports the drum models '3d', '3d-linear', '2d' and '2d-linear'")
 
     fig, ax = plt.subplots(figsize=(7.5, 7.0))
     params_text = drawer(ax, v, opts, elements)
@@ -255,9 +255,9 @@ def draw_config(config, path, title: str | None = None) -> Drawing:
     ax.axis("off")
     ax.legend(loc="lower left", fontsize=8, frameon=False)
     grav = "gravity on" if opts.get("gravity", False) else "gravity off"
-    view = "isometric view" if kind == "3d" else "drum plane"
+    view = "isometric view" if kind.startswith("3d") else "drum plane"
     ax.set_title(title or f"{kind} drum, {view}, {grav}\nR = {v['R']:g} m, L = {v['L']:g} m"
-                 + (f", Lr = {v['Lr']:g} m" if kind == "3d" else "")
+                 + (f", Lr = {v['Lr']:g} m" if kind.startswith("3d") else "")
                  + f", theta_k = {v['theta_k']:g} deg, theta_c = {v['theta_c']:g} deg\n{params_text}",
                  fontsize=9)
     out = save_figure(fig, Path(path))

@@ -284,3 +284,113 @@ class Drum3D(Model):
         if ignored:
             info["ignored_params"] = ignored
         return info
+
+
+class Drum3DLinear(Drum3D):
+    """Small-angle 3D drum model, gravity off: the 3D counterpart of thesis eq. 3.10.
+
+    Every element acts along its rest direction n_i (from the drum point s_i to
+    the cabinet point, radial in the u2-u3 plane) at its rest point, with the
+    projected elongation e_i = -n_i . (r_W + theta x s_i) of the first-order
+    displacement of its drum point, theta = (theta1, theta2, theta3) the small
+    rotation vector. The unbalance keeps its drum-frame direction (C = I), the
+    inertia is J^d and the gyroscopic term (second order) is dropped.
+
+    The elements carry no axial component (n_i . u1 = 0) and no first-order
+    lever about the drum axis ((s_i x n_i) . u1 = 0), and the unbalance exerts
+    neither an axial force nor a roll moment, so the axial translation x and the
+    roll theta1 are unforced and decouple (a gasket kg1 gives x a stiffness but
+    no load): the DOFs are (y, z, theta2, theta3). These are exactly the
+    nonlinear gravity-free model's zero-stiffness directions (MODEL.md section 1),
+    which the small-angle model removes at first order; its M, C, K equal the AD
+    linearisation of :class:`Drum3D` about q = 0 on these DOFs.
+
+    Only ``gravity = false`` (the thesis's model): with gravity the preload's
+    geometric stiffness couples the axial and roll motions back in; use
+    ``kind = "3d"`` for the physical model.
+    """
+
+    kind = "3d-linear"
+    description = ("linearised 3D drum, gravity off: elements along their rest directions; "
+                   "DOFs y, z, theta2, theta3 (x and theta1 decouple)")
+    options = {
+        "damper": Drum3D.options["damper"],
+        "gravity": OptionSpec("gravity", False, None,
+                              "must be false: the small-angle 3D model is the thesis's gravity-free one"),
+    }
+    DOFS = ("y", "z", "theta2", "theta3")
+    DOF_UNITS = ("m", "m", "rad", "rad")
+
+    def validate(self):
+        if self.opts["gravity"]:
+            raise ConfigError("model.gravity = true: kind '3d-linear' is the gravity-free small-angle "
+                              "model (allowed: false); use kind = '3d' for the preloaded physical model")
+
+    def build(self) -> SymbolicModel:
+        q, qd, qdd, tau, om, p, names, values, P = self._symbols(self.DOFS)
+        damper = self.opts["damper"]
+        viscous = damper in ("viscous", "both")
+        jenkins = damper in ("jenkins", "both")
+        zero = ca.SX(0)
+        r, rd = ca.vertcat(zero, q[0], q[1]), ca.vertcat(zero, qd[0], qd[1])
+        th, thd = ca.vertcat(zero, q[2], q[3]), ca.vertcat(zero, qd[2], qd[3])
+
+        m2, e1, ed = P["m2"], P["e1"], P["e_d"]
+        Mt = P["m1"] + m2
+        deg = math.pi / 180.0
+        pts = self.attachment_points(P["R"], P["L"], P["Lr"], P["theta_k"] * deg, P["theta_c"] * deg)
+        fh = ca.SX.sym("f_h", 4 if jenkins else 0)
+        F_sum, M_sum, s_h = ca.SX.zeros(3), ca.SX.zeros(3), []
+        for lab in DAMPERS + SPRINGS:
+            s_d, Q = pts[lab]
+            n = (Q - s_d) / P["L"]  # the rest length |Q - s| is L by construction
+            elong = -ca.dot(n, r + ca.cross(th, s_d))
+            if lab in SPRINGS:
+                f = P["k"] * elong
+            else:
+                f = ca.SX(0)
+                if viscous:
+                    f = f + P["c"] * (-ca.dot(n, rd + ca.cross(thd, s_d)))
+                if jenkins:
+                    f = f + fh[DAMPERS.index(lab)]
+                    s_h.append(elong)
+            F = f * n
+            F_sum = F_sum + F
+            M_sum = M_sum + ca.cross(s_d, F)
+
+        sG = ca.vertcat(P["Lg"], 0, 0)
+        kg = ca.vertcat(P["kg1"], P["kg2"], P["kg3"])
+        F_g = -kg * (r + ca.cross(th, sG))
+        M_g = ca.cross(sG, F_g)
+
+        su = ca.vertcat(e1, ed * ca.cos(math.pi / 2 + tau), ed * ca.sin(math.pi / 2 + tau))
+        F_u = m2 * ed * om ** 2 * ca.vertcat(0, ca.cos(math.pi / 2 + tau), ca.sin(math.pi / 2 + tau))
+        M_u = ca.cross(su, F_u)
+        J2 = P["J2"] + m2 * e1 ** 2
+        # rows y, z (u2, u3 forces) and theta2, theta3 (u2, u3 moments)
+        residual = ca.vertcat(F_sum[1] + F_g[1] + F_u[1] - Mt * qdd[0],
+                              F_sum[2] + F_g[2] + F_u[2] - Mt * qdd[1],
+                              M_sum[1] + M_g[1] + M_u[1] - J2 * qdd[2],
+                              M_sum[2] + M_g[2] + M_u[2] - J2 * qdd[3])
+        cabinet = -(F_sum + F_g)
+        if jenkins:
+            s_h = ca.vertcat(*s_h)
+            kd_v, mu_v = ca.repmat(P["kd"], 4, 1), ca.repmat(P["muN"], 4, 1)
+        else:
+            s_h = kd_v = mu_v = ca.SX(0, 1)
+
+        v = self.values
+        dof_scale, force_scale = self._scales(v, jenkins)
+        info = self._info(v, False, damper)
+        info.pop("warning", None)
+        info["dofs_dropped"] = ("gravity off: the axial translation x and the roll theta1 decouple "
+                                "in the small-angle model (unforced, no first-order coupling)")
+        info["dof_motions"] = {"y": "lateral", "z": "bounce", "theta2": "pitch", "theta3": "yaw"}
+        return SymbolicModel(
+            name=self.kind, dofs=self.DOFS, dof_units=self.DOF_UNITS,
+            q=q, qd=qd, qdd=qdd, tau=tau, omega=om, p=p,
+            param_names=names, param_values=values,
+            residual=residual, fh=fh, s_h=s_h, kd=kd_v, muN=mu_v,
+            force_components=("F_x", "F_y", "F_z"), cabinet_force=cabinet,
+            dof_scale=dof_scale[[1, 2, 4, 5]], force_scale=force_scale[[1, 2, 4, 5]], info=info,
+        )

@@ -602,23 +602,10 @@ class DesignProblem:
         """
         p = self.p_of(design)
         hb = self.hb_nlp
-        # harmonic-major layout: the first n_x entries of a richer branch are its lower harmonics
-        xs = fr.x[:, :hb.n_x]
-        if xs.shape[1] < hb.n_x:
-            xs = np.hstack([xs, np.zeros((xs.shape[0], hb.n_x - xs.shape[1]))])
-        om = fr.omega
         X = np.zeros((hb.n_x, len(grid)))
         evals = 0
         for i, w in enumerate(grid):
-            x0 = None
-            for j in range(len(om) - 1):
-                a, b = om[j], om[j + 1]
-                if min(a, b) <= w <= max(a, b) and a != b:
-                    f = (w - a) / (b - a)
-                    x0 = (1 - f) * xs[j] + f * xs[j + 1]
-                    break
-            if x0 is None:
-                x0 = xs[int(np.argmin(np.abs(om - w)))] if len(om) else hb.zero()
+            x0 = _branch_guess(fr, float(w), hb)
             r = solve_fixed(hb, float(w), x0, p)
             evals += r.iterations + 1
             X[:, i] = r.x if r.success else x0
@@ -662,13 +649,19 @@ class DesignProblem:
         self._funcs[key] = f
         return f
 
-    def solve_nlp(self, grid, X0, design0, limits=None, t_scale=None, eps=None) -> dict:
+    def solve_nlp(self, grid, X0, design0, limits=None, t_scale=None, eps=None, warm=None) -> dict:
         """One IPOPT solve on ``grid`` (rad/s) from coefficients ``X0`` and ``design0``.
 
         Parameters
         ----------
         eps : float or None
             Jenkins smoothing (fraction of muN); None: exact element.
+        warm : dict, optional
+            ``sol["warm"]`` of a solve on the same grid (the previous smoothing stage):
+            its primal point and multipliers start this solve with a small barrier
+            parameter. Started from the default barrier (mu = 0.1) IPOPT first pushes the
+            converged point away from its active bounds, which on the 4-DOF 3D model ran
+            into a divergent restoration.
 
         Returns
         -------
@@ -736,6 +729,12 @@ class DesignProblem:
                 "ipopt.print_level": s.print_level, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.hessian_approximation": s.hessian, "ipopt.mu_strategy": "adaptive",
                 "ipopt.acceptable_tol": 1e-6, "ipopt.acceptable_iter": 10}
+        nlbg = sum(len(v) for v in lbg)
+        warm = warm if warm is not None and len(warm["w"]) == nw and len(warm["lam_g"]) == nlbg else None
+        if warm is not None:
+            opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6,
+                         "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_slack_bound_push": 1e-9,
+                         "ipopt.warm_start_mult_bound_push": 1e-9})
         solver = ca.nlpsol("design", "ipopt", nlp, opts)
         # warm start: the surrogate at the start defines t and A
         fs0 = [np.asarray(v) for v in fmap(X0, Om, self.p_of(design0), 0.0 if eps is None else float(eps))]
@@ -747,8 +746,12 @@ class DesignProblem:
             A0 = np.zeros((0, ng))
             t0v = float(np.sqrt(np.max(np.sum(Fh0 ** 2, axis=0))))
         w0 = np.concatenate([self.to_u(design0), [t0v * 1.001], A0.ravel(order="F"), np.asarray(X0).ravel(order="F")])
+        args = {}
+        if warm is not None:
+            w0 = np.array(warm["w"], float)
+            args = {"lam_x0": warm["lam_x"], "lam_g0": warm["lam_g"]}
         t_start = time.perf_counter()
-        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
+        sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg), **args)
         wall = time.perf_counter() - t_start
         st = solver.stats()
         wv = np.asarray(sol["x"]).ravel()
@@ -786,7 +789,8 @@ class DesignProblem:
         return {"design": design, "t": float(tv), "X": Xo, "status": status, "success": bool(st.get("success")),
                 "iterations": int(st.get("iter_count", 0)), "time_s": wall,
                 "evaluations": int(calls) * ng, "active": active, "grid_points": ng,
-                "F_total_grid": Ft, "eps": eps}
+                "F_total_grid": Ft, "eps": eps,
+                "warm": {"w": wv, "lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel()}}
 
 
 def _amp_from(Fs, nc, ng, ns):
@@ -812,6 +816,27 @@ def _interp_columns(grid, X, new):
     """Columns of X (one per speed of the sorted ``grid``) interpolated linearly onto ``new``."""
     g = np.asarray(grid, float)
     return np.vstack([np.interp(new, g, row) for row in np.asarray(X)])
+
+
+def _branch_guess(fr, w: float, hb: HarmonicBalance) -> np.ndarray:
+    """HB coefficients of ``hb`` at speed ``w`` (rad/s) from a branch ``fr``.
+
+    Linear interpolation on the first stretch of the branch that crosses ``w`` (its nearest
+    point if none does); a branch with more harmonics is truncated (harmonic-major layout:
+    its first n_x entries are the lower harmonics), one with fewer padded with zeros.
+    """
+    xs = fr.x[:, :hb.n_x]
+    if xs.shape[1] < hb.n_x:
+        xs = np.hstack([xs, np.zeros((xs.shape[0], hb.n_x - xs.shape[1]))])
+    om = fr.omega
+    if not len(om):
+        return hb.zero()
+    for j in range(len(om) - 1):
+        a, b = om[j], om[j + 1]
+        if min(a, b) <= w <= max(a, b) and a != b:
+            f = (w - a) / (b - a)
+            return (1 - f) * xs[j] + f * xs[j + 1]
+    return xs[int(np.argmin(np.abs(om - w)))].copy()
 
 
 def _unique(g, lo, hi, rel=1e-6):
@@ -1001,7 +1026,8 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
     for level in range(s.max_refinements + 1):
         sol = None
         for eps in (seq if full else seq[-1:]):
-            sol = problem.solve_nlp(grid, X, design, limits, F_ref, eps)
+            # the next smoothing stage on the same grid starts from this one's primal-dual point
+            sol = problem.solve_nlp(grid, X, design, limits, F_ref, eps, warm=sol["warm"] if sol else None)
             nlp_evals += sol["evaluations"]
             solves.append(sol)
             say(f"  IPOPT {sol['status']} ({sol['iterations']} it, {sol['time_s']:.2f} s, {len(grid)} speeds"

@@ -219,3 +219,65 @@ def test_nested_overrides_reach_design_tables():
         parse_design(load_design_config(LIN, ["design.limits.z=0.03"]))
     with pytest.raises(ConfigError, match="is not a table"):
         load_design_config(LIN, ["design.omega_min.x=1"])
+
+
+def test_section_point_stays_on_the_upper_fold_branch():
+    """Duffing at H = 1 against its closed form (thesis eq. 2.10): the largest forcing F whose
+    amplitude stays within A_lim. Inside the fold a fixed-speed point, warm-started on the upper
+    solution, is free to move to the lower one (and claims the largest F); a section point through
+    the upper branch near the peak stays on it, its amplitude the closed form's upper root."""
+    import casadi as ca
+
+    from test_continuation import DUFFING, duffing_h1_amplitudes
+    from wm_casadi import ContinuationSettings, HarmonicBalance, HBSettings, build_model, frequency_response
+    from wm_casadi.continuation import solve_fixed
+    from wm_casadi.design import branch_sections
+
+    _, model = build_model("oscillator", DUFFING)
+    hb = HarmonicBalance(model, HBSettings(harmonics=1, points=16))
+    fr = frequency_response(hb, ContinuationSettings(omega_min=0.1, omega_max=3.0))
+    amp = np.array([np.hypot(*fr.coefficients(i)[0, 1:3]) for i in range(len(fr))])
+    secs, drop, _ = branch_sections(fr, {"amp_q": amp}, count=5, window=0.05)
+    assert secs and all(abs(np.linalg.norm(c.n) - 1.0) < 1e-12 for c in secs)
+    i = int(np.argmax(amp))
+    peak = next(c for c in secs if np.array_equal(c.z[:-1], fr.x[i]))  # the peak point is always one
+    hi_f = max(f.omega for f in fr.folds)
+    assert len(drop) == 1 and drop[0][0] < fr.omega[i] < hi_f < drop[0][1]  # the peak and the fold near it
+
+    iF, A_lim, F_hi = model.param_names.index("F"), 1.5, 0.3
+
+    def solve(omega=None, sec=None):
+        X, w, F = ca.MX.sym("X", hb.n_x), ca.MX.sym("w"), ca.MX.sym("F")
+        p = ca.vertcat(*[F if k == iF else v for k, v in enumerate(model.param_values)])
+        om = omega if sec is None else w * sec.omega_scale
+        xs = X * ca.DM(hb.x_scale)
+        g = [hb.f_residual(X, om, p), xs[1] ** 2 + xs[2] ** 2]
+        lbg, ubg = [0.0] * hb.n_x + [0.0], [0.0] * hb.n_x + [A_lim ** 2]
+        v, lbx, ubx = [X, F], [-np.inf] * hb.n_x + [0.05], [np.inf] * hb.n_x + [F_hi]
+        if sec is None:
+            j = next(j for j in range(len(fr) - 1) if fr.omega[j] <= omega <= fr.omega[j + 1])
+            x0 = list(solve_fixed(hb, omega, fr.x[j]).x) + [DUFFING["F"]]  # the upper solution
+        else:
+            g.append(ca.dot(ca.DM(sec.n), ca.vertcat(X, w) - ca.DM(sec.z)))
+            lbg.append(0.0), ubg.append(0.0)
+            v.insert(1, w)
+            lbx.insert(hb.n_x, 0.0), ubx.insert(hb.n_x, 3.0 / sec.omega_scale)
+            x0 = list(sec.y0) + [DUFFING["F"]]
+        S = ca.nlpsol("s", "ipopt", {"x": ca.vertcat(*v), "f": -F, "g": ca.vertcat(*g)},
+                      {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"})
+        r = S(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        y = np.asarray(r["x"]).ravel()
+        om = omega if sec is None else y[hb.n_x] * sec.omega_scale
+        A = float(np.hypot(*(y[1:3] * hb.x_scale[1:3])))
+        return S.stats()["success"], float(y[-1]), om, A, duffing_h1_amplitudes(om, **{**DUFFING, "F": y[-1]})
+
+    om_f = 0.5 * (fr.omega[i] + hi_f)  # inside the fold, close to its upper end
+    ok, F_fix, _, A_fix, roots = solve(omega=om_f)
+    assert ok and len(roots) == 3 and roots[2] > 3 * roots[0]
+    assert A_fix == pytest.approx(roots[0], rel=1e-6) and F_fix == pytest.approx(F_hi, rel=1e-6)
+
+    ok, F_sec, om_sec, A_sec, roots = solve(sec=peak)
+    assert ok and A_sec == pytest.approx(A_lim, rel=1e-6)
+    assert len(roots) == 3 and roots[2] > 2 * roots[0] and roots[2] > 1.05 * roots[1]  # still in the fold
+    assert A_sec == pytest.approx(roots[2], rel=1e-6)  # on the upper solution
+    assert F_sec < 0.5 * F_fix

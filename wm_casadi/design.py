@@ -34,6 +34,34 @@ the NLP is re-solved, warm-started from the verified branch. Reported numbers
 are always the verified ones, and the verified maxima are searched between the
 continuation's points (:func:`wm_casadi.postprocess.refine_peaks`).
 
+Folds: where the verified branch folds at a peak (stick/slip jumps) a speed has
+several HB solutions and a fixed-speed point, minimising t, is free to sit on the
+lower one; refining the speed grid never closes that gap. Around every verified
+peak of F_total or of a limited displacement on or near a fold,
+:func:`branch_sections` adds section points whose speed is an NLP variable in
+[omega_min, omega_max], each pinned to the branch by the pseudo-arc-length
+condition n_j . ((X_j, Omega_j / omega_scale) - z_j) = 0, z_j a point of the
+verified branch (in the NLP's discretisation and scaling), n_j the branch's unit
+tangent there; they span the stretch around the peak within ``fold_window`` of it,
+on both sides of the turning point, and are warm-started at z_j. The hyperplane
+cuts the branch transversally at z_j, so a local solver stays on the branch near
+z_j, and as the design changes the intersection moves along the branch with it;
+a section point never needs to jump, so it cannot escape to another sheet the way
+a fixed-speed point can. Fixed speeds between the folds near such a peak (widened
+by ``fold_margin``) are dropped: a fixed-speed point there sits on one sheet, and
+once a fold moves past its speed that sheet ends, which stops IPOPT at a spurious
+optimum (measured on opt_2d_friction_gravity: folds of the NLP optimum's branch
+within 1e-4 of grid speeds). Sections are rebuilt from every new verification.
+Limitation: the hyperplanes are fixed during one solve; a friction branch turns
+sharply at its stick/slip kinks and, as the design changes, such a turn slides
+through a section point until the branch is tangent to its hyperplane (measured:
+|n . t| falls from 0.93 to 0.3 within a 0.1 % change of kd and muN). The section point
+then folds with respect to the design and stops IPOPT as well. Both obstructions
+are detected after the solve (a fold of the verified branch on a grid speed, a
+section with |n . t| < 0.25) and treated as not converged: the grid and the
+sections are rebuilt and the NLP re-solved, so convergence may need more
+refinements, and the optimum found is local (the polish and ``--starts`` remain).
+
 Narrow resonances: the undamped natural frequencies of the linearised
 suspension with the Jenkins elements slipping (and stuck) are put on the grid
 (for the start design, the slipping ones for every corner of the design box, and
@@ -141,6 +169,19 @@ class DesignSettings:
         quantises the stick/slip instants) and the NLP grid adds its own ripple, so the NLP
         can stop short of the verified optimum; the polish only keeps a design that verifies
         better and feasible.
+    fold_sections : int
+        Section points (speed free, pinned to the verified branch by a pseudo-arc-length
+        hyperplane; see the module doc) put around every verified peak of F_total or of a
+        limited displacement that lies on or near a fold of the branch, about half on either
+        side of the peak in arc length (0: none; fixed speeds only).
+    fold_window : float
+        The sections of a peak span the stretch of branch around it where its column stays
+        within this fraction of the peak value.
+    fold_margin : float
+        Fixed speeds are dropped from the speed interval spanned by the folds near a folded
+        peak, widened by this relative margin: a fixed-speed point there sits on one sheet
+        of the fold, and when the fold moves past its speed that sheet ends, which stops
+        the NLP at a spurious optimum (see the module doc).
     verify_tol : float
         Relative excess of the verified max F_total over the NLP's value that triggers a refinement.
     feasibility_tol : float
@@ -190,6 +231,9 @@ class DesignSettings:
     exact_final: bool = True
     refine_peaks: bool = True
     polish: int = 0
+    fold_sections: int = 9
+    fold_window: float = 0.05
+    fold_margin: float = 0.01
     verify_tol: float = 0.005
     feasibility_tol: float = 1e-3
     max_refinements: int = 4
@@ -212,7 +256,8 @@ _SCALARS = {
     "omega_min": float, "omega_max": float, "grid_points": int, "peak_points": int, "peak_width": float,
     "resonance_width": float, "surrogate": str, "surrogate_points": int, "exact_final": bool,
     "nlp_harmonics": int, "nlp_points": int,
-    "refine_peaks": bool, "polish": int, "verify_tol": float,
+    "refine_peaks": bool, "polish": int, "fold_sections": int, "fold_window": float,
+    "fold_margin": float, "verify_tol": float,
     "feasibility_tol": float, "max_refinements": int, "verify_max_points": int, "max_iter": int, "tol": float, "hessian": str,
     "print_level": int, "seed": int, "baseline_maxiter": int, "baseline_popsize": int,
     "baseline_max_points": int,
@@ -324,7 +369,7 @@ def _check_settings(s: DesignSettings, model) -> None:
         if getattr(s, key) < lo:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= {lo}")
     for key in ("max_refinements", "print_level", "seed", "baseline_max_points", "polish", "nlp_harmonics",
-                "nlp_points"):
+                "nlp_points", "fold_sections"):
         if getattr(s, key) < 0:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= 0")
     if s.surrogate_points and s.surrogate_points < 8:
@@ -332,6 +377,10 @@ def _check_settings(s: DesignSettings, model) -> None:
     for key in ("peak_width", "verify_tol", "feasibility_tol", "tol"):
         if getattr(s, key) <= 0:
             raise ConfigError(f"design.{key} = {getattr(s, key):g}: must be > 0")
+    if not 0 < s.fold_window < 1:
+        raise ConfigError(f"design.fold_window = {s.fold_window:g}: must be in (0, 1)")
+    if not 0 <= s.fold_margin < 0.5:
+        raise ConfigError(f"design.fold_margin = {s.fold_margin:g}: must be in [0, 0.5)")
     if not 0 <= s.resonance_width < 0.5:
         raise ConfigError(f"design.resonance_width = {s.resonance_width:g}: must be in [0, 0.5)")
     if s.surrogate not in ("harmonic", "samples"):
@@ -595,6 +644,20 @@ class DesignProblem:
         g += [r.omega for r in ver.refined_peaks]
         return _unique(g, s.omega_min, s.omega_max)
 
+    def sections(self, ver: Verification, limits: dict | None = None) -> tuple:
+        """Section points (:class:`Section`) at the folded peaks of a verification in the NLP's HB.
+
+        Returns (sections, speed intervals in rad/s where fixed speeds are dropped,
+        evaluations); see :func:`branch_sections`.
+        """
+        s = self.settings
+        fr = ver.response
+        if not s.fold_sections or fr is None or fr.hb is not self.hb_nlp or ver.table is None:
+            return [], [], 0
+        limits = s.limits if limits is None else limits
+        cols = {c: ver.table[c] for c in ["F_total"] + [f"max_{d}" for d in limits]}
+        return branch_sections(fr, cols, s.fold_sections, s.fold_window, s.fold_margin)
+
     def warm_start(self, fr, grid, design) -> tuple:
         """HB coefficients on the grid from a branch (interpolated, then Newton-polished).
 
@@ -662,40 +725,59 @@ class DesignProblem:
         self._funcs[key] = f
         return f
 
-    def solve_nlp(self, grid, X0, design0, limits=None, t_scale=None, eps=None) -> dict:
+    def solve_nlp(self, grid, X0, design0, limits=None, t_scale=None, eps=None, sections=()) -> dict:
         """One IPOPT solve on ``grid`` (rad/s) from coefficients ``X0`` and ``design0``.
 
         Parameters
         ----------
         eps : float or None
             Jenkins smoothing (fraction of muN); None: exact element.
+        sections : list of Section
+            Points whose speed is an NLP variable in [omega_min, omega_max], each held on
+            its section hyperplane and warm-started from its ``y0``.
 
         Returns
         -------
-        dict with design, t (N), X, status, success, iterations, time, evaluations, active.
+        dict with design, t (N), X (fixed speeds), sections (warm starts updated to the
+        solution), status, success, iterations, time, evaluations, active.
         """
         s = self.settings
         limits = s.limits if limits is None else limits
         hb, m = self.hb_nlp, self.model
-        ng = len(grid)
+        sections = list(sections)
+        ng, ns = len(grid), len(sections)
+        npt = ng + ns
         nx, nf, nc = hb.n_x, len(self.free), m.n_force
         F_ref = float(t_scale or 1.0)
         smooth = eps is not None and m.n_hyst > 0
+        e = 0.0 if eps is None else float(eps)
         fp = self.point_function(smooth)
+        # one map over the fixed speeds (Omega a constant) and one over the sections (Omega a variable)
         fmap = fp.map(ng, "serial")
+        smap = fp.map(ns, "serial") if ns else None
+        oscale = np.array([c.omega_scale for c in sections])
+        Om = ca.DM(np.asarray(grid, float)).T
+
+        def points(Xf, Xs, Ws, pp):
+            out = fmap(Xf, Om, pp, e)
+            if not ns:
+                return out
+            return [ca.horzcat(a, b) for a, b in zip(out, smap(Xs, Ws * ca.DM(oscale).T, pp, e))]
+
         u = ca.MX.sym("u", nf)
         t = ca.MX.sym("t")
         X = ca.MX.sym("X", nx, ng)
+        Xs = ca.MX.sym("Xs", nx, ns)
+        Ws = ca.MX.sym("Ws", 1, ns)  # section speeds, in units of omega_scale
         samples = s.surrogate == "samples"
-        A = ca.MX.sym("A", nc, ng) if samples else ca.MX(0, ng)
+        A = ca.MX.sym("A", nc, npt) if samples else ca.MX(0, npt)
         Sel = np.zeros((hb.n_p, nf))
         for j, i in enumerate(self.idx):
             Sel[i, j] = 1.0
         base = np.array(self.model.param_values, float)
         base[self.idx] = 0.0
         p = ca.DM(base) + ca.mtimes(ca.DM(Sel), ca.DM(self.lo) + ca.DM(self.hi - self.lo) * u)
-        Om = ca.DM(np.asarray(grid, float)).T
-        R, Q, Fs = fmap(X, Om, p, 0.0 if eps is None else float(eps))
+        R, Q, Fs = points(X, Xs, Ws, p)
         g, lbg, ubg, kinds = [], [], [], []
 
         def add(expr, lb, ub, kind):
@@ -707,30 +789,37 @@ class DesignProblem:
             kinds.append((kind, n))
 
         add(R, 0.0, 0.0, "hb")
+        if ns:
+            Nrm = ca.DM(np.array([c.n for c in sections]).T)  # (n_x + 1) x ns
+            Z = ca.DM(np.array([c.z for c in sections]).T)
+            add(ca.sum1(Nrm * (ca.vertcat(Xs, Ws) - Z)), 0.0, 0.0, "section")
         nl = len(limits)
         if nl:
             # sampled max underestimates a harmonic of order H by up to 1 - cos(pi H / n_s): tighten by it
             shrink = math.cos(math.pi * hb.H / self.n_s)
             lim = np.array([limits[d] for d in limits]) * shrink
-            Qr = ca.reshape(Q, nl, self.n_s * ng)
-            scaled = Qr / ca.repmat(ca.DM(lim), 1, self.n_s * ng)
+            Qr = ca.reshape(Q, nl, self.n_s * npt)
+            scaled = Qr / ca.repmat(ca.DM(lim), 1, self.n_s * npt)
             add(scaled, -1.0, 1.0, "limit")
         if samples:
-            Fr = ca.reshape(Fs, nc, self.n_s * ng) / F_ref
+            Fr = ca.reshape(Fs, nc, self.n_s * npt) / F_ref
             Arep = ca.kron(A, ca.DM.ones(1, self.n_s))
             add(Arep - Fr, 0.0, np.inf, "amp")
             add(Arep + Fr, 0.0, np.inf, "amp")
             tot = ca.sum1(A ** 2)
         else:
-            Fh = ca.reshape(Fs, nc * 2, ng) / F_ref
+            Fh = ca.reshape(Fs, nc * 2, npt) / F_ref
             tot = ca.sum1(Fh ** 2)
         add(t ** 2 - tot, 0.0, np.inf, "objective")
-        w = ca.vertcat(u, t, ca.vec(A), ca.vec(X))
+        w = ca.vertcat(u, t, ca.vec(A), ca.vec(X), ca.vec(Xs), ca.vec(Ws))
         nw = w.numel()
         lbw = np.full(nw, -np.inf)
         ubw = np.full(nw, np.inf)
         lbw[:nf], ubw[:nf] = 0.0, 1.0
         lbw[nf] = 0.0
+        if ns:
+            lbw[nw - ns:] = s.omega_min / oscale
+            ubw[nw - ns:] = s.omega_max / oscale
         nlp = {"x": w, "f": t, "g": ca.vertcat(*g)}
         opts = {"ipopt.linear_solver": "mumps", "ipopt.tol": s.tol, "ipopt.max_iter": s.max_iter,
                 "ipopt.print_level": s.print_level, "print_time": False, "ipopt.sb": "yes",
@@ -738,15 +827,17 @@ class DesignProblem:
                 "ipopt.acceptable_tol": 1e-6, "ipopt.acceptable_iter": 10}
         solver = ca.nlpsol("design", "ipopt", nlp, opts)
         # warm start: the surrogate at the start defines t and A
-        fs0 = [np.asarray(v) for v in fmap(X0, Om, self.p_of(design0), 0.0 if eps is None else float(eps))]
+        Ys0 = np.array([c.y0 for c in sections]).T.reshape(nx + 1, ns)
+        fs0 = [np.asarray(v) for v in points(X0, Ys0[:nx], Ys0[nx:], self.p_of(design0))]
         if samples:
-            A0 = _amp_from(fs0[2], nc, ng, self.n_s) / F_ref
+            A0 = _amp_from(fs0[2], nc, npt, self.n_s) / F_ref
             t0v = float(np.sqrt(np.max(np.sum(A0 ** 2, axis=0))))
         else:
-            Fh0 = fs0[2].reshape(nc * 2, ng, order="F") / F_ref
-            A0 = np.zeros((0, ng))
+            Fh0 = fs0[2].reshape(nc * 2, npt, order="F") / F_ref
+            A0 = np.zeros((0, npt))
             t0v = float(np.sqrt(np.max(np.sum(Fh0 ** 2, axis=0))))
-        w0 = np.concatenate([self.to_u(design0), [t0v * 1.001], A0.ravel(order="F"), np.asarray(X0).ravel(order="F")])
+        w0 = np.concatenate([self.to_u(design0), [t0v * 1.001], A0.ravel(order="F"),
+                             np.asarray(X0).ravel(order="F"), Ys0[:nx].ravel(order="F"), Ys0[nx]])
         t_start = time.perf_counter()
         sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
         wall = time.perf_counter() - t_start
@@ -755,6 +846,12 @@ class DesignProblem:
         gv = np.asarray(sol["g"]).ravel()
         design = self.from_u(wv[:nf])
         calls = sum(int(st.get(k, 0) or 0) for k in ("n_call_nlp_g", "n_call_nlp_jac_g", "n_call_nlp_hess_l"))
+        na = int(A.numel())
+        Xo = wv[nf + 1 + na:nf + 1 + na + nx * ng].reshape(nx, ng, order="F")
+        Xso = wv[nf + 1 + na + nx * ng:nw - ns].reshape(nx, ns, order="F")
+        Wso = wv[nw - ns:]
+        sections = [dataclasses.replace(c, y0=np.append(Xso[:, j], Wso[j])) for j, c in enumerate(sections)]
+        omegas = np.concatenate([np.asarray(grid, float), Wso * oscale])
         # which constraints are active at the solution
         active = []
         for j, n in enumerate(self.free):
@@ -762,31 +859,31 @@ class DesignProblem:
                 active.append(f"{n} at lower bound {self.lo[j]:g}")
             elif wv[j] >= 1 - 1e-6:
                 active.append(f"{n} at upper bound {self.hi[j]:g}")
+
+        def where(k):
+            return f"{omegas[k] * RPM:.1f} rpm" + (" (section)" if k >= ng else "")
+
         off = 0
         for kind, n in kinds:
             if kind == "limit":
-                vals = np.abs(gv[off:off + n]).reshape(nl, self.n_s * ng, order="F")
+                vals = np.abs(gv[off:off + n]).reshape(nl, self.n_s * npt, order="F")
                 for r, d in enumerate(limits):
                     if vals[r].max() >= 1 - 1e-4:
-                        k = int(np.argmax(vals[r])) // self.n_s
-                        active.append(f"|{d}| <= {limits[d]:g} at {grid[k] * RPM:.1f} rpm")
+                        active.append(f"|{d}| <= {limits[d]:g} at {where(int(np.argmax(vals[r])) // self.n_s)}")
             off += n
         tv = wv[nf] * F_ref
-        Xo = wv[nf + 1 + A.numel():].reshape(nx, ng, order="F")
         # speeds where the epigraph is active (the peaks the design balances)
         if samples:
-            Ao = wv[nf + 1:nf + 1 + A.numel()].reshape(nc, ng, order="F")
-            Ft = np.sqrt(np.sum(Ao ** 2, axis=0)) * F_ref
+            Ft = np.sqrt(np.sum(wv[nf + 1:nf + 1 + na].reshape(nc, npt, order="F") ** 2, axis=0)) * F_ref
         else:
-            Fh = np.asarray(fmap(Xo, Om, self.p_of(design), 0.0 if eps is None else float(eps))[2])
-            Ft = np.sqrt(np.sum(Fh.reshape(nc * 2, ng, order="F") ** 2, axis=0))
-        peaks = [float(grid[k] * RPM) for k in np.where(Ft >= tv * (1 - 1e-4))[0]]
-        active += [f"F_total = max at {r:.1f} rpm" for r in peaks]
+            Fh = np.asarray(points(Xo, Xso, Wso[None, :], self.p_of(design))[2])
+            Ft = np.sqrt(np.sum(Fh.reshape(nc * 2, npt, order="F") ** 2, axis=0))
+        active += [f"F_total = max at {where(k)}" for k in np.where(Ft >= tv * (1 - 1e-4))[0]]
         status = st.get("return_status", "unknown")
-        return {"design": design, "t": float(tv), "X": Xo, "status": status, "success": bool(st.get("success")),
-                "iterations": int(st.get("iter_count", 0)), "time_s": wall,
-                "evaluations": int(calls) * ng, "active": active, "grid_points": ng,
-                "F_total_grid": Ft, "eps": eps}
+        return {"design": design, "t": float(tv), "X": Xo, "sections": sections, "status": status,
+                "success": bool(st.get("success")), "iterations": int(st.get("iter_count", 0)), "time_s": wall,
+                "evaluations": int(calls) * npt, "active": active, "grid_points": ng, "section_points": ns,
+                "F_total_grid": Ft, "omega_points": omegas, "eps": eps}
 
 
 def _amp_from(Fs, nc, ng, ns):
@@ -796,16 +893,176 @@ def _amp_from(Fs, nc, ng, ns):
     return np.max(np.abs(F), axis=2)
 
 
+@dataclass
+class Section:
+    """An NLP point whose speed is free, pinned to a verified branch by a pseudo-arc-length section.
+
+    The point y = (X, w), w = Omega / omega_scale (the continuation's scaled coordinates,
+    X the scaled coefficients of the NLP's HB), satisfies n . (y - z) = 0: the hyperplane
+    through the branch point z normal to the branch's unit tangent n there.
+
+    Attributes
+    ----------
+    z : np.ndarray
+        Branch point (X, w), length n_x + 1.
+    n : np.ndarray
+        Unit tangent of the branch at z, same coordinates.
+    omega_scale : float
+        rad/s per unit of w.
+    column : str
+        Output column whose peak it resolves (``F_total`` or ``max_<dof>``).
+    y0 : np.ndarray
+        Warm start (X, w): z, or the last NLP solution on this section.
+    """
+
+    z: np.ndarray
+    n: np.ndarray
+    omega_scale: float
+    column: str
+    y0: np.ndarray
+
+    @property
+    def omega(self) -> float:
+        """Speed of the warm start, rad/s."""
+        return float(self.y0[-1] * self.omega_scale)
+
+
+def _folds_near(fr, omega: float, width: float = 0.05) -> list:
+    """Folds of the branch ``fr`` within relative speed ``width`` of ``omega`` (rad/s)."""
+    return [f for f in (fr.folds or ()) if abs(f.omega / omega - 1.0) <= width]
+
+
+def branch_sections(fr, columns: dict, count: int, window: float, margin: float = 0.01,
+                    width: float = 0.05) -> tuple:
+    """Sections around the peaks of ``columns`` that lie on or near a fold of the branch ``fr``.
+
+    Parameters
+    ----------
+    fr : FrequencyResponse
+        The verified branch, in the NLP's HB discretisation.
+    columns : dict
+        Column name -> values along the branch (one per point of ``fr``), e.g. ``F_total``.
+    count : int
+        Sections per peak: the peak point and count // 2 on either side, evenly spaced in
+        arc length over the stretch where the column stays >= (1 - window) x the peak.
+    window : float
+        Relative drop from the peak value that bounds the stretch.
+    margin : float
+        Relative widening of the multi-valued speed interval returned for each peak.
+    width : float
+        A peak is folded when the branch runs backwards there (dOmega/ds <= 0) or a fold
+        lies within this relative speed of it.
+
+    Returns
+    -------
+    (list of Section, list of (float, float), int)
+        The sections (one per branch point, shared by columns); for each folded peak the
+        speed interval (rad/s) spanned by the folds near it, widened by ``margin`` on both
+        sides, where fixed speeds are to be dropped (they would block the NLP, see the
+        module doc); the HB Jacobian evaluations spent on the tangents.
+    """
+    if count <= 0 or len(fr) < 3:
+        return [], [], 0
+    oscale = fr.settings.omega_scale or (fr.settings.omega_max - fr.settings.omega_min)
+    Y = np.hstack([fr.x, fr.omega[:, None] / oscale])
+    seg = fr.segment if fr.segment is not None and len(fr.segment) == len(fr) else np.zeros(len(fr), int)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(Y, axis=0), axis=1))])
+    chosen = {}
+    drop = []
+    for col, v in columns.items():
+        v = np.asarray(v, float)
+        top = float(np.nanmax(v))
+        peaks = [i for i in range(1, len(v) - 1) if v[i] >= v[i - 1] and v[i] > v[i + 1] and v[i] >= 0.5 * top]
+        for i in sorted(peaks, key=lambda i: -v[i])[:3]:
+            if fr.tangent_omega[i] > 0 and not _folds_near(fr, fr.omega[i], width):
+                continue  # one solution at this speed: a fixed-speed point sees the peak
+            floor = (1.0 - window) * v[i]
+            a = b = i
+            while a > 0 and seg[a - 1] == seg[i] and v[a - 1] >= floor:
+                a -= 1
+            while b < len(v) - 1 and seg[b + 1] == seg[i] and v[b + 1] >= floor:
+                b += 1
+            m = count // 2
+            targets = np.concatenate([np.linspace(s[a], s[i], m + 1)[:-1], [s[i]],
+                                      np.linspace(s[i], s[b], m + 1)[1:]])
+            for st in targets:
+                j = a + int(np.argmin(np.abs(s[a:b + 1] - st)))
+                chosen.setdefault(j, col)
+            # the multi-valued speeds: between the folds near the peak
+            near = [f.omega for f in _folds_near(fr, fr.omega[i], width)
+                    if seg[min(f.index, len(fr) - 1)] == seg[i]]
+            om = near + [float(fr.omega[i])] if near else list(fr.omega[a:b + 1])
+            drop.append((min(om) * (1.0 - margin), max(om) * (1.0 + margin)))
+    out = []
+    for j in sorted(chosen):
+        # the continuation's tangent: null vector of [dR/dX, dR/dw], oriented along the branch
+        lo, hi = max(j - 1, 0), min(j + 1, len(fr) - 1)
+        sec = Y[hi] - Y[lo]
+        sec /= max(np.linalg.norm(sec), 1e-300)
+        _, Jx, Jo = fr.hb.jacobian(fr.x[j], fr.omega[j], fr.p)
+        A = np.vstack([np.hstack([Jx, (Jo * oscale)[:, None]]), sec[None, :]])
+        try:
+            t = np.linalg.solve(A, np.append(np.zeros(fr.hb.n_x), 1.0))
+        except np.linalg.LinAlgError:
+            t = sec  # a corner of the piecewise-smooth branch: the secant is the tangent there
+        if not np.all(np.isfinite(t)) or np.linalg.norm(t) == 0:
+            t = sec
+        t = t / np.linalg.norm(t)
+        if t @ sec < 0:
+            t = -t
+        out.append(Section(Y[j].copy(), t, float(oscale), chosen[j], Y[j].copy()))
+    return out, drop, len(out)
+
+
 def _fold_note(ver: Verification, width: float = 0.05) -> str:
     """Why a refined grid may not close the gap: the response folds near its verified peak."""
     fr = ver.response
     if fr is None or not fr.folds or not math.isfinite(ver.max_total_force_rpm):
         return ""
-    near = [f for f in fr.folds if abs(f.rpm / ver.max_total_force_rpm - 1.0) <= width]
+    near = _folds_near(fr, ver.max_total_force_rpm / RPM, width)
     if not near:
         return ""
-    return (f" (the verified response folds near its peak, e.g. at {near[0].rpm:.1f} rpm: there are two "
-            "solutions at those speeds and the NLP may sit on the lower one)")
+    return (f" (the verified response folds near its peak, e.g. at {near[0].rpm:.1f} rpm: there are several "
+            "solutions at those speeds; fold sections (fold_sections) pin NLP points to the branch there, "
+            "but a section or a fixed speed meeting a fold can stop the NLP short of the optimum)")
+
+
+def _fold_stops(grid, fr, rel: float = 1e-3) -> list:
+    """Fixed speeds of ``grid`` (rad/s) within ``rel`` of a fold of the branch ``fr``.
+
+    A fixed-speed point on a sheet of a fold cannot follow the design once the fold
+    passes its speed (the sheet ends there): an NLP optimum with a fold on a grid speed
+    may be that obstruction rather than a minimum.
+    """
+    folds = np.array([f.omega for f in (fr.folds if fr is not None else ())])
+    if not len(folds):
+        return []
+    return [float(w) for w in grid if np.min(np.abs(folds / w - 1.0)) <= rel]
+
+
+def _section_stops(hb, sections, p, cos_min: float = 0.25) -> list:
+    """Speeds (rad/s) of the NLP's section points where the branch is nearly tangent to the section.
+
+    There the section point folds with respect to the design (it cannot follow a further
+    change), so the NLP may have stopped on that obstruction rather than at a minimum.
+    """
+    out = []
+    for c in sections:
+        x, w = c.y0[:-1], c.y0[-1]
+        _, Jx, Jo = hb.jacobian(x, w * c.omega_scale, p)
+        t = np.linalg.svd(np.hstack([Jx, (Jo * c.omega_scale)[:, None]]))[2][-1]
+        if abs(float(c.n @ t)) < cos_min:
+            out.append(float(w * c.omega_scale))
+    return out
+
+
+def _outside(grid, intervals):
+    """The speeds of ``grid`` outside every (lo, hi) of ``intervals`` (rad/s)."""
+    g = np.asarray(grid, float)
+    keep = np.ones(len(g), bool)
+    for lo, hi in intervals:
+        keep &= (g < lo) | (g > hi)
+    return g[keep]
 
 
 def _interp_columns(grid, X, new):
@@ -905,8 +1162,8 @@ class DesignResult:
             "ipopt": {"status": last.get("status", "not run"),
                       "iterations": sum(s["iterations"] for s in self.solves),
                       "time_s": sum(s["time_s"] for s in self.solves), "solves": len(self.solves)},
-            "solves": [{k: s[k] for k in ("status", "iterations", "time_s", "grid_points", "eps", "t",
-                                          "evaluations")} for s in self.solves],
+            "solves": [{k: s[k] for k in ("status", "iterations", "time_s", "grid_points", "section_points", "eps",
+                                          "t", "evaluations")} for s in self.solves],
             "model_evaluations": dict(self.evaluations),
             "wall_time_s": self.wall_time,
             "start": self.start.summary(self.limits),
@@ -990,6 +1247,9 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
     # to fewer harmonics is not a solution of the poorer one)
     ver0_g = ver0 if problem.hb_nlp is problem.hb else problem.verify(design, limits, hb=problem.hb_nlp)
     grid = problem.initial_grid(ver0_g)
+    secs, drop, e = problem.sections(ver0_g, limits)
+    ws_evals += e
+    grid = _outside(grid, drop)
     X, e = problem.warm_start(ver0_g.response, grid, design)
     ws_evals += e
     hyst = problem.model.n_hyst > 0
@@ -1001,20 +1261,23 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
     for level in range(s.max_refinements + 1):
         sol = None
         for eps in (seq if full else seq[-1:]):
-            sol = problem.solve_nlp(grid, X, design, limits, F_ref, eps)
+            sol = problem.solve_nlp(grid, X, design, limits, F_ref, eps, secs)
             nlp_evals += sol["evaluations"]
             solves.append(sol)
             say(f"  IPOPT {sol['status']} ({sol['iterations']} it, {sol['time_s']:.2f} s, {len(grid)} speeds"
-                f"{'' if eps is None else f', eps {eps:g}'}): {_fmt(sol['design'])} t = {sol['t']:.6g} N")
+                f"{f' + {len(secs)} fold sections' if secs else ''}{'' if eps is None else f', eps {eps:g}'}): "
+                f"{_fmt(sol['design'])} t = {sol['t']:.6g} N")
             if sol["status"] in ("Infeasible_Problem_Detected", "Restoration_Failed", "Invalid_Number_Detected"):
                 break
-            X, design = sol["X"], sol["design"]
+            X, design, secs = sol["X"], sol["design"], sol["sections"]
         miss = problem.missing_resonances(grid, sol["design"]) if sol["success"] else []
+        miss = list(_outside(miss, drop))  # inside a fold the sections stand for the fixed speeds
         if miss and level < s.max_refinements:
             # the NLP moved a (narrow, possibly unbounded) resonance off the grid: put it on and re-solve
             say("  natural frequencies of the NLP design off the grid: "
                 + ", ".join(f"{w:.4g}" for w in miss) + " rad/s; re-solving with them")
-            new = _unique(list(grid) + problem.resonance_speeds([sol["design"]]), s.omega_min, s.omega_max)
+            new = _outside(_unique(list(grid) + problem.resonance_speeds([sol["design"]]), s.omega_min,
+                                   s.omega_max), drop)
             X, grid = _interp_columns(grid, sol["X"], new), new
             design = sol["design"]
             full = False
@@ -1042,12 +1305,23 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                                      f"({top:.5g} rad/s): " + ver.message + "; best verified design written")
             grid = _unique(list(grid) + list(top * (1 + np.linspace(-0.01, 0.01, s.peak_points))),
                            s.omega_min, s.omega_max)
-            X, e = problem.warm_start(ver0_g.response, grid, ver0.design)
-            ws_evals += e
+            secs, drop, e = problem.sections(ver0_g, limits)
+            grid = _outside(grid, drop)
+            X, e2 = problem.warm_start(ver0_g.response, grid, ver0.design)
+            ws_evals += e + e2
             design = dict(ver0.design)
             full = True
             continue
-        if gap <= s.verify_tol and ver_g.violation(limits) <= s.feasibility_tol:
+        stops = _fold_stops(grid, ver_g.response)
+        if stops:
+            say("  a fold of the verified branch sits on the fixed speed(s) "
+                + ", ".join(f"{w * RPM:.2f}" for w in stops) + " rpm: the NLP may be stopped there")
+        tangent = _section_stops(problem.hb_nlp, sol["sections"], problem.p_of(sol["design"]))
+        if tangent:
+            say("  the branch is tangent to the section(s) at " + ", ".join(f"{w * RPM:.2f}" for w in tangent)
+                + " rpm: the NLP may be stopped there")
+            stops = stops + tangent
+        if gap <= s.verify_tol and ver_g.violation(limits) <= s.feasibility_tol and not stops:
             msg.append(f"converged after {level} refinement(s): verified peak within "
                        f"{100 * max(gap, 0):.3f} % of the NLP's")
             best = _best(cands, limits)
@@ -1055,10 +1329,13 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
             if not ok:
                 msg.append("but the verified design is infeasible: " + best.message)
             return result(ok, "; ".join(msg))
-        grid = problem.refine(grid, ver_g, level + 1)
+        # the branch has moved with the design: new sections through its points
+        secs, drop, e = problem.sections(ver_g, limits)
+        grid = _outside(problem.refine(grid, ver_g, level + 1), drop + [(w * (1 - 1e-3), w * (1 + 1e-3))
+                                                                         for w in stops])
         full = False
-        X, e = problem.warm_start(ver_g.response, grid, sol["design"])
-        ws_evals += e
+        X, e2 = problem.warm_start(ver_g.response, grid, sol["design"])
+        ws_evals += e + e2
         design = sol["design"]
     if not cands[-1].complete:
         return result(False, "the verified branch of the last NLP optimum is incomplete: " + cands[-1].message)

@@ -29,13 +29,36 @@ from wm_casadi.design import DesignProblem, baseline, load_design_config, optimi
 DEFAULT = ["configs/opt_2d_linear_viscous.toml", "configs/opt_2d_friction.toml"]
 
 
-def bench(path: str, de_maxiter: int, target_rel: float) -> dict:
+def perturbations(prob: DesignProblem, design: dict, step: float) -> dict:
+    """KKT sanity of a verified optimum: verify it moved by +-step (fraction of its box) per parameter.
+
+    Moves that leave the box are skipped (a parameter at its bound is moved inward only).
+    Returns the best perturbed design, its verified max F_total and how many moves were verified.
+    """
+    u0 = prob.to_u(design)
+    best, n = None, 0
+    for i in range(len(u0)):
+        for sgn in (-1.0, 1.0):
+            u = u0.copy()
+            u[i] += sgn * step
+            if not 0.0 <= u[i] <= 1.0:
+                continue
+            v = prob.verify(prob.from_u(u))
+            n += 1
+            if v.feasible and (best is None or v.max_total_force_N < best.max_total_force_N):
+                best = v
+    return {"step": step, "moves": n, "best_design": None if best is None else best.design,
+            "best_max_total_force_N": None if best is None else best.max_total_force_N}
+
+
+def bench(path: str, de_maxiter: int, target_rel: float, kkt_step: float = 0.0) -> dict:
     cfg = load_design_config(ROOT / path)
     prob = DesignProblem(cfg)
     t = time.perf_counter()
     r = optimize(prob)
     t_ip = time.perf_counter() - t
     th = prob.verify(prob.settings.thesis) if prob.settings.thesis else None
+    kkt = perturbations(prob, r.design, kkt_step) if kkt_step > 0 else None
     prob2 = DesignProblem(cfg)
     # DE until its best (penalised) objective is within target_rel of IPOPT's verified optimum
     target = r.verified.max_total_force_N * (1 + target_rel) if r.verified.feasible else None
@@ -49,6 +72,7 @@ def bench(path: str, de_maxiter: int, target_rel: float) -> dict:
                   "solves": len(r.solves)},
         "thesis": None if th is None else {"design": th.design, "max_total_force_N": th.max_total_force_N,
                                             "rpm": th.max_total_force_rpm, "feasible": th.feasible},
+        "kkt": kkt,
         "de": {"design": b.design, "max_total_force_N": b.verified.max_total_force_N,
                "feasible": b.verified.feasible, "wall_time_s": b.wall_time, "model_evaluations": b.evaluations,
                "continuations": b.continuations, "message": b.message, "target_N": target,
@@ -70,6 +94,11 @@ def table(rows) -> str:
         if r["thesis"]:
             t = r["thesis"]
             lines.append(f"| | thesis design | {f(t['design'])} | {t['max_total_force_N']:.2f} | {t['feasible']} | | |")
+        k = r.get("kkt")
+        if k and k["best_max_total_force_N"] is not None:
+            lines.append(f"| | best of {k['moves']} moves of +-{100 * k['step']:g} % of the box (KKT sanity) | "
+                         f"{f(k['best_design'])} | {k['best_max_total_force_N']:.2f} "
+                         f"({100 * (k['best_max_total_force_N'] / i['max_total_force_N'] - 1):+.2f} %) | yes | | |")
         hit = d.get("target_reached")
         if hit:
             lines.append(f"| | DE at {d['target_N']:.2f} N (first generation within target) | | | | "
@@ -90,10 +119,12 @@ def main():
     ap.add_argument("--de-maxiter", type=int, default=40, help="DE generations at most")
     ap.add_argument("--target", type=float, default=0.005,
                     help="DE stops within this relative excess over IPOPT's verified optimum")
+    ap.add_argument("--kkt", type=float, default=0.0,
+                    help="also verify the optimum moved by +-this fraction of the box per parameter")
     a = ap.parse_args()
     rows = []
     for c in a.configs:
-        rows.append(bench(c, a.de_maxiter, a.target))
+        rows.append(bench(c, a.de_maxiter, a.target, a.kkt))
         print(json.dumps(rows[-1], indent=1, default=str), file=sys.stderr)
         if a.json:
             Path(a.json).write_text(json.dumps(rows, indent=1, default=str))

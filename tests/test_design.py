@@ -281,3 +281,26 @@ def test_section_point_stays_on_the_upper_fold_branch():
     assert len(roots) == 3 and roots[2] > 2 * roots[0] and roots[2] > 1.05 * roots[1]  # still in the fold
     assert A_sec == pytest.approx(roots[2], rel=1e-6)  # on the upper solution
     assert F_sec < 0.5 * F_fix
+
+
+def test_warm_started_stage_restarts_at_the_previous_primal_dual_point():
+    """A later smoothing stage on the same grid starts from the previous solve's primal-dual point.
+
+    Solving the same NLP again from its own solution: warm-started it stops at once with the
+    same t; from the same primal point with the default barrier it takes more iterations.
+    """
+    prob = DesignProblem(load_design_config(LIN))
+    ver = prob.verify(prob.settings.start)
+    grid = prob.initial_grid(ver)
+    X, _ = prob.warm_start(ver.response, grid, ver.design)
+    F = ver.max_total_force_N
+    a = prob.solve_nlp(grid, X, ver.design, t_scale=F)
+    warm = prob.solve_nlp(grid, a["X"], a["design"], t_scale=F, warm=a["warm"])
+    cold = prob.solve_nlp(grid, a["X"], a["design"], t_scale=F)
+    assert a["success"] and warm["success"] and cold["success"]
+    assert a["iterations"] > 5
+    assert warm["iterations"] <= 3 < cold["iterations"]
+    assert abs(warm["t"] - a["t"]) < 1e-6 * a["t"]
+    # a warm start from a different grid (its sizes do not match) is ignored, not misused
+    other = prob.solve_nlp(grid[:-1], a["X"][:, :-1], a["design"], t_scale=F, warm=a["warm"])
+    assert other["success"] and other["iterations"] > 3

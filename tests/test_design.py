@@ -304,3 +304,38 @@ def test_warm_started_stage_restarts_at_the_previous_primal_dual_point():
     # a warm start from a different grid (its sizes do not match) is ignored, not misused
     other = prob.solve_nlp(grid[:-1], a["X"][:, :-1], a["design"], t_scale=F, warm=a["warm"])
     assert other["success"] and other["iterations"] > 3
+
+
+@pytest.fixture(scope="module")
+def friction_result():
+    prob = DesignProblem(load_design_config(ROOT / "configs" / "opt_2d_friction.toml"))
+    return prob, optimize(prob)
+
+
+def test_friction_optimum_beats_thesis_design_and_is_locally_optimal(friction_result):
+    """2D dry friction (thesis 5.1, linearised model): verified optimum against the thesis design.
+
+    The thesis design is evaluated in the same model by the same exact-element continuation; moves
+    of 1 % and 3 % of the box along every free parameter (inward at a bound) must not improve the
+    verified objective of the reported design (the exact friction objective is rippled, so this is
+    the KKT sanity the optimum can claim).
+    """
+    prob, r = friction_result
+    assert r.success and r.verified.feasible and r.verified.complete
+    thesis = prob.verify(prob.settings.thesis)
+    assert thesis.feasible
+    F = r.verified.max_total_force_N
+    assert F < thesis.max_total_force_N * 0.95, (F, thesis.max_total_force_N)
+    u0 = prob.to_u(r.design)
+    moved = 0
+    for step in (0.01, 0.03):
+        for i in range(len(u0)):
+            for sgn in (-1.0, 1.0):
+                u = u0.copy()
+                u[i] += sgn * step
+                if not 0.0 <= u[i] <= 1.0:
+                    continue
+                v = prob.verify(prob.from_u(u))
+                moved += 1
+                assert not (v.feasible and v.max_total_force_N < F * (1 - 1e-4)), (prob.from_u(u), v.max_total_force_N, F)
+    assert moved >= 6

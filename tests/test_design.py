@@ -339,3 +339,40 @@ def test_friction_optimum_beats_thesis_design_and_is_locally_optimal(friction_re
                 moved += 1
                 assert not (v.feasible and v.max_total_force_N < F * (1 - 1e-4)), (prob.from_u(u), v.max_total_force_N, F)
     assert moved >= 6
+
+
+def _closed_form_max_x(c, k=6000.0, m_t=46.0, m2e=0.6):
+    """max over 1..150 rad/s of the x amplitude of the linear model of _closed_form_max (45 deg elements)."""
+    om = np.linspace(1.0, 150.0, 200001)
+    X = m2e * om ** 2 / np.sqrt((k - m_t * om ** 2) ** 2 + (c * om) ** 2)
+    i = int(np.argmax(X))
+    f = lambda w: -m2e * w ** 2 / np.sqrt((k - m_t * w ** 2) ** 2 + (c * w) ** 2)  # noqa: E731
+    r = minimize_scalar(f, bounds=(om[max(i - 1, 0)], om[min(i + 1, len(om) - 1)]), method="bounded",
+                        options={"xatol": 1e-10})
+    return max(-r.fun, X.max())
+
+
+def test_pareto_front_matches_closed_form_epsilon_constraint():
+    """epsilon-constraint sweep on the linear viscous problem against the closed form.
+
+    Below the unconstrained optimum's 47.6 mm the clearance is active: the optimum is the
+    damping c_L whose resonance amplitude equals the clearance (amplitude falls with c, and
+    F_total rises with c beyond c* = 145.4), at k = 6000.
+    """
+    from scipy.optimize import brentq
+
+    from wm_casadi.design import pareto
+
+    prob = DesignProblem(load_design_config(LIN))
+    front = pareto(prob, [0.03, 0.04])
+    assert [p["clearance_m"] for p in front] == [0.04, 0.03]
+    for p in front:
+        L = p["clearance_m"]
+        c_L = brentq(lambda c: _closed_form_max_x(c) - L, 146.0, 1000.0, xtol=1e-10)
+        assert p["feasible"] and p["success"], p["message"]
+        assert abs(p["design"]["k"] - 6000.0) < 1e-3 * 6000.0
+        assert abs(p["design"]["c"] / c_L - 1) < 2e-3, (p["design"], c_L)
+        assert abs(p["max_total_force_N"] / _closed_form_max(c_L) - 1) < 2e-3
+        assert p["max_displacement"]["x"] <= L * (1 + 1e-3)
+    # the tighter clearance costs force
+    assert front[1]["max_total_force_N"] > front[0]["max_total_force_N"] > 419.0

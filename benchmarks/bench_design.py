@@ -24,30 +24,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from wm_casadi.design import DesignProblem, baseline, load_design_config, optimize  # noqa: E402
+from wm_casadi.design import DesignProblem, baseline, load_design_config, optimize, perturbations  # noqa: E402
 
 DEFAULT = ["configs/opt_2d_linear_viscous.toml", "configs/opt_2d_friction.toml"]
 
 
-def perturbations(prob: DesignProblem, design: dict, step: float) -> dict:
-    """KKT sanity of a verified optimum: verify it moved by +-step (fraction of its box) per parameter.
-
-    Moves that leave the box are skipped (a parameter at its bound is moved inward only).
-    Returns the best perturbed design, its verified max F_total and how many moves were verified.
-    """
-    u0 = prob.to_u(design)
-    best, n = None, 0
-    for i in range(len(u0)):
-        for sgn in (-1.0, 1.0):
-            u = u0.copy()
-            u[i] += sgn * step
-            if not 0.0 <= u[i] <= 1.0:
-                continue
-            v = prob.verify(prob.from_u(u))
-            n += 1
-            if v.feasible and (best is None or v.max_total_force_N < best.max_total_force_N):
-                best = v
-    return {"step": step, "moves": n, "best_design": None if best is None else best.design,
+def kkt(prob: DesignProblem, design: dict, step: float) -> dict:
+    """The best verified move of +-step (fraction of the box) per parameter from ``design``."""
+    moves = perturbations(prob, design, (step,))
+    feas = [v for v in moves if v.feasible]
+    best = min(feas, key=lambda v: v.max_total_force_N) if feas else None
+    return {"step": step, "moves": len(moves), "best_design": None if best is None else best.design,
             "best_max_total_force_N": None if best is None else best.max_total_force_N}
 
 
@@ -58,7 +45,7 @@ def bench(path: str, de_maxiter: int, target_rel: float, kkt_step: float = 0.0) 
     r = optimize(prob)
     t_ip = time.perf_counter() - t
     th = prob.verify(prob.settings.thesis) if prob.settings.thesis else None
-    kkt = perturbations(prob, r.design, kkt_step) if kkt_step > 0 else None
+    kkt_row = kkt(prob, r.design, kkt_step) if kkt_step > 0 else None
     prob2 = DesignProblem(cfg)
     # DE until its best (penalised) objective is within target_rel of IPOPT's verified optimum
     target = r.verified.max_total_force_N * (1 + target_rel) if r.verified.feasible else None
@@ -72,7 +59,7 @@ def bench(path: str, de_maxiter: int, target_rel: float, kkt_step: float = 0.0) 
                   "solves": len(r.solves)},
         "thesis": None if th is None else {"design": th.design, "max_total_force_N": th.max_total_force_N,
                                             "rpm": th.max_total_force_rpm, "feasible": th.feasible},
-        "kkt": kkt,
+        "kkt": kkt_row,
         "de": {"design": b.design, "max_total_force_N": b.verified.max_total_force_N,
                "feasible": b.verified.feasible, "wall_time_s": b.wall_time, "model_evaluations": b.evaluations,
                "continuations": b.continuations, "message": b.message, "target_N": target,

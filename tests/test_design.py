@@ -7,7 +7,8 @@ import pytest
 from scipy.optimize import minimize_scalar
 
 from wm_casadi.cli import main
-from wm_casadi.design import DesignProblem, _smooth_march_function, load_design_config, optimize, parse_design
+from wm_casadi.design import (DesignProblem, _smooth_march_function, load_design_config, optimize, parse_design,
+                              perturbations)
 from wm_casadi.errors import ConfigError
 from wm_casadi.jenkins import jenkins_force
 
@@ -326,19 +327,10 @@ def test_friction_optimum_beats_thesis_design_and_is_locally_optimal(friction_re
     assert thesis.feasible
     F = r.verified.max_total_force_N
     assert F < thesis.max_total_force_N * 0.95, (F, thesis.max_total_force_N)
-    u0 = prob.to_u(r.design)
-    moved = 0
-    for step in (0.01, 0.03):
-        for i in range(len(u0)):
-            for sgn in (-1.0, 1.0):
-                u = u0.copy()
-                u[i] += sgn * step
-                if not 0.0 <= u[i] <= 1.0:
-                    continue
-                v = prob.verify(prob.from_u(u))
-                moved += 1
-                assert not (v.feasible and v.max_total_force_N < F * (1 - 1e-4)), (prob.from_u(u), v.max_total_force_N, F)
-    assert moved >= 6
+    moves = perturbations(prob, r.design, (0.01, 0.03))
+    assert len(moves) >= 6
+    for v in moves:
+        assert not (v.feasible and v.max_total_force_N < F * (1 - 1e-4)), (v.design, v.max_total_force_N, F)
 
 
 def _closed_form_max_x(c, k=6000.0, m_t=46.0, m2e=0.6):

@@ -1415,6 +1415,28 @@ def polish(problem: DesignProblem, start: Verification, limits: dict, budget: in
     return found, len(found)
 
 
+def perturbations(problem: DesignProblem, design: dict, steps=(0.01, 0.03), limits: dict | None = None) -> list:
+    """KKT sanity of a verified optimum: ``design`` moved by +-step of its box along each parameter.
+
+    Moves that would leave the box are skipped (a parameter at a bound moves inward only).
+
+    Returns
+    -------
+    list of Verification
+        One per move, in the order step, parameter, sign.
+    """
+    u0 = problem.to_u(design)
+    out = []
+    for step in steps:
+        for i in range(len(u0)):
+            for sgn in (-1.0, 1.0):
+                u = u0.copy()
+                u[i] += sgn * step
+                if 0.0 <= u[i] <= 1.0:
+                    out.append(problem.verify(problem.from_u(u), limits))
+    return out
+
+
 def _fmt(d: dict) -> str:
     return ", ".join(f"{k} = {v:.6g}" for k, v in d.items())
 

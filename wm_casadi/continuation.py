@@ -494,6 +494,19 @@ class _Counter:
         return self.hb.residual_fast(y[:-1], y[-1] * self.oscale, self.p)
 
 
+def bordered_tangent(jac, t_ref):
+    """Unit tangent of the branch R(y) = 0 from its Jacobian ``jac`` (n x n+1) at a point.
+
+    The solution t of [dR/dy; t_ref] t = (0, ..., 0, 1), normalised: the null vector of
+    dR/dy oriented along the reference direction ``t_ref`` (the previous tangent or a secant).
+    """
+    n = jac.shape[0]
+    b = np.zeros(n + 1)
+    b[-1] = 1.0
+    t = _solve(np.vstack([jac, t_ref[None, :]]), b)
+    return t / np.linalg.norm(t)
+
+
 def _null_direction(F, y):
     R, Jx, Jo = F(y)
     return np.linalg.svd(np.hstack([Jx, Jo[:, None]]))[2][-1]
@@ -652,10 +665,7 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
         if jac is None:
             R, Jx, Jo = F(y)
             jac = np.hstack([Jx, Jo[:, None]])
-        A = np.vstack([jac[:n], t_ref[None, :]])
-        b = np.zeros(n + 1); b[-1] = 1.0
-        t = _solve(A, b)
-        return t / np.linalg.norm(t)
+        return bordered_tangent(jac[:n], t_ref)
 
     w0 = s.omega_min / oscale
     r0 = fixed(hb.zero() if x0 is None else np.asarray(x0, float), w0)

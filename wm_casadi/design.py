@@ -102,7 +102,8 @@ import numpy as np
 import scipy.linalg
 
 from .config import RunConfig, from_dict, read_toml, apply_overrides
-from .continuation import RPM, ContinuationSettings, frequency_response, solve_fixed
+from .continuation import (RPM, ContinuationSettings, _Counter, _null_direction, bordered_tangent,
+                           frequency_response, solve_fixed)
 from .errors import ConfigError
 from .hb import HarmonicBalance, basis, quadrature
 from .jenkins import _march, _period_mean
@@ -658,6 +659,15 @@ class DesignProblem:
         cols = {c: ver.table[c] for c in ["F_total"] + [f"max_{d}" for d in limits]}
         return branch_sections(fr, cols, s.fold_sections, s.fold_window, s.fold_margin)
 
+    def sectioned(self, grid, ver: Verification, limits: dict | None = None, extra=()) -> tuple:
+        """The sections of ``ver`` (:meth:`sections`) and ``grid`` without the fixed speeds they replace.
+
+        ``extra`` are further (lo, hi) speed intervals (rad/s) to drop. Returns (grid, sections,
+        dropped intervals of the sections, evaluations).
+        """
+        secs, drop, e = self.sections(ver, limits)
+        return _outside(grid, drop + list(extra)), secs, drop, e
+
     def warm_start(self, fr, grid, design) -> tuple:
         """HB coefficients on the grid from a branch (interpolated, then Newton-polished).
 
@@ -969,6 +979,7 @@ def branch_sections(fr, columns: dict, count: int, window: float, margin: float 
     if count <= 0 or len(fr) < 3:
         return [], [], 0
     oscale = fr.settings.omega_scale or (fr.settings.omega_max - fr.settings.omega_min)
+    F = _Counter(fr.hb, fr.p, oscale)
     Y = np.hstack([fr.x, fr.omega[:, None] / oscale])
     seg = fr.segment if fr.segment is not None and len(fr.segment) == len(fr) else np.zeros(len(fr), int)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(Y, axis=0), axis=1))])
@@ -1004,15 +1015,11 @@ def branch_sections(fr, columns: dict, count: int, window: float, margin: float 
         lo, hi = max(j - 1, 0), min(j + 1, len(fr) - 1)
         sec = Y[hi] - Y[lo]
         sec /= max(np.linalg.norm(sec), 1e-300)
-        _, Jx, Jo = fr.hb.jacobian(fr.x[j], fr.omega[j], fr.p)
-        A = np.vstack([np.hstack([Jx, (Jo * oscale)[:, None]]), sec[None, :]])
-        try:
-            t = np.linalg.solve(A, np.append(np.zeros(fr.hb.n_x), 1.0))
-        except np.linalg.LinAlgError:
+        _, Jx, Jo = F(Y[j])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = bordered_tangent(np.hstack([Jx, Jo[:, None]]), sec)
+        if not np.all(np.isfinite(t)):
             t = sec  # a corner of the piecewise-smooth branch: the secant is the tangent there
-        if not np.all(np.isfinite(t)) or np.linalg.norm(t) == 0:
-            t = sec
-        t = t / np.linalg.norm(t)
         if t @ sec < 0:
             t = -t
         out.append(Section(Y[j].copy(), t, float(oscale), chosen[j], Y[j].copy()))
@@ -1053,11 +1060,9 @@ def _section_stops(hb, sections, p, cos_min: float = 0.25) -> list:
     """
     out = []
     for c in sections:
-        x, w = c.y0[:-1], c.y0[-1]
-        _, Jx, Jo = hb.jacobian(x, w * c.omega_scale, p)
-        t = np.linalg.svd(np.hstack([Jx, (Jo * c.omega_scale)[:, None]]))[2][-1]
+        t = _null_direction(_Counter(hb, p, c.omega_scale), c.y0)
         if abs(float(c.n @ t)) < cos_min:
-            out.append(float(w * c.omega_scale))
+            out.append(float(c.y0[-1] * c.omega_scale))
     return out
 
 
@@ -1272,10 +1277,8 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
     # grid windows and warm start in the NLP's own discretisation (a richer branch truncated
     # to fewer harmonics is not a solution of the poorer one)
     ver0_g = ver0 if problem.hb_nlp is problem.hb else problem.verify(design, limits, hb=problem.hb_nlp)
-    grid = problem.initial_grid(ver0_g)
-    secs, drop, e = problem.sections(ver0_g, limits)
+    grid, secs, drop, e = problem.sectioned(problem.initial_grid(ver0_g), ver0_g, limits)
     ws_evals += e
-    grid = _outside(grid, drop)
     X, e = problem.warm_start(ver0_g.response, grid, design)
     ws_evals += e
     hyst = problem.model.n_hyst > 0
@@ -1332,8 +1335,7 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                                      f"({top:.5g} rad/s): " + ver.message + "; best verified design written")
             grid = _unique(list(grid) + list(top * (1 + np.linspace(-0.01, 0.01, s.peak_points))),
                            s.omega_min, s.omega_max)
-            secs, drop, e = problem.sections(ver0_g, limits)
-            grid = _outside(grid, drop)
+            grid, secs, drop, e = problem.sectioned(grid, ver0_g, limits)
             X, e2 = problem.warm_start(ver0_g.response, grid, ver0.design)
             ws_evals += e + e2
             design = dict(ver0.design)
@@ -1357,9 +1359,8 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                 msg.append("but the verified design is infeasible: " + best.message)
             return result(ok, "; ".join(msg))
         # the branch has moved with the design: new sections through its points
-        secs, drop, e = problem.sections(ver_g, limits)
-        grid = _outside(problem.refine(grid, ver_g, level + 1), drop + [(w * (1 - 1e-3), w * (1 + 1e-3))
-                                                                         for w in stops])
+        grid, secs, drop, e = problem.sectioned(problem.refine(grid, ver_g, level + 1), ver_g, limits,
+                                                [(w * (1 - 1e-3), w * (1 + 1e-3)) for w in stops])
         full = False
         X, e2 = problem.warm_start(ver_g.response, grid, sol["design"])
         ws_evals += e + e2
@@ -1590,13 +1591,14 @@ def multistart(problem: DesignProblem, n: int, workers: int | None = None, limit
 
 
 # ------------------------------------------------------------------ Pareto
-def pareto(problem: DesignProblem, clearances, start: dict | None = None, log=None) -> list:
+def pareto(problem: DesignProblem, clearances, start: dict | None = None, log=None, verified=()) -> list:
     """epsilon-constraint sweep: the optimum for each clearance (m) of the ``pareto_dofs``.
 
     Sequential, from the loosest clearance to the tightest. Each solve starts from the best
     design verified so far (the configured start, every solve's start and optimum) that
-    already meets the new clearance,
-    or from the one closest to meeting it: started from the previous optimum, which a tighter
+    already meets the new clearance, or from the one closest to meeting it (``verified``:
+    Verifications already at hand, e.g. of the start and the optimum, reused rather than
+    recomputed). Started from the previous optimum, which a tighter
     clearance makes infeasible, the friction NLP wandered with a growing dual infeasibility
     (measured: opt_2d_friction at 22 mm, > 10 min and 4 GB without converging, against 37 s
     to 299.4 N from the configured start, which meets 22 mm).
@@ -1608,7 +1610,9 @@ def pareto(problem: DesignProblem, clearances, start: dict | None = None, log=No
     # verified designs with complete branches; the configured start is one (often the
     # well-damped corner that meets tight clearances) even when the sweep starts elsewhere
     seeds = [first] + ([dict(s.start)] if dict(s.start) != first else [])
-    pool = [v for v in (problem.verify(d, dict(s.limits)) for d in seeds) if v.complete]
+    known = {tuple(sorted(v.design.items())): v for v in verified}
+    pool = [v for v in (known.get(tuple(sorted(d.items()))) or problem.verify(d, dict(s.limits)) for d in seeds)
+            if v.complete]
     for L in sorted(clearances, reverse=True):
         lim = dict(s.limits)
         for d in dofs:
@@ -1735,7 +1739,8 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
             "differential_evolution": {"max_total_force_N": b.verified.max_total_force_N,
                                        "wall_time_s": b.wall_time, "model_evaluations": b.evaluations}}
     if pareto_clearances:
-        pts = pareto(prob, pareto_clearances, start=res.design, log=log)
+        # the optimum and the configured start are verified already
+        pts = pareto(prob, pareto_clearances, start=res.design, log=log, verified=[res.verified, res.start])
         doc["pareto"] = pts
         if plots:
             plot_pareto(out / "pareto.png", pts, f"{Path(config.source).name}: Pareto front (epsilon-constraint)")

@@ -1,0 +1,337 @@
+"""Peaks of a frequency response as smooth functions of the design parameters.
+
+The design objective max over 0 < Omega <= Omega_max of F_total, and the
+clearance constraints max over Omega of max_tau |q_j|, are attained at local
+maxima along the response branch (resonance peaks, possibly on a fold) or at the
+end of the speed range. Each such extreme is tracked here as an extended system:
+
+    R(X, Omega, p) = 0,        t0 . (y - y0) = sigma,        y = (X, Omega / w_s),
+
+the branch cut by a hyperplane normal to its tangent t0 at a reference point y0,
+and the measured quantity M(y, p) maximised over the section offset sigma (a
+bounded Brent search, the HB equations re-solved by Newton at every trial). The
+hyperplane parameterises the branch whether or not it folds there. At the range
+end the cut is Omega = Omega_max and there is nothing to maximise.
+
+Derivative with respect to the design (envelope theorem + implicit function
+theorem): at the maximum dM/dsigma = 0, so the total derivative of the peak value
+is that at fixed sigma,
+
+    dM*/dp = M_p - lambda^T [R_p; 0],     [R_y; t0^T]^T lambda = M_y,
+
+one adjoint solve with the AD Jacobians of the HB equations (``HarmonicBalance``)
+and a reverse-mode sweep of the sampled output signal. The measured quantities
+are those of :mod:`wm_casadi.postprocess` (amplitudes on ``fine`` uniform phases,
+the largest sample refined by a parabola), differentiated exactly as computed, so
+a tracked peak equals the verified one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from .continuation import bordered_tangent, newton
+from .hb import HarmonicBalance, quadrature
+
+#: speed scale of the branch coordinates y = (X, Omega / OMEGA_SCALE), rad/s
+OMEGA_SCALE = 10.0
+
+
+def _refined_max_grad(b: np.ndarray):
+    """Parabola-refined maximum of periodic samples ``b`` and its gradient d value / d b.
+
+    The same value as :func:`wm_casadi.postprocess.refined_max` for one signal.
+    """
+    M = len(b)
+    j = int(np.argmax(b))
+    jm, jp = (j - 1) % M, (j + 1) % M
+    ym, y0, yp = b[jm], b[j], b[jp]
+    g = np.zeros(M)
+    den = ym - 2 * y0 + yp
+    D = yp - ym
+    cap = max(abs(yp - y0), abs(ym - y0))
+    if den < 0:
+        corr = -D * D / (8 * den)
+        if corr <= cap:
+            g[j] += 1.0 + D * D / (8 * den * den) * (-2.0)
+            g[jp] += -2 * D / (8 * den) + D * D / (8 * den * den)
+            g[jm] += 2 * D / (8 * den) + D * D / (8 * den * den)
+            return y0 + corr, g
+        # the refinement is capped (a kink): the cap is |y_+- - y0|
+        k = jp if abs(yp - y0) >= abs(ym - y0) else jm
+        s = np.sign(b[k] - y0)
+        g[j] += 1.0 - s
+        g[k] += s
+        return y0 + cap, g
+    g[j] = 1.0
+    return y0, g
+
+
+@dataclass
+class Measure:
+    """Value and gradient of one output quantity at one HB solution.
+
+    Attributes
+    ----------
+    value : float
+        The quantity (N for ``F_total``, m or rad for ``max_<dof>``).
+    grad_x, grad_omega, grad_p : np.ndarray / float
+        Derivatives with respect to the scaled coefficients, Omega (rad/s) and the
+        physical parameters.
+    """
+
+    value: float
+    grad_x: np.ndarray
+    grad_omega: float
+    grad_p: np.ndarray
+
+
+class OutputSensitivity:
+    """``F_total`` and ``max_<dof>`` of a solution with exact gradients.
+
+    Parameters
+    ----------
+    hb : HarmonicBalance
+        Discretisation of the solutions.
+    fine : int
+        Uniform phases the signals are evaluated on (as ``[output] fine_points``).
+    """
+
+    def __init__(self, hb: HarmonicBalance, fine: int = 512):
+        self.hb = hb
+        self.fine = int(fine)
+        m = hb.model
+        x = ca.MX.sym("x", hb.n_x)
+        om = ca.MX.sym("om")
+        p = ca.MX.sym("p", hb.n_p)
+        tau, _ = quadrature(self.fine, "uniform")
+        sig = hb.signals(x, om, p, tau)
+        Q, F = sig["q"], sig["F"]
+        nF = m.n_force
+        WQ = ca.MX.sym("WQ", m.n_dof, self.fine)
+        WF = ca.MX.sym("WF", nF, self.fine)
+        z = [x, om, p]
+        obj = ca.sum1(ca.sum2(WQ * Q)) + (ca.sum1(ca.sum2(WF * F)) if nF else 0)
+        grads = [ca.gradient(obj, v) for v in z]
+        self._sig = ca.Function("out_signals", z, [Q, F if nF else ca.DM.zeros(0, self.fine)])
+        self._grad = ca.Function("out_grad", z + [WQ, WF], grads)
+        # expanded to SX the reverse sweep is several times cheaper; its size grows with the fine grid
+        try:
+            self._sig = self._sig.expand()
+            self._grad = self._grad.expand()
+        except RuntimeError:
+            pass
+
+    def __call__(self, x, omega: float, p, column: str, with_grad: bool = True) -> Measure:
+        """Measure ``column`` (``F_total`` or ``max_<dof>``) at (x, omega, p)."""
+        m = self.hb.model
+        Q, F = (np.asarray(v) for v in self._sig(x, omega, p))
+        WQ = np.zeros((m.n_dof, self.fine))
+        WF = np.zeros((m.n_force, self.fine))
+        if column == "F_total":
+            amps, gs = [], []
+            for c in range(m.n_force):
+                a = F[c] - F[c].mean()
+                sgn = np.sign(a)
+                v, g = _refined_max_grad(np.abs(a))
+                gs.append(sgn * g - np.sum(sgn * g) / self.fine)
+                amps.append(v)
+            amps = np.array(amps)
+            val = float(np.sqrt(np.sum(amps ** 2)))
+            for c in range(m.n_force):
+                WF[c] = gs[c] * (amps[c] / val if val > 0 else 0.0)
+        elif column.startswith("max_"):
+            j = m.dofs.index(column[4:])
+            v, g = _refined_max_grad(np.abs(Q[j]))
+            val = float(v)
+            WQ[j] = np.sign(Q[j]) * g
+        else:
+            raise ValueError(f"unknown output column {column!r}: allowed F_total or max_<dof>")
+        if not with_grad:
+            return Measure(val, None, None, None)
+        gx, go, gp = (np.asarray(v).ravel() for v in self._grad(x, omega, p, WQ, WF))
+        return Measure(val, gx, float(go[0]), gp)
+
+
+@dataclass
+class TrackedPeak:
+    """One extreme of an output quantity along the branch, followed as the design changes.
+
+    Attributes
+    ----------
+    column : str
+        ``F_total`` or ``max_<dof>``.
+    y0 : np.ndarray
+        Reference branch point (X scaled, Omega / OMEGA_SCALE).
+    t0 : np.ndarray or None
+        Unit branch tangent at y0 (the section normal); None at the range end.
+    half_width : float
+        Search interval of the section offset sigma (branch coordinates).
+    end : bool
+        The range end Omega = Omega_max rather than an interior peak.
+    value, omega : float
+        Last value and its speed (rad/s).
+    y : np.ndarray
+        Last solution (branch coordinates).
+    """
+
+    column: str
+    y0: np.ndarray
+    t0: np.ndarray | None
+    half_width: float
+    end: bool = False
+    value: float = float("nan")
+    omega: float = float("nan")
+    y: np.ndarray | None = None
+    history: list = field(default_factory=list)
+
+
+class PeakTracker:
+    """Evaluate tracked peaks at a parameter vector, with envelope-theorem gradients.
+
+    Parameters
+    ----------
+    hb : HarmonicBalance
+        HB discretisation (the verification's, so that the peaks equal the verified ones).
+    fine : int
+        Phases of the output signals.
+    xtol : float
+        Relative tolerance of the search along the branch.
+    """
+
+    def __init__(self, hb: HarmonicBalance, fine: int = 512, xtol: float = 1e-6):
+        self.hb = hb
+        self.out = OutputSensitivity(hb, fine)
+        self.xtol = xtol
+        self.evaluations = 0  # HB residual-and-Jacobian evaluations (Newton iterations)
+
+    # ----------------------------------------------------------- branch pieces
+    def _jac_y(self, y, p):
+        R, Jx, Jo = self.hb.jacobian(y[:-1], y[-1] * OMEGA_SCALE, p)
+        self.evaluations += 1
+        return np.array(R), np.hstack([Jx, (Jo * OMEGA_SCALE)[:, None]])
+
+    def tangent(self, y, p, ref) -> np.ndarray:
+        """Unit branch tangent at y oriented along ``ref``."""
+        _, J = self._jac_y(y, p)
+        return bordered_tangent(J, ref)
+
+    def solve_section(self, y_start, p, y0, t0, sigma):
+        """Newton on R = 0, t0 . (y - y0) = sigma; returns (y, success)."""
+
+        def fun(y):
+            R, J = self._jac_y(y, p)
+            return np.append(R, t0 @ (y - y0) - sigma), np.vstack([J, t0[None, :]])
+
+        r = newton(fun, y_start, tol=1e-10, max_iters=30)
+        return r.x, r.success
+
+    def solve_end(self, y_start, p, omega_end):
+        def fun(x):
+            R, J, _ = self.hb.jacobian(x, omega_end, p)
+            self.evaluations += 1
+            return R, J
+
+        r = newton(fun, y_start[:-1], tol=1e-10, max_iters=30)
+        return np.append(r.x, omega_end / OMEGA_SCALE), r.success
+
+    def measure(self, y, p, column, with_grad=False) -> Measure:
+        return self.out(y[:-1], y[-1] * OMEGA_SCALE, p, column, with_grad)
+
+    # ------------------------------------------------------------ evaluation
+    def locate(self, pk: TrackedPeak, p, recentre: int = 6) -> bool:
+        """Find the maximum of ``pk.column`` along the branch near ``pk`` at parameters p."""
+        if pk.end:
+            y, ok = self.solve_end(pk.y if pk.y is not None else pk.y0, p, pk.y0[-1] * OMEGA_SCALE)
+            if not ok:
+                return False
+            pk.y = y
+            pk.value = self.measure(y, p, pk.column).value
+            pk.omega = y[-1] * OMEGA_SCALE
+            return True
+        y_guess = pk.y if pk.y is not None else pk.y0
+        for _ in range(recentre):
+            cache = {}
+            last = [y_guess]
+
+            def f(sig):
+                ys = last[0] + (sig - pk.t0 @ (last[0] - pk.y0)) * pk.t0
+                y, ok = self.solve_section(ys, p, pk.y0, pk.t0, sig)
+                if not ok:
+                    return np.inf
+                last[0] = y
+                v = self.measure(y, p, pk.column).value
+                cache[sig] = (v, y)
+                return -v
+
+            h = pk.half_width
+            # the bounded Brent search gives up on an inf; start from the centre's solution
+            f(0.0) if not cache else None
+            res = minimize_scalar(f, bounds=(-h, h), method="bounded",
+                                  options={"xatol": self.xtol * max(1.0, np.linalg.norm(pk.y0))})
+            if not cache:
+                return False
+            sig = max(cache, key=lambda s: cache[s][0])
+            v, y = cache[sig]
+            if abs(sig) < 0.9 * h:
+                pk.y, pk.value, pk.omega = y, v, y[-1] * OMEGA_SCALE
+                return True
+            # the maximum sits at the edge of the search interval: re-cut the branch there
+            pk.t0 = self.tangent(y, p, pk.t0)
+            pk.y0 = y.copy()
+            y_guess = y
+            del res
+        pk.y, pk.value, pk.omega = y, v, y[-1] * OMEGA_SCALE
+        return True
+
+    def gradient(self, pk: TrackedPeak, p) -> np.ndarray:
+        """d value / d p (physical parameters) at the located peak (envelope + adjoint)."""
+        y = pk.y
+        x, om = y[:-1], y[-1] * OMEGA_SCALE
+        mz = self.out(x, om, p, pk.column, True)
+        my = np.append(mz.grad_x, mz.grad_omega * OMEGA_SCALE)
+        _, J = self._jac_y(y, p)
+        n = self.hb.n_x
+        border = np.zeros(n + 1)
+        if pk.end:
+            border[-1] = 1.0
+        else:
+            border = pk.t0
+        A = np.vstack([J, border[None, :]])
+        lam = np.linalg.solve(A.T, my)
+        Rp = self.hb.jacobian_p(x, om, p)
+        return mz.grad_p - lam[:n] @ Rp
+
+
+def peaks_from_branch(fr, table: dict, column: str, threshold: float, omega_end: float | None = None,
+                      max_count: int = 4) -> list:
+    """Tracked peaks of ``column`` on a verified branch: interior local maxima >= threshold, the range end.
+
+    Parameters
+    ----------
+    fr : FrequencyResponse
+        Verified branch.
+    table : dict
+        Its output columns (``response_table``).
+    threshold : float
+        Smallest value worth tracking (column units).
+    omega_end : float, optional
+        The range end; tracked when the branch ends there above the threshold.
+    """
+    v = np.asarray(table[column], float)
+    n = len(v)
+    Y = np.hstack([fr.x, (fr.omega / OMEGA_SCALE)[:, None]])
+    out = []
+    idx = [i for i in range(1, n - 1) if v[i] >= v[i - 1] and v[i] > v[i + 1] and v[i] >= threshold]
+    for i in sorted(idx, key=lambda i: -v[i])[:max_count]:
+        t = Y[i + 1] - Y[i - 1]
+        t /= np.linalg.norm(t)
+        hw = 1.5 * max(abs(t @ (Y[i + 1] - Y[i])), abs(t @ (Y[i] - Y[i - 1])))
+        out.append(TrackedPeak(column, Y[i].copy(), t, hw, value=float(v[i]), omega=float(fr.omega[i])))
+    if omega_end is not None and n and v[-1] >= threshold and abs(fr.omega[-1] - omega_end) < 1e-9 * omega_end:
+        out.append(TrackedPeak(column, Y[-1].copy(), None, 0.0, end=True, value=float(v[-1]),
+                               omega=float(fr.omega[-1])))
+    return out

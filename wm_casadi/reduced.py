@@ -1,0 +1,353 @@
+"""Reduced-space design NLP: IPOPT over the design variables only.
+
+IPOPT sees the free parameters u (normalised to [0, 1] in their bounds) and an
+epigraph variable t:
+
+    min t   s.t.   F_k(u) / F_ref <= t            every tracked peak k of F_total
+                   D_jk(u) / limit_j - 1 <= 0       every tracked peak of max_tau |q_j|
+
+Each F_k, D_jk is a peak of the verified branch followed as the design changes
+(:class:`wm_casadi.peaks.PeakTracker`: the HB equations solved by Newton at every
+evaluation, warm-started from the previous one; gradients by the envelope theorem
+and one adjoint solve of the AD Jacobian). Memory is that of one HB system.
+The Hessian is IPOPT's limited-memory (L-BFGS) approximation.
+
+Between IPOPT solves the design is re-verified by a full continuation: peaks that
+have appeared (or grown above the threshold) are added and IPOPT is restarted,
+until the verified maximum equals the NLP's objective (``verify_tol``) and the
+verified displacements meet their limits.
+"""
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .peaks import PeakTracker, peaks_from_branch
+
+
+@dataclass
+class ReducedSettings:
+    """Settings of the reduced-space NLP.
+
+    Attributes
+    ----------
+    track_rel : float
+        Peaks of F_total within this fraction of the branch maximum are tracked (-); a
+        resonance far below the maximum can become the maximum as the damping changes.
+    track_limit_rel : float
+        Displacement peaks above this fraction of their limit are tracked (-).
+    max_outer : int
+        IPOPT solves, each followed by a full verification.
+    max_iter : int
+        IPOPT iterations per solve.
+    tol : float
+        IPOPT tolerance (objective in units of F_ref).
+    verify_tol : float
+        Accepted relative gap between the verified maximum and the NLP's objective.
+    """
+
+    track_rel: float = 0.98
+    track_limit_rel: float = 0.1
+    max_outer: int = 4
+    max_iter: int = 60
+    tol: float = 1e-7
+    verify_tol: float = 1e-3
+
+
+class _Constraints:
+    """Values and Jacobian of the tracked peaks as functions of u, cached per u."""
+
+    def __init__(self, problem, tracker: PeakTracker, peaks: list, limits: dict, F_ref: float, log=None):
+        self.pb, self.tr, self.peaks, self.limits, self.F_ref = problem, tracker, peaks, limits, F_ref
+        self.log = log
+        self._u = None
+        self._val = None
+        self._jac = None
+        self.failures = 0
+        self.calls = 0
+
+    def _scale(self, pk):
+        if pk.column == "F_total":
+            return 1.0 / self.F_ref, 0.0
+        return 1.0 / self.limits[pk.column[4:]], -1.0
+
+    def evaluate(self, u, need_jac: bool):
+        u = np.asarray(u, float).ravel()
+        if self._u is not None and np.array_equal(u, self._u) and (self._jac is not None or not need_jac):
+            return self._val, self._jac
+        self.calls += 1
+        p = self.pb.p_of(self.pb.from_u(u))
+        vals = np.zeros(len(self.peaks))
+        for k, pk in enumerate(self.peaks):
+            trial = copy.copy(pk)
+            ok = self.tr.locate(trial, p)
+            if not ok:
+                self.failures += 1
+                vals[k] = np.nan
+                continue
+            self.peaks[k] = trial
+            a, b = self._scale(trial)
+            vals[k] = trial.value * a + b
+        jac = None
+        if need_jac and np.all(np.isfinite(vals)):
+            span = self.pb.hi - self.pb.lo
+            jac = np.zeros((len(self.peaks), len(u)))
+            for k, pk in enumerate(self.peaks):
+                g = self.tr.gradient(pk, p)
+                a, _ = self._scale(pk)
+                jac[k] = a * g[self.pb.idx] * span
+        self._u, self._val, self._jac = u.copy(), vals, jac
+        if self.log:
+            self.log(f"    eval {self.calls}: {self.pb.from_u(u)} -> {np.round(vals, 6).tolist()}"
+                     f"{' +jac' if need_jac else ''} ({self.tr.evaluations} HB evaluations so far)")
+        return vals, jac
+
+
+class _ValueCallback(ca.Callback):
+    def __init__(self, cons: _Constraints, n: int, m: int):
+        ca.Callback.__init__(self)
+        self.cons, self.n, self.m = cons, n, m
+        self.construct("tracked_peaks", {"enable_fd": False})
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self.n, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(self.m, 1)
+
+    def eval(self, arg):
+        v, _ = self.cons.evaluate(np.asarray(arg[0]), False)
+        return [ca.DM(np.where(np.isfinite(v), v, 1e3))]
+
+    def has_jacobian(self, *args):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._jac = _JacobianCallback(name, self.cons, self.n, self.m, opts)
+        return self._jac
+
+
+class _JacobianCallback(ca.Callback):
+    def __init__(self, name, cons, n, m, opts):
+        ca.Callback.__init__(self)
+        self.cons, self.n, self.m = cons, n, m
+        self.construct(name, opts)
+
+    def get_n_in(self):
+        return 2
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self.n, 1) if i == 0 else ca.Sparsity.dense(self.m, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(self.m, self.n)
+
+    def eval(self, arg):
+        _, J = self.cons.evaluate(np.asarray(arg[0]), True)
+        if J is None:
+            J = np.zeros((self.m, self.n))
+        return [ca.DM(J)]
+
+
+@dataclass
+class ReducedResult:
+    """Outcome of the reduced-space design NLP (like scipy's OptimizeResult).
+
+    Attributes
+    ----------
+    design : dict
+        Free parameter -> value at the last IPOPT solution.
+    objective_N : float
+        NLP objective there (the largest tracked F_total peak), N.
+    verification : object
+        Full-continuation verification of ``design``.
+    success : bool
+        IPOPT converged and the verification agrees within ``verify_tol``.
+    message : str
+    status : str
+        IPOPT's return status of the last solve.
+    iterations : int
+        IPOPT iterations over all solves.
+    evaluations : int
+        HB residual-and-Jacobian evaluations (peak tracking) plus the verifications'.
+    solves : list of dict
+        Per IPOPT solve: status, iterations, objective, verified maximum, tracked peaks.
+    """
+
+    design: dict
+    objective_N: float
+    verification: object
+    success: bool
+    message: str
+    status: str
+    iterations: int
+    evaluations: int
+    wall_time: float
+    solves: list = field(default_factory=list)
+
+
+def _track(problem, ver, limits, s: ReducedSettings) -> list:
+    fr, tab = ver.response, ver.table
+    top = float(np.max(tab["F_total"]))
+    pk = peaks_from_branch(fr, tab, "F_total", (1 - s.track_rel) * top, problem.settings.omega_max, max_count=6)
+    for d, lim in limits.items():
+        pk += peaks_from_branch(fr, tab, f"max_{d}", s.track_limit_rel * lim, problem.settings.omega_max,
+                                max_count=6)
+    return pk
+
+
+def solve_reduced(problem, start: dict, limits: dict | None = None, settings: ReducedSettings | None = None,
+                  log=None, trace=None) -> ReducedResult:
+    """Minimise the verified max F_total over the design by IPOPT in the design variables only.
+
+    Parameters
+    ----------
+    problem : DesignProblem
+        Model, discretisation (``[hb]``, the verification's) and bounds.
+    start : dict
+        Start design (free parameter -> value).
+    limits : dict, optional
+        DOF -> clearance (m or rad); the problem's limits if None.
+    """
+    s = settings or ReducedSettings()
+    limits = problem.settings.limits if limits is None else limits
+    log = log or (lambda msg: None)
+    t0 = time.perf_counter()
+    tracker = PeakTracker(problem.hb, problem.fine)
+    ev0 = problem.evaluations
+    design = dict(start)
+    ver = problem.verify(design, limits)
+    if not ver.complete:
+        return ReducedResult(design, float("nan"), ver, False, "start design: " + ver.message, "not started", 0,
+                             problem.evaluations - ev0, time.perf_counter() - t0)
+    F_ref = ver.max_total_force_N
+    n = len(problem.free)
+    solves = []
+    iters = 0
+    status = "not started"
+    obj = float("nan")
+    msg = ""
+    success = False
+    best = ver if ver.feasible else None
+    for outer in range(s.max_outer):
+        if best is not None and ver is not best:
+            # a solve that ended on a design whose verification disagrees restarts from the best verified one
+            ver, design = best, dict(best.design)
+        peaks = _track(problem, ver, limits, s)
+        cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace)
+        log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
+            f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
+        m = len(peaks)
+        cb = _ValueCallback(cons, n, m)
+        w = ca.MX.sym("w", n + 1)
+        g = cb(w[:n])
+        isF = np.array([pk.column == "F_total" for pk in peaks])
+        gexpr = ca.vertcat(*[g[k] - w[n] if isF[k] else g[k] for k in range(m)])
+        nlp = {"x": w, "f": w[n], "g": gexpr}
+        opts = {"ipopt.hessian_approximation": "limited-memory", "ipopt.max_iter": s.max_iter,
+                "ipopt.tol": s.tol, "ipopt.acceptable_tol": 1e-5, "ipopt.acceptable_iter": 5,
+                "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.mu_strategy": "adaptive"}
+        solver = ca.nlpsol("reduced_design", "ipopt", nlp, opts)
+        u0 = problem.to_u(design)
+        v0, _ = cons.evaluate(u0, False)
+        t_init = float(np.nanmax(np.where(isF, v0, -np.inf))) if isF.any() else 1.0
+        sol = solver(x0=np.append(u0, t_init), lbx=np.append(np.zeros(n), -np.inf),
+                     ubx=np.append(np.ones(n), np.inf), lbg=-np.inf, ubg=0.0)
+        st = solver.stats()
+        status = st.get("return_status", "?")
+        iters += int(st.get("iter_count", 0))
+        wopt = np.asarray(sol["x"]).ravel()
+        design = problem.from_u(wopt[:n])
+        vals, _ = cons.evaluate(wopt[:n], False)
+        obj = float(np.nanmax(vals[isF])) * F_ref if isF.any() else float("nan")
+        ver = problem.verify(design, limits)
+        gap = (ver.max_total_force_N - obj) / obj if obj > 0 else np.inf
+        solves.append({"status": status, "iterations": int(st.get("iter_count", 0)), "objective_N": obj,
+                       "verified_N": ver.max_total_force_N, "feasible": bool(ver.feasible), "design": dict(design),
+                       "tracked": [{"column": pk.column, "omega": pk.omega, "value": pk.value, "end": pk.end}
+                                   for pk in cons.peaks]})
+        log(f"reduced NLP solve {outer + 1}: {status}, {st.get('iter_count', 0)} iterations, objective "
+            f"{obj:.4f} N, verified {ver.max_total_force_N:.4f} N ({gap:+.2e}), feasible {ver.feasible}")
+        if ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N):
+            best = ver
+        ok_status = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+        if ver.complete and ver.feasible and abs(gap) <= s.verify_tol and ok_status:
+            success = True
+            msg = f"IPOPT {status}; the verified maximum equals the NLP objective to {abs(gap):.1e}"
+            break
+        msg = (f"IPOPT {status}; verified {ver.max_total_force_N:.4f} N against the NLP objective {obj:.4f} N"
+               + ("" if ver.feasible else "; verified design breaks a limit"))
+    return ReducedResult(design, obj, ver, success, msg, status, iters,
+                         problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves)
+
+
+@dataclass
+class ConvergedVerification:
+    """The verified objective of one design as the HB discretisation is refined.
+
+    Attributes
+    ----------
+    levels : list of dict
+        Per discretisation: harmonics, points, max F_total (N) and where (rpm),
+        relative change from the previous level, feasibility.
+    converged : bool
+        The last change was below ``rel``.
+    harmonics, points : int
+        The last discretisation.
+    max_total_force_N : float
+        Its verified max F_total.
+    """
+
+    levels: list
+    converged: bool
+    harmonics: int
+    points: int
+    max_total_force_N: float
+    verification: object = None
+
+
+def converged_verification(problem, design: dict, limits: dict | None = None, rel: float = 1e-3,
+                           max_harmonics: int = 15, max_points: int = 4096, first=None) -> ConvergedVerification:
+    """Verify ``design`` at the problem's H/N, then raise H by 2 and double N until F_total moves < ``rel``.
+
+    Parameters
+    ----------
+    first : Verification, optional
+        The verification at the problem's own discretisation, if already computed.
+    """
+    import dataclasses
+
+    from .hb import HarmonicBalance
+    limits = problem.settings.limits if limits is None else limits
+    hs = problem.hb.settings
+    H, N = hs.harmonics, hs.points
+    ver = first if first is not None else problem.verify(design, limits)
+    levels = [{"harmonics": H, "points": N, "max_total_force_N": ver.max_total_force_N,
+               "rpm": ver.max_total_force_rpm, "feasible": bool(ver.feasible), "change": None}]
+    converged = False
+    while H + 2 <= max_harmonics and 2 * N <= max_points:
+        H, N = H + 2, 2 * N
+        hb = HarmonicBalance(problem.model, dataclasses.replace(hs, harmonics=H, points=N))
+        new = problem.verify(design, limits, hb=hb)
+        change = abs(new.max_total_force_N - ver.max_total_force_N) / abs(ver.max_total_force_N)
+        levels.append({"harmonics": H, "points": N, "max_total_force_N": new.max_total_force_N,
+                       "rpm": new.max_total_force_rpm, "feasible": bool(new.feasible), "change": change})
+        ver = new
+        if change < rel:
+            converged = True
+            break
+    return ConvergedVerification(levels, converged, H, N, ver.max_total_force_N, ver)

@@ -1,0 +1,82 @@
+"""``wm-casadi optimize``: :func:`load_design_config` and :func:`run_design` (design.json and plots)."""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from ..config import RunConfig, apply_overrides, from_dict, read_toml
+from .evolution import baseline
+from .front import pareto
+from .optimization import DesignResult, optimize
+from .problem import DesignProblem
+from .report import plot_design, plot_pareto
+from .starts import multistart
+
+
+def load_design_config(path, overrides=()) -> RunConfig:
+    """Read a config with a ``[design]`` section (the run loader ignores that section)."""
+    doc = apply_overrides(read_toml(path), overrides)
+    return from_dict(doc, source=str(path))
+
+
+def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool = False,
+               pareto_clearances=None, plots: bool = True, log=None) -> dict:
+    """Everything ``wm-casadi optimize`` does; writes ``design.json`` (+ plots) into ``out_dir``.
+
+    Returns the design.json document; its ``success`` decides the exit code.
+    """
+    from ..io import write_json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    prob = DesignProblem(config)
+    s = prob.settings
+    t0 = time.perf_counter()
+    res = optimize(prob, log=log)
+    doc = res.to_dict()
+    if starts > 1:
+        pick, runs = multistart(prob, starts)
+        doc["multistart"] = [{"start": r["start_design"], "design": r["design"], "success": r["success"],
+                              "max_total_force_N": r["max_total_force_N"], "feasible": r["feasible"],
+                              "model_evaluations": r["model_evaluations"]["total"]} for r in runs]
+        if (pick["feasible"] and pick["max_total_force_N"] < res.verified.max_total_force_N * (1 - 1e-6)
+                or not res.verified.feasible and pick["feasible"]):
+            ver = prob.verify(pick["design"])
+            res = DesignResult(pick["success"], pick["message"] + f" (best of {starts} starts)", ver.design,
+                               ver, res.start, res.solves, res.evaluations, res.wall_time, res.limits)
+            doc.update({k: v for k, v in pick.items() if k not in ("start_design", "start")})
+            doc["message"] = res.message
+    thesis = prob.verify(s.thesis) if s.thesis else None
+    if thesis is not None:
+        doc["thesis_design"] = thesis.summary(s.limits)
+        doc["optimum_vs_thesis_N"] = res.verified.max_total_force_N - thesis.max_total_force_N
+    if with_baseline:
+        b = baseline(prob)
+        doc["baseline"] = b.to_dict(s.limits)
+        doc["comparison"] = {
+            "ipopt": {"max_total_force_N": doc["max_total_force_N"], "wall_time_s": doc["wall_time_s"],
+                      "model_evaluations": doc["model_evaluations"]["total"]},
+            "differential_evolution": {"max_total_force_N": b.verified.max_total_force_N,
+                                       "wall_time_s": b.wall_time, "model_evaluations": b.evaluations}}
+    if pareto_clearances:
+        # the optimum and the configured start are verified already
+        pts = pareto(prob, pareto_clearances, start=res.design, log=log, verified=[res.verified, res.start])
+        doc["pareto"] = pts
+        if plots:
+            plot_pareto(out / "pareto.png", pts, f"{Path(config.source).name}: Pareto front (epsilon-constraint)")
+    if not res.verified.complete and prob.mechanism:
+        doc["warning"] = ("NOT VERIFIED over the whole speed range: the gravity-free nonlinear model is a "
+                          "mechanism whose branch cannot be continued; numbers cover the speeds reached only")
+    doc["model"] = {"kind": config.kind, **prob.definition.opts}
+    doc["hb"] = asdict(config.hb)
+    doc["settings"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.to_dict().items()}
+    doc["evaluation_unit"] = ("one evaluation of the HB equations (residual and/or derivatives) at one "
+                              "design and one speed; IPOPT: grid points x (g + jac_g + hess_l calls)")
+    doc["total_wall_time_s"] = time.perf_counter() - t0
+    if plots:
+        curves = [("optimum", res.verified), ("start", res.start)] + ([("thesis", thesis)] if thesis else [])
+        plot_design(out / "design.png", curves, s.limits, prob.model.dofs,
+                    f"{Path(config.source).name}: verified responses (optimum vs start vs thesis design)")
+    write_json(out / "design.json", doc)
+    return doc

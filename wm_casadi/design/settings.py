@@ -1,0 +1,288 @@
+"""The ``[design]`` section of a config: :class:`DesignSettings`, :func:`parse_design` and its checks."""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+from ..config import RunConfig
+from ..errors import ConfigError
+
+#: parameters that may be design variables (MODEL.md section 7)
+DESIGNABLE = ("k", "c", "kd", "muN", "theta_k", "theta_c", "kg1", "kg2", "kg3")
+
+
+@dataclass
+class DesignSettings:
+    """The ``[design]`` section of a config.
+
+    Attributes
+    ----------
+    free : dict
+        Free parameter -> (lower, upper) bound, in the parameter's unit
+        (``[design.free] c = [10.0, 1000.0]``).
+    start : dict
+        Starting value of each free parameter (default: ``[params]``, clipped into the bounds).
+    thesis : dict
+        A reference design (parameter -> value) evaluated and plotted for comparison.
+    limits : dict
+        DOF name -> limit on max_tau |q_j(tau)| including the mean (m or rad).
+    omega_min, omega_max : float
+        Speed range of the max, rad/s.
+    grid_points : int
+        Uniform speeds of the first grid (>= 3); windows around the start's peaks are added.
+    peak_points : int
+        Speeds added in a window around every (verified) peak (>= 1).
+    peak_width : float
+        Relative half width of a peak window (halved at every refinement).
+    resonance_width : float
+        Relative half width of the 3-speed window put on every undamped natural frequency
+        of the linearised suspension, Jenkins elements slipping and stuck (0: none). The
+        fully slipping resonances are where an under-damped friction design's response is
+        unbounded; they are narrow, move with the design and would fall between grid speeds.
+        Put on the first grid for the start design and the corners of the design box, and
+        after every NLP solve for its design (re-solved when they were missing).
+    surrogate : str
+        ``"harmonic"`` or ``"samples"`` (see :mod:`wm_casadi.design.simultaneous`).
+    nlp_harmonics, nlp_points : int
+        Harmonics and collocation points of the HB inside the NLP (0: those of ``[hb]``).
+        Fewer make a much cheaper NLP (the 3-DOF exact-geometry model at H = 3 with 64
+        points needs gigabytes and tens of minutes per IPOPT solve; at H = 1, 32 points,
+        seconds); the verification and the polish always use ``[hb]``, and the NLP's
+        grid is refined against a verification in its own discretisation.
+    surrogate_points : int
+        Uniform phases of the sampled surrogates and displacement limits (>= 8); 0: the
+        collocation points (uniform quadrature; no extra march), else 64 H.
+    smoothing : list of float
+        Homotopy of the Jenkins smoothing eps (fractions of muN), in order; empty: exact only.
+    exact_final : bool
+        After the smoothing homotopy, solve once more with the exact Jenkins element.
+    refine_peaks : bool
+        Search the verified maxima of F_total and of the limited displacements between
+        continuation points (bounded scalar search in Omega with the HB re-solved).
+    polish : int
+        After the NLP loop, at most this many verified evaluations of a bounded
+        Nelder-Mead search on the verified objective from the NLP's design (0: none). The
+        exact friction model's max over speed is rippled at the 0.1-1 % level (the AFT
+        quantises the stick/slip instants) and the NLP grid adds its own ripple, so the NLP
+        can stop short of the verified optimum; the polish only keeps a design that verifies
+        better and feasible.
+    fold_sections : int
+        Section points (speed free, pinned to the verified branch by a pseudo-arc-length
+        hyperplane; see :mod:`wm_casadi.design.sections`) put around every verified peak of F_total or of a
+        limited displacement that lies on or near a fold of the branch, about half on either
+        side of the peak in arc length (0: none; fixed speeds only).
+    fold_window : float
+        The sections of a peak span the stretch of branch around it where its column stays
+        within this fraction of the peak value.
+    fold_margin : float
+        Fixed speeds are dropped from the speed interval spanned by the folds near a folded
+        peak, widened by this relative margin: a fixed-speed point there sits on one sheet
+        of the fold, and when the fold moves past its speed that sheet ends, which stops
+        the NLP at a spurious optimum (see :mod:`wm_casadi.design.sections`).
+    verify_tol : float
+        Relative excess of the verified max F_total over the NLP's value that triggers a refinement.
+    feasibility_tol : float
+        Relative excess of a verified displacement over its limit still counted feasible.
+    max_refinements : int
+        Grid refinements (re-solves) after the first NLP.
+    verify_max_points : int
+        Cap on the points of a verification continuation (an unbounded resonance of an
+        underdamped design would otherwise run to ``continuation.max_points``).
+    max_iter : int
+        IPOPT iterations per solve.
+    tol : float
+        IPOPT tolerance.
+    hessian : str
+        ``"exact"`` (AD) or ``"limited-memory"``.
+    print_level : int
+        IPOPT print level (0 silent .. 12).
+    seed : int
+        Seed of the multi-start points and of the baseline.
+    baseline_maxiter, baseline_popsize : int
+        Differential evolution generations and population multiplier (kept small: each
+        member costs a full continuation).
+    baseline_max_points : int
+        Cap on the continuation points of one DE member (0: ``verify_max_points``). An
+        under-damped member's unbounded resonance otherwise runs to the cap; a member stopped
+        by it counts as incomplete (penalised). The DE's best is verified with the full cap.
+    pareto_dofs : list of str
+        DOFs whose limit the Pareto sweep replaces by the swept clearance (default: the
+        DOFs with the largest limit).
+    """
+
+    free: dict
+    limits: dict
+    start: dict = field(default_factory=dict)
+    thesis: dict = field(default_factory=dict)
+    omega_min: float = 1.0
+    omega_max: float = 150.0
+    grid_points: int = 30
+    peak_points: int = 9
+    peak_width: float = 0.08
+    resonance_width: float = 0.005
+    surrogate: str = "samples"
+    nlp_harmonics: int = 0
+    nlp_points: int = 0
+    surrogate_points: int = 0
+    smoothing: list = field(default_factory=list)
+    exact_final: bool = True
+    refine_peaks: bool = True
+    polish: int = 0
+    fold_sections: int = 9
+    fold_window: float = 0.05
+    fold_margin: float = 0.01
+    verify_tol: float = 0.005
+    feasibility_tol: float = 1e-3
+    max_refinements: int = 4
+    verify_max_points: int = 5000
+    max_iter: int = 300
+    tol: float = 1e-8
+    hessian: str = "exact"
+    print_level: int = 0
+    seed: int = 1
+    baseline_maxiter: int = 8
+    baseline_popsize: int = 6
+    baseline_max_points: int = 0
+    pareto_dofs: list = field(default_factory=list)
+
+    def to_dict(self):
+        return asdict(self)
+
+
+_SCALARS = {
+    "omega_min": float, "omega_max": float, "grid_points": int, "peak_points": int, "peak_width": float,
+    "resonance_width": float, "surrogate": str, "surrogate_points": int, "exact_final": bool,
+    "nlp_harmonics": int, "nlp_points": int,
+    "refine_peaks": bool, "polish": int, "fold_sections": int, "fold_window": float,
+    "fold_margin": float, "verify_tol": float,
+    "feasibility_tol": float, "max_refinements": int, "verify_max_points": int, "max_iter": int, "tol": float, "hessian": str,
+    "print_level": int, "seed": int, "baseline_maxiter": int, "baseline_popsize": int,
+    "baseline_max_points": int,
+}
+_TABLES = ("free", "limits", "start", "thesis")
+_LISTS = ("smoothing", "pareto_dofs")
+
+
+def _num(key, v, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not float(v).is_integer()):
+        raise ConfigError(f"design.{key} = {v!r}: must be {'an integer' if integer else 'a number'}")
+    if not math.isfinite(float(v)):
+        raise ConfigError(f"design.{key} = {v!r}: must be finite")
+    return int(v) if integer else float(v)
+
+
+def parse_design(config: RunConfig) -> DesignSettings:
+    """Validate the ``[design]`` section of ``config`` (ConfigError naming the key)."""
+    doc = config.raw.get("design")
+    if not doc:
+        raise ConfigError("design: missing [design] section (free parameters, limits, speed range)")
+    definition, model = config.build()
+    allowed = set(_SCALARS) | set(_TABLES) | set(_LISTS)
+    for key in doc:
+        if key not in allowed:
+            raise ConfigError(f"design.{key}: unknown key; allowed: {', '.join(sorted(allowed))}")
+    out = {}
+    for key, typ in _SCALARS.items():
+        if key not in doc:
+            continue
+        v = doc[key]
+        if typ is str:
+            if not isinstance(v, str):
+                raise ConfigError(f"design.{key} = {v!r}: must be a string")
+        elif typ is bool:
+            if not isinstance(v, bool):
+                raise ConfigError(f"design.{key} = {v!r}: must be true or false")
+        else:
+            v = _num(key, v, integer=typ is int)
+        out[key] = v
+    for key in _TABLES + _LISTS:
+        if key in doc:
+            ok = isinstance(doc[key], dict) if key in _TABLES else isinstance(doc[key], list)
+            if not ok:
+                raise ConfigError(f"design.{key}: must be a {'table' if key in _TABLES else 'list'}")
+    free = {}
+    specs = definition.params
+    for name, b in doc.get("free", {}).items():
+        if name not in specs or name not in DESIGNABLE:
+            cand = [n for n in DESIGNABLE if n in specs]
+            raise ConfigError(f"design.free.{name}: not a design parameter of model kind "
+                              f"{config.kind!r}; allowed: {', '.join(cand)}")
+        if not isinstance(b, list) or len(b) != 2:
+            raise ConfigError(f"design.free.{name} = {b!r}: must be [lower, upper]")
+        lo = specs[name].check(_num(f"free.{name}", b[0]), "design.free")
+        hi = specs[name].check(_num(f"free.{name}", b[1]), "design.free")
+        if lo > hi:
+            raise ConfigError(f"design.free.{name} = [{lo:g}, {hi:g}]: infeasible bounds, lower > upper")
+        free[name] = (lo, hi)
+    if not free:
+        raise ConfigError("design.free: no free parameter; give e.g. c = [10.0, 1000.0]")
+    limits = {}
+    for d, v in doc.get("limits", {}).items():
+        if d not in model.dofs:
+            raise ConfigError(f"design.limits.{d}: unknown DOF; the model's DOFs are {', '.join(model.dofs)}")
+        v = _num(f"limits.{d}", v)
+        if v <= 0:
+            raise ConfigError(f"design.limits.{d} = {v:g}: must be > 0")
+        limits[d] = v
+    start = {}
+    for name, v in doc.get("start", {}).items():
+        if name not in free:
+            raise ConfigError(f"design.start.{name}: not a free parameter ({', '.join(free)})")
+        v = _num(f"start.{name}", v)
+        lo, hi = free[name]
+        if not lo <= v <= hi:
+            raise ConfigError(f"design.start.{name} = {v:g}: outside its bounds [{lo:g}, {hi:g}]")
+        start[name] = v
+    for name, (lo, hi) in free.items():
+        start.setdefault(name, float(min(max(definition.values[name], lo), hi)))
+    thesis = {}
+    for name, v in doc.get("thesis", {}).items():
+        if name not in specs:
+            raise ConfigError(f"design.thesis.{name}: unknown parameter of model kind {config.kind!r}")
+        thesis[name] = specs[name].check(_num(f"thesis.{name}", v), "design.thesis")
+    smoothing = []
+    for i, v in enumerate(doc.get("smoothing", [])):
+        v = _num(f"smoothing[{i}]", v)
+        if v <= 0:
+            raise ConfigError(f"design.smoothing[{i}] = {v:g}: must be > 0 (the exact element is exact_final)")
+        smoothing.append(v)
+    pareto_dofs = []
+    for d in doc.get("pareto_dofs", []):
+        if d not in limits:
+            raise ConfigError(f"design.pareto_dofs: {d!r} has no limit in design.limits")
+        pareto_dofs.append(d)
+    s = DesignSettings(free=free, limits=limits, start=start, thesis=thesis, smoothing=smoothing,
+                       pareto_dofs=pareto_dofs, **out)
+    _check_settings(s, model)
+    return s
+
+
+def _check_settings(s: DesignSettings, model) -> None:
+    if not 0 < s.omega_min < s.omega_max:
+        raise ConfigError(f"design.omega_min = {s.omega_min:g}, design.omega_max = {s.omega_max:g}: "
+                          "need 0 < omega_min < omega_max (rad/s)")
+    for key, lo in (("grid_points", 3), ("peak_points", 1), ("max_iter", 1), ("baseline_maxiter", 1),
+                    ("baseline_popsize", 2)):
+        if getattr(s, key) < lo:
+            raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= {lo}")
+    for key in ("max_refinements", "print_level", "seed", "baseline_max_points", "polish", "nlp_harmonics",
+                "nlp_points", "fold_sections"):
+        if getattr(s, key) < 0:
+            raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= 0")
+    if s.surrogate_points and s.surrogate_points < 8:
+        raise ConfigError(f"design.surrogate_points = {s.surrogate_points}: must be >= 8 (or 0 for automatic)")
+    for key in ("peak_width", "verify_tol", "feasibility_tol", "tol"):
+        if getattr(s, key) <= 0:
+            raise ConfigError(f"design.{key} = {getattr(s, key):g}: must be > 0")
+    if not 0 < s.fold_window < 1:
+        raise ConfigError(f"design.fold_window = {s.fold_window:g}: must be in (0, 1)")
+    if not 0 <= s.fold_margin < 0.5:
+        raise ConfigError(f"design.fold_margin = {s.fold_margin:g}: must be in [0, 0.5)")
+    if not 0 <= s.resonance_width < 0.5:
+        raise ConfigError(f"design.resonance_width = {s.resonance_width:g}: must be in [0, 0.5)")
+    if s.surrogate not in ("harmonic", "samples"):
+        raise ConfigError(f"design.surrogate = {s.surrogate!r}: must be 'harmonic' or 'samples'")
+    if s.hessian not in ("exact", "limited-memory"):
+        raise ConfigError(f"design.hessian = {s.hessian!r}: must be 'exact' or 'limited-memory'")
+    if not model.n_force:
+        raise ConfigError(f"model {model.name!r} has no cabinet force: nothing to optimise")

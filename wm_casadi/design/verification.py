@@ -1,0 +1,162 @@
+"""A design judged by a full continuation with the exact model: :class:`Verification`.
+
+:func:`verify_design` (:meth:`DesignProblem.verify`) runs the continuation over the
+design speed range, searches the maxima between its points and checks the
+displacement limits; the verified numbers are the ones reported. :func:`_best` picks
+among verified candidates and :func:`_penalised` is the verified objective of the
+derivative-free searches (polish, differential evolution).
+"""
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..continuation import RPM, frequency_response
+from ..hb import HarmonicBalance
+from ..postprocess import refine_peaks, response_table
+
+if TYPE_CHECKING:
+    from .problem import DesignProblem
+
+
+@dataclass
+class Verification:
+    """A design evaluated by a full continuation with the exact model.
+
+    Attributes
+    ----------
+    design : dict
+        Free parameter -> value.
+    max_total_force_N, max_total_force_rpm : float
+        Verified max F_total over the branch and where it occurs.
+    max_peak_force_N : float
+        Verified max of the peak resultant max_tau |F(tau)|, N.
+    max_displacement : dict
+        DOF -> verified max_tau |q| over the branch (m or rad).
+    max_mean : dict
+        DOF -> largest |mean| over the branch.
+    feasible : bool
+        Complete branch and every displacement within limit (1 + feasibility_tol).
+    complete : bool
+        The continuation reached omega_max.
+    message : str
+        Continuation message plus infeasibility reasons.
+    evaluations : int
+        Model evaluations of the continuation.
+    response, table : FrequencyResponse, dict
+        Branch and output columns.
+    refined_peaks : list of RefinedPeak
+        Maxima of F_total and of the limited displacements searched between
+        continuation points (``refine_peaks``); the maxima above include them.
+    """
+
+    design: dict
+    max_total_force_N: float
+    max_total_force_rpm: float
+    max_peak_force_N: float
+    max_displacement: dict
+    max_mean: dict
+    feasible: bool
+    complete: bool
+    message: str
+    evaluations: int
+    wall_time: float
+    response: object = None
+    table: dict = None
+    refined_peaks: list = field(default_factory=list)
+
+    def violation(self, limits) -> float:
+        """Largest relative excess of a displacement over its limit (0 if none)."""
+        return max([0.0] + [self.max_displacement[d] / v - 1.0 for d, v in limits.items()])
+
+    def summary(self, limits) -> dict:
+        return {
+            "design": dict(self.design), "max_total_force_N": self.max_total_force_N,
+            "max_total_force_rpm": self.max_total_force_rpm, "max_peak_force_N": self.max_peak_force_N,
+            "max_displacement": {d: {"value": self.max_displacement[d], "limit": limits.get(d),
+                                     "max_abs_mean": self.max_mean[d]} for d in self.max_displacement},
+            "feasible": self.feasible, "branch_complete": self.complete, "message": self.message,
+            "continuation_evaluations": self.evaluations, "continuation_time_s": self.wall_time,
+        }
+
+
+def verify_design(problem: DesignProblem, design: dict, limits: dict | None = None, max_points: int | None = None,
+                  hb: HarmonicBalance | None = None) -> Verification:
+    """Full continuation of ``design`` with the exact model; verified maxima and feasibility.
+
+    ``max_points`` (optional) lowers the point cap of this continuation (DE members);
+    ``hb`` replaces the ``[hb]`` discretisation (the NLP's own, for its grid refinement).
+    """
+    limits = problem.settings.limits if limits is None else limits
+    t0 = time.perf_counter()
+    cont = problem.cont
+    if max_points:
+        cont = copy.copy(cont)
+        cont.max_points = max(2, min(int(max_points), cont.max_points))
+    fr = frequency_response(hb or problem.hb, cont, p=problem.p_of(design))
+    problem.evaluations += fr.n_evaluations
+    tab = response_table(fr, problem.fine)
+    m = problem.model
+    if len(fr):
+        i = int(np.argmax(tab["F_total"]))
+        fmax, frpm, fpk = float(tab["F_total"][i]), float(tab["rpm"][i]), float(np.max(tab["F_peak"]))
+    else:
+        fmax = frpm = fpk = float("nan")
+    maxd = {d: float(np.max(tab[f"max_{d}"])) if len(fr) else float("nan") for d in m.dofs}
+    # the continuation resolves a sharp (stick/slip) peak only to its step: search between its points
+    refined = []
+    if len(fr) and problem.settings.refine_peaks:
+        for col in ["F_total"] + [f"max_{d}" for d in limits]:
+            refined += refine_peaks(fr, tab, col, problem.fine)
+    for r in refined:
+        if r.column == "F_total" and r.value > fmax:
+            fmax, frpm = r.value, r.rpm
+        elif r.column != "F_total":
+            d = r.column[4:]
+            maxd[d] = max(maxd[d], r.value)
+    ev_refine = sum(r.evaluations for r in refined)
+    problem.evaluations += ev_refine
+    maxm = {d: float(np.max(np.abs(tab[f"mean_{d}"]))) if len(fr) else float("nan") for d in m.dofs}
+    msgs = [fr.message]
+    complete = bool(fr.success)
+    if not complete:
+        reached = float(np.max(fr.omega)) if len(fr) else problem.cont.omega_min
+        why = ("the gravity-free nonlinear suspension is a mechanism, MODEL.md section 1" if problem.mechanism
+               else "e.g. an unbounded resonance of an underdamped design")
+        msgs.append(f"the branch could not be continued over the whole speed range (reached "
+                    f"{reached:.5g} rad/s = {reached * RPM:.1f} rpm; {why}): the design is NOT "
+                    "verified beyond the speed reached and counts as infeasible")
+    elif fr.gaps:
+        msgs.append(f"{len(fr.gaps)} gap(s) in the branch: the maxima exclude the skipped stretches")
+    tol = problem.settings.feasibility_tol
+    for d, v in limits.items():
+        if not maxd[d] <= v * (1 + tol):
+            why = "mean offset" if maxm[d] > v else "displacement"
+            msgs.append(f"max |{d}| = {maxd[d]:.5g} exceeds its limit {v:g} ({why})")
+    feasible = complete and all(maxd[d] <= v * (1 + tol) for d, v in limits.items())
+    return Verification(dict(design), fmax, frpm, fpk, maxd, maxm, feasible, complete,
+                        "; ".join(msgs), fr.n_evaluations + ev_refine,
+                        time.perf_counter() - t0, fr, tab, refined)
+
+
+def _best(cands, limits):
+    feas = [c for c in cands if c.feasible and math.isfinite(c.max_total_force_N)]
+    if feas:
+        return min(feas, key=lambda c: c.max_total_force_N)
+    ok = [c for c in cands if math.isfinite(c.max_total_force_N)] or cands
+    return min(ok, key=lambda c: (not c.complete, c.violation(limits), c.max_total_force_N))
+
+
+def _penalised(ver: Verification, limits: dict, F_ref: float) -> float:
+    """Verified max F_total plus F_ref (10 v + 100 incomplete), v the largest relative excess."""
+    return _force(ver) + F_ref * (10.0 * ver.violation(limits) + (0.0 if ver.complete else 100.0))
+
+
+def _force(ver: Verification) -> float:
+    """Verified max F_total, 1e6 N where there is none (no branch)."""
+    return ver.max_total_force_N if math.isfinite(ver.max_total_force_N) else 1e6

@@ -478,7 +478,7 @@ class FrequencyResponse:
         }
 
 
-class _Counter:
+class Counter:
     """Scaled (X, w) interface to the HB equations that counts evaluations."""
 
     def __init__(self, hb, p, oscale):
@@ -494,6 +494,9 @@ class _Counter:
         return self.hb.residual_fast(y[:-1], y[-1] * self.oscale, self.p)
 
 
+_Counter = Counter
+
+
 def bordered_tangent(jac, t_ref):
     """Unit tangent of the branch R(y) = 0 from its Jacobian ``jac`` (n x n+1) at a point.
 
@@ -507,9 +510,13 @@ def bordered_tangent(jac, t_ref):
     return t / np.linalg.norm(t)
 
 
-def _null_direction(F, y):
+def null_direction(F, y):
+    """Unit null direction (unoriented) of the Jacobian [dR/dX, dR/dw] of ``F`` (a :class:`Counter`) at ``y``."""
     R, Jx, Jo = F(y)
     return np.linalg.svd(np.hstack([Jx, Jo[:, None]]))[2][-1]
+
+
+_null_direction = null_direction
 
 
 def _kink_step(F, yk, tk, y_prev, ds, s):

@@ -235,7 +235,8 @@ class HarmonicBalance:
         Rs, Fs = self._sample.map(n)(Q, Qd, Qdd, ca.DM(np.asarray(tau, float)).T, omega, p, FH)
         return {"q": Q, "qd": Qd, "qdd": Qdd, "s_h": S, "f_h": FH, "r": Rs, "F": Fs}
 
-    def _projection(self):
+    def projection(self) -> np.ndarray:
+        """(N x n_harm) matrix P: HB residual coefficients = (samples of the residual) @ P."""
         tau, w = self.tau, self.weights
         E0, _, _ = basis(self.H, tau)
         P = (E0 * w).T / np.pi
@@ -243,6 +244,8 @@ class HarmonicBalance:
         if not self.settings.mean:
             P = P[:, 1:]
         return P
+
+    _projection = projection
 
     def _build(self):
         x = ca.MX.sym("X", self.n_x)

@@ -20,7 +20,11 @@ import casadi as ca
 import numpy as np
 
 
-def _march(s, kd, muN, fmin, fmax, mean):
+def march(s, kd, muN, fmin, fmax, mean):
+    """Steady-state Jenkins force samples of the slider displacements ``s`` (two sweeps of the return map).
+
+    ``fmin``/``fmax`` are the clip operations (exact or smoothed), ``mean`` the period mean of ``s``.
+    """
     n = len(s)
     f = fmin(fmax(kd * (s[0] - mean), -muN), muN)
     out = [None] * n
@@ -33,12 +37,18 @@ def _march(s, kd, muN, fmin, fmax, mean):
     return out
 
 
-def _period_mean(s, n_points: int, weights):
+_march = march
+
+
+def period_mean(s, n_points: int, weights):
     """Quadrature mean of the SX samples ``s`` (uniform if ``weights`` is None)."""
     if weights is None:
         return ca.sum1(s) / n_points
     w = np.asarray(weights, dtype=float)
     return ca.dot(ca.DM(w / w.sum()), s)
+
+
+_period_mean = period_mean
 
 
 @lru_cache(maxsize=64)

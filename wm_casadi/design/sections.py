@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..continuation import RPM, _Counter, _null_direction, bordered_tangent
+from ..continuation import RPM, Counter, bordered_tangent, null_direction
 from .verification import Verification
 
 
@@ -110,7 +110,7 @@ def branch_sections(fr, columns: dict, count: int, window: float, margin: float 
     if count <= 0 or len(fr) < 3:
         return [], [], 0
     oscale = fr.settings.omega_scale or (fr.settings.omega_max - fr.settings.omega_min)
-    F = _Counter(fr.hb, fr.p, oscale)
+    F = Counter(fr.hb, fr.p, oscale)
     Y = np.hstack([fr.x, fr.omega[:, None] / oscale])
     seg = fr.segment if fr.segment is not None and len(fr.segment) == len(fr) else np.zeros(len(fr), int)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(Y, axis=0), axis=1))])
@@ -191,7 +191,7 @@ def _section_stops(hb, sections, p, cos_min: float = 0.25) -> list:
     """
     out = []
     for c in sections:
-        t = _null_direction(_Counter(hb, p, c.omega_scale), c.y0)
+        t = null_direction(Counter(hb, p, c.omega_scale), c.y0)
         if abs(float(c.n @ t)) < cos_min:
             out.append(float(c.y0[-1] * c.omega_scale))
     return out

@@ -47,7 +47,7 @@ import numpy as np
 
 from ..continuation import RPM
 from ..hb import HarmonicBalance, basis, quadrature
-from ..jenkins import _march, _period_mean
+from ..jenkins import march, period_mean
 
 if TYPE_CHECKING:
     from .problem import DesignProblem
@@ -69,7 +69,7 @@ def point_function(problem: DesignProblem, smooth: bool) -> ca.Function:
     eps = ca.SX.sym("eps")
     weights = None if hb.settings.quadrature == "uniform" else hb.weights
     sig = _signals(hb, x, om, p, hb.tau, weights, eps if smooth else None)
-    R = ca.vec(ca.mtimes(sig["r"], ca.DM(hb._projection()))) / ca.DM(hb.r_scale)
+    R = ca.vec(ca.mtimes(sig["r"], ca.DM(hb.projection()))) / ca.DM(hb.r_scale)
     if problem.n_s == hb.N and hb.settings.quadrature == "uniform":
         fine = sig  # the collocation samples themselves: no second march of the friction forces
     else:
@@ -288,8 +288,8 @@ def _smooth_march_function(n: int, weights) -> ca.Function:
     d2 = (eps * mu) ** 2
     smax = lambda a, b: 0.5 * (a + b + ca.sqrt((a - b) ** 2 + d2))  # noqa: E731
     smin = lambda a, b: 0.5 * (a + b - ca.sqrt((a - b) ** 2 + d2))  # noqa: E731
-    mean = _period_mean(s, n, weights)
-    f = _march([s[j] for j in range(n)], kd, mu, smin, smax, mean)
+    mean = period_mean(s, n, weights)
+    f = march([s[j] for j in range(n)], kd, mu, smin, smax, mean)
     return ca.Function("jenkins_march_smooth", [s, kd, mu, eps], [ca.vertcat(*f)])
 
 

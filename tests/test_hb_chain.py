@@ -10,6 +10,11 @@ CASES = [
     ("2d", {}, dict(damper="both", gravity=False), 2, 33, "gauss"),
     ("2d-linear", {}, dict(damper="jenkins", gravity=True), 2, 32, "uniform"),
     ("3d", {"e1": 0.1}, dict(damper="jenkins", gravity=True), 1, 16, "uniform"),
+    # stick/slip transitions located inside the sample intervals (structured march derivative)
+    ("oscillator", dict(kd=1.0, muN=0.1, F=0.3, c=0.02), {}, 3, 32, "located"),
+    ("2d", {}, dict(damper="jenkins", gravity=True), 2, 24, "located"),
+    ("2d-linear", {}, dict(damper="both", gravity=False), 2, 24, "located"),
+    ("3d", {"e1": 0.1}, dict(damper="jenkins", gravity=True), 1, 16, "located"),
 ]
 
 
@@ -17,8 +22,12 @@ CASES = [
 @pytest.mark.parametrize("mean", [True, False])
 def test_chain_equals_ad(kind, params, opts, H, N, quad, mean):
     definition, model = build_model(kind, params, opts)
-    chain = HarmonicBalance(model, HBSettings(harmonics=H, points=N, quadrature=quad, mean=mean, jacobian="chain"))
-    ad = HarmonicBalance(model, HBSettings(harmonics=H, points=N, quadrature=quad, mean=mean, jacobian="ad"))
+    jenkins = "located" if quad == "located" else "sampled"
+    quad = "uniform" if quad == "located" else quad
+    chain = HarmonicBalance(model, HBSettings(harmonics=H, points=N, quadrature=quad, mean=mean, jacobian="chain",
+                                              jenkins=jenkins))
+    ad = HarmonicBalance(model, HBSettings(harmonics=H, points=N, quadrature=quad, mean=mean, jacobian="ad",
+                                           jenkins=jenkins))
     rng = np.random.default_rng(3)
     slipping = 0
     for _ in range(3):

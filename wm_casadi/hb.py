@@ -24,7 +24,8 @@ import casadi as ca
 import numpy as np
 
 from .errors import ConfigError
-from .jenkins import jenkins_clip_function, jenkins_march_function
+from .jenkins import (jenkins_clip_function, jenkins_located_jacobian, jenkins_located_march_function,
+                      jenkins_march_function)
 from .model import SymbolicModel
 
 QUADRATURES = ("uniform", "gauss")
@@ -58,6 +59,16 @@ class HBSettings:
         from its saturation pattern; ``"ad"``: AD of the whole assembled residual.
         Both are exact; "chain" costs O(n_dof) instead of O(n_dof (2H+1))
         directional derivatives per sample.
+    jenkins : str
+        ``"sampled"`` (default): the Jenkins return map on the collocation points, every
+        stick/slip transition on a sample (the force and the solution move in steps of
+        one sample as the design changes); ``"located"``: reversals at the extremum of
+        the cubic Hermite interpolant of the elongation and slip onsets located inside
+        their sample interval, with the corner of the force added to the quadrature
+        (:func:`wm_casadi.jenkins.jenkins_located_march_function`): continuous and
+        piecewise smooth in the unknowns and parameters at a fixed N (uniform
+        quadrature only). The chain Jacobian differentiates it from its saturation
+        pattern (:func:`wm_casadi.jenkins.jenkins_located_jacobian`).
     """
 
     harmonics: int = 1
@@ -66,6 +77,7 @@ class HBSettings:
     mean: bool = True
     graph: str = "auto"
     jacobian: str = "auto"
+    jenkins: str = "sampled"
 
     def __post_init__(self):
         self.validate()
@@ -89,6 +101,11 @@ class HBSettings:
             raise ConfigError(f"hb.graph = {self.graph!r}: must be one of 'auto', 'sx', 'mx'")
         if self.jacobian not in ("auto", "chain", "ad"):
             raise ConfigError(f"hb.jacobian = {self.jacobian!r}: must be 'auto', 'chain' or 'ad'")
+        if self.jenkins not in ("sampled", "located"):
+            raise ConfigError(f"hb.jenkins = {self.jenkins!r}: must be 'sampled' or 'located'")
+        if self.jenkins == "located" and self.quadrature != "uniform":
+            raise ConfigError("hb.jenkins = 'located' needs hb.quadrature = 'uniform' (the located transitions "
+                              "are integrated by the trapezoidal rule)")
 
     @property
     def n_points(self) -> int:
@@ -192,6 +209,10 @@ class HarmonicBalance:
         self._sample = ca.Function(f.name(), f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
                                    {"cse": True}) if f.is_a("SXFunction") else f
         self._hyst = model.hysteresis_function()
+        if model.n_hyst:
+            qp = ca.SX.sym("qp", model.n_dof)
+            # d s_h / d tau = (d s_h / d q) q': the located march needs the elongation's slope
+            self._hyst_rate = ca.Function("hyst_rate", [model.q, qp, model.p], [ca.jtimes(model.s_h, model.q, qp)])
         self._build()
 
     # ------------------------------------------------------------------ graph
@@ -224,16 +245,35 @@ class HarmonicBalance:
         Qd = omega * ca.mtimes(Xm, ca.DM(E1))
         Qdd = omega ** 2 * ca.mtimes(Xm, ca.DM(E2))
         nh = m.n_hyst
+        FH_eff = None
+        located = {}
         if nh:
             S, KD, MU = self._hyst.map(n)(Q, p)
-            if march is None:
-                march = jenkins_march_function(n, None if weights is None else tuple(float(v) for v in weights))
-            rows = [ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0])) for i in range(nh)]
-            FH = ca.vertcat(*rows)
+            if march is None and self.settings.jenkins == "located":
+                Sr = self._hyst_rate.map(n)(Q, ca.mtimes(Xm, ca.DM(E1)), p)
+                loc = jenkins_located_march_function(n)
+                trip = [loc(ca.transpose(S[i, :]), ca.transpose(Sr[i, :]), KD[i, 0], MU[i, 0]) for i in range(nh)]
+                FH = ca.vertcat(*[ca.transpose(a) for a, _, _ in trip])
+                FH_eff = ca.vertcat(*[ca.transpose(b) for _, b, _ in trip])
+                located = {"s_rate": Sr, "trace": ca.vertcat(*[ca.transpose(c) for _, _, c in trip])}
+            else:
+                if march is None:
+                    march = jenkins_march_function(n, None if weights is None else tuple(float(v) for v in weights))
+                rows = [ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0])) for i in range(nh)]
+                FH = ca.vertcat(*rows)
         else:
             S = FH = ca.DM.zeros(0, n)
-        Rs, Fs = self._sample.map(n)(Q, Qd, Qdd, ca.DM(np.asarray(tau, float)).T, omega, p, FH)
-        return {"q": Q, "qd": Qd, "qdd": Qdd, "s_h": S, "f_h": FH, "r": Rs, "F": Fs}
+        smp = self._sample.map(n)
+        taus = ca.DM(np.asarray(tau, float)).T
+        if FH_eff is None:
+            Rs, Fs = smp(Q, Qd, Qdd, taus, omega, p, FH)
+            F_eff = Fs
+        else:
+            # balance the quadrature-equivalent forces; report the force values at the samples
+            Rs, F_eff = smp(Q, Qd, Qdd, taus, omega, p, FH_eff)
+            _, Fs = smp(Q, Qd, Qdd, taus, omega, p, FH)
+        return {"q": Q, "qd": Qd, "qdd": Qdd, "s_h": S, "f_h": FH, "r": Rs, "F": Fs, "F_eff": F_eff,
+                "f_h_eff": FH if FH_eff is None else FH_eff, **located}
 
     def projection(self) -> np.ndarray:
         """(N x n_harm) matrix P: HB residual coefficients = (samples of the residual) @ P."""
@@ -321,11 +361,21 @@ class HarmonicBalance:
         # the residual's signals (the march): a second signals() graph would be evaluated
         # twice, expanding to SX does not merge duplicates
         sig = self._sig_mx
-        Rs, A, B, C, W, D = local.map(N)(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p, sig["f_h"])
+        Rs, A, B, C, W, D = local.map(N)(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p, sig["f_h_eff"])
         R = ca.vec(ca.mtimes(Rs, ca.DM(self._projection()))) / ca.DM(self.r_scale)
         outs = [R, A, B, C, W, D, Qp, Qpp]
         shapes = [(self.n_x,), (n, n, N), (n, n, N), (n, n, N), (n, N), (n, ne, N), (n, N), (n, N)]
-        if ne:
+        self._located = bool(ne) and self.settings.jenkins == "located"
+        if self._located:
+            S = hyst.map(N)(Q, p)
+            _, KD, MU = self._hyst.map(N)(Q, p)
+            qp = ca.SX.sym("qp", n)
+            rate_q = ca.Function("hb_local_rate", [m.q, qp, m.p],
+                                 [ca.jacobian(ca.jtimes(m.s_h, m.q, qp), m.q)], {"cse": True})
+            Sm = rate_q.map(N)(Q, Qp, p)
+            outs += [S, Sm, KD[:, 0], MU[:, 0], sig["s_h"], sig["s_rate"], sig["f_h"], sig["trace"]]
+            shapes += [(ne, n, N), (ne, n, N), (ne,), (ne,), (ne, N), (ne, N), (ne, N), (ne, 6 * N)]
+        elif ne:
             S = hyst.map(N)(Q, p)
             _, KD, MU = self._hyst.map(N)(Q, p)
             wkey = None if wts is None else tuple(float(v) for v in wts)
@@ -359,7 +409,9 @@ class HarmonicBalance:
         M = (A.reshape(n * n, N) @ Z0 + omega * (B.reshape(n * n, N) @ Z1)
              + omega ** 2 * (C.reshape(n * n, N) @ Z2))
         v = np.einsum("abj,bj->aj", B, Qp) + 2.0 * omega * np.einsum("abj,bj->aj", C, Qpp) + W
-        if self.model.n_hyst:
+        if self._located:
+            M += 0  # the march's part is added in the final layout below
+        elif self.model.n_hyst:
             # The kept pass of the march has d f_j / d s = kd (e_j - e_c), c the last saturated
             # step (or kd (e_j - mean) if none), and zero where step j saturates itself.
             # All elements at once (a Python loop over them costs more than the arithmetic).
@@ -383,9 +435,28 @@ class HarmonicBalance:
                 SW = (S[e] * self._wmean[None, :]) @ E0.T          # (n, nh)  [b, k]
                 M -= np.einsum("ha,bk->abhk", PD, SW).reshape(n * n, nh * nh)
         J = M.reshape(n, n, nh, nh).transpose(2, 0, 3, 1).reshape(nh * n, nh * n)
+        if self._located:
+            J += self._located_march_jacobian(out[8:], D)
         J *= self._scale_J
         Jo = (v @ P).T.reshape(nh * n) / self.r_scale
         return R, J, Jo
+
+    def _located_march_jacobian(self, outs, D):
+        """d R / d X (unscaled, layout of J) through the located Jenkins march, structured per element."""
+        S, Sm, KD, MU, s_v, m_v, f_v, trace = outs
+        n, nh, N = self.n_dof, self.n_harm, self.N
+        E0, E1 = self._E[0], self._E[1]
+        P = self._P
+        J = np.zeros((nh * n, nh * n))
+        for e in range(self.model.n_hyst):
+            Gs, Gm, g_mean = jenkins_located_jacobian(s_v[e], m_v[e], f_v[e], trace[e], float(KD[e]), float(MU[e]))
+            # d s_k / d X[h n + b] = S_k[b] E0[h, k];  d m_k / d X = Sm_k[b] E0[h, k] + S_k[b] E1[h, k]
+            Ws = (E0.T[:, :, None] * S[e].T[:, None, :]).reshape(N, nh * n)
+            Wm = (E0.T[:, :, None] * Sm[e].T[:, None, :] + E1.T[:, :, None] * S[e].T[:, None, :]).reshape(N, nh * n)
+            dF = Gs @ Ws + Gm @ Wm + np.outer(g_mean, Ws.mean(axis=0))          # (N, n_x)
+            T = (P[:, :, None] * D[:, e, :].T[:, None, :]).reshape(N, nh * n)    # [j, h n + a]
+            J += T.T @ dF
+        return J
 
     # --------------------------------------------------------------- numerics
     def residual(self, x, omega, p=None) -> np.ndarray:
@@ -440,7 +511,7 @@ class HarmonicBalance:
             x, om, p = self._sym
             tau, _ = quadrature(key, "uniform")
             sig = self.signals(x, om, p, tau)
-            outs = ["q", "qd", "s_h", "f_h", "F"]
+            outs = ["q", "qd", "s_h", "f_h", "F", "F_eff"]
             cache[key] = ca.Function("hb_sampler", [x, om, p], [sig[k] for k in outs],
                                      ["X", "Omega", "p"], outs)
         return cache[key]

@@ -184,3 +184,212 @@ class JenkinsDamper:
     def slip_amplitude(self) -> float:
         """Amplitude above which the element slips, m."""
         return self.muN / self.kd if self.kd > 0 else np.inf
+
+
+def _hermite_extremum(s0, s1, M0, M1):
+    """Value of the extremum of the cubic Hermite interpolant on one sample interval.
+
+    ``s0, s1`` are the end values, ``M0, M1`` the end slopes times the interval length;
+    the caller guarantees M0 M1 < 0 (one extremum inside). With p'(t) = a t^2 + b t + c
+    on t in [0, 1], the root is taken in the cancellation-free form.
+    """
+    a = 6 * s0 + 3 * M0 - 6 * s1 + 3 * M1
+    b = -6 * s0 - 4 * M0 + 6 * s1 - 2 * M1
+    c = M0
+    disc = ca.fmax(b * b - 4 * a * c, 0)
+    sgn = ca.if_else(b >= 0, 1, -1)
+    q = -0.5 * (b + sgn * ca.sqrt(disc))
+    tiny = 1e-300
+    q = ca.if_else(ca.fabs(q) > tiny, q, tiny)
+    t1 = c / q
+    a_safe = ca.if_else(ca.fabs(a) > tiny, a, tiny)
+    t2 = q / a_safe
+    t = ca.if_else(ca.logic_and(t1 >= 0, t1 <= 1), t1, t2)
+    t = ca.fmin(ca.fmax(t, 0), 1)
+    h00 = 2 * t ** 3 - 3 * t ** 2 + 1
+    h10 = t ** 3 - 2 * t ** 2 + t
+    h01 = -2 * t ** 3 + 3 * t ** 2
+    h11 = t ** 3 - t ** 2
+    return h00 * s0 + h10 * M0 + h01 * s1 + h11 * M1, t
+
+
+@lru_cache(maxsize=64)
+def jenkins_located_march_function(n_points: int) -> ca.Function:
+    """SX Function ``(s[N], m[N], kd, muN) -> (f[N], f_eff[N])`` with transitions located in the samples.
+
+    The sampled return map puts every stick/slip transition on a sample, so the
+    force, and the HB solution through it, move in steps of one sample as the
+    unknowns or parameters change (a ripple of ~1 N per 0.5 rad/s in max F_total at
+    64 points). Here, on uniform phases with the elongation ``s`` and its phase
+    derivative ``m = ds/dtau`` at every sample:
+
+    - a reversal (slip to stick) falls where the cubic Hermite interpolant of
+      (s, m) has its extremum inside an interval; the step is the return map in
+      two monotone pieces, s_j -> e_j -> s_(j+1), which is continuous in e_j and
+      reduces to the plain step when the extremum reaches an end of the interval;
+    - a slip onset (stick to slip) inside an interval j (|f_j| < muN, the
+      stick predictor beyond muN) is located at the fraction theta where the
+      linear predictor reaches the slip load; the force there has a corner that
+      the trapezoidal rule through f_j, f_(j+1) misses by a triangle of height
+      delta = (1 - theta)(+-muN - f_j), which ``f_eff`` adds to the two samples
+      in proportion to its centroid (1 + theta)/3. The trapezoidal sum of
+      ``f_eff`` (times any smooth weight) is then the integral of the located
+      force to second order, and it is continuous with a continuous derivative
+      when a transition crosses a sample.
+
+    ``f`` are the force values at the samples (for output quantities), ``f_eff``
+    the samples to balance (uniform trapezoidal quadrature only).
+    """
+    N = n_points
+    s = ca.SX.sym("s", N)
+    m = ca.SX.sym("m", N)
+    kd = ca.SX.sym("kd")
+    muN = ca.SX.sym("muN")
+    h = 2 * np.pi / N
+    mean = ca.sum1(s) / N
+    clip = lambda z: ca.fmin(ca.fmax(z, -muN), muN)  # noqa: E731
+    f = clip(kd * (s[0] - mean))
+    out = [None] * N
+    corr = [0] * N
+    # the saturation pattern, for the structured Jacobian (jenkins_located_jacobian)
+    outer = [ca.SX(0)] * (2 * N)
+    inner = [ca.SX(0)] * (2 * N)
+    turns = [ca.SX(0)] * N
+    tstar = [ca.SX(0)] * N
+    outer[0] = ca.fabs(kd * (s[0] - mean)) > muN
+    for sweep in range(2):
+        for j in range(N):
+            if not (sweep or j):
+                if sweep:
+                    out[0] = f
+                continue
+            i = j - 1 if j else N - 1
+            s0, s1 = s[i], s[j]
+            M0, M1 = h * m[i], h * m[j]
+            turn = M0 * M1 < 0
+            e_h, t_h = _hermite_extremum(s0, s1, M0, M1)
+            e = ca.if_else(turn, e_h, s0)
+            pre = f + kd * (s1 - s0)
+            z1 = f + kd * (e - s0)
+            g = clip(z1)
+            z2 = g + kd * (s1 - e)
+            f_new = clip(z2)
+            k = sweep * N + j
+            outer[k] = ca.fabs(z2) > muN
+            inner[k] = ca.fabs(z1) > muN
+            if sweep:
+                turns[j] = turn
+                tstar[j] = ca.if_else(turn, t_h, 0)
+                sig = ca.if_else(pre >= 0, 1, -1)
+                lim = sig * muN
+                onset = ca.logic_and(ca.logic_not(turn), ca.fabs(pre) > muN)
+                den = pre - f
+                den = ca.if_else(ca.fabs(den) > 1e-300, den, 1e-300)
+                theta = ca.fmin(ca.fmax((lim - f) / den, 0), 1)
+                delta = ca.if_else(onset, (1 - theta) * (lim - f), 0)
+                cen = (1 + theta) / 3
+                corr[i] = corr[i] + 0.5 * delta * (1 - cen)
+                corr[j] = corr[j] + 0.5 * delta * cen
+                out[j] = f_new
+            f = f_new
+    f_eff = [out[j] + corr[j] for j in range(N)]
+    return ca.Function("jenkins_located_march", [s, m, kd, muN],
+                       [ca.vertcat(*out), ca.vertcat(*f_eff),
+                        ca.vertcat(*outer, *inner, *turns, *tstar)],
+                       ["s", "m", "kd", "muN"], ["f", "f_eff", "trace"])
+
+
+def jenkins_located_jacobian(s, m, f, trace, kd: float, muN: float):
+    """Exact derivative of ``f_eff`` of :func:`jenkins_located_march_function` from its saturation trace.
+
+    Between saturations the force is +-muN + kd (s_j - r) with r the reference at the
+    last saturation: s_c after a full (outer) clip, the interval's Hermite extremum
+    e_c after a clip at a reversal, the period mean when there was none; a located
+    slip onset adds the derivative of its triangle. Cost O(N) instead of the O(N^2)
+    of AD through the march.
+
+    Parameters
+    ----------
+    s, m, f : np.ndarray, shape (N,)
+        Elongation samples (m), their phase derivative ds/dtau (m/rad), kept force samples (N).
+    trace : np.ndarray, shape (6N,)
+        The march's ``trace`` output.
+
+    Returns
+    -------
+    Gs, Gm : scipy.sparse.csr_matrix, shape (N, N)
+        d f_eff / d s and d f_eff / d m (mean part excluded).
+    g_mean : np.ndarray, shape (N,)
+        Coefficient of d mean(s) in each row.
+    """
+    import scipy.sparse as sp
+
+    N = len(s)
+    h = 2 * np.pi / N
+    outer = trace[:2 * N] > 0.5
+    inner = trace[2 * N:4 * N] > 0.5
+    turn = trace[4 * N:5 * N] > 0.5
+    t = trace[5 * N:6 * N]
+    h00 = 2 * t ** 3 - 3 * t ** 2 + 1
+    h10 = t ** 3 - 2 * t ** 2 + t
+    h01 = -2 * t ** 3 + 3 * t ** 2
+    h11 = t ** 3 - t ** 2
+    code = np.where(outer, 2, np.where(inner, 1, 0))
+    seq = np.arange(2 * N)
+    last = np.maximum.accumulate(np.where(code > 0, seq, -1))[N:]
+    j = np.arange(N)
+    prev = (j - 1) % N
+    sat = code[N:] == 2
+    L = last
+    Lc = np.where(L >= 0, code[np.maximum(L, 0)], 0)
+    Lj = L % N
+    # D f_j as sparse entries (row, column in [s; m], value) and a mean coefficient
+    rows, cols, vals = [], [], []
+    free = ~sat
+    rows.append(j[free]); cols.append(j[free]); vals.append(np.full(free.sum(), kd))
+    g_mean = np.where(free & (L < 0), -kd, 0.0)
+    ref_s = free & (Lc == 2)
+    rows.append(j[ref_s]); cols.append(Lj[ref_s]); vals.append(np.full(ref_s.sum(), -kd))
+    ref_e = free & (Lc == 1)
+    c = Lj[ref_e]
+    ce = prev[c]
+    te = turn[c]
+    r = j[ref_e]
+    # e_c = s_(c-1) without a turn, the Hermite extremum (envelope: p'(t*) = 0) with one
+    for cc, vv in ((ce, np.where(te, h00[c], 1.0)), (N + ce, np.where(te, h * h10[c], 0.0)),
+                   (c, np.where(te, h01[c], 0.0)), (N + c, np.where(te, h * h11[c], 0.0))):
+        rows.append(r); cols.append(cc); vals.append(-kd * vv)
+    Df = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(N, 2 * N))
+    # located slip onsets: interval prev -> j without a turn whose stick predictor passes muN
+    pre = f[prev] + kd * (s - s[prev])
+    onset = (~turn) & (np.abs(pre) > muN)
+    jo = j[onset]
+    io = prev[onset]
+    lim = np.where(pre[onset] >= 0, muN, -muN)
+    u = lim - f[io]
+    v = pre[onset] - f[io]
+    v = np.where(np.abs(v) > 1e-300, v, 1e-300)
+    th = u / v
+    inside = (th > 0) & (th < 1)
+    th = np.clip(th, 0.0, 1.0)
+    # d alpha, d beta = a * D f_i + b * kd (e_sj - e_si)  (see the derivation in the docstring above)
+    a_al = np.where(inside, ((2 - th) * (2 * th - 1) + th * (1 - th)) / 6, 0.0)
+    b_al = np.where(inside, th ** 2 * (3 - 2 * th) / 6, 0.0)
+    a_be = np.where(inside, ((1 + th) * (2 * th - 1) - th * (1 - th)) / 6, 0.0)
+    b_be = np.where(inside, 2 * th ** 3 / 6, 0.0)
+    n_o = len(jo)
+    if n_o:
+        Dfi = Df[io]
+        A_al = sp.csr_matrix((a_al, (io, np.arange(n_o))), shape=(N, n_o))
+        A_be = sp.csr_matrix((a_be, (jo, np.arange(n_o))), shape=(N, n_o))
+        corr = (A_al + A_be) @ Dfi
+        E = sp.csr_matrix((np.concatenate([kd * np.ones(n_o), -kd * np.ones(n_o)]),
+                           (np.concatenate([np.arange(n_o)] * 2), np.concatenate([jo, io]))), shape=(n_o, 2 * N))
+        B_al = sp.csr_matrix((b_al, (io, np.arange(n_o))), shape=(N, n_o))
+        B_be = sp.csr_matrix((b_be, (jo, np.arange(n_o))), shape=(N, n_o))
+        corr = corr + (B_al + B_be) @ E
+        gm_i = g_mean[io]
+        g_mean = g_mean + np.bincount(io, a_al * gm_i, N) + np.bincount(jo, a_be * gm_i, N)
+        Df = Df + corr
+    Df = Df.tocsr()
+    return Df[:, :N], Df[:, N:], g_mean

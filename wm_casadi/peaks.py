@@ -109,15 +109,17 @@ class OutputSensitivity:
         p = ca.MX.sym("p", hb.n_p)
         tau, _ = quadrature(self.fine, "uniform")
         sig = hb.signals(x, om, p, tau)
-        Q, F = sig["q"], sig["F"]
+        Q, F, Fe = sig["q"], sig["F"], sig["F_eff"]
         nF = m.n_force
         WQ = ca.MX.sym("WQ", m.n_dof, self.fine)
         WF = ca.MX.sym("WF", nF, self.fine)
+        WE = ca.MX.sym("WE", nF, self.fine)
         z = [x, om, p]
-        obj = ca.sum1(ca.sum2(WQ * Q)) + (ca.sum1(ca.sum2(WF * F)) if nF else 0)
+        obj = ca.sum1(ca.sum2(WQ * Q)) + (ca.sum1(ca.sum2(WF * F)) + ca.sum1(ca.sum2(WE * Fe)) if nF else 0)
         grads = [ca.gradient(obj, v) for v in z]
-        self._sig = ca.Function("out_signals", z, [Q, F if nF else ca.DM.zeros(0, self.fine)])
-        self._grad = ca.Function("out_grad", z + [WQ, WF], grads)
+        empty = ca.DM.zeros(0, self.fine)
+        self._sig = ca.Function("out_signals", z, [Q, F if nF else empty, Fe if nF else empty])
+        self._grad = ca.Function("out_grad", z + [WQ, WF, WE], grads)
         # expanded to SX the reverse sweep is several times cheaper; its size grows with the fine grid
         try:
             self._sig = self._sig.expand()
@@ -128,21 +130,25 @@ class OutputSensitivity:
     def __call__(self, x, omega: float, p, column: str, with_grad: bool = True) -> Measure:
         """Measure ``column`` (``F_total`` or ``max_<dof>``) at (x, omega, p)."""
         m = self.hb.model
-        Q, F = (np.asarray(v) for v in self._sig(x, omega, p))
+        Q, F, Fe = (np.asarray(v) for v in self._sig(x, omega, p))
         WQ = np.zeros((m.n_dof, self.fine))
         WF = np.zeros((m.n_force, self.fine))
+        WE = np.zeros((m.n_force, self.fine))
         if column == "F_total":
-            amps, gs = [], []
+            amps, gs, ge = [], [], []
             for c in range(m.n_force):
-                a = F[c] - F[c].mean()
+                a = F[c] - Fe[c].mean()
                 sgn = np.sign(a)
                 v, g = _refined_max_grad(np.abs(a))
-                gs.append(sgn * g - np.sum(sgn * g) / self.fine)
+                gs.append(sgn * g)
+                ge.append(-np.sum(sgn * g) / self.fine * np.ones(self.fine))
                 amps.append(v)
             amps = np.array(amps)
             val = float(np.sqrt(np.sum(amps ** 2)))
             for c in range(m.n_force):
-                WF[c] = gs[c] * (amps[c] / val if val > 0 else 0.0)
+                w = amps[c] / val if val > 0 else 0.0
+                WF[c] = gs[c] * w
+                WE[c] = ge[c] * w
         elif column.startswith("max_"):
             j = m.dofs.index(column[4:])
             v, g = _refined_max_grad(np.abs(Q[j]))
@@ -152,7 +158,7 @@ class OutputSensitivity:
             raise ValueError(f"unknown output column {column!r}: allowed F_total or max_<dof>")
         if not with_grad:
             return Measure(val, None, None, None)
-        gx, go, gp = (np.asarray(v).ravel() for v in self._grad(x, omega, p, WQ, WF))
+        gx, go, gp = (np.asarray(v).ravel() for v in self._grad(x, omega, p, WQ, WF, WE))
         return Measure(val, gx, float(go[0]), gp)
 
 

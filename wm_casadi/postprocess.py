@@ -75,11 +75,12 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
         cols["segment"] = np.zeros(0, int)
         return cols
     f = hb.sampler(fine_points).map(n)
-    q, qd, s_h, f_h, F = (np.asarray(v) for v in f(fr.x.T, fr.omega[None, :], fr.p))
+    q, qd, s_h, f_h, F, F_eff = (np.asarray(v) for v in f(fr.x.T, fr.omega[None, :], fr.p))
     M = fine_points
     X0 = np.array([fr.coefficients(i)[:, 0] for i in range(n)])  # (n, n_dof)
     # map concatenates horizontally: (n_dof, n*M)
-    cols.update(_signal_columns(m, q.reshape(m.n_dof, n, M), F.reshape(m.n_force, n, M), X0))
+    cols.update(_signal_columns(m, q.reshape(m.n_dof, n, M), F.reshape(m.n_force, n, M), X0,
+                                F_eff.reshape(m.n_force, n, M)))
     cols["residual"] = fr.residual.copy()
     cols["newton_iters"] = fr.newton_iters.copy()
     cols["segment"] = (np.zeros(n, int) if fr.segment is None or len(fr.segment) != n
@@ -87,8 +88,12 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
     return cols
 
 
-def _signal_columns(m, q: np.ndarray, F: np.ndarray, X0: np.ndarray) -> dict:
-    """Displacement and force columns from samples q (n_dof, n, M), F (n_force, n, M), means X0 (n, n_dof)."""
+def _signal_columns(m, q: np.ndarray, F: np.ndarray, X0: np.ndarray, F_eff: np.ndarray | None = None) -> dict:
+    """Displacement and force columns from samples q (n_dof, n, M), F (n_force, n, M), means X0 (n, n_dof).
+
+    ``F_eff`` (same shape): the quadrature-equivalent force samples whose mean is the period
+    mean (with located Jenkins transitions they differ from the values at the samples).
+    """
     cols = {}
     for j, d in enumerate(m.dofs):
         cols[f"mean_{d}"] = X0[:, j]
@@ -97,7 +102,7 @@ def _signal_columns(m, q: np.ndarray, F: np.ndarray, X0: np.ndarray) -> dict:
     if m.n_force:
         amps = []
         for j, c in enumerate(m.force_components):
-            a = amplitude(F[j])
+            a = amplitude(F[j], None if F_eff is None else F_eff[j].mean(axis=-1))
             cols[c] = a
             amps.append(a)
         cols["F_total"] = np.sqrt(np.sum(np.square(amps), axis=0))
@@ -135,9 +140,10 @@ def local_maxima(cols: dict, name: str, min_rel: float = 0.02) -> list:
 def point_columns(hb, x, omega: float, p, fine_points: int = 512) -> dict:
     """The output columns of :func:`response_table` for one solution ``x`` at ``omega`` (rad/s)."""
     m = hb.model
-    q, qd, s_h, f_h, F = (np.asarray(v) for v in hb.sampler(fine_points)(x, omega, p))
+    q, qd, s_h, f_h, F, F_eff = (np.asarray(v) for v in hb.sampler(fine_points)(x, omega, p))
     X0 = hb.coefficient_matrix(np.asarray(x, float).ravel())[:, 0]
-    cols = _signal_columns(m, q[:, None, :], F.reshape(m.n_force, 1, q.shape[-1]), X0[None, :])
+    cols = _signal_columns(m, q[:, None, :], F.reshape(m.n_force, 1, q.shape[-1]), X0[None, :],
+                           F_eff.reshape(m.n_force, 1, q.shape[-1]))
     return {k: float(v[0]) for k, v in cols.items()}
 
 

@@ -7,6 +7,9 @@
   speed grids.
 - :mod:`~wm_casadi.design.verification`: a design judged by a full continuation with the exact model
   (:class:`Verification`); reported numbers are always verified ones.
+- :mod:`~wm_casadi.design.reduced`: the reduced-space NLP (the default): IPOPT over the design variables
+  only, the verified branch's peaks tracked by Newton with implicit-function gradients
+  (:mod:`wm_casadi.peaks`).
 - :mod:`~wm_casadi.design.simultaneous`: the simultaneous NLP (HB coefficients at every grid speed,
   IPOPT), with the smoothed Jenkins element.
 - :mod:`~wm_casadi.design.sections`: fold sections, NLP points pinned to the verified branch at folded peaks.
@@ -28,13 +31,14 @@ from .evolution import BaselineResult, baseline
 from .front import pareto
 from .optimization import DesignResult, optimize
 from .problem import DesignProblem
+from .reduced import ReducedResult, ReducedSettings, solve_reduced
 from .report import plot_design, plot_pareto
 from .runner import load_design_config, run_design
 from .search import perturbations, polish
 from .sections import Section, branch_sections
 from .settings import DESIGNABLE, DesignSettings, parse_design
 from .starts import multistart, start_points
-from .verification import Verification, verify_design
+from .verification import ConvergedVerification, Verification, converged_verification, verify_design
 
 # private helpers of the former single module wm_casadi/design.py, importable from here as before
 from .grid import _branch_guess, _interp_columns, _outside, _unique  # noqa: F401

@@ -83,7 +83,10 @@ class DesignResult:
                       "iterations": sum(s["iterations"] for s in self.solves),
                       "time_s": sum(s["time_s"] for s in self.solves), "solves": len(self.solves)},
             "solves": [{k: s[k] for k in ("status", "iterations", "time_s", "grid_points", "section_points", "eps",
-                                          "t", "evaluations")} for s in self.solves],
+                                          "t", "evaluations", "tracked", "verified_N", "design") if k in s}
+                       for s in self.solves],
+            "formulation": "reduced" if any("tracked" in s for s in self.solves) else "simultaneous",
+            "bound_sensitivity_N_per_unit": last.get("bound_sensitivity"),
             "model_evaluations": dict(self.evaluations),
             "wall_time_s": self.wall_time,
             "start": self.start.summary(self.limits),
@@ -154,6 +157,14 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                       "attempted because no design of this gravity-free nonlinear model can be verified over "
                       "the speed range (use the linearised model, which the thesis's numbers match, or "
                       "gravity = true)")
+    if s.formulation == "reduced":
+        from .reduced import solve_reduced
+        red = solve_reduced(problem, design, limits, log=say, start_verification=ver0)
+        for sol in red.solves:
+            cands.append(sol.pop("verification"))
+            solves.append(sol)
+        nlp_evals = sum(sol["evaluations"] for sol in red.solves)
+        return result(red.success, "reduced-space NLP: " + red.message)
     F_ref = ver0.max_total_force_N if math.isfinite(ver0.max_total_force_N) and ver0.max_total_force_N > 0 else 1.0
     # grid windows and warm start in the NLP's own discretisation (a richer branch truncated
     # to fewer harmonics is not a solution of the poorer one)

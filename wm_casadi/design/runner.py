@@ -12,6 +12,7 @@ from .optimization import DesignResult, optimize
 from .problem import DesignProblem
 from .report import plot_design, plot_pareto
 from .starts import multistart
+from .verification import converged_verification
 
 
 def load_design_config(path, overrides=()) -> RunConfig:
@@ -51,6 +52,21 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
     if thesis is not None:
         doc["thesis_design"] = thesis.summary(s.limits)
         doc["optimum_vs_thesis_N"] = res.verified.max_total_force_N - thesis.max_total_force_N
+    if s.converged_check and res.verified.complete:
+        # a friction optimum judged at one H / N can be a few per cent off: raise both until it stops moving
+        conv = {"optimum": converged_verification(prob, res.design, first=res.verified, rel=s.converged_tol,
+                                                  max_harmonics=s.converged_max_harmonics,
+                                                  max_points=s.converged_max_points)}
+        if thesis is not None and thesis.complete:
+            conv["thesis_design"] = converged_verification(prob, s.thesis, first=thesis, rel=s.converged_tol,
+                                                           max_harmonics=s.converged_max_harmonics,
+                                                           max_points=s.converged_max_points)
+        doc["converged_verification"] = {k: c.to_dict() for k, c in conv.items()}
+        o = conv["optimum"]
+        if log:
+            log("converged verification of the optimum: " + ", ".join(
+                f"H={lv['harmonics']}/N={lv['points']}: {lv['max_total_force_N']:.5g} N" for lv in o.levels)
+                + ("" if o.converged else " (NOT converged within the limits)"))
     if with_baseline:
         b = baseline(prob)
         doc["baseline"] = b.to_dict(s.limits)

@@ -17,6 +17,18 @@ class DesignSettings:
 
     Attributes
     ----------
+    formulation : str
+        ``"reduced"`` (default): IPOPT over the design variables only, every peak of the
+        verified branch tracked by Newton with implicit-function gradients
+        (:mod:`wm_casadi.design.reduced`); ``"simultaneous"``: all HB coefficients on a
+        speed grid in one NLP (:mod:`wm_casadi.design.simultaneous`).
+    converged_check : bool
+        After the optimum, verify it again with H raised by 2 and N doubled until max
+        F_total moves by less than ``converged_tol``; both numbers go into design.json.
+    converged_tol : float
+        Relative change that counts as converged in the discretisation (-).
+    converged_max_harmonics, converged_max_points : int
+        Largest H and N the converged check may use.
     free : dict
         Free parameter -> (lower, upper) bound, in the parameter's unit
         (``[design.free] c = [10.0, 1000.0]``).
@@ -116,6 +128,11 @@ class DesignSettings:
     thesis: dict = field(default_factory=dict)
     omega_min: float = 1.0
     omega_max: float = 150.0
+    formulation: str = "reduced"
+    converged_check: bool = True
+    converged_tol: float = 1e-3
+    converged_max_harmonics: int = 11
+    converged_max_points: int = 4096
     grid_points: int = 30
     peak_points: int = 9
     peak_width: float = 0.08
@@ -150,7 +167,8 @@ class DesignSettings:
 
 
 _SCALARS = {
-    "omega_min": float, "omega_max": float, "grid_points": int, "peak_points": int, "peak_width": float,
+    "omega_min": float, "omega_max": float, "formulation": str, "converged_check": bool,
+    "converged_tol": float, "converged_max_harmonics": int, "converged_max_points": int, "grid_points": int, "peak_points": int, "peak_width": float,
     "resonance_width": float, "surrogate": str, "surrogate_points": int, "exact_final": bool,
     "nlp_harmonics": int, "nlp_points": int,
     "refine_peaks": bool, "polish": int, "fold_sections": int, "fold_window": float,
@@ -280,6 +298,13 @@ def _check_settings(s: DesignSettings, model) -> None:
         raise ConfigError(f"design.fold_margin = {s.fold_margin:g}: must be in [0, 0.5)")
     if not 0 <= s.resonance_width < 0.5:
         raise ConfigError(f"design.resonance_width = {s.resonance_width:g}: must be in [0, 0.5)")
+    if s.formulation not in ("reduced", "simultaneous"):
+        raise ConfigError(f"design.formulation = {s.formulation!r}: must be 'reduced' or 'simultaneous'")
+    if not 0 < s.converged_tol < 0.1:
+        raise ConfigError(f"design.converged_tol = {s.converged_tol:g}: must be in (0, 0.1)")
+    if s.converged_max_harmonics < 1 or s.converged_max_points < 8:
+        raise ConfigError(f"design.converged_max_harmonics = {s.converged_max_harmonics}, "
+                          f"design.converged_max_points = {s.converged_max_points}: need >= 1 and >= 8")
     if s.surrogate not in ("harmonic", "samples"):
         raise ConfigError(f"design.surrogate = {s.surrogate!r}: must be 'harmonic' or 'samples'")
     if s.hessian not in ("exact", "limited-memory"):

@@ -9,6 +9,7 @@ derivative-free searches (polish, differential evolution).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -160,3 +161,67 @@ def _penalised(ver: Verification, limits: dict, F_ref: float) -> float:
 def _force(ver: Verification) -> float:
     """Verified max F_total, 1e6 N where there is none (no branch)."""
     return ver.max_total_force_N if math.isfinite(ver.max_total_force_N) else 1e6
+
+
+@dataclass
+class ConvergedVerification:
+    """The verified objective of one design as the HB discretisation is refined.
+
+    Attributes
+    ----------
+    levels : list of dict
+        Per discretisation: harmonics, points, max F_total (N) and where (rpm),
+        relative change from the previous level, feasibility.
+    converged : bool
+        The last change was below ``rel``.
+    harmonics, points : int
+        The last discretisation.
+    max_total_force_N : float
+        Its verified max F_total.
+    """
+
+    levels: list
+    converged: bool
+    harmonics: int
+    points: int
+    max_total_force_N: float
+    verification: object = None
+
+    def to_dict(self) -> dict:
+        first = self.levels[0]
+        return {"levels": self.levels, "converged": self.converged, "harmonics": self.harmonics,
+                "points": self.points, "max_total_force_N": self.max_total_force_N,
+                "config_harmonics": first["harmonics"], "config_points": first["points"],
+                "config_max_total_force_N": first["max_total_force_N"],
+                "relative_change_from_config": (self.max_total_force_N - first["max_total_force_N"])
+                / first["max_total_force_N"]}
+
+
+def converged_verification(problem, design: dict, limits: dict | None = None, rel: float = 1e-3,
+                           max_harmonics: int = 15, max_points: int = 4096, first=None) -> ConvergedVerification:
+    """Verify ``design`` at the problem's H/N, then raise H by 2 and double N until F_total moves < ``rel``.
+
+    Parameters
+    ----------
+    first : Verification, optional
+        The verification at the problem's own discretisation, if already computed.
+    """
+    limits = problem.settings.limits if limits is None else limits
+    hs = problem.hb.settings
+    H, N = hs.harmonics, hs.points
+    ver = first if first is not None else problem.verify(design, limits)
+    levels = [{"harmonics": H, "points": N, "max_total_force_N": ver.max_total_force_N,
+               "rpm": ver.max_total_force_rpm, "feasible": bool(ver.feasible), "change": None}]
+    converged = False
+    while H + 2 <= max_harmonics and 2 * N <= max_points:
+        H, N = H + 2, 2 * N
+        hb = HarmonicBalance(problem.model, dataclasses.replace(hs, harmonics=H, points=N))
+        new = problem.verify(design, limits, hb=hb)
+        change = abs(new.max_total_force_N - ver.max_total_force_N) / abs(ver.max_total_force_N)
+        levels.append({"harmonics": H, "points": N, "max_total_force_N": new.max_total_force_N,
+                       "rpm": new.max_total_force_rpm, "feasible": bool(new.feasible), "change": change})
+        ver = new
+        if change < rel:
+            converged = True
+            break
+    return ConvergedVerification(levels, converged, H, N, ver.max_total_force_N, ver)

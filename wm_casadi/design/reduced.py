@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .peaks import PeakTracker, peaks_from_branch
+from ..peaks import PeakTracker, peaks_from_branch
 
 
 @dataclass
@@ -210,7 +210,7 @@ def _track(problem, ver, limits, s: ReducedSettings) -> list:
 
 
 def solve_reduced(problem, start: dict, limits: dict | None = None, settings: ReducedSettings | None = None,
-                  log=None, trace=None) -> ReducedResult:
+                  log=None, trace=None, start_verification=None) -> ReducedResult:
     """Minimise the verified max F_total over the design by IPOPT in the design variables only.
 
     Parameters
@@ -221,15 +221,23 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         Start design (free parameter -> value).
     limits : dict, optional
         DOF -> clearance (m or rad); the problem's limits if None.
+    settings : ReducedSettings, optional
+        Defaults from the problem's ``[design]`` (max_iter, tol, verify_tol, max_refinements).
+    log, trace : callable, optional
+        Progress lines per IPOPT solve, and per evaluation of the tracked peaks.
+    start_verification : Verification, optional
+        The start design's verification, if already computed.
     """
-    s = settings or ReducedSettings()
+    ds = problem.settings
+    s = settings or ReducedSettings(max_outer=ds.max_refinements + 1, max_iter=ds.max_iter,
+                                    verify_tol=min(ds.verify_tol, 1e-3))
     limits = problem.settings.limits if limits is None else limits
     log = log or (lambda msg: None)
     t0 = time.perf_counter()
     tracker = PeakTracker(problem.hb, problem.fine)
     ev0 = problem.evaluations
     design = dict(start)
-    ver = problem.verify(design, limits)
+    ver = start_verification if start_verification is not None else problem.verify(design, limits)
     if not ver.complete:
         return ReducedResult(design, float("nan"), ver, False, "start design: " + ver.message, "not started", 0,
                              problem.evaluations - ev0, time.perf_counter() - t0)
@@ -262,6 +270,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.mu_strategy": "adaptive"}
         solver = ca.nlpsol("reduced_design", "ipopt", nlp, opts)
+        t_solve = time.perf_counter()
+        ev_solve = tracker.evaluations
         u0 = problem.to_u(design)
         v0, _ = cons.evaluate(u0, False)
         t_init = float(np.nanmax(np.where(isF, v0, -np.inf))) if isF.any() else 1.0
@@ -276,10 +286,30 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         obj = float(np.nanmax(vals[isF])) * F_ref if isF.any() else float("nan")
         ver = problem.verify(design, limits)
         gap = (ver.max_total_force_N - obj) / obj if obj > 0 else np.inf
-        solves.append({"status": status, "iterations": int(st.get("iter_count", 0)), "objective_N": obj,
+        lam = np.asarray(sol["lam_g"]).ravel()
+        gval = np.asarray(sol["g"]).ravel()
+        tracked = []
+        for k, pk in enumerate(cons.peaks):
+            a, _ = cons._scale(pk)
+            unit = "N" if pk.column == "F_total" else "m"
+            tracked.append({"column": pk.column, "omega": pk.omega, "rpm": pk.omega * 30 / np.pi,
+                            "value": pk.value, "range_end": pk.end, "active": bool(gval[k] > -1e-4),
+                            # d(max F_total)/d(limit): IPOPT's multiplier in N per unit of the limit
+                            # epigraph rows: the peak's weight in the max (the weights sum to 1);
+                            # limit rows: d(optimal max F_total)/d(limit) in N per m (or rad)
+                            "multiplier": float(lam[k]) if pk.column == "F_total" else -float(lam[k]) * F_ref * a,
+                            "multiplier_unit": "-" if pk.column == "F_total" else f"N/{unit}"})
+        solves.append({"status": status, "iterations": int(st.get("iter_count", 0)),
+                       "time_s": time.perf_counter() - t_solve, "grid_points": 0, "section_points": 0,
+                       "eps": None, "t": obj, "evaluations": tracker.evaluations - ev_solve,
                        "verified_N": ver.max_total_force_N, "feasible": bool(ver.feasible), "design": dict(design),
-                       "tracked": [{"column": pk.column, "omega": pk.omega, "value": pk.value, "end": pk.end}
-                                   for pk in cons.peaks]})
+                       "tracked": tracked, "active": [f"{t['column']} at {t['rpm']:.1f} rpm" for t in tracked
+                                                       if t["active"]],
+                       # d(optimal max F_total)/d(bound) of each free parameter, N per parameter unit
+                       "bound_sensitivity": {nm: float(-v * F_ref / sp) for nm, v, sp in
+                                             zip(problem.free, np.asarray(sol["lam_x"]).ravel()[:n],
+                                                 np.where(problem.hi > problem.lo, problem.hi - problem.lo, 1.0))},
+                       "verification": ver})
         log(f"reduced NLP solve {outer + 1}: {status}, {st.get('iter_count', 0)} iterations, objective "
             f"{obj:.4f} N, verified {ver.max_total_force_N:.4f} N ({gap:+.2e}), feasible {ver.feasible}")
         if ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N):
@@ -294,60 +324,3 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     return ReducedResult(design, obj, ver, success, msg, status, iters,
                          problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves)
 
-
-@dataclass
-class ConvergedVerification:
-    """The verified objective of one design as the HB discretisation is refined.
-
-    Attributes
-    ----------
-    levels : list of dict
-        Per discretisation: harmonics, points, max F_total (N) and where (rpm),
-        relative change from the previous level, feasibility.
-    converged : bool
-        The last change was below ``rel``.
-    harmonics, points : int
-        The last discretisation.
-    max_total_force_N : float
-        Its verified max F_total.
-    """
-
-    levels: list
-    converged: bool
-    harmonics: int
-    points: int
-    max_total_force_N: float
-    verification: object = None
-
-
-def converged_verification(problem, design: dict, limits: dict | None = None, rel: float = 1e-3,
-                           max_harmonics: int = 15, max_points: int = 4096, first=None) -> ConvergedVerification:
-    """Verify ``design`` at the problem's H/N, then raise H by 2 and double N until F_total moves < ``rel``.
-
-    Parameters
-    ----------
-    first : Verification, optional
-        The verification at the problem's own discretisation, if already computed.
-    """
-    import dataclasses
-
-    from .hb import HarmonicBalance
-    limits = problem.settings.limits if limits is None else limits
-    hs = problem.hb.settings
-    H, N = hs.harmonics, hs.points
-    ver = first if first is not None else problem.verify(design, limits)
-    levels = [{"harmonics": H, "points": N, "max_total_force_N": ver.max_total_force_N,
-               "rpm": ver.max_total_force_rpm, "feasible": bool(ver.feasible), "change": None}]
-    converged = False
-    while H + 2 <= max_harmonics and 2 * N <= max_points:
-        H, N = H + 2, 2 * N
-        hb = HarmonicBalance(problem.model, dataclasses.replace(hs, harmonics=H, points=N))
-        new = problem.verify(design, limits, hb=hb)
-        change = abs(new.max_total_force_N - ver.max_total_force_N) / abs(ver.max_total_force_N)
-        levels.append({"harmonics": H, "points": N, "max_total_force_N": new.max_total_force_N,
-                       "rpm": new.max_total_force_rpm, "feasible": bool(new.feasible), "change": change})
-        ver = new
-        if change < rel:
-            converged = True
-            break
-    return ConvergedVerification(levels, converged, H, N, ver.max_total_force_N, ver)

@@ -1,0 +1,91 @@
+"""Reduced-space design NLP (issue 12): implicit-function gradients, smooth peaks, IPOPT alone.
+
+Independent references: the closed-form linear optimum (tests/test_design.py), central
+finite differences of the verified objective, and the verification by a full continuation.
+"""
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize_scalar
+
+from wm_casadi.design import DesignProblem, load_design_config, optimize, solve_reduced
+from wm_casadi.peaks import PeakTracker, peaks_from_branch
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = ROOT / "configs"
+
+
+def _closed_form_max(c, k=6000.0, m_t=46.0, m2e=0.6, theta=np.pi / 4):
+    """max over 1..150 rad/s of F_total of the linear viscous drum (as in tests/test_design.py)."""
+    def ftot(om):
+        s = 0.0
+        for w in (np.cos(theta) ** 2, np.sin(theta) ** 2):
+            kx, cx = 2 * k * w, 2 * c * w
+            X = m2e * om ** 2 / np.sqrt((kx - m_t * om ** 2) ** 2 + (cx * om) ** 2)
+            s = s + (X * np.hypot(kx, cx * om)) ** 2
+        return np.sqrt(s)
+
+    om = np.linspace(1.0, 150.0, 60001)
+    v = ftot(om)
+    i = int(np.argmax(v[:-1]))
+    r = minimize_scalar(lambda w: -ftot(w), bounds=(om[max(i - 1, 0)], om[i + 1]), method="bounded",
+                        options={"xatol": 1e-10})
+    return max(-r.fun, v[-1])
+
+
+def test_reduced_linear_viscous_equals_closed_form_optimum():
+    prob = DesignProblem(load_design_config(CFG / "opt_2d_linear_viscous.toml"))
+    start = {"k": 8000.0, "c": 300.0}
+    res = solve_reduced(prob, start)
+    ref = minimize_scalar(_closed_form_max, bounds=(120.0, 170.0), method="bounded", options={"xatol": 1e-7})
+    assert res.success, res.message
+    assert res.status == "Solve_Succeeded"
+    assert res.design["k"] == pytest.approx(6000.0, rel=1e-6)
+    assert res.design["c"] == pytest.approx(ref.x, rel=2e-3)
+    assert res.verification.max_total_force_N == pytest.approx(ref.fun, rel=2e-3)
+    # the NLP's objective is the verified one, not a surrogate of it
+    assert res.objective_N == pytest.approx(res.verification.max_total_force_N, rel=1e-3)
+
+
+def _objective_and_gradient(prob, design, tracker):
+    """The tracked objective (largest F_total peak of the verified branch) and d/d(free params)."""
+    ver = prob.verify(design)
+    tab = ver.table
+    peaks = peaks_from_branch(ver.response, tab, "F_total", 0.9 * float(np.max(tab["F_total"])),
+                              prob.settings.omega_max)
+    p = prob.p_of(design)
+    for pk in peaks:
+        assert tracker.locate(pk, p)
+    top = max(peaks, key=lambda pk: pk.value)
+    return ver, top, tracker.gradient(top, p)[prob.idx]
+
+
+@pytest.mark.parametrize("config,sets,design,rel_step", [
+    ("opt_2d_linear_viscous.toml", [], {"k": 7000.0, "c": 220.0}, 1e-5),
+    ("opt_2d_friction.toml", ["hb.points=256", "output.fine_points=1024"],
+     {"k": 6500.0, "muN": 100.0, "kd": 150000.0}, 1e-7),
+    ("opt_2d_friction_gravity.toml", ["hb.harmonics=1", "hb.points=64", "output.fine_points=512"],
+     {"k": 6000.0, "muN": 116.4, "kd": 100000.0}, 1e-7),
+])
+def test_implicit_function_gradient_equals_central_differences(config, sets, design, rel_step):
+    prob = DesignProblem(load_design_config(CFG / config, sets))
+    tr = PeakTracker(prob.hb, prob.fine)
+    ver, top, g = _objective_and_gradient(prob, design, tr)
+    # the tracked peak is the verified maximum (located between the continuation's points)
+    assert top.value == pytest.approx(ver.max_total_force_N, rel=1e-4)
+    p = prob.p_of(design)
+    for j, (name, i) in enumerate(zip(prob.free, prob.idx)):
+        h = rel_step * abs(p[i])
+        vals = []
+        for sgn in (1, -1):
+            pp = p.copy()
+            pp[i] += sgn * h
+            pk = copy.deepcopy(top)
+            assert tr.locate(pk, pp)
+            vals.append(pk.value)
+        fd = (vals[0] - vals[1]) / (2 * h)
+        # relative to the gradient's size: a parameter the peak hardly depends on is compared absolutely
+        assert g[j] == pytest.approx(fd, rel=1e-4, abs=1e-4 * np.max(np.abs(g * np.abs(p[prob.idx])))
+                                     / abs(p[i])), name

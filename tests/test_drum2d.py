@@ -15,6 +15,7 @@ from wm_casadi.hb import HarmonicBalance, HBSettings
 from wm_casadi.linearize import linearize, static_equilibrium
 from wm_casadi.models import build_model
 from wm_casadi.models.drum2d import Drum2D, Drum2DLinear, Stage
+from wm_casadi.notation import to_text
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -256,7 +257,7 @@ def test_readable_equations_expand_to_the_residual(kind, gravity):
                 m.param_values, rng.normal(0, 20, 2)]
         np.testing.assert_allclose(np.asarray(f1(*args)), np.asarray(f2(*args)), rtol=1e-12, atol=1e-9)
     # equations are symbolic in the parameters, not numbers
-    text = " ".join(e[2] for e in m.readable["equations"])
+    text = " ".join(to_text(e[2]) for e in m.readable["equations"])
     assert "4000" not in text and "f_k1" in text
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import math
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -88,15 +89,48 @@ def test_equations_are_symbolic_and_text_renders():
     text = format_eom(rep)
     eqs = {e["dof"]: e for e in rep["equations"]}
     assert set(eqs) == {"x", "y", "theta"}
-    assert "M_t*x_ddot" in eqs["x"]["lhs"] and "J*theta_ddot" in eqs["theta"]["lhs"]
-    assert "M_t*g" in eqs["y"]["rhs"] and "F_u_y" in eqs["y"]["rhs"]
+    assert eqs["x"]["lhs"] == "M_t*x_ddot" and eqs["theta"]["lhs"] == "J*theta_ddot"
+    assert eqs["y"]["rhs"].endswith("+ F_u_y - M_t*g")
     defs = dict(rep["definitions"])
-    assert defs["T"] == "((M_t*g)/(2.*sin(phi_k1)))"
-    assert "c*sdot_d3" in defs["f_d3"] and "f_J_0" in defs["f_d3"]
+    assert defs["T"] == "M_t*g/(2*sin(phi_k1))"
+    assert defs["J"] == "J1 + m2*e²"
+    assert defs["f_d3"] == "c*sdot_d3 + f_J_d3"
+    assert defs["l_k1"] == "sqrt(d_k1_x² + d_k1_y²)"
     assert "4000" not in " ".join(e["rhs"] for e in rep["equations"])
+    # infix as a reader writes it: no CasADi temporaries or sq()
+    assert "@" not in text and "sq(" not in text and "(((" not in text
     for word in ("equations of motion", "static equilibrium", "K_stuck", "rpm", "parameters"):
         assert word in text
     assert [h["elongation"] for h in rep["hysteretic_elements"]] == ["s_d3", "s_d4"]
+
+
+def test_text_definitions_evaluate_to_the_residual():
+    """The text format is near-Python: evaluated in order it reproduces the CasADi residual."""
+    d, m = build_model("2d", {"theta_k": 38.0}, {"gravity": True, "damper": "both"})
+    rep = eom_report(m, d)
+    rng = np.random.default_rng(7)
+    ins = m.sample_inputs()
+    vals = [rng.uniform(-0.3, 0.3, size=x.shape) for x in ins]
+    vals[4] = np.array([[90.0]])
+    vals[5] = m.param_values
+    vals[6] = rng.uniform(-80.0, 80.0, size=ins[6].shape)
+    env = {"sqrt": math.sqrt, "sin": math.sin, "cos": math.cos, "pi": math.pi}
+    for x, v in zip(ins, vals):
+        xv, vv = ca.vec(x), np.asarray(v, float).ravel()
+        env.update({xv[i].name(): float(vv[i]) for i in range(xv.numel())})
+
+    def ev(s):
+        return eval(s.replace("²", "**2"), {"__builtins__": {}}, env)  # noqa: S307 - our own output
+
+    for name, text in rep["definitions"]:
+        val = ev(text)
+        if isinstance(val, tuple):  # a vector printed as (x, y)
+            env.update({f"{name}_x": val[0], f"{name}_y": val[1]})
+        else:
+            env[name] = val
+    got = [ev(e["rhs"]) - ev(e["lhs"]) for e in rep["equations"]]
+    ref = np.array(ca.Function("r", ins, [m.residual])(*vals)).ravel()
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * max(1.0, np.max(np.abs(ref))))
 
 
 def test_oscillator_generic_report():

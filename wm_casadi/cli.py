@@ -54,8 +54,22 @@ def cmd_eom(args) -> int:
         from .io import _jsonable
 
         print(json.dumps(_jsonable(report), indent=2))
-    else:
+    elif args.format == "text":
         print(format_eom(report))
+    else:  # latex / markdown: a document (and the per-DOF equations as a PNG) in the output folder
+        from .eom import format_latex, format_markdown, plot_equations
+        from .io import atomic_write_text
+
+        out = Path(args.out) if args.out else _default_out(args.config)
+        png = None if args.no_png else "eom.png"
+        if args.format == "latex":
+            path = atomic_write_text(out / "eom.tex", format_latex(report))
+        else:
+            path = atomic_write_text(out / "eom.md", format_markdown(report, png))
+        written = [path]
+        if png:
+            written.append(plot_equations(report, out / png))
+        print("eom: " + ", ".join(str(p) for p in written))
     return 0
 
 
@@ -286,7 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eom", help="print the symbolic equations of motion, equilibrium and linearisation")
     common(e)
-    e.add_argument("--format", choices=("text", "json"), default="text")
+    e.add_argument("--format", choices=("text", "json", "latex", "markdown"), default="text",
+                   help="text or json on stdout; latex (eom.tex) or markdown (eom.md) with eom.png in --out")
+    e.add_argument("--out", help="output folder for latex/markdown (default out/<config name>)")
+    e.add_argument("--no-png", action="store_true", help="latex/markdown: skip eom.png")
     e.set_defaults(func=cmd_eom)
 
     st = sub.add_parser("study", help="run a set of configurations and draw the overlay figure")

@@ -152,10 +152,15 @@ class SymbolicModel:
     info : dict
         Free-form facts about the instance (preloads, warnings) for summaries.
     readable : dict
-        Optional human-readable equations for ``eom`` output (strings only):
-        ``{"definitions": [[name, text], ...], "equations": [[dof, lhs, rhs], ...],
-        "hysteretic": [[force_symbol, elongation_name], ...]}`` with the
-        intermediate quantities named; empty if the model gives none.
+        Optional readable form of the equations for ``eom`` output, as SX in
+        terms of named intermediate quantities:
+        ``{"definitions": [(name, symbol, expression), ...],
+        "equations": [(dof, inertia, forces), ...],
+        "hysteretic": [(force_symbol_name, elongation_name), ...]}``; each
+        definition's expression uses only earlier names and the model's own
+        symbols, and substituting them all back gives ``residual`` (forces
+        minus inertia). Empty if the model gives none (``eom`` then prints the
+        residual itself).
     """
 
     name: str

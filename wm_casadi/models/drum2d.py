@@ -98,42 +98,43 @@ class Stage:
 
     Off (the model itself): returns each expression unchanged. On (the
     readable equations for ``eom``): records the definition and returns a
-    fresh named symbol, so the equations print in terms of element lengths,
-    directions and forces instead of one expanded expression.
+    fresh named symbol of the same shape, so the equations print in terms of
+    element lengths, directions and forces instead of one expanded expression.
+    Vector components are named ``<name>_x``, ``_y``, ``_z`` (or by ``comps``),
+    matrix entries ``<name>_<row><col>`` (1-based).
     """
 
     def __init__(self, on: bool):
         self.on = on
-        self.defs = []  # (name, symbol, expression, text or None)
+        self.defs = []  # (name, symbol, expression)
 
-    def __call__(self, name, expr, text=None):
+    def __call__(self, name, expr, comps=None):
         if not self.on:
             return expr
         expr = ca.SX(expr)
-        if expr.numel() == 2:
-            sym = ca.vertcat(ca.SX.sym(f"{name}_x"), ca.SX.sym(f"{name}_y"))
-        else:
+        r, c = expr.shape
+        if r * c == 1:
             sym = ca.SX.sym(name)
-        self.defs.append((name, sym, expr, text))
+        elif c == 1:
+            comps = comps or ("x", "y", "z")[:r]
+            sym = ca.vertcat(*[ca.SX.sym(f"{name}_{comps[i]}") for i in range(r)])
+        else:
+            sym = ca.SX(r, c)
+            for i in range(r):
+                for j in range(c):
+                    sym[i, j] = ca.SX.sym(f"{name}_{i + 1}{j + 1}")
+        self.defs.append((name, sym, expr))
         return sym
 
     def expand(self, e):
         """Substitute every named quantity back (latest first): the full expression."""
-        for _, sym, expr, _ in reversed(self.defs):
-            e = ca.substitute(e, sym, expr)
+        for _, sym, expr in reversed(self.defs):
+            e = ca.substitute(e, ca.vec(sym), ca.vec(expr))
         return e
 
     def definitions(self):
-        """[[name, text], ...] with each definition in terms of earlier names."""
-        return [[n, t if t is not None else _text(x)] for n, _, x, t in self.defs]
-
-
-def _text(expr) -> str:
-    """Readable text of a (small) SX expression or 2-vector."""
-    expr = ca.SX(expr)
-    if expr.numel() == 1:
-        return str(ca.simplify(expr))
-    return "(" + ", ".join(str(ca.simplify(expr[i])) for i in range(expr.numel())) + ")"
+        """[(name, symbol, expression)], each expression in terms of earlier names."""
+        return list(self.defs)
 
 
 @dataclass
@@ -290,14 +291,17 @@ class _Drum2DBase(Model):
         return self.opts["damper"] in ("viscous", "both")
 
     # symbolic build ----------------------------------------------------
-    def _assemble(self, dofs, q, qd, qdd, tau, om, P, stage):
-        """Residual, cabinet force and hysteretic inputs, with ``stage`` naming the steps."""
+    def _assemble(self, dofs, q, qd, qdd, tau, om, P, stage, fh=None):
+        """Residual, cabinet force and hysteretic inputs, with ``stage`` naming the steps.
+
+        ``fh`` reuses the Jenkins force symbols of an earlier build, so the
+        readable form and the model share every input symbol.
+        """
         gravity = self.opts["gravity"]
         with_theta = len(dofs) == 3
-        pi = stage("pi", math.pi, text=repr(math.pi))
-        deg = stage("deg", pi / 180)
+        pi, deg = math.pi, math.pi / 180
         thk = stage("phi_k1", P["theta_k"] * deg)
-        thc = stage("theta_c_rad", P["theta_c"] * deg)
+        thc = P["theta_c"] * deg
         table = [("k1", "spring", thk), ("k2", "spring", pi - thk),
                  ("d3", "damper", pi + thc), ("d4", "damper", -thc)]
         Mt = stage("M_t", P["m1"] + P["m2"])
@@ -314,7 +318,9 @@ class _Drum2DBase(Model):
         T = stage("T", Mt * P["g"] / (2 * ca.sin(thk))) if gravity else 0
         jenk = self._jenkins()
         dampers = [el for el in els if el.kind == "damper"]
-        fh = ca.SX.sym("f_J", len(dampers)) if jenk else ca.SX.sym("f_J", 0)
+        # one named symbol per Jenkins element, so the equations say which damper's force it is
+        if fh is None:
+            fh = ca.vertcat(*[ca.SX.sym(f"f_J_{el.name}") for el in dampers]) if jenk else ca.SX.sym("f_J", 0)
         F = ca.SX.zeros(2)
         Mz = 0
         for el in els:
@@ -364,7 +370,7 @@ class _Drum2DBase(Model):
         dofs = ("x", "y", "theta") if with_theta else ("x", "y")
         q, qd, qdd, tau, om, p, names, values, P = self._symbols(dofs)
         parts = self._assemble(dofs, q, qd, qdd, tau, om, P, Stage(False))
-        readable = self._readable(dofs, q, qd, qdd, tau, om, P)
+        readable = self._readable(dofs, q, qd, qdd, tau, om, P, parts["fh"])
 
         v = self.values
         jenk = self._jenkins()
@@ -410,12 +416,12 @@ class _Drum2DBase(Model):
             dof_scale=dof_scale, force_scale=force_scale, info=info, readable=readable,
         )
 
-    def _readable(self, dofs, q, qd, qdd, tau, om, P):
-        """Equations in terms of named element quantities (strings for ``eom``)."""
+    def _readable(self, dofs, q, qd, qdd, tau, om, P, fh):
+        """Equations in terms of named element quantities (SX, for ``eom``)."""
         st = Stage(True)
-        parts = self._assemble(dofs, q, qd, qdd, tau, om, P, st)
-        eqs = [[d, _text(a), _text(f)] for d, a, f in zip(dofs, parts["inertia"], parts["forces"])]
-        hyst = [[str(parts["fh"][i]), f"s_{nm}"] for i, nm in enumerate(("d3", "d4")[: parts["fh"].numel()])]
+        parts = self._assemble(dofs, q, qd, qdd, tau, om, P, st, fh)
+        eqs = [(d, ca.SX(a), ca.SX(f)) for d, a, f in zip(dofs, parts["inertia"], parts["forces"])]
+        hyst = [(parts["fh"][i].name(), f"s_{nm}") for i, nm in enumerate(("d3", "d4")[: parts["fh"].numel()])]
         return {"definitions": st.definitions(), "equations": eqs, "hysteretic": hyst}
 
     def _angles(self):

@@ -33,7 +33,8 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..model import Model, OptionSpec, ParamSpec, SymbolicModel
-from ..rotation import U3, kinematics
+from ..rotation import U1, U2, U3, kinematics, rodrigues, rotation_matrix, time_derivative
+from .drum2d import Stage
 
 #: element labels in the order of MODEL.md section 2's table
 DAMPERS = ("A", "B", "C", "D")
@@ -150,84 +151,119 @@ class Drum3D(Model):
         return out
 
     # --------------------------------------------------------------------- build
-    def build(self) -> SymbolicModel:
-        q, qd, qdd, tau, om, p, names, values, P = self._symbols(self.DOFS)
+    def _assemble(self, q, qd, qdd, tau, om, P, stage, fh=None):
+        """Residual, cabinet force and Jenkins inputs, with ``stage`` naming the steps.
+
+        With the stage off (the model) the rotation kinematics are CasADi's AD
+        of C (``rotation.kinematics``). With it on (the readable form for
+        ``eom``) the angular velocity is written as the IFB 1-2-3 composition
+        omega = theta3' u3 + theta2' R3 u2 + theta1' R3 R2 u1 (what [omega]x =
+        C' C^T reduces to, but as a short expression) and alpha is its AD time
+        derivative; ``tests/test_eom.py`` checks that both forms give the same
+        residual.
+        """
         damper = self.opts["damper"]
         gravity = bool(self.opts["gravity"])
         viscous = damper in ("viscous", "both")
         jenkins = damper in ("jenkins", "both")
 
         r, rd, rdd = q[0:3], qd[0:3], qdd[0:3]
-        C, w, alpha = kinematics(q[3:6], qd[3:6], qdd[3:6])
+        th, thd, thdd = q[3:6], qd[3:6], qdd[3:6]
+        if stage.on:
+            C = rotation_matrix(th)
+            w = (thd[2] * U3 + thd[1] * ca.mtimes(rodrigues(U3, th[2]), U2)
+                 + thd[0] * ca.mtimes([rodrigues(U3, th[2]), rodrigues(U2, th[1]), U1]))
+            alpha = time_derivative(w, th, thd, thdd)
+        else:
+            C, w, alpha = kinematics(th, thd, thdd)
+        C = stage("C", C)
+        w = stage("omega", w)
+        alpha = stage("alpha", alpha)
 
         m1, m2, e1, ed = P["m1"], P["m2"], P["e1"], P["e_d"]
-        Mt = m1 + m2
+        Mt = stage("M_t", m1 + m2)
         deg = math.pi / 180.0
         th_k, th_c = P["theta_k"] * deg, P["theta_c"] * deg
         g = P["g"] if gravity else ca.SX(0)
         # symmetric preload of each spring so that q = 0 is the static equilibrium
         # (4 T sin(theta_k) = M_t g); written as f = k e + T, which equals
         # k (l - L0) with free length L0 = L - T/k and stays valid for k -> 0
-        T = Mt * g / (4.0 * ca.sin(th_k))
+        T = stage("T", Mt * g / (4.0 * ca.sin(th_k))) if gravity else ca.SX(0)
 
         pts = self.attachment_points(P["R"], P["L"], P["Lr"], th_k, th_c)
-        fh = ca.SX.sym("f_h", 4 if jenkins else 0)
+        if fh is None:  # (an earlier build's symbols are reused so both forms share the inputs)
+            fh = ca.vertcat(*[ca.SX.sym(f"f_J_{lab}") for lab in DAMPERS]) if jenkins else ca.SX.sym("f_h", 0)
         F_sum = ca.SX.zeros(3)
         M_sum = ca.SX.zeros(3)
         s_h = []
         for lab in DAMPERS + SPRINGS:
             s_d, Q = pts[lab]
-            arm = ca.mtimes(C, s_d)
+            arm = stage(f"r_{lab}", ca.mtimes(C, s_d))
             Pt = r + arm
-            Pv = rd + ca.cross(w, arm)
-            d = Q - Pt
-            ell = ca.norm_2(d)
-            n = d / ell
-            elong = ell - P["L"]
+            d = stage(f"d_{lab}", Q - Pt)
+            ell = stage(f"l_{lab}", ca.norm_2(d))
+            n = stage(f"n_{lab}", d / ell)
+            elong = stage(f"s_{lab}", ell - P["L"])
             if lab in SPRINGS:
                 f = P["k"] * elong + T
             else:
                 f = ca.SX(0)
                 if viscous:
+                    Pv = stage(f"v_{lab}", rd + ca.cross(w, arm))
                     # the drum point moving toward the cabinet shortens the element
-                    f = f + P["c"] * (-ca.dot(Pv, n))
+                    f = f + P["c"] * stage(f"sdot_{lab}", -ca.dot(Pv, n))
                 if jenkins:
                     j = DAMPERS.index(lab)
                     f = f + fh[j]
                     s_h.append(elong)
+            f = stage(f"f_{lab}", f)
             F = f * n
             F_sum = F_sum + F
-            M_sum = M_sum + ca.cross(arm, F)
+            M_sum = M_sum + stage(f"M_{lab}", ca.cross(arm, F))
 
         # gasket: linear springs at the front centre, measured from its rest position
         sG = ca.vertcat(P["Lg"], 0, 0)
-        armG = ca.mtimes(C, sG)
+        armG = stage("r_G", ca.mtimes(C, sG))
         kg = ca.vertcat(P["kg1"], P["kg2"], P["kg3"])
-        F_g = -kg * (r + armG - sG)
-        M_g = ca.cross(armG, F_g)
+        F_g = stage("F_g", -kg * (r + armG - sG))
+        M_g = stage("M_g", ca.cross(armG, F_g))
 
         # unbalance: laundry turning at Omega relative to the tub (motor on the tub)
         su = ca.vertcat(e1, ed * ca.cos(math.pi / 2 + tau), ed * ca.sin(math.pi / 2 + tau))
         Fud = m2 * ed * om ** 2 * ca.vertcat(0, ca.cos(math.pi / 2 + tau), ca.sin(math.pi / 2 + tau))
-        F_u = ca.mtimes(C, Fud)
-        M_u = ca.cross(ca.mtimes(C, su), F_u)
+        F_u = stage("F_u", ca.mtimes(C, Fud))
+        M_u = stage("M_u", ca.cross(stage("r_u", ca.mtimes(C, su)), F_u))
 
-        Jd = ca.diag(ca.vertcat(P["J1"] + m2 * ed ** 2, P["J2"] + m2 * e1 ** 2, P["J2"] + m2 * e1 ** 2))
-        J = ca.mtimes([C, Jd, C.T])
-        Jw = ca.mtimes(J, w)
+        Jd = ca.diag(ca.vertcat(stage("J_d1", P["J1"] + m2 * ed ** 2), stage("J_d2", P["J2"] + m2 * e1 ** 2),
+                                stage("J_d3", P["J2"] + m2 * e1 ** 2)))
+        J = stage("J", ca.mtimes([C, Jd, C.T]))
+        Jw = stage("h", ca.mtimes(J, w))
 
-        r_trans = F_sum + F_g + F_u - Mt * g * ca.DM(U3) - Mt * rdd
-        r_rot = M_sum + M_g + M_u - ca.mtimes(J, alpha) - ca.cross(w, Jw)
-        residual = ca.vertcat(r_trans, r_rot)
+        forces = ca.vertcat(F_sum + F_g + F_u - Mt * g * ca.DM(U3), M_sum + M_g + M_u)
+        inertia = ca.vertcat(Mt * rdd, ca.mtimes(J, alpha) + ca.cross(w, Jw))
+        residual = forces - inertia
         cabinet = -(F_sum + F_g)
-
         if jenkins:
             s_h = ca.vertcat(*s_h)
             kd_v = ca.repmat(P["kd"], 4, 1)
             mu_v = ca.repmat(P["muN"], 4, 1)
         else:
             s_h = kd_v = mu_v = ca.SX(0, 1)
+        return dict(residual=residual, cabinet=cabinet, fh=fh, s_h=s_h, kd=kd_v, muN=mu_v,
+                    forces=forces, inertia=inertia)
 
+    def build(self) -> SymbolicModel:
+        q, qd, qdd, tau, om, p, names, values, P = self._symbols(self.DOFS)
+        damper = self.opts["damper"]
+        gravity = bool(self.opts["gravity"])
+        jenkins = damper in ("jenkins", "both")
+        parts = self._assemble(q, qd, qdd, tau, om, P, Stage(False))
+        st = Stage(True)
+        staged = self._assemble(q, qd, qdd, tau, om, P, st, parts["fh"])
+        readable = {"definitions": st.definitions(),
+                    "equations": [(d, staged["inertia"][i], staged["forces"][i]) for i, d in enumerate(self.DOFS)],
+                    "hysteretic": [(staged["fh"][i].name(), f"s_{lab}")
+                                   for i, lab in enumerate(DAMPERS[: staged["fh"].numel()])]}
         v = self.values
         dof_scale, force_scale = self._scales(v, jenkins)
         info = self._info(v, gravity, damper)
@@ -235,9 +271,9 @@ class Drum3D(Model):
             name="3d", dofs=self.DOFS, dof_units=self.DOF_UNITS,
             q=q, qd=qd, qdd=qdd, tau=tau, omega=om, p=p,
             param_names=names, param_values=values,
-            residual=residual, fh=fh, s_h=s_h, kd=kd_v, muN=mu_v,
-            force_components=("F_x", "F_y", "F_z"), cabinet_force=cabinet,
-            dof_scale=dof_scale, force_scale=force_scale, info=info,
+            residual=parts["residual"], fh=parts["fh"], s_h=parts["s_h"], kd=parts["kd"], muN=parts["muN"],
+            force_components=("F_x", "F_y", "F_z"), cabinet_force=parts["cabinet"],
+            dof_scale=dof_scale, force_scale=force_scale, info=info, readable=readable,
         )
 
     # ------------------------------------------------------------------ helpers

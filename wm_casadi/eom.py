@@ -132,6 +132,39 @@ def _modes_dict(md: Modes) -> dict:
                                 "eigenvalue_1_s2": z.eigenvalue} for z in md.zero_modes]}
 
 
+def natural_frequencies(model: SymbolicModel, p=None) -> dict:
+    """Undamped natural frequencies of the model linearised about its static equilibrium.
+
+    The resonance region a response plot should show: one set with the
+    springs only (Jenkins elements slipping freely) and, for models with
+    Jenkins elements, one with them stuck (their stiffness kd added), because
+    a friction-damped resonance lies between the two.
+
+    Parameters
+    ----------
+    model : SymbolicModel
+    p : array_like, optional
+        Parameter values (default ``model.param_values``).
+
+    Returns
+    -------
+    dict
+        ``{"springs": [rad/s, ...], "jenkins_stuck": [...]}`` of the stiff
+        modes (zero-stiffness and unstable modes have no frequency), ascending;
+        ``"jenkins_stuck"`` only for models with Jenkins elements.
+    """
+    pv = np.asarray(model.param_values if p is None else p, float)
+    eq = static_equilibrium(model, pv)
+    lin = linearize(model, q0=eq.q, p=pv)
+    out = {}
+    for key, K in (("springs", lin.K), ("jenkins_stuck", lin.K_stuck if model.n_hyst else None)):
+        if K is None:
+            continue
+        md = modes(lin.M, K, model.dofs)
+        out[key] = sorted(float(w) for w, st in zip(md.omega, md.status) if st == "stiff")
+    return out
+
+
 def eom_report(model, definition: Model | None = None, p=None) -> dict:
     """Equations of motion, static equilibrium, linearisation and modes as a dict.
 

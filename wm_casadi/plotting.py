@@ -1,4 +1,10 @@
-"""Frequency-response plots (amplitude, mean offset and transmitted force against speed)."""
+"""Frequency-response plots (amplitude, mean offset and transmitted force against speed).
+
+The interesting part of a drum's response, its resonance, lies below a few
+hundred rpm while the speed range reaches ~1400 rpm; given the linearised
+model's natural frequencies the figures therefore show the resonance region
+(0 to 2.5 times the highest natural frequency) beside the full range.
+"""
 from __future__ import annotations
 
 import matplotlib
@@ -36,106 +42,342 @@ def _curve(ax, x, y, stable=None, **kw):
     return color
 
 
-def _mark_folds(ax, cols, key, folds, xkey="rpm"):
-    for f in folds or ():
-        i = min(f["index"], len(cols[xkey]) - 1)
-        ax.plot(cols[xkey][i], cols[key][i], "kx", ms=5)
-
-
 #: marker style and legend text of each bifurcation kind (wm_casadi.stability)
 BIF_STYLE = {"fold": ("D", "tab:blue", "fold"), "period-doubling": ("s", "tab:green", "period doubling"),
              "neimark-sacker": ("o", "tab:purple", "Neimark-Sacker")}
 
+#: the resonance panel spans 0 .. RESONANCE_FACTOR x the highest natural frequency
+RESONANCE_FACTOR = 2.5
+#: ... and is drawn only if that is at most this fraction of the full speed range (else it adds nothing)
+RESONANCE_MAX_SHARE = 0.6
+#: markers closer than this (fraction of the panel's width and height) are drawn as one, with a count
+CLUSTER_DIST = 0.025
+RPM = 30.0 / np.pi
 
-def _mark_bifurcations(ax, cols, key, bifurcations, xkey="rpm", legend=True):
-    """Markers at located bifurcations (dicts with kind, index, fraction), interpolated on the curve."""
-    seen = set()
+
+def resonance_window(natural, x_max, factor: float = RESONANCE_FACTOR,
+                     max_share: float = RESONANCE_MAX_SHARE):
+    """Speed range of the resonance panel, or None when the full range already shows it.
+
+    Parameters
+    ----------
+    natural : sequence of float
+        Natural frequencies in the plot's speed unit (rpm or rad/s).
+    x_max : float
+        Highest speed of the response, same unit.
+    factor : float
+        The panel spans 0 .. ``factor`` x the highest natural frequency.
+    max_share : float
+        No separate panel if that span exceeds this fraction of ``x_max``.
+
+    Returns
+    -------
+    tuple of float or None
+        ``(0, factor * max(natural))``.
+    """
+    nat = [float(f) for f in natural if f is not None and np.isfinite(f) and f > 0]
+    if not nat or not np.isfinite(x_max) or x_max <= 0:
+        return None
+    hi = factor * max(nat)
+    if hi > max_share * x_max:
+        return None
+    return (0.0, hi)
+
+
+def _natural_list(natural, xkey):
+    """Flat list of natural frequencies (given in rad/s) in the plot's speed unit."""
+    if not natural:
+        return [], []
+    if isinstance(natural, dict):
+        springs, stuck = natural.get("springs", []), natural.get("jenkins_stuck", [])
+    else:
+        springs, stuck = list(natural), []
+    conv = RPM if xkey == "rpm" else 1.0
+    return [f * conv for f in springs], [f * conv for f in stuck]
+
+
+def _draw_natural(ax, springs, stuck, legend=True):
+    """Dotted verticals at the linearised model's natural frequencies."""
+    for i, f in enumerate(springs):
+        ax.axvline(f, color="0.45", ls=":", lw=1.0, zorder=0,
+                   label="natural frequency (springs)" if (i == 0 and legend) else None)
+    for i, f in enumerate(stuck):
+        ax.axvline(f, color="tab:brown", ls=(0, (1, 3)), lw=1.0, zorder=0,
+                   label="natural frequency (Jenkins stuck)" if (i == 0 and legend) else None)
+
+
+def cluster_points(xy, tol):
+    """Group 2D points (axis-normalised) closer than ``tol``; single linkage.
+
+    Parameters
+    ----------
+    xy : array_like, shape (n, 2)
+        Points in axis-fraction coordinates.
+    tol : float
+        Linking distance.
+
+    Returns
+    -------
+    list of list of int
+        Indices of each cluster, in order of their first point.
+    """
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    label = -np.ones(len(xy), int)
+    clusters = []
+    for i in range(len(xy)):
+        if label[i] >= 0:
+            continue
+        label[i] = len(clusters)
+        members, k = [i], 0
+        while k < len(members):  # grow the cluster by its members' neighbours
+            d = np.hypot(*(xy - xy[members[k]]).T)
+            for j in np.nonzero((d <= tol) & (label < 0))[0]:
+                label[j] = label[i]
+                members.append(int(j))
+            k += 1
+        clusters.append(sorted(members))
+    return clusters
+
+
+def _marker_points(cols, key, events, xkey):
+    """(x, y) on the curve of each event (dict with index and optional fraction)."""
     n = len(cols[xkey])
+    pts = []
+    for b in events or ():
+        if n == 0:
+            break
+        i = min(max(int(b["index"]), 0), n - 1)
+        if "fraction" in b and i >= 1:
+            a = float(b.get("fraction", 0.5))
+            x = (1 - a) * cols[xkey][i - 1] + a * cols[xkey][i]
+            y = (1 - a) * cols[key][i - 1] + a * cols[key][i]
+        else:
+            x, y = cols[xkey][i], cols[key][i]
+        if np.isfinite(x) and np.isfinite(y):
+            pts.append((float(x), float(y)))
+    return pts
+
+
+def _draw_clustered(ax, pts, marker, color, label, filled=False, ms=7):
+    """Markers for points on ``ax`` (after its limits are set); near ones merged with a count.
+
+    Returns the largest cluster size drawn (0 if none is in view).
+    """
+    if not pts:
+        return 0
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    P = np.array(pts)
+    inside = (P[:, 0] >= x0) & (P[:, 0] <= x1)
+    P = P[inside]
+    if not len(P):
+        return 0
+    norm = _axis_fraction(ax, P)
+    biggest, first = 0, True
+    for cl in cluster_points(norm, CLUSTER_DIST):
+        c = P[cl]
+        j = int(np.argmax(c[:, 1]))  # the topmost member stands for the cluster
+        ax.plot(c[j, 0], c[j, 1], marker, ls="none", mfc=color if filled else "none", mec=color, ms=ms,
+                mew=1.3, label=label if first else None, zorder=5)
+        first = False
+        if len(cl) > 1:
+            ax.annotate(f"\u00d7{len(cl)}", (c[j, 0], c[j, 1]), xytext=(5, 4), textcoords="offset points",
+                        fontsize=7, color=color, zorder=6)
+        biggest = max(biggest, len(cl))
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    return biggest
+
+
+def _mark_folds(ax, cols, key, folds, xkey="rpm", legend=True):
+    """Continuation folds (dicts with index) as black crosses, clustered."""
+    return _draw_clustered(ax, _marker_points(cols, key, folds, xkey), "x", "k",
+                           "fold (continuation)" if legend else None, ms=6)
+
+
+def _mark_bifurcations(ax, cols, key, bifurcations, xkey="rpm", legend=True, folds=()):
+    """Markers at located bifurcations (dicts with kind, index, fraction), clustered per kind.
+
+    A fold that coincides (within the clustering distance) with one of the
+    continuation's ``folds`` is the same turning point found twice; it is
+    marked once, by :func:`_mark_folds`.
+    """
+    by_kind = {}
     for b in bifurcations or ():
-        if b.get("detected_by") == "continuation" or n < 2:
+        if b.get("detected_by") == "continuation":
             continue  # plain continuation folds are marked by _mark_folds
-        i = min(max(int(b["index"]), 1), n - 1)
-        a = float(b.get("fraction", 0.5))
-        x = (1 - a) * cols[xkey][i - 1] + a * cols[xkey][i]
-        y = (1 - a) * cols[key][i - 1] + a * cols[key][i]
-        mk, col, lab = BIF_STYLE.get(b["kind"], ("*", "k", b["kind"]))
-        ax.plot(x, y, mk, mfc="none", mec=col, ms=7, mew=1.3,
-                label=None if (lab in seen or not legend) else lab)
-        seen.add(lab)
+        by_kind.setdefault(b["kind"], []).append(b)
+    seen = _axis_fraction(ax, _marker_points(cols, key, folds, xkey))
+    for kind, bs in by_kind.items():
+        mk, col, lab = BIF_STYLE.get(kind, ("*", "k", kind))
+        pts = _marker_points(cols, key, bs, xkey)
+        if kind == "fold" and len(seen) and pts:
+            d = np.min(np.hypot(*(_axis_fraction(ax, pts)[:, None, :] - seen[None, :, :]).transpose(2, 0, 1)),
+                       axis=1)
+            pts = [p for p, di in zip(pts, d) if di > CLUSTER_DIST]
+        _draw_clustered(ax, pts, mk, col, lab if legend else None)
+
+
+def _axis_fraction(ax, pts):
+    """Points in the axis-fraction coordinates of ``ax``'s current limits, shape (n, 2)."""
+    if not len(pts):
+        return np.zeros((0, 2))
+    x0, x1 = ax.get_xlim()
+    y0, y1 = ax.get_ylim()
+    P = np.asarray(pts, float)
+    return np.column_stack([(P[:, 0] - x0) / (x1 - x0), (P[:, 1] - y0) / max(y1 - y0, 1e-300)])
+
+
+def _panels(nrow, window, width=8.0, height=3.0):
+    """Figure with one column (full range) or two (resonance window | full range), rows sharing y."""
+    if window is None:
+        fig, axes = plt.subplots(nrow, 1, figsize=(width, height * nrow), squeeze=False)
+        return fig, axes
+    fig, axes = plt.subplots(nrow, 2, figsize=(width * 1.6, height * nrow), squeeze=False, sharey="row",
+                             gridspec_kw={"width_ratios": [3, 2]})
+    return fig, axes
+
+
+def _finish_columns(axes, window, x, xlabel, springs, stuck):
+    """Limits, natural-frequency lines, the window's shading and the x labels of every column."""
+    lo, hi = float(np.nanmin(x)), float(np.nanmax(x))
+    pad = 0.02 * (hi - lo if hi > lo else 1.0)
+    full = (min(0.0, lo - pad), hi + pad)
+    for r in range(axes.shape[0]):
+        for c in range(axes.shape[1]):
+            ax = axes[r, c]
+            resonance = window is not None and c == 0
+            ax.set_xlim(*(window if resonance else full))
+            if resonance or window is None:
+                _draw_natural(ax, springs, stuck, legend=(r == 0))
+            else:
+                ax.axvspan(*window, color="0.5", alpha=0.08, lw=0)
+            ax.grid(alpha=0.3)
+    for c in range(axes.shape[1]):
+        what = "resonance region" if (window is not None and c == 0) else "full range"
+        axes[-1, c].set_xlabel(f"{xlabel} ({what})" if window is not None else xlabel)
 
 
 def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title="", stable=None,
-                  note=None, bifurcations=()):
-    """Figure of amplitudes, mean offsets and (if any) transmitted forces against rpm.
+                  note=None, bifurcations=(), natural=None):
+    """Figure of amplitudes, mean offsets and (if any) transmitted forces against speed.
 
-    Unstable parts (``stable`` = 0) are dashed; ``bifurcations`` (see
-    :class:`wm_casadi.stability.Bifurcation`, as dicts) are marked.
+    With the linearised model's natural frequencies (``natural``, rad/s) the
+    figure has two columns: the resonance region (0 to 2.5 times the highest
+    natural frequency, with those frequencies marked) beside the full speed
+    range, rows sharing their y axis. Unstable parts (``stable`` = 0) are
+    dashed; folds and ``bifurcations`` (see
+    :class:`wm_casadi.stability.Bifurcation`, as dicts) are marked, markers
+    closer than a few per cent of the panel merged into one with a count.
     """
     has_force = bool(force_components)
     # drum speeds read naturally in rpm; textbook oscillators in rad/s
     xk = "rpm" if has_force else "omega"
     nrow = 3 if has_force else 2
-    fig, axes = plt.subplots(nrow, 1, figsize=(8, 3.0 * nrow), sharex=True)
-    ax = axes[0]
+    springs, stuck = _natural_list(natural, xk)
+    x = np.asarray(cols[xk], float)
+    window = resonance_window(springs + stuck, float(np.nanmax(x)) if len(x) else np.nan)
+    fig, axes = _panels(nrow, window)
     lin = [d for d, u in zip(dofs, units) if u != "rad"]
     ang = [d for d, u in zip(dofs, units) if u == "rad"]
-    for d in lin:
-        _curve(ax, cols[xk], cols[f"amp_{d}"], stable, label=f"{d}")
-        _mark_folds(ax, cols, f"amp_{d}", folds, xk)
-        _mark_bifurcations(ax, cols, f"amp_{d}", bifurcations, xk, legend=d == lin[0])
-    ax.set_ylabel("amplitude [m]" if lin else "amplitude [rad]")
-    if ang and lin:
-        ax2 = ax.twinx()
-        for d in ang:
-            _curve(ax2, cols[xk], cols[f"amp_{d}"], stable, label=f"{d} (right)", color="0.5", lw=0.8)
-        ax2.set_ylabel("angle amplitude [rad]")
-        ax2.legend(loc="upper right", fontsize=8)
-    ax.legend(loc="upper left", fontsize=8)
-    ax.grid(alpha=0.3)
-    ax = axes[1]
-    for d, u in zip(dofs, units):
-        _curve(ax, cols[xk], cols[f"mean_{d}"], stable, label=f"mean {d} [{u}]")
-    ax.set_ylabel("mean offset [m or rad]")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    ncol = axes.shape[1]
+    twins = []
+    for c in range(ncol):
+        legend = c == 0
+        ax = axes[0, c]
+        for d in lin:
+            _curve(ax, cols[xk], cols[f"amp_{d}"], stable, label=f"{d}" if legend else None)
+        if ang and lin:
+            ax2 = ax.twinx()
+            if twins:
+                ax2.sharey(twins[0])
+            twins.append(ax2)
+            for d in ang:
+                _curve(ax2, cols[xk], cols[f"amp_{d}"], stable, label=f"{d} (right)" if legend else None,
+                       color="0.5", lw=0.8)
+            if c == ncol - 1:
+                ax2.set_ylabel("angle amplitude [rad]")
+            else:  # the right column carries the angle scale
+                ax2.tick_params(right=False, labelright=False)
+        elif ang:
+            for d in ang:
+                _curve(ax, cols[xk], cols[f"amp_{d}"], stable, label=f"{d}" if legend else None)
+        ax = axes[1, c]
+        for d, u in zip(dofs, units):
+            _curve(ax, cols[xk], cols[f"mean_{d}"], stable, label=f"mean {d} [{u}]" if legend else None)
+        if has_force:
+            ax = axes[2, c]
+            for comp in force_components:
+                _curve(ax, cols[xk], cols[comp], stable, label=f"{comp} amplitude" if legend else None, lw=0.9)
+            _curve(ax, cols[xk], cols["F_total"], stable, label="F_total" if legend else None, color="k", lw=1.6)
+            _curve(ax, cols[xk], cols["F_peak"], stable, label="peak |F|" if legend else None,
+                   color="tab:red", lw=0.8)
+    axes[0, 0].set_ylabel("amplitude [m]" if lin else "amplitude [rad]")
+    axes[1, 0].set_ylabel("mean offset [m or rad]")
     if has_force:
-        ax = axes[2]
-        for c in force_components:
-            _curve(ax, cols[xk], cols[c], stable, label=f"{c} amplitude", lw=0.9)
-        _curve(ax, cols[xk], cols["F_total"], stable, label="F_total", color="k", lw=1.6)
-        _mark_folds(ax, cols, "F_total", folds, xk)
-        _mark_bifurcations(ax, cols, "F_total", bifurcations, xk)
-        _curve(ax, cols[xk], cols["F_peak"], stable, label="peak |F|", color="tab:red", lw=0.8)
-        ax.set_ylabel("transmitted force [N]")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("drum speed [rpm]" if has_force else "excitation frequency [rad/s]")
+        axes[2, 0].set_ylabel("transmitted force [N]")
+    _finish_columns(axes, window, x, "drum speed [rpm]" if has_force else "excitation frequency [rad/s]",
+                    springs, stuck)
+    for c in range(ncol):
+        legend = c == 0
+        # markers last: their clustering needs the final limits of each panel
+        marked = lin[:1] if lin else ang[:1]
+        for d in marked:
+            _mark_folds(axes[0, c], cols, f"amp_{d}", folds, xk, legend=legend)
+            _mark_bifurcations(axes[0, c], cols, f"amp_{d}", bifurcations, xk, legend=legend, folds=folds)
+        if has_force:
+            _mark_folds(axes[2, c], cols, "F_total", folds, xk, legend=False)
+            _mark_bifurcations(axes[2, c], cols, "F_total", bifurcations, xk, legend=False, folds=folds)
+    axes[0, 0].legend(loc="upper left", fontsize=7)
+    if twins:
+        twins[0].legend(loc="upper right", fontsize=7)
+    axes[1, 0].legend(fontsize=7)
+    if has_force:
+        axes[2, 0].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
     if note:
         fig.text(0.01, 0.005, note, fontsize=7, color="tab:red", ha="left", va="bottom")
     fig.tight_layout()
+    fig.resonance_window = window  # for callers and tests: the left panel's speed range
+    return fig
+
+
+def plot_force(cols: dict, folds=(), title="", stable=None, bifurcations=(), natural=None):
+    """Total transmitted force against rpm: resonance region beside the full range."""
+    springs, stuck = _natural_list(natural, "rpm")
+    x = np.asarray(cols["rpm"], float)
+    window = resonance_window(springs + stuck, float(np.nanmax(x)) if len(x) else np.nan)
+    fig, axes = _panels(1, window, width=7.0, height=4.2)
+    for c in range(axes.shape[1]):
+        _curve(axes[0, c], cols["rpm"], cols["F_total"], stable, label="F_total" if c == 0 else None, color="k")
+    axes[0, 0].set_ylabel("total transmitted force [N]")
+    _finish_columns(axes, window, x, "drum speed [rpm]", springs, stuck)
+    for c in range(axes.shape[1]):
+        _mark_folds(axes[0, c], cols, "F_total", folds, legend=c == 0)
+        _mark_bifurcations(axes[0, c], cols, "F_total", bifurcations, legend=c == 0, folds=folds)
+    axes[0, 0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.resonance_window = window
     return fig
 
 
 def save_response_plots(out_dir, cols, dofs, units, force_components=(), folds=(), title="",
-                        stable=None, note=None, bifurcations=()):
-    """Write ``response.png`` (and ``force.png`` for drum models) into ``out_dir``."""
+                        stable=None, note=None, bifurcations=(), natural=None):
+    """Write ``response.png`` (and ``force.png`` for drum models) into ``out_dir``.
+
+    ``natural``: natural frequencies of the linearised model in rad/s (a list,
+    or the dict of :func:`wm_casadi.eom.natural_frequencies`); with them the
+    figures get a resonance panel.
+    """
     paths = []
-    fig = plot_response(cols, dofs, units, force_components, folds, title, stable, note, bifurcations)
+    fig = plot_response(cols, dofs, units, force_components, folds, title, stable, note, bifurcations, natural)
     paths.append(save_figure(fig, f"{out_dir}/response.png"))
     plt.close(fig)
     if force_components:
-        fig, ax = plt.subplots(figsize=(7, 4))
-        _curve(ax, cols["rpm"], cols["F_total"], stable, label="F_total", color="k")
-        _mark_folds(ax, cols, "F_total", folds)
-        _mark_bifurcations(ax, cols, "F_total", bifurcations)
-        ax.set_xlabel("drum speed [rpm]")
-        ax.set_ylabel("total transmitted force [N]")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        if title:
-            ax.set_title(title, fontsize=9)
+        fig = plot_force(cols, folds, title, stable, bifurcations, natural)
         paths.append(save_figure(fig, f"{out_dir}/force.png"))
         plt.close(fig)
     return paths

@@ -149,6 +149,13 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     }
     if model.n_force:
         summary["F_total_local_maxima"] = local_maxima(table, "F_total")
+    try:  # the resonance the plots zoom into: the linearised model's natural frequencies
+        from .eom import natural_frequencies
+
+        summary["natural_frequencies_rad_s"] = natural_frequencies(model)
+    except Exception as exc:  # noqa: BLE001 - a plot aid; the run stands without it
+        summary["natural_frequencies_rad_s"] = {}
+        warnings.append(f"natural frequencies of the linearised model not available: {exc}")
     if stab is not None:
         summary["bifurcations"] = [b.to_dict() for b in stab.bifurcations]
         summary["stability"] = stab.summary()
@@ -176,6 +183,7 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
                                      result.summary["folds"], title, result.table.get("stable"), note,
                                      bifurcations=(result.summary.get("bifurcations", ()) if m.n_hyst == 0 else
                                                    [b for b in result.summary.get("bifurcations", ())
-                                                    if b.get("kind") == "fold"]))
+                                                    if b.get("kind") == "fold"]),
+                                     natural=result.summary.get("natural_frequencies_rad_s"))
     paths.append(write_json(out / "summary.json", result.summary))
     return paths

@@ -223,49 +223,59 @@ def write_study(study: Study, out, collected: dict) -> dict:
         write_csv(out / "curves.csv", long)
     figs = []
     if study.grid is None:
+        from .plotting import _natural_list, resonance_window
+
+        # the resonance region of every case (linearised natural frequencies), beside the full range
+        natural = {}  # case index -> natural frequencies in the plot's unit
+        for ((ci, _), _), res in zip(jobs, results):
+            if res["ok"]:
+                sp, sk = _natural_list(res["summary"].get("natural_frequencies_rad_s"), study.x)
+                natural.setdefault(ci, set()).update(sp + sk)
+        every = [f for fs in natural.values() for f in fs]
         for q in study.quantities:
-            fig, ax = plt.subplots(figsize=(7.5, 4.5))
-            drawn = False
-            for ((ci, _), _), res in zip(jobs, results):
-                if not res["ok"] or q not in res["table"] or len(res["table"][q]) == 0:
-                    continue
-                t = res["table"]
-                x = t[study.x]
-                y = t[q]
-                seg = t.get("segment")
-                stable = t.get("stable")
-                case = study.cases[ci]
-                color = f"C{ci % 10}"  # same colour for a case in every figure (cases lacking q skip)
-                # break the line at continuation gaps; unstable parts dashed
-                idx = np.arange(len(x))
-                pieces = np.split(idx, np.nonzero(np.diff(seg))[0] + 1) if seg is not None else [idx]
-                first = True
-                for pc in pieces:
-                    if stable is not None:
-                        st = np.asarray(stable).astype(bool)[pc]
-                        runs = np.split(np.arange(len(pc)), np.nonzero(np.diff(st.astype(int)))[0] + 1)
-                    else:
-                        st, runs = None, [np.arange(len(pc))]
-                    for r in runs:
-                        rr = pc[r[0]: r[-1] + 2] if r[-1] + 1 < len(pc) else pc[r]
-                        ls = case.style if (st is None or st[r[0]]) else "--"
-                        (ln,) = ax.plot(x[rr], y[rr], ls, color=color, lw=1.2,
-                                        label=case.label if first else None)
-                        color = ln.get_color()
-                        first = False
-                drawn = True
+            drawn = [(ci, res) for ((ci, _), _), res in zip(jobs, results)
+                     if res["ok"] and q in res["table"] and len(res["table"][q])]
             if not drawn:
-                plt.close(fig)
                 continue
-            ax.set_xlabel("drum speed [rpm]" if study.x == "rpm" else "speed [rad/s]")
-            ax.set_ylabel(_label(q))
+            x_max = max(float(np.nanmax(res["table"][study.x])) for _, res in drawn)
             if study.xlim:
-                ax.set_xlim(*study.xlim)
-            if study.logy:
-                ax.set_yscale("log")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=8)
-            ax.set_title(f"{study.title}" + (f" (thesis Fig. {study.figure})" if study.figure else ""), fontsize=9)
+                x_max = min(x_max, float(study.xlim[1]))
+            window = resonance_window(every, x_max)
+            if window is None:
+                fig, axes = plt.subplots(1, 1, figsize=(7.5, 4.5), squeeze=False)
+            else:
+                fig, axes = plt.subplots(1, 2, figsize=(12.5, 4.5), squeeze=False, sharey="row",
+                                         gridspec_kw={"width_ratios": [3, 2]})
+            for c, ax in enumerate(axes[0]):
+                for ci, res in drawn:
+                    _overlay_case(ax, res["table"], study.x, q, study.cases[ci], ci, legend=c == 0)
+                xlabel = "drum speed [rpm]" if study.x == "rpm" else "speed [rad/s]"
+                if window is None or c == 0:
+                    if window is not None:
+                        ax.set_xlim(*window)
+                    # a tick in the case's colour at the top edge per natural frequency
+                    # (springs only and Jenkins stuck): many cases stay legible
+                    for ci, fs in sorted(natural.items()):
+                        for f in sorted(fs):
+                            ax.axvline(f, ymin=0.93, ymax=1.0, color=f"C{ci % 10}", lw=2.0)
+                    if natural and c == 0:
+                        ax.plot([], [], color="0.35", lw=2.0,
+                                label="natural frequencies, linearised (top ticks, case colours)")
+                    ax.set_xlabel(xlabel + (" (resonance region)" if window is not None else ""))
+                if window is None or c == 1:
+                    if study.xlim:
+                        ax.set_xlim(*study.xlim)
+                    if window is not None:
+                        ax.axvspan(*window, color="0.5", alpha=0.08, lw=0)
+                        xlabel += " (full range)"
+                    ax.set_xlabel(xlabel)
+                if study.logy:
+                    ax.set_yscale("log")
+                ax.grid(alpha=0.3)
+            axes[0, 0].set_ylabel(_label(q))
+            axes[0, 0].legend(fontsize=8)
+            fig.suptitle(f"{study.title}" + (f" (thesis Fig. {study.figure})" if study.figure else ""), fontsize=9)
+            fig.tight_layout()
             figs.append(save_figure(fig, out / f"{q}.png"))
             plt.close(fig)
     else:
@@ -300,6 +310,30 @@ def write_study(study: Study, out, collected: dict) -> dict:
     summary["figures"] = [str(p.name) for p in figs]
     write_json(out / "study.json", summary)
     return summary
+
+
+def _overlay_case(ax, t, xkey, q, case, ci, legend=True):
+    """One case's curve of column ``q``: broken at continuation gaps, unstable parts dashed."""
+    x, y = t[xkey], t[q]
+    seg = t.get("segment")
+    stable = t.get("stable")
+    color = f"C{ci % 10}"  # same colour for a case in every figure (cases lacking q skip)
+    idx = np.arange(len(x))
+    pieces = np.split(idx, np.nonzero(np.diff(seg))[0] + 1) if seg is not None else [idx]
+    first = True
+    for pc in pieces:
+        if stable is not None:
+            st = np.asarray(stable).astype(bool)[pc]
+            runs = np.split(np.arange(len(pc)), np.nonzero(np.diff(st.astype(int)))[0] + 1)
+        else:
+            st, runs = None, [np.arange(len(pc))]
+        for r in runs:
+            rr = pc[r[0]: r[-1] + 2] if r[-1] + 1 < len(pc) else pc[r]
+            ls = case.style if (st is None or st[r[0]]) else "--"
+            (ln,) = ax.plot(x[rr], y[rr], ls, color=color, lw=1.2,
+                            label=case.label if (first and legend) else None)
+            color = ln.get_color()
+            first = False
 
 
 def _label(q: str) -> str:

@@ -16,6 +16,7 @@ from wm_casadi.eom import eom_report, format_latex, format_markdown
 from wm_casadi.models import build_model
 
 CASES = [("2d", {}, {"gravity": True, "damper": "both"}),
+         ("3d-linear", {"kg2": 300.0}, {"gravity": False, "damper": "both"}),
          ("2d", {"theta_k": 38.0, "theta_c": 52.0}, {"gravity": False, "damper": "jenkins"}),
          ("2d-linear", {}, {"gravity": True, "damper": "both"}),
          ("3d", {}, {"gravity": True, "damper": "both"}),

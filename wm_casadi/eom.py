@@ -75,7 +75,7 @@ def _definition_rows(definitions):
     rows = []
     for name, sym, expr in definitions:
         sv, ev = ca.vec(sym), ca.vec(expr)
-        rows.append((name, [(sv[i].name(), ev[i]) for i in range(sv.numel())]))
+        rows.append((name, [(sv[i].name(), ev[i]) for i in range(sv.numel()) if sv[i].is_symbolic()]))
     return rows
 
 
@@ -83,11 +83,12 @@ def _readable_report(model: SymbolicModel) -> dict:
     """Text and LaTeX forms of the definitions and equations (JSON-ready strings)."""
     rd = model.readable if model.readable else _generic_readable(model)
     text_defs, tex_defs = [], []
+    shape = {n: sym for n, sym, _ in rd["definitions"]}
     for name, comps in _definition_rows(rd["definitions"]):
         texts = [notation.to_text(e) for _, e in comps]
         if len(comps) == 1:
             text_defs.append([name, texts[0]])
-        elif ca.SX(rd["definitions"][[d[0] for d in rd["definitions"]].index(name)][1]).size2() == 1 \
+        elif len(comps) == ca.SX(shape[name]).numel() and ca.SX(shape[name]).size2() == 1 \
                 and sum(len(t) for t in texts) < 110:
             # a short vector reads best as a tuple (components are <name>_x, _y, ...)
             text_defs.append([name, "(" + ", ".join(texts) + ")"])
@@ -285,7 +286,8 @@ def format_eom(report: dict) -> str:
         L.append(f"  {prm['name']:>8} = {prm['value']:.6g}{unit}{doc}")
     L.append("")
     if report["definitions"]:
-        L.append("definitions:")
+        L.append("definitions (in order; a vector v = (a, b, ...) has components v_x, v_y, v_z, "
+                 "a matrix A entries A_ij):")
         for name, text in report["definitions"]:
             L.append(f"  {name} = {text}")
         L.append("")

@@ -117,7 +117,9 @@ class Stage:
             sym = ca.SX.sym(name)
         elif c == 1:
             comps = comps or ("x", "y", "z")[:r]
-            sym = ca.vertcat(*[ca.SX.sym(f"{name}_{comps[i]}") for i in range(r)])
+            # a constant component (e.g. the axial 0 of a radial direction) stays a number
+            sym = ca.vertcat(*[expr[i] if expr[i].is_constant() else ca.SX.sym(f"{name}_{comps[i]}")
+                               for i in range(r)])
         else:
             sym = ca.SX(r, c)
             for i in range(r):
@@ -129,11 +131,15 @@ class Stage:
     def expand(self, e):
         """Substitute every named quantity back (latest first): the full expression."""
         for _, sym, expr in reversed(self.defs):
-            e = ca.substitute(e, ca.vec(sym), ca.vec(expr))
+            keep = [i for i in range(sym.numel()) if ca.vec(sym)[i].is_symbolic()]
+            e = ca.substitute(e, ca.vec(sym)[keep], ca.vec(expr)[keep])
         return e
 
     def definitions(self):
-        """[(name, symbol, expression)], each expression in terms of earlier names."""
+        """[(name, symbol, expression)], each expression in terms of earlier names.
+
+        Constant entries of a vector are their own value in ``symbol`` (not a name).
+        """
         return list(self.defs)
 
 

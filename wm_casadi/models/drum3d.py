@@ -362,8 +362,8 @@ class Drum3DLinear(Drum3D):
             raise ConfigError("model.gravity = true: kind '3d-linear' is the gravity-free small-angle "
                               "model (allowed: false); use kind = '3d' for the preloaded physical model")
 
-    def build(self) -> SymbolicModel:
-        q, qd, qdd, tau, om, p, names, values, P = self._symbols(self.DOFS)
+    def _assemble(self, q, qd, qdd, tau, om, P, stage, fh=None):
+        """Residual rows (y, z, theta2, theta3), cabinet force and Jenkins inputs; ``stage`` names the steps."""
         damper = self.opts["damper"]
         viscous = damper in ("viscous", "both")
         jenkins = damper in ("jenkins", "both")
@@ -372,49 +372,67 @@ class Drum3DLinear(Drum3D):
         th, thd = ca.vertcat(zero, q[2], q[3]), ca.vertcat(zero, qd[2], qd[3])
 
         m2, e1, ed = P["m2"], P["e1"], P["e_d"]
-        Mt = P["m1"] + m2
+        Mt = stage("M_t", P["m1"] + m2)
         deg = math.pi / 180.0
         pts = self.attachment_points(P["R"], P["L"], P["Lr"], P["theta_k"] * deg, P["theta_c"] * deg)
-        fh = ca.SX.sym("f_h", 4 if jenkins else 0)
+        if fh is None:  # (an earlier build's symbols are reused so both forms share the inputs)
+            fh = ca.vertcat(*[ca.SX.sym(f"f_J_{lab}") for lab in DAMPERS]) if jenkins else ca.SX.sym("f_h", 0)
         F_sum, M_sum, s_h = ca.SX.zeros(3), ca.SX.zeros(3), []
         for lab in DAMPERS + SPRINGS:
             s_d, Q = pts[lab]
-            n = (Q - s_d) / P["L"]  # the rest length |Q - s| is L by construction
-            elong = -ca.dot(n, r + ca.cross(th, s_d))
+            n = stage(f"n_{lab}", (Q - s_d) / P["L"])  # the rest length |Q - s| is L by construction
+            elong = stage(f"s_{lab}", -ca.dot(n, r + ca.cross(th, s_d)))
             if lab in SPRINGS:
                 f = P["k"] * elong
             else:
                 f = ca.SX(0)
                 if viscous:
-                    f = f + P["c"] * (-ca.dot(n, rd + ca.cross(thd, s_d)))
+                    f = f + P["c"] * stage(f"sdot_{lab}", -ca.dot(n, rd + ca.cross(thd, s_d)))
                 if jenkins:
                     f = f + fh[DAMPERS.index(lab)]
                     s_h.append(elong)
+            f = stage(f"f_{lab}", f)
             F = f * n
             F_sum = F_sum + F
             M_sum = M_sum + ca.cross(s_d, F)
 
         sG = ca.vertcat(P["Lg"], 0, 0)
         kg = ca.vertcat(P["kg1"], P["kg2"], P["kg3"])
-        F_g = -kg * (r + ca.cross(th, sG))
+        F_g = stage("F_g", -kg * (r + ca.cross(th, sG)))
         M_g = ca.cross(sG, F_g)
 
         su = ca.vertcat(e1, ed * ca.cos(math.pi / 2 + tau), ed * ca.sin(math.pi / 2 + tau))
-        F_u = m2 * ed * om ** 2 * ca.vertcat(0, ca.cos(math.pi / 2 + tau), ca.sin(math.pi / 2 + tau))
-        M_u = ca.cross(su, F_u)
-        J2 = P["J2"] + m2 * e1 ** 2
+        F_u = stage("F_u", m2 * ed * om ** 2 * ca.vertcat(0, ca.cos(math.pi / 2 + tau), ca.sin(math.pi / 2 + tau)))
+        M_u = stage("M_u", ca.cross(su, F_u))
+        J2 = stage("J_d2", P["J2"] + m2 * e1 ** 2)
         # rows y, z (u2, u3 forces) and theta2, theta3 (u2, u3 moments)
-        residual = ca.vertcat(F_sum[1] + F_g[1] + F_u[1] - Mt * qdd[0],
-                              F_sum[2] + F_g[2] + F_u[2] - Mt * qdd[1],
-                              M_sum[1] + M_g[1] + M_u[1] - J2 * qdd[2],
-                              M_sum[2] + M_g[2] + M_u[2] - J2 * qdd[3])
+        forces = [F_sum[1] + F_g[1] + F_u[1], F_sum[2] + F_g[2] + F_u[2],
+                  M_sum[1] + M_g[1] + M_u[1], M_sum[2] + M_g[2] + M_u[2]]
+        inertia = [Mt * qdd[0], Mt * qdd[1], J2 * qdd[2], J2 * qdd[3]]
+        residual = ca.vertcat(*[f - a for f, a in zip(forces, inertia)])
         cabinet = -(F_sum + F_g)
         if jenkins:
             s_h = ca.vertcat(*s_h)
             kd_v, mu_v = ca.repmat(P["kd"], 4, 1), ca.repmat(P["muN"], 4, 1)
         else:
             s_h = kd_v = mu_v = ca.SX(0, 1)
+        return dict(residual=residual, cabinet=cabinet, fh=fh, s_h=s_h, kd=kd_v, muN=mu_v,
+                    forces=forces, inertia=inertia)
 
+    def build(self) -> SymbolicModel:
+        q, qd, qdd, tau, om, p, names, values, P = self._symbols(self.DOFS)
+        damper = self.opts["damper"]
+        jenkins = damper in ("jenkins", "both")
+        parts = self._assemble(q, qd, qdd, tau, om, P, Stage(False))
+        st = Stage(True)
+        staged = self._assemble(q, qd, qdd, tau, om, P, st, parts["fh"])
+        readable = {"definitions": st.definitions(),
+                    "equations": [(d, ca.SX(staged["inertia"][i]), ca.SX(staged["forces"][i]))
+                                  for i, d in enumerate(self.DOFS)],
+                    "hysteretic": [(staged["fh"][i].name(), f"s_{lab}")
+                                   for i, lab in enumerate(DAMPERS[: staged["fh"].numel()])]}
+        residual, fh, s_h, kd_v, mu_v, cabinet = (parts[k] for k in ("residual", "fh", "s_h", "kd", "muN",
+                                                                     "cabinet"))
         v = self.values
         dof_scale, force_scale = self._scales(v, jenkins)
         info = self._info(v, False, damper)
@@ -429,4 +447,5 @@ class Drum3DLinear(Drum3D):
             residual=residual, fh=fh, s_h=s_h, kd=kd_v, muN=mu_v,
             force_components=("F_x", "F_y", "F_z"), cabinet_force=cabinet,
             dof_scale=dof_scale[[1, 2, 4, 5]], force_scale=force_scale[[1, 2, 4, 5]], info=info,
+            readable=readable,
         )

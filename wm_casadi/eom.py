@@ -427,7 +427,14 @@ def _sections(report: dict, md: bool) -> list:
         return "\n".join(out + [r"\end{longtable}"])
 
     def text(s):
-        return s if md else _tex_escape(s)
+        if md:
+            return s.replace("^2", "²").replace("^3", "³")
+        # units such as "kg m^2", "m/s^2": the exponent as math, the rest as escaped text
+        parts = re.split(r"\^(-?\d+)|²", s)
+        out = _tex_escape(parts[0])
+        for i in range(1, len(parts), 2):
+            out += f"$^{{{parts[i] or 2}}}$" + _tex_escape(parts[i + 1] or "")
+        return out
 
     def key(s):
         return f"`{s}`" if md else r"\texttt{" + _tex_escape(s) + "}"
@@ -481,15 +488,15 @@ def _sections(report: dict, md: bool) -> list:
             + text(f" N, free length {info['spring_free_length_m']:.6g} m.")
     out.append(("Static equilibrium", body))
     lin = report["linearization"]
-    mats = [("M", lin["M"], "mass"), ("C", lin["C"], "damping"), ("K", lin["K"], "stiffness, Jenkins elements free")]
+    mats = [("M", lin["M"], "mass"), ("C", lin["C"], "damping"), ("K", lin["K"], "stiffness, Jenkins elements free" if "K_stuck" in lin else "stiffness")]
     if "K_stuck" in lin:
         mats.append((r"K_\mathrm{stuck}", lin["K_stuck"], "stiffness, Jenkins elements stuck"))
     qv = r"\begin{bmatrix}" + r" & ".join(dof_tex[d] for d in dofs) + r"\end{bmatrix}^T"
     body = text("About the static equilibrium, ") + sym["math"](r"M \ddot{q} + C \dot{q} + K q = F(t)") \
-        + text(" with ") + sym["math"](f"q = {qv}") + text(" (SI units: kg, kg m², N s/m, N/m, N/rad, N m/rad).")
+        + text(" with ") + sym["math"](f"q = {qv}") + text(" (SI units: kg, kg m^2, N s/m, N/m, N/rad, N m/rad).")
     for name, A, what in mats:
         m = f"{name} = {_tex_matrix(A)}"
-        body += "\n\n" + text(what.capitalize() + ":") + "\n\n" + ("$$\n" + m + "\n$$" if md else "\\[\n" + m + "\n\\]")
+        body += "\n\n" + text(what[0].upper() + what[1:] + ":") + "\n\n" + ("$$\n" + m + "\n$$" if md else "\\[\n" + m + "\n\\]")
     out.append(("Linearisation", body))
     rows = []
     for key_, title in (("springs", "springs only"), ("jenkins_stuck", "Jenkins elements stuck")):

@@ -453,9 +453,9 @@ def _sections(report: dict, md: bool) -> list:
         col = max(_tex_width(d["symbol"]) for d in lx["definitions"])
         rows = [r for d in lx["definitions"] for r in _align_rows(d["symbol"], d["terms"], lhs_col=col)]
         out.append(("Definitions", text("Element and kinematic quantities, each in terms of the ones before "
-                                        "it (vector components in the inertial frame: _x, _y, _z; matrix entries "
-                                        "_ij). Element forces are tension positive and act on the drum along "
-                                        "the unit vector n from the drum point to the cabinet point.")
+                                        "it (the subscripts x, y, z are vector components in the inertial frame, "
+                                        "ij matrix entries). Element forces are tension positive and act on the "
+                                        "drum along the unit vector n from the drum point to the cabinet point.")
                     + "\n\n" + display(rows)))
     rows = []
     col = max(_tex_width(notation.join_terms(e["lhs"])) for e in lx["equations"])

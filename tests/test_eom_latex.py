@@ -86,7 +86,8 @@ def test_latex_uses_thesis_symbols_and_no_redundant_parentheses():
 
 def test_notation_precedence():
     x, y, z = ca.SX.sym("x"), ca.SX.sym("y"), ca.SX.sym("z")
-    assert notation.to_text((x + y) * z) == "(x + y)*z"
+    assert notation.to_text((x + y) * z) == "z*(x + y)"  # symbols, then sums, then functions
+    assert notation.to_latex(ca.sin(x) * y) == r"y\,\sin x"
     assert notation.to_text(x - (y - z)) == "x - y + z"
     assert notation.to_text(x / (y * z)) == "x/(y*z)"
     assert notation.to_text(x * x ** 2) == "x³"

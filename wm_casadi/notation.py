@@ -276,6 +276,9 @@ class _Printer:
         parts = []
         if const != 1.0:
             parts.append(self.constant(const)[0])
+        # as written by hand: symbols first, then parenthesised sums, functions last (so a
+        # function's unbracketed argument, \sin\theta, is never followed by a plain symbol)
+        merged.sort(key=lambda be: self._factor_rank(be[0]))
         for b, e in merged:
             parts.append(self.power(b, e) if e != 1 else self.factor(b))
         if self.latex:
@@ -285,6 +288,15 @@ class _Printer:
                 s += (r" \cdot " if p[:1].isdigit() else r"\," if s[-1:].isalnum() or s[-1:] == "}" else " ") + p
             return s, sign < 0
         return "*".join(parts), sign < 0
+
+    @staticmethod
+    def _factor_rank(x) -> int:
+        if x.is_symbolic() or x.is_constant():
+            return 0
+        op = x.op()
+        if op in _UNARY or op in _BINARY_FN or op in (ca.OP_SQRT, ca.OP_FABS):
+            return 2
+        return 1
 
     def factor(self, x) -> str:
         """A factor of a product (sums and negations parenthesised)."""

@@ -336,9 +336,15 @@ def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title=
         axes[2, 0].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
-    if note:
-        fig.text(0.01, 0.005, note, fontsize=7, color="tab:red", ha="left", va="bottom")
     fig.tight_layout()
+    if note:
+        # wrapped to the figure's width (a one-line list of warnings would widen the saved PNG)
+        import textwrap
+
+        w_in = fig.get_size_inches()[0]
+        lines = textwrap.wrap(note, width=int(w_in * 17))
+        fig.subplots_adjust(bottom=fig.subplotpars.bottom + 0.012 * len(lines))
+        fig.text(0.01, 0.005, "\n".join(lines), fontsize=7, color="tab:red", ha="left", va="bottom")
     fig.resonance_window = window  # for callers and tests: the left panel's speed range
     return fig
 

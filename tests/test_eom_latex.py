@@ -12,7 +12,7 @@ import pytest
 from latex_eval import Evaluator, LatexError, align_rows
 from wm_casadi import notation
 from wm_casadi.cli import main
-from wm_casadi.eom import eom_report, format_latex, format_markdown
+from wm_casadi.eom import eom_report, format_eom, format_latex
 from wm_casadi.models import build_model
 
 CASES = [("2d", {}, {"gravity": True, "damper": "both"}),
@@ -82,6 +82,14 @@ def test_latex_uses_thesis_symbols_and_no_redundant_parentheses():
               r"T &= \frac{M_t\,g}{2\,\sin\varphi_{k1}}", r"l_{k1} &= \sqrt{d_{k1,x}^{2} + d_{k1,y}^{2}}"):
         assert s in tex
     assert "((" not in tex and "sq(" not in tex and "@" not in tex
+
+
+@pytest.mark.parametrize("kind", ["3d", "3d-linear", "oscillator"])
+def test_text_format_is_infix_without_temporaries(kind):
+    d, m = build_model(kind, {}, {})
+    text = format_eom(eom_report(m, d))
+    assert "@" not in text and "sq(" not in text and "(((" not in text
+    assert "equations of motion" in text and ("²" in text or "³" in text)
 
 
 def test_notation_precedence():

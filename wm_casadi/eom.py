@@ -81,7 +81,11 @@ def _definition_rows(definitions):
 
 def _readable_report(model: SymbolicModel) -> dict:
     """Text and LaTeX forms of the definitions and equations (JSON-ready strings)."""
-    rd = model.readable if model.readable else _generic_readable(model)
+    rd = model.readable
+    # a readable form given as strings (the contract before SX expressions) cannot be typeset:
+    # print the residual itself then
+    if not rd or any(isinstance(e[1], str) or isinstance(e[2], str) for e in rd.get("equations", [])):
+        rd = _generic_readable(model)
     text_defs, tex_defs = [], []
     shape = {n: sym for n, sym, _ in rd["definitions"]}
     for name, comps in _definition_rows(rd["definitions"]):

@@ -413,7 +413,9 @@ def _sections(report: dict, md: bool) -> list:
     lx = report["latex"]
     dofs = report["dofs"]
     dof_tex = dict(zip(dofs, report["dof_latex"]))
-    sym = {"math": (lambda m: f"${m}$")}
+
+    def math(m):
+        return f"${m}$"
 
     def display(rows):
         body = " \\\\\n".join(rows)
@@ -446,12 +448,12 @@ def _sections(report: dict, md: bool) -> list:
     out = []
     opts = ", ".join(f"{k} = {v}" for k, v in report.get("options", {}).items())
     intro = (f"Model {key(report['model'])}" + (f" ({text(opts)})" if opts else "") + ". Generalised coordinates "
-             + ", ".join(sym["math"](f"{dof_tex[d]}") + f" [{text(u)}]" for d, u in zip(dofs, report["dof_units"]))
+             + ", ".join(math(f"{dof_tex[d]}") + f" [{text(u)}]" for d, u in zip(dofs, report["dof_units"]))
              + "; a dot is a time derivative, $\\Omega$ the drum speed, $\\tau = \\Omega t$ its phase.")
     out.append(("Model", intro))
     out.append(("Parameters", table(
         ["symbol", "key", "value", "unit", "meaning"],
-        [[sym["math"](p["latex"]), key(p["name"]), f"{p['value']:.6g}", text(p["unit"]), text(p["doc"])]
+        [[math(p["latex"]), key(p["name"]), f"{p['value']:.6g}", text(p["unit"]), text(p["doc"])]
          for p in report["params"]])))
     if lx["definitions"]:
         col = max(_tex_width(d["symbol"]) for d in lx["definitions"])
@@ -471,24 +473,24 @@ def _sections(report: dict, md: bool) -> list:
         lines = []
         for h in report["hysteretic_elements"]:
             t = h["latex"]
-            lines.append(sym["math"](t["force"]) + text(": Jenkins element on the elongation ")
-                         + sym["math"](t["elongation"]) + text(", stiffness ") + sym["math"](t["kd"])
-                         + text(", slip load ") + sym["math"](t["muN"]))
-        law = (text("Each Jenkins force follows ") + sym["math"](r"f = k_d\,(s - w)") + text(" with ")
-               + sym["math"](r"|f| \le \mu N") + text("; the slider position ") + sym["math"]("w")
-               + text(" moves only while ") + sym["math"](r"|f| = \mu N") + text(", in the direction of ")
-               + sym["math"]("f") + text("."))
+            lines.append(math(t["force"]) + text(": Jenkins element on the elongation ")
+                         + math(t["elongation"]) + text(", stiffness ") + math(t["kd"])
+                         + text(", slip load ") + math(t["muN"]))
+        law = (text("Each Jenkins force follows ") + math(r"f = k_d\,(s - w)") + text(" with ")
+               + math(r"|f| \le \mu N") + text("; the slider position ") + math("w")
+               + text(" moves only while ") + math(r"|f| = \mu N") + text(", in the direction of ")
+               + math("f") + text("."))
         out.append(("Jenkins elements", law + "\n\n" + ("\n".join(f"- {ln}" for ln in lines) if md else
                                                        "\\begin{itemize}\n" + "\n".join(
                                                            rf"\item {ln}" for ln in lines) + "\n\\end{itemize}")))
     se = report["static_equilibrium"]
     eq = ", ".join(f"{dof_tex[d]} = {_tex_number(v)}" for d, v in se["q"].items())
-    body = (text("At ") + sym["math"](r"\Omega = 0") + ": " + sym["math"](eq)
+    body = (text("At ") + math(r"\Omega = 0") + ": " + math(eq)
             + text(f" (residual {se['residual_norm']:.3g} after {se['iterations']} Newton iterations"
                    + ("" if se["converged"] else ", NOT converged") + ")."))
     info = report.get("info", {})
     if info.get("spring_preload_N"):
-        body += " " + text("Spring preload ") + sym["math"](f"T = {_tex_number(info['spring_preload_N'])}") \
+        body += " " + text("Spring preload ") + math(f"T = {_tex_number(info['spring_preload_N'])}") \
             + text(f" N, free length {info['spring_free_length_m']:.6g} m.")
     out.append(("Static equilibrium", body))
     lin = report["linearization"]
@@ -496,8 +498,8 @@ def _sections(report: dict, md: bool) -> list:
     if "K_stuck" in lin:
         mats.append((r"K_\mathrm{stuck}", lin["K_stuck"], "stiffness, Jenkins elements stuck"))
     qv = r"\begin{bmatrix}" + r" & ".join(dof_tex[d] for d in dofs) + r"\end{bmatrix}^T"
-    body = text("About the static equilibrium, ") + sym["math"](r"M \ddot{q} + C \dot{q} + K q = F(t)") \
-        + text(" with ") + sym["math"](f"q = {qv}") + text(" (SI units: kg, kg m^2, N s/m, N/m, N/rad, N m/rad).")
+    body = text("About the static equilibrium, ") + math(r"M \ddot{q} + C \dot{q} + K q = F(t)") \
+        + text(" with ") + math(f"q = {qv}") + text(" (SI units: kg, kg m^2, N s/m, N/m, N/rad, N m/rad).")
     for name, A, what in mats:
         m = f"{name} = {_tex_matrix(A)}"
         body += "\n\n" + text(what[0].upper() + what[1:] + ":") + "\n\n" + ("$$\n" + m + "\n$$" if md else "\\[\n" + m + "\n\\]")
@@ -545,11 +547,6 @@ def format_markdown(report: dict, png: str | None = "eom.png") -> str:
     return "\n".join(out)
 
 
-def _mathtext(s: str) -> str:
-    """LaTeX math as matplotlib mathtext accepts it (no \\left/\\right sizing of plain parentheses needed)."""
-    return s
-
-
 def plot_equations(report: dict, path, width: int = 78):
     """Write the per-DOF equations of motion as a PNG (matplotlib mathtext).
 
@@ -583,7 +580,8 @@ def plot_equations(report: dict, path, width: int = 78):
         y = 1 - (0.75 + 0.42 * i) / h
         if dof is not None:
             fig.text(0.01, y, f"[{dof}]", fontsize=10, va="center", color="0.35")
-        fig.text(0.08, y, f"${_mathtext(ln)}$", fontsize=12, va="center")
+        # the printer emits only what mathtext renders (\\frac, \\sqrt, \\dot, Greek, \\left( \\right))
+        fig.text(0.08, y, f"${ln}$", fontsize=12, va="center")
     p = save_figure(fig, path)
     plt.close(fig)
     return p

@@ -411,19 +411,6 @@ def latex_terms(expr, names=None) -> list:
     return _Printer("latex", names).signed_terms(ca.SX(expr))
 
 
-def text_terms(expr, names=None) -> list:
-    """Top-level terms of a scalar SX sum as ``[(sign, text)]``."""
-    return _Printer("text", names).signed_terms(ca.SX(expr))
-
-
 def join_terms(terms) -> str:
     """Join ``[(sign, string)]`` into ``a + b - c``."""
     return _Printer.join_terms(terms)
-
-
-def vector_text(expr, fn=to_text) -> str:
-    """Text of a scalar or ``(a, b, ...)`` of a column vector."""
-    expr = ca.SX(expr)
-    if expr.numel() == 1:
-        return fn(expr)
-    return "(" + ", ".join(fn(expr[i]) for i in range(expr.numel())) + ")"

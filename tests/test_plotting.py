@@ -89,6 +89,14 @@ def test_no_resonance_panel_when_the_range_is_short():
     plt.close(fig)
 
 
+def test_single_panel_still_shows_a_natural_frequency_above_the_range():
+    cols = _synthetic_table(("q",), (), rpm_max=30.0)
+    fig = plot_response(cols, ("q",), ("m",), natural=[4.0])  # 4 rad/s above the 30/RPM = 3.1 rad/s
+    assert fig.resonance_window is None
+    assert fig.axes[0].get_xlim()[1] >= 4.0
+    plt.close(fig)
+
+
 def test_cluster_points():
     pts = [(0.5, 0.5), (0.51, 0.5), (0.52, 0.51), (0.9, 0.1), (0.5, 0.9)]
     assert cluster_points(pts, 0.025) == [[0, 1, 2], [3], [4]]

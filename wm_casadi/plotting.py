@@ -243,6 +243,10 @@ def _finish_columns(axes, window, x, xlabel, springs, stuck):
     lo, hi = float(np.nanmin(x)), float(np.nanmax(x))
     pad = 0.02 * (hi - lo if hi > lo else 1.0)
     full = (min(0.0, lo - pad), hi + pad)
+    nat = springs + stuck
+    if window is None and nat and max(nat) > full[1]:
+        # a natural frequency above the computed speeds: show where it lies rather than hide it
+        full = (full[0], 1.05 * max(nat))
     for r in range(axes.shape[0]):
         for c in range(axes.shape[1]):
             ax = axes[r, c]

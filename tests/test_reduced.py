@@ -64,10 +64,11 @@ def _objective_and_gradient(prob, design, tracker):
 
 @pytest.mark.parametrize("config,sets,design,rel_step", [
     ("opt_2d_linear_viscous.toml", [], {"k": 7000.0, "c": 220.0}, 1e-5),
-    ("opt_2d_friction.toml", ["hb.points=256", "output.fine_points=1024"],
-     {"k": 6500.0, "muN": 100.0, "kd": 150000.0}, 1e-7),
-    ("opt_2d_friction_gravity.toml", ["hb.harmonics=1", "hb.points=64", "output.fine_points=512"],
-     {"k": 6000.0, "muN": 116.4, "kd": 100000.0}, 1e-7),
+    ("opt_2d_friction.toml", ["hb.points=64", "hb.jenkins='located'", "output.fine_points=512"],
+     {"k": 6500.0, "muN": 100.0, "kd": 150000.0}, 1e-6),
+    ("opt_2d_friction_gravity.toml", ["hb.harmonics=1", "hb.points=32", "hb.jenkins='located'",
+                                      "output.fine_points=256"],
+     {"k": 6000.0, "muN": 116.4, "kd": 100000.0}, 1e-6),
 ])
 def test_implicit_function_gradient_equals_central_differences(config, sets, design, rel_step):
     prob = DesignProblem(load_design_config(CFG / config, sets))
@@ -89,3 +90,57 @@ def test_implicit_function_gradient_equals_central_differences(config, sets, des
         # relative to the gradient's size: a parameter the peak hardly depends on is compared absolutely
         assert g[j] == pytest.approx(fd, rel=1e-4, abs=1e-4 * np.max(np.abs(g * np.abs(p[prob.idx])))
                                      / abs(p[i])), name
+
+
+def _scan(sets, n):
+    """max F_total of the peak at the 2D friction optimum for muN over +-5 %, n steps (H = 1)."""
+    prob = DesignProblem(load_design_config(CFG / "opt_2d_friction.toml",
+                                            ["hb.harmonics=1", "hb.points=64", "output.fine_points=256"] + sets))
+    design = {"k": 6000.0, "muN": 83.29, "kd": 200000.0}
+    ver = prob.verify(design)
+    pk = peaks_from_branch(ver.response, ver.table, "F_total", 0.97 * ver.max_total_force_N)[0]
+    tr = PeakTracker(prob.hb, prob.fine)
+    p = prob.p_of(design)
+    i = prob.model.param_index("muN")
+    mus = design["muN"] * np.linspace(0.95, 1.05, n)
+    vals = []
+    for mu in mus:
+        pp = p.copy()
+        pp[i] = mu
+        assert tr.locate(pk, pp)
+        vals.append(pk.value)
+    vals = np.array(vals)
+    fit = np.polyval(np.polyfit(mus, vals, 4), mus)
+    return float(np.max(np.abs(vals - fit)) / np.max(vals))
+
+
+def test_located_transitions_remove_the_ripple_of_the_friction_objective():
+    # 200 steps of muN over +-5 % of the 2D friction optimum (H = 1, N = 64): with located
+    # stick/slip transitions the peak follows a quartic to 1e-4 of its value
+    assert _scan(["hb.jenkins='located'"], 200) < 1e-4
+
+
+def test_sampled_transitions_break_the_envelope_gradient():
+    """Why the design uses located transitions: with them on the samples the branch's maximum
+    sits on a kink, so the envelope-theorem gradient misses the finite differences by ~1 %."""
+    errs = {}
+    for jenkins in ("sampled", "located"):
+        prob = DesignProblem(load_design_config(CFG / "opt_2d_friction.toml",
+                                                ["hb.points=64", f"hb.jenkins='{jenkins}'", "output.fine_points=512"]))
+        tr = PeakTracker(prob.hb, prob.fine)
+        design = {"k": 6500.0, "muN": 100.0, "kd": 150000.0}
+        _, top, g = _objective_and_gradient(prob, design, tr)
+        p = prob.p_of(design)
+        i = prob.model.param_index("muN")
+        h = 1e-6 * p[i]
+        vals = []
+        for sgn in (1, -1):
+            pp = p.copy()
+            pp[i] += sgn * h
+            pk = copy.deepcopy(top)
+            assert tr.locate(pk, pp)
+            vals.append(pk.value)
+        fd = (vals[0] - vals[1]) / (2 * h)
+        errs[jenkins] = abs(g[prob.free.index("muN")] - fd) / abs(fd)
+    assert errs["located"] < 1e-5
+    assert errs["sampled"] > 1e-3

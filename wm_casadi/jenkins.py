@@ -193,13 +193,19 @@ def _hermite_extremum(s0, s1, M0, M1):
     the caller guarantees M0 M1 < 0 (one extremum inside). With p'(t) = a t^2 + b t + c
     on t in [0, 1], the root is taken in the cancellation-free form.
     """
+    # outside a turn the caller discards the value, but AD still multiplies its partials by
+    # zero: evaluate it on a valid turn (slopes +1, -1) there so that no partial is inf or NaN
+    turn = M0 * M1 < 0
+    M0 = ca.if_else(turn, M0, 1.0)
+    M1 = ca.if_else(turn, M1, -1.0)
     a = 6 * s0 + 3 * M0 - 6 * s1 + 3 * M1
     b = -6 * s0 - 4 * M0 + 6 * s1 - 2 * M1
     c = M0
+    # p'(0) p'(1) < 0: one simple root in (0, 1), so the discriminant is positive
     disc = ca.fmax(b * b - 4 * a * c, 0)
     sgn = ca.if_else(b >= 0, 1, -1)
     q = -0.5 * (b + sgn * ca.sqrt(disc))
-    tiny = 1e-300
+    tiny = 1e-30
     q = ca.if_else(ca.fabs(q) > tiny, q, tiny)
     t1 = c / q
     a_safe = ca.if_else(ca.fabs(a) > tiny, a, tiny)
@@ -284,7 +290,7 @@ def jenkins_located_march_function(n_points: int) -> ca.Function:
                 lim = sig * muN
                 onset = ca.logic_and(ca.logic_not(turn), ca.fabs(pre) > muN)
                 den = pre - f
-                den = ca.if_else(ca.fabs(den) > 1e-300, den, 1e-300)
+                den = ca.if_else(ca.fabs(den) > 1e-30, den, 1e-30)
                 theta = ca.fmin(ca.fmax((lim - f) / den, 0), 1)
                 delta = ca.if_else(onset, (1 - theta) * (lim - f), 0)
                 cen = (1 + theta) / 3

@@ -267,7 +267,8 @@ class PeakTracker:
                 ys = last[0] + (sig - pk.t0 @ (last[0] - pk.y0)) * pk.t0
                 y, ok = self.solve_section(ys, p, pk.y0, pk.t0, sig)
                 if not ok:
-                    return np.inf
+                    # worse than any solution (values are >= 0) but finite, which Brent needs
+                    return 0.0
                 last[0] = y
                 v = self.measure(y, p, pk.column).value
                 cache[sig] = (v, y)

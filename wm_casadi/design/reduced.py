@@ -100,6 +100,11 @@ class _Constraints:
                 g = self.tr.gradient(pk, p)
                 a, _ = self._scale(pk)
                 jac[k] = a * g[self.pb.idx] * span
+            if not np.all(np.isfinite(jac)):
+                self.failures += 1
+                bad = [self.peaks[k].column for k in range(len(self.peaks)) if not np.all(np.isfinite(jac[k]))]
+                raise FloatingPointError("non-finite implicit-function gradient of the tracked peak(s) "
+                                         + ", ".join(bad) + f" at {self.pb.from_u(u)}")
         self._u, self._val, self._jac = u.copy(), vals, jac
         if self.log:
             self.log(f"    eval {self.calls}: {self.pb.from_u(u)} -> {np.round(vals, 6).tolist()}"
@@ -315,6 +320,11 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         if ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N):
             best = ver
         ok_status = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+        if status in ("Invalid_Number_Detected", "Restoration_Failed", "Error_In_Step_Computation") and \
+                int(st.get("iter_count", 0)) == 0:
+            msg = (f"IPOPT {status} at its first iteration (peak tracking failed at the start design: "
+                   f"{cons.failures} failed evaluations); best verified design kept")
+            break
         if ver.complete and ver.feasible and abs(gap) <= s.verify_tol and ok_status:
             success = True
             msg = f"IPOPT {status}; the verified maximum equals the NLP objective to {abs(gap):.1e}"

@@ -48,8 +48,9 @@ def cmd_eom(args) -> int:
     from .eom import eom_report, format_eom
 
     cfg = load_config(args.config, args.set)
-    _, model = cfg.build()
-    report = eom_report(model)
+    definition, model = cfg.build()
+    # the definition carries the parameter units (instance-level for the chain's elements)
+    report = eom_report(model, definition)
     if args.format == "json":
         from .io import _jsonable
 

@@ -24,7 +24,9 @@ from .continuation import ContinuationSettings
 from .errors import ConfigError
 from .hb import HBSettings
 
-SECTIONS = ("model", "params", "hb", "continuation", "output", "design", "study")
+SECTIONS = ("model", "params", "hb", "continuation", "output", "design", "study", "elements")
+#: sections that are lists of tables (``[[elements]]``, model kind "chain") rather than tables
+LIST_SECTIONS = ("elements",)
 
 
 @dataclass
@@ -106,14 +108,19 @@ class RunConfig:
     def resolved(self) -> dict:
         """Fully resolved configuration (defaults filled in), JSON-serialisable."""
         definition, _ = self.build()
-        return {
-            "model": {"kind": self.kind, **definition.opts},
+        opts = dict(definition.opts)
+        elements = opts.pop("elements", None)
+        out = {
+            "model": {"kind": self.kind, **opts},
             "params": dict(definition.values),
             "hb": asdict(self.hb),
             "continuation": asdict(self.continuation),
             "output": asdict(self.output),
             "source": self.source,
         }
+        if elements is not None:
+            out["elements"] = elements
+        return out
 
 
 def parse_value(text: str) -> Any:
@@ -158,6 +165,9 @@ def apply_overrides(doc: dict, overrides: Iterable[str]) -> dict:
         section = parts[0]
         if section not in SECTIONS:
             raise ConfigError(f"--set {item!r}: unknown section {section!r}; allowed: {', '.join(SECTIONS)}")
+        if section in LIST_SECTIONS:
+            raise ConfigError(f"--set {item!r}: set element values through their parameters, "
+                              "e.g. params.kd_2=0.5 for key kd of element 2")
         node = doc.setdefault(section, {})
         for k in parts[1:-1]:
             node = node.setdefault(k, {})
@@ -195,12 +205,20 @@ def from_dict(doc: dict, source: str = "<dict>", default_omega=None, allow_secti
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown section; allowed: {', '.join(allow_sections)}")
     for sec, val in doc.items():
-        if not isinstance(val, dict):
+        if sec in LIST_SECTIONS:
+            if not isinstance(val, list):
+                raise ConfigError(f"{sec}: must be a list of tables ([[{sec}]])")
+        elif not isinstance(val, dict):
             raise ConfigError(f"{sec}: must be a table ([{sec}])")
     model = dict(doc.get("model", {}))
     if "kind" not in model:
         raise ConfigError("model.kind: missing; set e.g. kind = \"oscillator\" or \"2d\"")
     kind = model.pop("kind")
+    if "elements" in doc:
+        # the chain's element list travels with its other structural options
+        if kind != "chain":
+            raise ConfigError(f"elements: only for model.kind = 'chain', not {kind!r}")
+        model["elements"] = doc["elements"]
     from .models import model_class
 
     cls = model_class(kind)

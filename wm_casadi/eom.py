@@ -202,8 +202,10 @@ def format_eom(report: dict) -> str:
     dofs = report["dofs"]
     L = [f"model {report['model']}: DOFs " + ", ".join(
         f"{d} [{u}]" for d, u in zip(dofs, report["dof_units"]))]
-    if report.get("options"):
-        L.append("options: " + ", ".join(f"{k} = {v}" for k, v in report["options"].items()))
+    # the chain's [[elements]] list is shown by the parameters and definitions below
+    opts = {k: v for k, v in report.get("options", {}).items() if k != "elements"}
+    if opts:
+        L.append("options: " + ", ".join(f"{k} = {v}" for k, v in opts.items()))
     L.append("")
     L.append("parameters:")
     for prm in report["params"]:

@@ -11,6 +11,7 @@ _REGISTRY = {
     "2d-linear": "wm_casadi.models.drum2d:Drum2DLinear",
     "3d": "wm_casadi.models.drum3d:Drum3D",
     "3d-linear": "wm_casadi.models.drum3d:Drum3DLinear",
+    "chain": "wm_casadi.models.chain:Chain",
 }
 
 

@@ -6,11 +6,14 @@ response) -> postprocess / plots. See README.md.
 """
 import os as _os
 
+import numpy as _np  # noqa: F401 - load the BLAS libraries first: threadpoolctl limits loaded ones only
+import scipy.linalg as _scipy_linalg  # noqa: F401 - scipy ships its own OpenBLAS
 from threadpoolctl import threadpool_limits as _threadpool_limits
 
 # The dense matrices here are small (at most a few hundred rows), where a multi-threaded BLAS
 # only adds synchronisation: on a busy 2-core machine a 36x512 @ 512x625 product took 90 ms
-# with two OpenBLAS threads and 0.45 ms with one. WM_CASADI_BLAS_THREADS overrides.
+# with two OpenBLAS threads and 0.45 ms with one, a 112 x 112 eig 0.74 s against 0.04 s.
+# WM_CASADI_BLAS_THREADS overrides.
 _threadpool_limits(limits=int(_os.environ.get("WM_CASADI_BLAS_THREADS", "1")), user_api="blas")
 
 from .continuation import (ContinuationSettings, Fold, FrequencyResponse, NewtonResult, frequency_response,

@@ -173,3 +173,19 @@ def test_elements_only_for_chain_and_not_overridable():
         from_dict({"model": {"kind": "oscillator"}, "elements": []})
     with pytest.raises(ConfigError, match="params.kd_2=0.5"):
         apply_overrides({}, ["elements.kd=1.0"])
+
+
+def test_chain_branch_stability_unstable_between_the_folds():
+    """Hill's method on a 2-mass Duffing chain: the middle branch between the two folds is unstable."""
+    from wm_casadi.stability import branch_stability
+
+    elements = [{"type": "cubic", "dofs": [2], "k3": 0.5}]
+    _, model = build_model("chain", dict(k=1.0, c=0.05, F=0.05), {"masses": 2, "forced": [2], "elements": elements})
+    hb = HarmonicBalance(model, HBSettings(harmonics=3, points=16))
+    fr = frequency_response(hb, ContinuationSettings(omega_min=0.2, omega_max=2.0))
+    assert fr.success and len(fr.folds) == 2
+    bs = branch_stability(fr)
+    i1, i2 = fr.folds[0].index, fr.folds[1].index
+    expected = np.ones(len(fr), int)
+    expected[i1:i2] = 0
+    np.testing.assert_array_equal(bs.stable, expected)

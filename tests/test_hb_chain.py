@@ -1,4 +1,5 @@
 """The chain-rule HB Jacobian equals AD of the whole assembled residual and finite differences."""
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -10,6 +11,12 @@ CASES = [
     ("2d", {}, dict(damper="both", gravity=False), 2, 33, "gauss"),
     ("2d-linear", {}, dict(damper="jenkins", gravity=True), 2, 32, "uniform"),
     ("3d", {"e1": 0.1}, dict(damper="jenkins", gravity=True), 1, 16, "uniform"),
+    # Jenkins elements on a few DOFs of a chain (the block assembly), one never slipping
+    ("chain", dict(F=1.0, c=0.05), dict(masses=4, forced=[4], elements=[
+        {"type": "jenkins", "dofs": [2], "kd": 1.0, "muN": 0.5},
+        {"type": "jenkins", "dofs": [4, 2], "kd": 2.0, "muN": 1.0},
+        {"type": "jenkins", "dofs": [3], "kd": 0.5, "muN": 1e3},
+        {"type": "cubic", "dofs": [1, 3], "k3": 0.2}]), 3, 32, "uniform"),
 ]
 
 
@@ -24,7 +31,7 @@ def test_chain_equals_ad(kind, params, opts, H, N, quad, mean):
     for _ in range(3):
         # amplitudes of several scale units: the Jenkins elements stick over part of the period
         x = rng.normal(size=chain.n_x) * 2.0
-        om = rng.uniform(0.5, 2.0) if kind == "oscillator" else rng.uniform(5.0, 60.0)
+        om = rng.uniform(0.5, 2.0) if kind in ("oscillator", "chain") else rng.uniform(5.0, 60.0)
         Rc, Jc, Joc = (a.copy() for a in chain.jacobian(x, om))
         Ra, Ja, Joa = (a.copy() for a in ad.jacobian(x, om))
         np.testing.assert_allclose(Rc, Ra, rtol=0, atol=1e-12)
@@ -32,7 +39,8 @@ def test_chain_equals_ad(kind, params, opts, H, N, quad, mean):
         np.testing.assert_allclose(Joc, Joa, rtol=0, atol=1e-10 * max(1.0, abs(Joa).max()))
         if model.n_hyst:
             f = np.abs(chain.sample(x, om, n_fine=N)["f_h"])
-            at_limit = np.isclose(f, definition.values["muN"], rtol=1e-12)
+            mu = np.array(ca.Function("mu", [model.p], [model.muN])(model.param_values)).reshape(-1, 1)
+            at_limit = np.isclose(f, mu, rtol=1e-12)
             slipping += int(at_limit.any() and not at_limit.all())
     if model.n_hyst:
         assert slipping  # both branches of the return map (stick and slip) were exercised

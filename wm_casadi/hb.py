@@ -344,6 +344,20 @@ class HarmonicBalance:
         self._wmean = w
         self._Z = [(self._P[:, :, None] * E.T[:, None, :]).reshape(N, -1) for E in self._E]
         self._scale_J = (1.0 / self.r_scale)[:, None] * self.x_scale[None, :]
+        # structural nonzeros of the per-sample dr/dq, dr/dq', dr/dq'' (all pairs for the drums)
+        pat = (ca.jacobian(m.residual, m.q).sparsity() + ca.jacobian(m.residual, m.qd).sparsity()
+               + ca.jacobian(m.residual, m.qdd).sparsity())
+        la, lb = (np.asarray(v, int) for v in pat.get_triplet())
+        order = np.argsort(la * n + lb)
+        la, lb = la[order], lb[order]
+        self._local_pattern = (la, lb, la * n + lb)
+        if ne:
+            # The Jenkins terms couple only the DOFs the elements act on (rows of dr/df_h) with the
+            # DOFs their elongations read (columns of ds/dq): for a chain a few of n, for the drums
+            # all. Assemble them on that (a, b) block alone; the pattern is structural, fixed.
+            ia = np.unique(ca.jacobian(m.residual, m.fh).sparsity().get_triplet()[0])
+            ib = np.unique(ca.jacobian(m.s_h, m.q).sparsity().get_triplet()[1])
+            self._jenkins_block = (ia, ib, (ia[:, None] * n + ib[None, :]).ravel())
 
     def _jacobian_chain(self, x, omega, p):
         out = self._buf_chain(x, omega, p)
@@ -353,32 +367,41 @@ class HarmonicBalance:
         Z0, Z1, Z2 = self._Z
         # J[h,a,k,b] = sum_j P[j,h] (A_j E0[k,j] + Omega B_j E1[k,j] + Omega^2 C_j E2[k,j])[a,b],
         # as BLAS products of the (a,b)-by-j local Jacobians with constant (j)-by-(h,k) tensors
-        M = (A.reshape(n * n, N) @ Z0 + omega * (B.reshape(n * n, N) @ Z1)
-             + omega ** 2 * (C.reshape(n * n, N) @ Z2))
+        la, lb, lrows = self._local_pattern
+        if len(lrows) == n * n:
+            M = (A.reshape(n * n, N) @ Z0 + omega * (B.reshape(n * n, N) @ Z1)
+                 + omega ** 2 * (C.reshape(n * n, N) @ Z2))
+        else:  # only the structurally nonzero (a, b) pairs (a chain: 3n - 2 of n^2)
+            M = np.zeros((n * n, nh * nh))
+            M[lrows] = A[la, lb] @ Z0 + omega * (B[la, lb] @ Z1) + omega ** 2 * (C[la, lb] @ Z2)
         v = np.einsum("abj,bj->aj", B, Qp) + 2.0 * omega * np.einsum("abj,bj->aj", C, Qpp) + W
         if self.model.n_hyst:
             # The kept pass of the march has d f_j / d s = kd (e_j - e_c), c the last saturated
             # step (or kd (e_j - mean) if none), and zero where step j saturates itself.
             # All elements at once (a Python loop over them costs more than the arithmetic).
             S, flags, KD = out[8:]                                # (ne, n, N), (2N, ne), (ne,)
+            ia, ib, rows = self._jenkins_block
+            na, nb = len(ia), len(ib)
+            D, S = D[ia], S[:, ib, :]                             # (na, ne, N), (ne, nb, N)
             E0 = self._E[0]
             seq = np.arange(2 * N)[:, None]
             last = np.maximum.accumulate(np.where(flags > 0.5, seq, -1), axis=0)[N:]   # (N, ne)
             moving = last != seq[N:]
-            kD = KD[:, None, None] * D.transpose(1, 0, 2) * moving.T[:, None, :]    # (ne, n, N)
-            M += np.einsum("eaj,ebj->abj", kD, S).reshape(n * n, N) @ Z0
+            kD = KD[:, None, None] * D.transpose(1, 0, 2) * moving.T[:, None, :]    # (ne, na, N)
+            Mb = np.einsum("eaj,ebj->abj", kD, S).reshape(na * nb, N) @ Z0
             jj, ee = np.nonzero(moving & (last >= 0))
             if len(jj):
                 c = last[jj, ee] % N
-                U = kD[ee, :, jj][:, :, None] * S[ee, :, c][:, None, :]          # (m, n, n)
+                U = kD[ee, :, jj][:, :, None] * S[ee, :, c][:, None, :]          # (m, na, nb)
                 Zc = (P[jj][:, :, None] * E0[:, c].T[:, None, :]).reshape(len(c), nh * nh)
-                M -= U.reshape(len(c), n * n).T @ Zc
+                Mb -= U.reshape(len(c), na * nb).T @ Zc
             mean = moving & (last < 0)
             for e in np.nonzero(mean.any(axis=0))[0]:
                 me = mean[:, e]
-                PD = P[me].T @ kD[e][:, me].T                      # (nh, n)  [h, a]
-                SW = (S[e] * self._wmean[None, :]) @ E0.T          # (n, nh)  [b, k]
-                M -= np.einsum("ha,bk->abhk", PD, SW).reshape(n * n, nh * nh)
+                PD = P[me].T @ kD[e][:, me].T                      # (nh, na)  [h, a]
+                SW = (S[e] * self._wmean[None, :]) @ E0.T          # (nb, nh)  [b, k]
+                Mb -= np.einsum("ha,bk->abhk", PD, SW).reshape(na * nb, nh * nh)
+            M[rows] += Mb
         J = M.reshape(n, n, nh, nh).transpose(2, 0, 3, 1).reshape(nh * n, nh * n)
         J *= self._scale_J
         Jo = (v @ P).T.reshape(nh * n) / self.r_scale

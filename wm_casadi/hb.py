@@ -51,7 +51,7 @@ class HBSettings:
     graph : str
         ``"auto"`` (expand to SX when small), ``"sx"`` or ``"mx"``.
     jacobian : str
-        ``"auto"`` (default): "chain" for models with several DOFs, "ad" for one.
+        ``"auto"`` (default): "chain" for models with several DOFs or H >= 4, else "ad".
         ``"chain"``: per-sample AD Jacobians of the equations of motion
         with respect to q, q', q'' (and the element elongations), contracted with
         the constant DFT matrices, plus the exact derivative of the Jenkins march
@@ -265,9 +265,11 @@ class HarmonicBalance:
         self._sym = (x, om, p)
         self._buf_r = Buffered(f_R, [self.n_x, 1, self.n_p], [(self.n_x,)])
         mode = self.settings.jacobian
-        # the chain rule saves (2H+1)-fold directional derivatives but adds numpy work that
-        # only pays off beyond one DOF
-        self.jacobian_mode = ("chain" if self.n_dof > 1 else "ad") if mode == "auto" else mode
+        # the chain rule saves (2H+1)-fold directional derivatives but adds numpy work that pays
+        # off beyond one DOF, and for one DOF from H = 4 (Duffing N = 64: H = 1 18 vs 35 us,
+        # H = 3 35 vs 35 us, H = 7 93 vs 56 us; Jenkins N = 256: H = 3 231 vs 233, H = 5 393 vs 335)
+        auto = "chain" if self.n_dof > 1 or self.H >= 4 else "ad"
+        self.jacobian_mode = auto if mode == "auto" else mode
         if self.jacobian_mode == "chain":
             self._build_chain()
 

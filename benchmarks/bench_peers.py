@@ -20,8 +20,9 @@ pyHarm
     DOFs; ``residual_tolerance`` = tol * F on its residual (physical units). Its constant step ``ds`` is set
     from the arc length of the wm_casadi branch in pyHarm's (unscaled)
     coordinates divided by wm_casadi's point count, so both place about the same
-    number of points. hybr's ``xtol`` stays at scipy's default unless
-    ``--pyharm-xtol`` is given (a point above the residual tolerance is
+    number of points (rescaled by the count ratio and rerun, at most twice, while
+    the counts differ by more than 10 %; only the last run is reported).
+    hybr's ``xtol`` stays at scipy's default unless ``--pyharm-xtol`` is given (a point above the residual tolerance is
     rejected by pyHarm and retried with a smaller step). pyHarm is run once untimed first (numba compiles its
     kernels on the first call and caches them), then timed.
 
@@ -65,6 +66,7 @@ from wm_casadi.jenkins import jenkins_first_harmonic, jenkins_force
 
 ROOT = Path(__file__).resolve().parents[1]
 SECTION = "## Peers: pyHarm side by side (issue 17)"
+BEGIN, END = "<!-- bench_peers.py table: begin -->", "<!-- bench_peers.py table: end -->"
 TOL = 1e-9          # wm_casadi: |R| / F; pyHarm: residual_tolerance = TOL * F
 FINE = 512          # phases for the amplitudes
 
@@ -339,6 +341,12 @@ def bench(prob: Problem, have_pyharm: bool):
         first = run_pyharm(prob, ds=0.5 * (prob.omega[1] - prob.omega[0]))
         ds = arc_length_pyharm_coords(prob, wm, first["maestro"]) / max(len(wm["X"]) - 1, 1)
         ph = run_pyharm(prob, ds)
+        for _ in range(2):
+            # pyHarm's step control and norm differ: rescale ds until the counts match within 10 %
+            if abs(len(ph["X"]) - len(wm["X"])) <= 0.1 * len(wm["X"]):
+                break
+            ds *= len(ph["X"]) / len(wm["X"])
+            ph = run_pyharm(prob, ds)
         row["ph"] = dict(summary(chk, ph, ref, dof), cpu=ph["cpu"], build=ph["build"], ok=ph["ok"],
                          ds=ds, tried=ph["all"])
         row["ratio"] = wm["cpu"] / ph["cpu"]
@@ -405,13 +413,13 @@ def main(argv=None):
                 "for the method.")
         path = Path(args.markdown)
         text = path.read_text()
-        block = f"{SECTION}\n\n{head}\n\n{table}\n"
-        if SECTION in text:
-            a = text.index(SECTION)
-            b = text.find("\n## ", a + 1)
-            text = text[:a] + block + ("" if b < 0 else text[b:])
+        # only the generated part between the markers is replaced: notes below it stay
+        block = f"{BEGIN}\n{head}\n\n{table}\n{END}"
+        if BEGIN in text and END in text:
+            a, b = text.index(BEGIN), text.index(END) + len(END)
+            text = text[:a] + block + text[b:]
         else:
-            text = text.rstrip() + "\n\n" + block
+            text = text.rstrip() + f"\n\n{SECTION}\n\n{block}\n"
         path.write_text(text)
 
 

@@ -189,3 +189,26 @@ def test_chain_branch_stability_unstable_between_the_folds():
     expected = np.ones(len(fr), int)
     expected[i1:i2] = 0
     np.testing.assert_array_equal(bs.stable, expected)
+
+
+def test_sweep_varies_chain_element_parameters(tmp_path):
+    """Sweeps know the chain's per-instance element parameters and take their base values from [[elements]]."""
+    from pathlib import Path
+
+    from wm_casadi.sweep import load_sweep
+
+    base = (Path(__file__).resolve().parents[1] / "configs" / "chain8_jenkins.toml").as_posix()
+    grid = tmp_path / "g.toml"
+    grid.write_text(f'[sweep]\nbase = "{base}"\n\n[grid]\n"params.kd_2" = [0.1, 0.3]\n')
+    sw = load_sweep(grid)
+    assert sorted(c.values["params.kd_2"] for c in sw.cases) == [0.1, 0.3]
+    mc = tmp_path / "m.toml"
+    mc.write_text(f'[sweep]\nbase = "{base}"\n\n[monte_carlo]\nn = 400\nseed = 3\n\n[monte_carlo.vary]\n'
+                  '"params.muN_3" = { dist = "relative-normal", percent = 10 }\n')
+    draws = np.array([c.values["params.muN_3"] for c in load_sweep(mc).cases])
+    assert abs(draws.mean() - 0.002) < 0.002 * 0.03          # centred on the element's muN = 0.002
+    assert 0.07 < draws.std() / 0.002 < 0.13
+    bad = tmp_path / "b.toml"
+    bad.write_text(f'[sweep]\nbase = "{base}"\n\n[grid]\n"params.kd_9" = [0.1]\n')
+    with pytest.raises(ConfigError, match="grid.params.kd_9: unknown key .* muN_4"):
+        load_sweep(bad)

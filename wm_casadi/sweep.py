@@ -184,8 +184,11 @@ def _number(v):
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _check_key(path: str, where: str, kind: str):
-    """ConfigError unless ``path`` (``section.key``) names a key a case may set."""
+def _check_key(path: str, where: str, kind: str, specs=None):
+    """ConfigError unless ``path`` (``section.key``) names a key a case may set.
+
+    ``specs``: the base config's parameter specs (the chain's element parameters exist per instance).
+    """
     if not isinstance(path, str) or path.count(".") != 1:
         raise ConfigError(f"{where}.{path}: must be a 'section.key' name, e.g. \"params.muN\"")
     sec, key = path.split(".")
@@ -199,7 +202,7 @@ def _check_key(path: str, where: str, kind: str):
     from .models import model_class
 
     cls = model_class(kind)
-    allowed = {"params": list(cls.params), "model": list(cls.options),
+    allowed = {"params": list(cls.params if specs is None else specs), "model": list(cls.options),
                "hb": [f.name for f in fields(HBSettings)],
                "continuation": [f.name for f in fields(ContinuationSettings)],
                "output": [f.name for f in fields(OutputSettings)]}[sec]
@@ -293,14 +296,14 @@ def case_id(values: dict) -> str:
     return hashlib.sha1(_canon(values).encode()).hexdigest()[:16]
 
 
-def _base_value(doc, path):
+def _base_value(doc, path, specs=None):
     sec, key = path.split(".")
     if key in doc.get(sec, {}):
         return doc[sec][key]
     if sec == "params":
         from .models import model_class
 
-        spec = model_class(doc["model"]["kind"]).params.get(key)
+        spec = (model_class(doc["model"]["kind"]).params if specs is None else specs).get(key)
         return None if spec is None else spec.default
     return None
 
@@ -314,7 +317,7 @@ def load_sweep(path) -> Sweep:
     base = (path.parent / sw["base"]).resolve()
     base_doc = apply_overrides(read_toml(base), _override_list(sw.get("set"), "sweep.set"))
     cfg = from_dict(base_doc, source=str(base))  # the base itself must be a valid run config
-    _, model = cfg.build()
+    definition, model = cfg.build()
     clearance = sw.get("clearance", cfg.output.clearance)
     if not _number(clearance) or clearance <= 0:
         raise ConfigError(f"sweep.clearance = {clearance!r}: must be a number > 0 (m)")
@@ -331,7 +334,7 @@ def load_sweep(path) -> Sweep:
             raise ConfigError("grid: empty; give at least one \"section.key\" = [values] or {start, stop, num}")
         grid_log = {}
         for k, spec in g.items():
-            _check_key(k, "grid", cfg.kind)
+            _check_key(k, "grid", cfg.kind, definition.params)
             grid_axes[k] = _grid_values(spec, f"grid.{k}")
             grid_log[k] = isinstance(spec, dict) and bool(spec.get("log", False))
         params = list(grid_axes)
@@ -356,8 +359,8 @@ def load_sweep(path) -> Sweep:
         rng = np.random.default_rng(seed)
         draws = {}
         for k, spec in vary.items():
-            _check_key(k, "monte_carlo.vary", cfg.kind)
-            bv = _base_value(base_doc, k)
+            _check_key(k, "monte_carlo.vary", cfg.kind, definition.params)
+            bv = _base_value(base_doc, k, definition.params)
             _check_distribution(spec, f"monte_carlo.vary.{k}", bv)
             dists[k] = dict(spec)
             draws[k] = _draw(rng, spec, n, bv)

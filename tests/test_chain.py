@@ -212,3 +212,56 @@ def test_sweep_varies_chain_element_parameters(tmp_path):
     bad.write_text(f'[sweep]\nbase = "{base}"\n\n[grid]\n"params.kd_9" = [0.1]\n')
     with pytest.raises(ConfigError, match="grid.params.kd_9: unknown key .* muN_4"):
         load_sweep(bad)
+
+
+CHAIN_OPT = """
+[model]
+kind = "chain"
+masses = 2
+forced = [2]
+
+[params]
+k = 1.0
+c = 0.05
+F = 0.01
+
+[hb]
+harmonics = 1
+points = 8
+
+[continuation]
+omega_min = 0.1
+omega_max = 2.5
+
+[design]
+omega_min = 0.1
+omega_max = 2.5
+grid_points = 8
+
+[design.free]
+c = [0.01, 1.0]
+"""
+
+
+def test_design_of_a_linear_chain_matches_the_closed_form_ground_force(tmp_path):
+    """`optimize` on a chain: min over c of the peak ground force, against the closed-form FRF."""
+    import json
+
+    from wm_casadi.cli import main
+
+    p = tmp_path / "opt.toml"
+    p.write_text(CHAIN_OPT)
+    assert main(["optimize", str(p), "--out", str(tmp_path / "out"), "--no-plots"]) == 0
+    res = json.loads((tmp_path / "out" / "design.json").read_text())
+    w = np.linspace(0.1, 2.5, 20001)
+
+    def peak_ground_force(c):
+        # ground - m1 - m2, forced at m2; the ground feels k x1 + c x1'
+        M, K, C = np.eye(2), np.array([[2.0, -1.0], [-1.0, 1.0]]), c * np.array([[2.0, -1.0], [-1.0, 1.0]])
+        X1 = [np.linalg.solve(K - wi ** 2 * M + 1j * wi * C, [0.0, 0.01])[0] for wi in w]
+        return float(np.max(np.abs((1.0 + 1j * w * c) * np.array(X1))))
+
+    cs = np.linspace(0.01, 1.0, 12)
+    best = cs[np.argmin([peak_ground_force(c) for c in cs])]
+    assert res["design"]["c"] == pytest.approx(best, abs=0.05)
+    assert res["max_total_force_N"] == pytest.approx(peak_ground_force(res["design"]["c"]), rel=2e-3)

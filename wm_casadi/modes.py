@@ -1,0 +1,697 @@
+"""Nonlinear modes by the extended periodic motion concept (EPMC; Krack 2015, MODEL.md section 9).
+
+For a mode of the unforced suspension the artificial negative damping term
+``-2 D omega M qdot`` is added to the equations of motion, so that the damped free
+vibration becomes periodic with the modal frequency ``omega``:
+
+    M qdd + (forces of springs, dampers, gravity) - 2 D omega M qd = 0
+
+Its harmonic-balance equations (the HB core of :mod:`wm_casadi.hb` on the model with
+the unbalance removed, plus the EPMC term) are solved for the Fourier coefficients
+(mean included), ``omega`` and ``D`` together with two more equations:
+
+* amplitude normalisation: the cosine coefficient of the first harmonic of the modal
+  DOF (the DOF with the largest kinetic-energy share of the linear mode) equals the
+  modal amplitude ``a``;
+* phase condition: the sine coefficient of the first harmonic of the modal DOF is zero.
+
+``a`` is continued from a small amplitude, where the start is the linear mode, up to
+the requested amplitude. ``D`` is the damping ratio a linear viscous mode with the
+same energy dissipated per cycle would have: the energy the EPMC term feeds in per
+cycle, ``E = 2 D omega^2 int_0^{2 pi} q'^T M q' dtau``, is the energy the suspension
+dissipates. ``M`` is the constant mass matrix at the static equilibrium.
+
+For a linear suspension at H = 1, ``omega^2 (1 + 2 i D)`` is an eigenvalue ``mu`` of
+``(K + i omega C) phi = mu M phi`` (:func:`linear_epmc`); with classical (modal)
+damping this is the undamped natural frequency and the modal damping ratio, otherwise
+it differs from the state-space eigenvalues by the modal coupling of the damping.
+
+Single-nonlinear-mode theory (:func:`predict_peak`) predicts the forced resonance
+under the unbalance from a backbone: the modal force (the unbalance projected on the
+first-harmonic mode shape) balances the modal damping, ``2 D sqrt(1 - D^2) omega^2 a
+m_mod = |phi^H F(Omega)|`` at the peak (for a force growing as Omega^2).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .continuation import RPM, newton
+from .errors import ConfigError
+from .hb import HarmonicBalance, HBSettings, basis
+from .linearize import dof_motions, linearize, modes as linear_modes, static_equilibrium
+from .model import SymbolicModel
+
+#: motion names of the 2D models' DOFs (the 2D kinds carry none; eom names modes by DOFs there)
+MOTIONS_2D = {"x": "lateral", "y": "bounce", "theta": "rocking"}
+
+_N_TAU = 16  # phases for the period mean of the state-independent forcing (exact for degree < 16)
+
+
+@dataclass
+class ModeSettings:
+    """Settings of the EPMC continuation in amplitude.
+
+    Attributes
+    ----------
+    amplitude_min : float
+        Smallest modal amplitude (first-harmonic amplitude of the modal DOF), m or rad
+        (> 0); the start from the linear mode is made here. 0: ``1e-3 amplitude_max``.
+    amplitude_max : float
+        Largest modal amplitude, m or rad; 0: the clearance for a translational modal DOF
+        (``clearance``), the angle that moves the radius of gyration by the clearance for
+        a rotational one.
+    points : int
+        Number of amplitude steps the step control aims at over the range (>= 4); the
+        largest step in log(amplitude) is ``log(amax/amin) / points``.
+    max_points : int
+        Accepted points per mode before giving up (>= points).
+    tol : float
+        Newton tolerance on the scaled residual, relative to the size of the scaled
+        unknowns ``a / dof_scale`` (> 0).
+    max_iters : int
+        Newton iterations per point before the step is halved (>= 2).
+    min_step : float
+        Smallest step in log(amplitude) before the continuation stops (> 0).
+    clearance : float
+        Clearance used for the default ``amplitude_max``, m (> 0).
+    fine_points : int
+        Uniform phases per period used for the amplitude max|q - mean| of the output (>= 16).
+    """
+
+    amplitude_min: float = 0.0
+    amplitude_max: float = 0.0
+    points: int = 40
+    max_points: int = 2000
+    tol: float = 1e-10
+    max_iters: int = 20
+    min_step: float = 1e-7
+    clearance: float = 0.06
+    fine_points: int = 512
+
+    def __post_init__(self):
+        def num(name, lo, lo_open=True, integer=False):
+            v = getattr(self, name)
+            ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+            if isinstance(v, bool) or not ok or not math.isfinite(v) or (v <= lo if lo_open else v < lo):
+                raise ConfigError(f"modes.{name} = {v!r}: must be {'an integer' if integer else 'a number'} "
+                                  f"{'>' if lo_open else '>='} {lo:g}")
+
+        num("amplitude_min", 0.0, lo_open=False)
+        num("amplitude_max", 0.0, lo_open=False)
+        if self.amplitude_max and self.amplitude_min and self.amplitude_min >= self.amplitude_max:
+            raise ConfigError(f"modes amplitudes {self.amplitude_min:g} .. {self.amplitude_max:g}: "
+                              "the lower must be below the upper")
+        num("points", 4, lo_open=False, integer=True)
+        num("max_points", self.points, lo_open=False, integer=True)
+        num("tol", 0.0)
+        num("max_iters", 2, lo_open=False, integer=True)
+        num("min_step", 0.0)
+        num("clearance", 0.0)
+        num("fine_points", 16, lo_open=False, integer=True)
+
+
+# ----------------------------------------------------------------------------- model
+def autonomous_model(model: SymbolicModel) -> SymbolicModel:
+    """The model with its excitation removed (unbalance, external force).
+
+    The drum models' unbalance grows with the speed (m2 e Omega^2), so the speed input
+    is set to zero; a periodic force that remains at zero speed (the oscillator's
+    ``F cos tau``) must be independent of the state and is removed by subtracting its
+    phase-dependent part at rest (constant loads such as the weight stay).
+
+    Raises
+    ------
+    ConfigError
+        If the remaining residual still depends on the phase (a state-dependent forcing
+        that cannot be separated).
+    """
+    n, nh = model.n_dof, model.n_hyst
+    r0 = ca.substitute(model.residual, model.omega, ca.SX(0.0))
+    F0 = ca.substitute(model.cabinet_force, model.omega, ca.SX(0.0)) if model.n_force else model.cabinet_force
+    if ca.depends_on(r0, model.tau):
+        rest = ca.substitute(r0, ca.vertcat(model.q, model.qd, model.qdd, model.fh), ca.SX.zeros(3 * n + nh))
+        taus = 2 * np.pi * np.arange(_N_TAU) / _N_TAU
+        mean = sum(ca.substitute(rest, model.tau, ca.SX(float(t))) for t in taus) / _N_TAU
+        r0 = r0 - rest + mean
+    f = ca.Function("auto", [model.q, model.qd, model.qdd, model.tau, model.p, model.fh], [r0])
+    rng = np.random.default_rng(0)
+    scale = np.ones(n) if model.dof_scale is None else np.asarray(model.dof_scale, float)
+    for _ in range(3):
+        z = [rng.standard_normal(n) * scale for _ in range(3)]
+        fh = rng.standard_normal(nh)
+        vals = [np.asarray(f(*z, t, model.param_values, fh)).ravel() for t in (0.3, 1.9, 4.1)]
+        ref = max(np.max(np.abs(vals[0])), 1e-300)
+        if max(np.max(np.abs(v - vals[0])) for v in vals[1:]) > 1e-9 * ref:
+            raise ConfigError(f"model {model.name!r}: its excitation depends on the state at zero speed; "
+                              "the unforced system for the nonlinear modes cannot be formed")
+    return dataclasses.replace(model, residual=r0, cabinet_force=F0)
+
+
+def linear_epmc(M, C, K, omega0: float, shape0=None, tol: float = 1e-14, max_iter: int = 200):
+    """The linear EPMC mode that continues the undamped mode (``omega0`` rad/s, ``shape0``).
+
+    Solves ``(K + i omega C) phi = omega^2 (1 + 2 i D) M phi`` by the fixed point
+    omega^2 = Re mu(omega), following the eigenvector most M-correlated with the previous
+    one (with heavy damping the closest eigenvalue may belong to another mode).
+
+    Returns
+    -------
+    omega : float
+        Modal frequency, rad/s.
+    D : float
+        Modal damping ratio (EPMC definition).
+    phi : np.ndarray (complex)
+        Mode shape, q = Re(phi e^{i omega t}), unnormalised.
+    """
+    M, C, K = (np.asarray(A, float) for A in (M, C, K))
+    Minv = np.linalg.inv(M)
+    om = float(omega0)
+    if shape0 is None:
+        lam, V0 = np.linalg.eig(Minv @ K)
+        shape0 = V0[:, int(np.argmin(np.abs(lam - om * om)))]
+    ref = np.asarray(shape0, complex)
+    mu_i, v = om * om, ref
+    for _ in range(max_iter):
+        mu, V = np.linalg.eig(Minv @ (K + 1j * om * C))
+        mac = np.abs(ref.conj() @ M @ V) ** 2 / np.real(np.einsum("ij,ik,kj->j", V.conj(), M, V))
+        i = int(np.argmax(mac))
+        mu_i, v = mu[i], V[:, i]
+        ref = v
+        om_new = math.sqrt(max(mu_i.real, 0.0))
+        done = abs(om_new - om) <= tol * max(om, 1e-300)
+        om = om_new
+        if done:
+            break
+    return om, float(mu_i.imag / (2.0 * mu_i.real)), v
+
+
+def state_space_damping(M, C, K):
+    """Natural frequencies |lambda| (rad/s) and damping ratios -Re(lambda)/|lambda| of M qdd + C qd + K q = 0.
+
+    One entry per complex-conjugate pair (upper half plane), sorted by frequency.
+    """
+    M, C, K = (np.asarray(A, float) for A in (M, C, K))
+    n = len(M)
+    Minv = np.linalg.inv(M)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ K, -Minv @ C]])
+    lam = np.linalg.eigvals(A)
+    lam = lam[lam.imag > 0]
+    lam = lam[np.argsort(np.abs(lam))]
+    return np.abs(lam), -lam.real / np.abs(lam)
+
+
+# ----------------------------------------------------------------------------- EPMC
+class EPMC:
+    """The EPMC equations G(y; a) = 0 of one mode, y = (X scaled, omega / omega_ref, D).
+
+    Parameters
+    ----------
+    model : SymbolicModel
+        The original (forced) model; its excitation is removed (:func:`autonomous_model`).
+    settings : HBSettings
+        Harmonic-balance discretisation.
+    p : np.ndarray, optional
+        Model parameters.
+    auto : SymbolicModel, optional
+        A prebuilt :func:`autonomous_model` (several modes share one HB).
+    hb : HarmonicBalance, optional
+        A prebuilt HB of ``auto``.
+
+    Attributes
+    ----------
+    hb : HarmonicBalance
+        HB equations of the unforced model.
+    M : np.ndarray
+        Constant mass matrix of the EPMC term (at the static equilibrium).
+    L : np.ndarray
+        Scaled linear map X -> projected M q'(tau): the EPMC term is ``2 D omega^2 L X``.
+    """
+
+    def __init__(self, model: SymbolicModel, settings: HBSettings, p=None, auto=None, hb=None):
+        self.model = model
+        self.p = np.asarray(model.param_values if p is None else p, float)
+        self.auto = auto if auto is not None else autonomous_model(model)
+        self.hb = hb if hb is not None else HarmonicBalance(self.auto, settings)
+        hb = self.hb
+        eq = static_equilibrium(self.auto, self.p)
+        self.equilibrium = eq
+        self.lin = linearize(self.auto, q0=eq.q, p=self.p)
+        self.M = self.lin.M
+        # the EPMC term goes through the same quadrature as the HB residual
+        E0, E1, _ = basis(hb.H, hb.tau)
+        P = (E0 * hb.weights).T / np.pi
+        P[:, 0] /= 2.0
+        if not hb.settings.mean:
+            E1, P = E1[1:], P[:, 1:]
+        G = E1 @ P                                          # (n_harm, n_harm): coefficient k -> equation h
+        self.L = (np.kron(G.T, self.M) * hb.x_scale[None, :]) / hb.r_scale[:, None]
+
+    def residual(self, x, omega, D):
+        """Scaled EPMC residual R(X, omega) + 2 D omega^2 L X."""
+        return self.hb.residual(x, omega, self.p) + 2.0 * D * omega ** 2 * (self.L @ x)
+
+    def jacobian(self, x, omega, D):
+        """(R, dR/dX, dR/domega, dR/dD) of the EPMC residual (copies)."""
+        R, Jx, Jo = (np.array(v) for v in self.hb.jacobian(x, omega, self.p))
+        Lx = self.L @ x
+        R += 2.0 * D * omega ** 2 * Lx
+        Jx += 2.0 * D * omega ** 2 * self.L
+        Jo += 4.0 * D * omega * Lx
+        return R, Jx, Jo, 2.0 * omega ** 2 * Lx
+
+    def energy_per_cycle(self, x, omega, D) -> float:
+        """Energy the EPMC term feeds in per cycle = energy dissipated, J."""
+        Xm = self.hb.coefficient_matrix(np.asarray(x, float))
+        tot = 0.0
+        for h in range(1, self.hb.H + 1):
+            s, c = Xm[:, 2 * h - 1], Xm[:, 2 * h]
+            tot += h * h * (s @ self.M @ s + c @ self.M @ c)
+        return float(2.0 * D * omega ** 2 * math.pi * tot)
+
+
+@dataclass
+class LinearMode:
+    """A mode of the linearised suspension at the static equilibrium (Jenkins elements stuck).
+
+    Attributes
+    ----------
+    index : int
+        Position in eom's mode list (0-based; eom prints index + 1).
+    name : str
+        eom's name (dominant DOFs or motions, e.g. ``x+theta``, ``pitch+axial``).
+    motion : str
+        Motion of the dominant DOF (``lateral``, ``bounce``, ``rocking``, ``pitch``, ...).
+    modal_dof : int
+        Index of the DOF with the largest kinetic-energy share (amplitude and phase DOF).
+    omega_undamped : float
+        Undamped natural frequency, rad/s (eom's value).
+    omega : float
+        Linear EPMC frequency, rad/s (:func:`linear_epmc`).
+    D : float
+        Linear EPMC damping ratio.
+    shape : np.ndarray (complex)
+        First-harmonic mode shape with modal-DOF component 1.
+    status : str
+        ``stiff``, ``zero`` or ``negative`` (eom's status).
+    """
+
+    index: int
+    name: str
+    motion: str
+    modal_dof: int
+    omega_undamped: float
+    omega: float
+    D: float
+    shape: np.ndarray
+    status: str
+
+
+def linear_mode_list(epmc: EPMC) -> list:
+    """The modes of the linearisation of ``epmc`` (stuck stiffness), in eom's order."""
+    m = epmc.auto
+    lin = epmc.lin
+    motions = dof_motions(m)
+    md = linear_modes(lin.M, lin.K_stuck, m.dofs, motions=motions)
+    alias = motions or (MOTIONS_2D if set(m.dofs) <= set(MOTIONS_2D) else {})
+    out = []
+    for i in range(len(md.eigenvalues)):
+        j = int(np.argmax(md.energy_share[:, i]))
+        if md.status[i] == "stiff":
+            om, D, phi = linear_epmc(lin.M, lin.C, lin.K_stuck, float(md.omega[i]), md.shapes[:, i])
+            phi = phi / phi[j]
+        else:
+            om, D, phi = 0.0, float("nan"), md.shapes[:, i].astype(complex)
+        out.append(LinearMode(i, md.names[i], alias.get(m.dofs[j], m.dofs[j]), j, float(md.omega[i]),
+                              float(om), float(D), phi, md.status[i]))
+    return out
+
+
+def select_modes(mlist: list, selectors=None) -> list:
+    """Modes picked by 1-based index, eom name or motion name (all stiff modes if none given).
+
+    Raises
+    ------
+    ConfigError
+        For an unknown selector or a zero-stiffness (mechanism) mode.
+    """
+    if not selectors:
+        return [m for m in mlist if m.status == "stiff"]
+    out = []
+    for sel in selectors:
+        s = str(sel).strip()
+        hit = None
+        if s.isdigit():
+            k = int(s)
+            if not 1 <= k <= len(mlist):
+                raise ConfigError(f"--mode {s}: must be 1..{len(mlist)}")
+            hit = mlist[k - 1]
+        else:
+            for m in mlist:
+                if s.lower() in (m.name.lower(), m.motion.lower()):
+                    hit = m
+                    break
+        if hit is None:
+            names = ", ".join(f"{m.index + 1} = {m.motion} ({m.name})" for m in mlist)
+            raise ConfigError(f"--mode {s!r}: no such mode; modes: {names}")
+        if hit.status != "stiff":
+            raise ConfigError(f"--mode {s!r}: mode {hit.index + 1} ({hit.name}) has {hit.status} stiffness "
+                              "(a mechanism): it has no vibration mode")
+        if hit not in out:
+            out.append(hit)
+    return out
+
+
+@dataclass
+class Backbone:
+    """One nonlinear mode: frequency and damping against amplitude.
+
+    Attributes
+    ----------
+    mode : LinearMode
+        The linear mode it starts from.
+    amplitude : np.ndarray
+        Modal DOF's max|q - mean| over a period, m or rad.
+    amplitude_h1 : np.ndarray
+        First-harmonic amplitude of the modal DOF (the continuation parameter), m or rad.
+    omega : np.ndarray
+        Modal frequency, rad/s.
+    damping : np.ndarray
+        Modal damping ratio D (-).
+    energy : np.ndarray
+        Energy dissipated per cycle, J.
+    x : np.ndarray
+        Scaled HB coefficients of each point (rows), layout of :class:`HarmonicBalance`.
+    residual : np.ndarray
+        Final scaled residual norm of each point.
+    newton_iters : np.ndarray
+        Newton iterations of each point.
+    success : bool
+        Whether the amplitude range was covered.
+    message : str
+        How the continuation ended.
+    wall_time : float
+        Seconds spent.
+    evaluations : int
+        HB residual-and-Jacobian evaluations.
+    """
+
+    mode: LinearMode
+    amplitude: np.ndarray
+    amplitude_h1: np.ndarray
+    omega: np.ndarray
+    damping: np.ndarray
+    energy: np.ndarray
+    x: np.ndarray
+    residual: np.ndarray
+    newton_iters: np.ndarray
+    success: bool
+    message: str
+    wall_time: float = 0.0
+    evaluations: int = 0
+
+    @property
+    def rpm(self) -> np.ndarray:
+        return self.omega * RPM
+
+    def __len__(self):
+        return len(self.omega)
+
+    def damping_at(self, amplitude: float) -> float:
+        """D interpolated (linearly in log amplitude) at a max|q - mean| amplitude; NaN outside the range."""
+        a = self.amplitude
+        if not len(a) or amplitude < a.min() or amplitude > a.max():
+            return float("nan")
+        order = np.argsort(a)
+        return float(np.interp(math.log(amplitude), np.log(a[order]), self.damping[order]))
+
+    def omega_at(self, amplitude: float) -> float:
+        """omega (rad/s) interpolated at a max|q - mean| amplitude; NaN outside the range."""
+        a = self.amplitude
+        if not len(a) or amplitude < a.min() or amplitude > a.max():
+            return float("nan")
+        order = np.argsort(a)
+        return float(np.interp(math.log(amplitude), np.log(a[order]), self.omega[order]))
+
+
+@dataclass
+class NonlinearModes:
+    """Backbones of several modes of one model.
+
+    Attributes
+    ----------
+    backbones : list of Backbone
+    modes : list of LinearMode
+        Every linear mode (eom's list), including those not continued.
+    epmc : EPMC
+        The equations (HB of the unforced model, mass matrix).
+    settings : ModeSettings
+    wall_time : float
+        Seconds for all backbones (after the HB was built).
+    build_time : float
+        Seconds to build the HB of the unforced model.
+    """
+
+    backbones: list
+    modes: list
+    epmc: EPMC
+    settings: ModeSettings
+    wall_time: float = 0.0
+    build_time: float = 0.0
+
+    @property
+    def success(self) -> bool:
+        return all(b.success for b in self.backbones)
+
+    def table(self) -> dict:
+        """Columns of modes.csv (one row per backbone point, modes one after the other)."""
+        hb = self.epmc.hb
+        dofs = self.epmc.model.dofs
+        cols = {k: [] for k in ("mode", "name", "motion", "modal_dof", "amplitude", "amplitude_h1",
+                                "omega", "rpm", "damping_ratio", "energy_per_cycle")}
+        for d in dofs:
+            cols[f"mean_{d}"] = []
+            cols[f"amp_{d}"] = []
+        for h in range(1, hb.H + 1):
+            cols[f"harmonic_{h}"] = []
+        cols["residual"] = []
+        cols["newton_iters"] = []
+        for b in self.backbones:
+            md = b.mode
+            for i in range(len(b)):
+                cols["mode"].append(md.index + 1)
+                cols["name"].append(md.name)
+                cols["motion"].append(md.motion)
+                cols["modal_dof"].append(dofs[md.modal_dof])
+                cols["amplitude"].append(b.amplitude[i])
+                cols["amplitude_h1"].append(b.amplitude_h1[i])
+                cols["omega"].append(b.omega[i])
+                cols["rpm"].append(b.omega[i] * RPM)
+                cols["damping_ratio"].append(b.damping[i])
+                cols["energy_per_cycle"].append(b.energy[i])
+                Xm = hb.coefficient_matrix(b.x[i])
+                amps = _dof_amplitudes(self.epmc, b.x[i], b.omega[i], self.settings.fine_points)
+                for j, d in enumerate(dofs):
+                    cols[f"mean_{d}"].append(Xm[j, 0])
+                    cols[f"amp_{d}"].append(amps[j])
+                for h in range(1, hb.H + 1):
+                    cols[f"harmonic_{h}"].append(math.hypot(Xm[md.modal_dof, 2 * h - 1], Xm[md.modal_dof, 2 * h]))
+                cols["residual"].append(b.residual[i])
+                cols["newton_iters"].append(int(b.newton_iters[i]))
+        return {k: (np.array(v) if k not in ("name", "motion", "modal_dof") else v) for k, v in cols.items()}
+
+    def summary(self) -> dict:
+        """JSON-serialisable facts per mode (linear values, range, extremes of D)."""
+        dofs = self.epmc.model.dofs
+        out = []
+        for b in self.backbones:
+            md = b.mode
+            rec = {"mode": md.index + 1, "name": md.name, "motion": md.motion, "modal_dof": dofs[md.modal_dof],
+                   "omega_undamped": md.omega_undamped, "omega_linear_epmc": md.omega, "damping_linear_epmc": md.D,
+                   "points": len(b), "success": b.success, "message": b.message, "wall_time_s": b.wall_time,
+                   "evaluations": b.evaluations}
+            if len(b):
+                i = int(np.argmax(b.damping))
+                rec.update(amplitude_range=[float(b.amplitude.min()), float(b.amplitude.max())],
+                           omega_range=[float(b.omega.min()), float(b.omega.max())],
+                           max_damping={"damping_ratio": float(b.damping[i]), "amplitude": float(b.amplitude[i]),
+                                        "omega": float(b.omega[i]), "rpm": float(b.omega[i] * RPM)})
+            out.append(rec)
+        return {"modes": out, "skipped": [{"mode": m.index + 1, "name": m.name, "status": m.status}
+                                          for m in self.modes if m.status != "stiff"],
+                "wall_time_s": self.wall_time, "build_time_s": self.build_time,
+                "harmonics": self.epmc.hb.H, "points": self.epmc.hb.N,
+                "damping_definition": "EPMC: -2 D omega M qdot added to the equations of motion (M constant, "
+                                      "at the static equilibrium); D = energy dissipated per cycle / "
+                                      "(2 omega^2 int q'^T M q' dtau)",
+                "amplitude_definition": "modal DOF's max|q - mean| (amplitude); the continuation parameter is "
+                                        "its first-harmonic amplitude (amplitude_h1)"}
+
+
+def _dof_amplitudes(epmc: EPMC, x, omega, n_fine) -> np.ndarray:
+    from .postprocess import amplitude
+
+    sig = epmc.hb.sample(x, omega, epmc.p, n_fine)
+    X0 = epmc.hb.coefficient_matrix(np.asarray(x, float))[:, 0]
+    return np.array([float(amplitude(sig["q"][j][None, :], np.array([X0[j]]))[0]) for j in range(len(X0))])
+
+
+def default_amplitudes(epmc: EPMC, mode: LinearMode, settings: ModeSettings):
+    """(amin, amax) of a mode: the settings' values or the defaults described in :class:`ModeSettings`."""
+    amax = settings.amplitude_max
+    if not amax:
+        j = mode.modal_dof
+        unit = epmc.model.dof_units[j]
+        if unit == "rad":
+            Md = np.diag(epmc.M)
+            trans = [Md[k] for k, u in enumerate(epmc.model.dof_units) if u != "rad"]
+            r_g = math.sqrt(Md[j] / max(trans)) if trans else 1.0
+            amax = settings.clearance / r_g
+        else:
+            amax = settings.clearance
+    amin = settings.amplitude_min or 1e-3 * amax
+    if amin >= amax:
+        raise ConfigError(f"modes amplitudes {amin:g} .. {amax:g}: the lower must be below the upper")
+    return float(amin), float(amax)
+
+
+class _ModeSolver:
+    """Fixed-amplitude EPMC solves of one mode (the continuation's corrector)."""
+
+    def __init__(self, epmc: EPMC, mode: LinearMode, settings: ModeSettings):
+        self.e, self.md, self.s = epmc, mode, settings
+        hb = epmc.hb
+        j = mode.modal_dof
+        self.i_s = hb.index(j, "s1")
+        self.i_c = hb.index(j, "c1")
+        self.xs = hb.x_scale[self.i_c]
+        self.w_ref = mode.omega
+        self.n = hb.n_x
+        self.evals = 0
+
+    def G(self, y, a):
+        x, om, D = y[:-2], y[-2] * self.w_ref, y[-1]
+        R, Jx, Jo, JD = self.e.jacobian(x, om, D)
+        self.evals += 1
+        n = self.n
+        G = np.concatenate([R, [x[self.i_s], x[self.i_c] - a / self.xs]])
+        J = np.zeros((n + 2, n + 2))
+        J[:n, :n] = Jx
+        J[:n, n] = Jo * self.w_ref
+        J[:n, n + 1] = JD
+        J[n, self.i_s] = 1.0
+        J[n + 1, self.i_c] = 1.0
+        return G, J
+
+    def start(self, a):
+        """Linear mode at amplitude a: the mean at the static equilibrium, first harmonic a phi."""
+        hb = self.e.hb
+        X = np.zeros((hb.n_dof, hb.n_harm))
+        k = 0
+        if hb.settings.mean:
+            X[:, 0] = self.e.equilibrium.q
+            k = 1
+        X[:, k] = -a * self.md.shape.imag    # q = Re(a phi e^{i tau}) = a (Re phi cos - Im phi sin)
+        X[:, k + 1] = a * self.md.shape.real
+        x = X.ravel(order="F") / hb.x_scale
+        return np.concatenate([x, [self.md.omega / self.w_ref, self.md.D]])
+
+    def solve(self, y0, a):
+        tol = self.s.tol * max(a / self.xs, 1e-300)
+        return newton(lambda y: self.G(y, a), y0, tol=tol, max_iters=self.s.max_iters)
+
+
+def backbone(epmc: EPMC, mode: LinearMode, settings: ModeSettings | None = None) -> Backbone:
+    """Continue one nonlinear mode in amplitude from the linear mode (see the module docstring).
+
+    The step in log(amplitude) adapts to the Newton iteration count; the predictor is
+    the tangent dy/dlog(a) from the converged point's Jacobian.
+
+    Returns
+    -------
+    Backbone
+        Every accepted point; ``success`` False with a message if the corrector failed
+        before ``amplitude_max`` was reached.
+    """
+    s = settings or ModeSettings()
+    if mode.status != "stiff":
+        raise ConfigError(f"mode {mode.index + 1} ({mode.name}) has {mode.status} stiffness: no vibration mode")
+    t0 = time.perf_counter()
+    amin, amax = default_amplitudes(epmc, mode, s)
+    sol = _ModeSolver(epmc, mode, s)
+    n = sol.n
+    pts, amps, res, its = [], [], [], []
+
+    def finish(ok, msg):
+        Y = np.array(pts) if pts else np.zeros((0, n + 2))
+        x = Y[:, :n]
+        om = Y[:, n] * sol.w_ref
+        D = Y[:, n + 1]
+        amp = np.array([_dof_amplitudes(epmc, x[i], om[i], s.fine_points)[mode.modal_dof] for i in range(len(Y))])
+        E = np.array([epmc.energy_per_cycle(x[i], om[i], D[i]) for i in range(len(Y))])
+        return Backbone(mode, amp, np.array(amps), om, D, E, x, np.array(res), np.array(its, int), ok, msg,
+                        time.perf_counter() - t0, sol.evals)
+
+    la, l_end = math.log(amin), math.log(amax)
+    h_max = (l_end - la) / s.points
+    r = sol.solve(sol.start(amin), amin)
+    if not r.success:
+        return finish(False, f"no EPMC solution at the start amplitude {amin:g}: {r.message}")
+    y, J = r.x, r.jac
+    pts.append(y); amps.append(amin); res.append(r.residual); its.append(r.iterations)
+    h = h_max / 4.0
+    while la < l_end - 1e-12:
+        if len(pts) >= s.max_points:
+            return finish(False, f"stopped after max_points = {s.max_points} at amplitude {math.exp(la):.4g}")
+        ln = min(la + h, l_end)
+        a_new = math.exp(ln)
+        # tangent: dG/dlog(a) is -a/xs in the amplitude row
+        b = np.zeros(n + 2)
+        b[-1] = math.exp(la) / sol.xs
+        try:
+            dy = np.linalg.solve(J, b)
+        except np.linalg.LinAlgError:
+            dy = np.linalg.lstsq(J, b, rcond=None)[0]
+        yp = y + (ln - la) * dy if np.all(np.isfinite(dy)) else y
+        r = sol.solve(yp, a_new)
+        if not r.success or r.jac is None:
+            h *= 0.5
+            if h < s.min_step:
+                return finish(False, f"corrector failed at amplitude {a_new:.6g} with a step below "
+                                     f"min_step = {s.min_step:g} ({r.message})")
+            continue
+        y, J, la = r.x, r.jac, ln
+        pts.append(y); amps.append(a_new); res.append(r.residual); its.append(r.iterations)
+        h = min(h_max, h * (1.5 if r.iterations <= 3 else (1.0 if r.iterations <= 6 else 0.5)))
+    return finish(True, f"reached amplitude {amax:g}")
+
+
+def nonlinear_modes(model: SymbolicModel, hb_settings: HBSettings, selectors=None,
+                    settings: ModeSettings | None = None, p=None) -> NonlinearModes:
+    """Backbones of the selected modes of ``model`` (all stiff modes by default).
+
+    Parameters
+    ----------
+    model : SymbolicModel
+        The model as built from a config (its unbalance is removed here).
+    hb_settings : HBSettings
+        Harmonics, points, quadrature of the EPMC's HB.
+    selectors : list of str, optional
+        Modes by 1-based index, eom name or motion name (:func:`select_modes`).
+    settings : ModeSettings, optional
+    p : np.ndarray, optional
+        Model parameters.
+    """
+    s = settings or ModeSettings()
+    t0 = time.perf_counter()
+    epmc = EPMC(model, hb_settings, p)
+    t1 = time.perf_counter()
+    mlist = linear_mode_list(epmc)
+    chosen = select_modes(mlist, selectors)
+    bbs = [backbone(epmc, m, s) for m in chosen]
+    return NonlinearModes(bbs, mlist, epmc, s, wall_time=time.perf_counter() - t1, build_time=t1 - t0)

@@ -671,6 +671,49 @@ def backbone(epmc: EPMC, mode: LinearMode, settings: ModeSettings | None = None)
     return finish(True, f"reached amplitude {amax:g}")
 
 
+def damping_peak(epmc: EPMC, bb: Backbone, settings: ModeSettings | None = None, xtol: float = 1e-10) -> dict:
+    """The largest modal damping ratio of a backbone, located between its points.
+
+    A bounded scalar search (Brent) in the first-harmonic amplitude between the
+    neighbours of the largest D, every trial amplitude solved from the backbone
+    interpolated there.
+
+    Returns
+    -------
+    dict
+        ``amplitude_h1``, ``amplitude`` (max|q - mean|, m or rad), ``omega`` (rad/s),
+        ``damping_ratio``; empty if the largest D is at an end of the backbone.
+    """
+    from scipy.optimize import minimize_scalar
+
+    s = settings or ModeSettings()
+    i = int(np.argmax(bb.damping)) if len(bb) else -1
+    if i <= 0 or i >= len(bb) - 1:
+        return {}
+    sol = _ModeSolver(epmc, bb.mode, s)
+    la = np.log(bb.amplitude_h1[i - 1:i + 2])
+    Y = np.column_stack([bb.x[i - 1:i + 2], bb.omega[i - 1:i + 2] / sol.w_ref, bb.damping[i - 1:i + 2]])
+    best = {}
+
+    def f(l):
+        y0 = np.array([np.interp(l, la, Y[:, k]) for k in range(Y.shape[1])])
+        r = sol.solve(y0, math.exp(l))
+        if not r.success:
+            return np.inf
+        if -r.x[-1] < best.get("f", np.inf):
+            best.update(f=-r.x[-1], y=r.x.copy(), l=l)
+        return -r.x[-1]
+
+    minimize_scalar(f, bounds=(la[0], la[2]), method="bounded", options={"xatol": xtol})
+    if "y" not in best:
+        return {}
+    y = best["y"]
+    om = y[-2] * sol.w_ref
+    amp = _dof_amplitudes(epmc, y[:-2], om, s.fine_points)[bb.mode.modal_dof]
+    return {"amplitude_h1": math.exp(best["l"]), "amplitude": float(amp), "omega": float(om),
+            "damping_ratio": float(y[-1])}
+
+
 def nonlinear_modes(model: SymbolicModel, hb_settings: HBSettings, selectors=None,
                     settings: ModeSettings | None = None, p=None) -> NonlinearModes:
     """Backbones of the selected modes of ``model`` (all stiff modes by default).

@@ -1,0 +1,222 @@
+"""Nonlinear modes by the EPMC (issue 15): closed forms, an independent solver, linear modal values."""
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import fsolve, minimize_scalar
+
+from wm_casadi.config import from_dict, load_config
+from wm_casadi.eom import eom_report
+from wm_casadi.hb import HBSettings
+from wm_casadi.jenkins import jenkins_energy_per_cycle, jenkins_first_harmonic
+from wm_casadi.modes import (EPMC, ModeSettings, damping_peak, linear_epmc, nonlinear_modes,
+                             state_space_damping)
+
+
+def _oscillator(**params):
+    doc = {"model": {"kind": "oscillator"}, "params": params}
+    return from_dict(doc).build()[1]
+
+
+# ------------------------------------------------------------------------------------ Duffing
+def test_duffing_backbone_h1_closed_form():
+    m, c, k, k3 = 2.0, 0.1, 3.0, 0.7
+    model = _oscillator(m=m, c=c, k=k, k3=k3, F=1.0)
+    nm = nonlinear_modes(model, HBSettings(harmonics=1, points=16),
+                         settings=ModeSettings(amplitude_min=0.01, amplitude_max=3.0))
+    b = nm.backbones[0]
+    assert b.success and len(b) > 20
+    a = b.amplitude_h1
+    w2 = k / m + 0.75 * k3 * a ** 2 / m
+    assert np.max(np.abs(b.omega ** 2 - w2)) < 1e-8
+    # H = 1: the amplitude max|q - mean| is the first-harmonic amplitude
+    assert np.max(np.abs(b.amplitude - a) / a) < 1e-6
+    # the viscous term c qdot is balanced by 2 D omega m qdot: D = c / (2 m omega)
+    assert np.max(np.abs(b.damping - c / (2 * m * b.omega))) < 1e-9
+    # energy per cycle of a viscous damper: pi c omega a^2
+    assert np.max(np.abs(b.energy - math.pi * c * b.omega * a ** 2) / b.energy) < 1e-8
+
+
+def _duffing_epmc_numpy(a, m, c, k, k3, H, N, guess):
+    """Independent fixed-amplitude EPMC solve: numpy AFT + scipy's fsolve (finite-difference Jacobian).
+
+    Unknowns: all coefficients but s1, c1 of q (s1 = 0, c1 = a), omega, D.
+    """
+    tau = 2 * np.pi * np.arange(N) / N
+    hs = np.arange(1, H + 1)
+    S, C = np.sin(np.outer(hs, tau)), np.cos(np.outer(hs, tau))
+
+    def unpack(z):
+        x0, om, D = z[0], z[-2], z[-1]
+        s = np.concatenate([[0.0], z[1:H]])
+        cc = np.concatenate([[a], z[H:2 * H - 1]])
+        return x0, s, cc, om, D
+
+    def res(z):
+        x0, s, cc, om, D = unpack(z)
+        q = x0 + s @ S + cc @ C
+        qp = (hs * s) @ C - (hs * cc) @ S
+        qpp = -(hs ** 2 * s) @ S - (hs ** 2 * cc) @ C
+        r = -m * om ** 2 * qpp - (c - 2 * D * om * m) * om * qp - k * q - k3 * q ** 3
+        R0 = r.mean()
+        Rs = 2 * (S @ r) / N
+        Rc = 2 * (C @ r) / N
+        return np.concatenate([[R0], Rs, Rc])
+
+    z = fsolve(res, guess, xtol=1e-13, full_output=True)[0]
+    # fsolve may report "no further improvement" at round-off: judge by the residual itself
+    assert np.max(np.abs(res(z))) < 1e-12
+    return unpack(z)
+
+
+def test_duffing_h7_matches_independent_newton():
+    m, c, k, k3 = 1.0, 0.05, 1.0, 0.5
+    H, N = 7, 64
+    model = _oscillator(m=m, c=c, k=k, k3=k3, F=1.0)
+    nm = nonlinear_modes(model, HBSettings(harmonics=H, points=N),
+                         settings=ModeSettings(amplitude_min=0.01, amplitude_max=2.0, points=20))
+    b = nm.backbones[0]
+    hb = nm.epmc.hb
+    assert b.success
+    for i in (len(b) // 2, len(b) - 1):
+        a = b.amplitude_h1[i]
+        w = math.sqrt(k + 0.75 * k3 * a * a)
+        guess = np.zeros(2 * H + 1)
+        guess[-2], guess[-1] = w, c / (2 * w)
+        x0, s, cc, om, D = _duffing_epmc_numpy(a, m, c, k, k3, H, N, guess)
+        Xm = hb.coefficient_matrix(b.x[i])
+        assert abs(om - b.omega[i]) < 1e-8 * om
+        assert abs(D - b.damping[i]) < 1e-8
+        assert np.max(np.abs(Xm[0, 1::2] - s)) < 1e-8 * a and np.max(np.abs(Xm[0, 2::2] - cc)) < 1e-8 * a
+    # the large-amplitude solution carries a real third harmonic (H = 1 would be wrong there)
+    assert b.x[-1][hb.index(0, "c3")] != 0.0
+    assert abs(hb.coefficient_matrix(b.x[-1])[0, 6]) > 1e-3 * b.amplitude_h1[-1]
+
+
+# ------------------------------------------------------------------------------------ Jenkins
+M_J, K_J, KD_J, MU_J = 1.0, 1.0, 2.0, 0.1     # slip amplitude muN/kd = 0.05
+
+
+def _jenkins_closed(A):
+    """omega, D of the H = 1 describing function: first-harmonic stiffness and dissipated energy."""
+    a1, _ = jenkins_first_harmonic(A, KD_J, MU_J)
+    w2 = (K_J * A + a1) / (M_J * A)
+    D = jenkins_energy_per_cycle(A, KD_J, MU_J) / (2 * math.pi * M_J * w2 * A * A)
+    return math.sqrt(w2), D
+
+
+def _jenkins_sampled(A, N):
+    """omega, D from the exact piecewise force of s = A cos(tau) at N uniform samples, trapezoidal projection.
+
+    The AFT's march is exact at the samples (the extremes of s are at tau = 0 and pi, samples for
+    even N), so this is what the HB must give to round-off; only the quadrature of the kinked force
+    differs from the continuous closed form (by O(1/N^2)).
+    """
+    tau = 2 * np.pi * np.arange(N) / N
+    if A <= MU_J / KD_J:
+        f = KD_J * A * np.cos(tau)
+    else:
+        beta = math.acos(1 - 2 * MU_J / (KD_J * A))
+        f = np.where(tau <= beta, MU_J - KD_J * A * (1 - np.cos(tau)), -MU_J)
+        f = np.where(tau > math.pi, np.where(tau <= math.pi + beta, -MU_J + KD_J * A * (1 + np.cos(tau)), MU_J), f)
+    a1 = 2 * np.mean(f * np.cos(tau))
+    b1 = 2 * np.mean(f * np.sin(tau))
+    w2 = (K_J * A + a1) / (M_J * A)
+    return math.sqrt(w2), -b1 / (2 * M_J * w2 * A)
+
+
+def _jenkins_modes(N, **kw):
+    model = _oscillator(m=M_J, c=0.0, k=K_J, kd=KD_J, muN=MU_J, F=1.0)
+    s = ModeSettings(amplitude_min=0.005, amplitude_max=2.0, **kw)
+    nm = nonlinear_modes(model, HBSettings(harmonics=1, points=N), settings=s)
+    return nm, nm.backbones[0]
+
+
+def test_jenkins_h1_sample_exact():
+    _, b = _jenkins_modes(64)
+    assert b.success
+    stuck = b.amplitude_h1 <= MU_J / KD_J
+    assert stuck.any() and (~stuck).sum() > 20
+    for a, om, D in zip(b.amplitude_h1, b.omega, b.damping):
+        w_ref, D_ref = _jenkins_sampled(a, 64)
+        assert abs(om - w_ref) < 1e-9 * w_ref
+        assert abs(D - D_ref) < 1e-9
+    # stuck: the element is a spring kd, no damping
+    assert np.max(np.abs(b.omega[stuck] - math.sqrt((K_J + KD_J) / M_J))) < 1e-10
+    assert np.max(np.abs(b.damping[stuck])) < 1e-12
+
+
+def test_jenkins_h1_closed_forms_and_damping_peak():
+    # the continuous closed forms need the AFT's quadrature error O(1/N^2) below 1e-6
+    nm, b = _jenkins_modes(2048, points=25)
+    assert b.success
+    for a, om, D in zip(b.amplitude_h1, b.omega, b.damping):
+        w_ref, D_ref = _jenkins_closed(a)
+        assert abs(om - w_ref) < 1e-6 * w_ref
+        assert abs(D - D_ref) < 1e-6
+        assert abs(b.energy[list(b.amplitude_h1).index(a)] - jenkins_energy_per_cycle(a, KD_J, MU_J)) \
+            < 1e-5 * max(jenkins_energy_per_cycle(a, KD_J, MU_J), 1e-3)
+    # damping peak: where the closed form puts it
+    ref = minimize_scalar(lambda A: -_jenkins_closed(A)[1], bounds=(MU_J / KD_J, 1.0), method="bounded",
+                          options={"xatol": 1e-10})
+    pk = damping_peak(nm.epmc, b)
+    assert abs(pk["amplitude_h1"] - ref.x) < 1e-3 * ref.x
+    assert abs(pk["damping_ratio"] - (-ref.fun)) < 1e-6
+
+
+# ------------------------------------------------------------------------------------ linear drum
+def test_linear_2d_classical_damping_equals_modal_values():
+    # gravity off: DOFs x, y decoupled, C and K diagonal (classical damping); angles split the frequencies
+    cfg = load_config("configs/2d_linear_viscous.toml",
+                      ["model.gravity=false", "params.theta_k=40.0", "params.theta_c=50.0"])
+    _, model = cfg.build()
+    nm = nonlinear_modes(model, cfg.hb, settings=ModeSettings(amplitude_min=1e-5, amplitude_max=1e-3, points=4))
+    rep = eom_report(model)
+    w_eom = sorted(r["omega_rad_s"] for r in rep["modes"]["springs"]["modes"])
+    lin = nm.epmc.lin
+    wn, zeta = state_space_damping(lin.M, lin.C, lin.K)
+    assert len(nm.backbones) == 2
+    for b, w, wz, z in zip(sorted(nm.backbones, key=lambda b: b.omega[0]), w_eom, wn, zeta):
+        assert np.max(np.abs(b.omega - w)) < 1e-6 * w
+        assert abs(wz - w) < 1e-9 * w
+        assert np.max(np.abs(b.damping - z)) < 1e-6
+
+
+def test_linear_2d_nonclassical_damping():
+    # gravity on couples x with theta; the dampers do not damp theta: non-classical damping.
+    cfg = load_config("configs/2d_linear_viscous.toml")
+    _, model = cfg.build()
+    nm = nonlinear_modes(model, cfg.hb, settings=ModeSettings(amplitude_min=1e-5, amplitude_max=1e-3, points=4))
+    lin = nm.epmc.lin
+    wn, zeta = state_space_damping(lin.M, lin.C, lin.K)
+    rep = eom_report(model)
+    w_eom = [r["omega_rad_s"] for r in rep["modes"]["springs"]["modes"]]
+    assert len(nm.backbones) == 3
+    for b, w in zip(nm.backbones, w_eom):
+        om, D, _ = linear_epmc(lin.M, lin.C, lin.K, w)
+        assert np.max(np.abs(b.omega - om)) < 1e-6 * om
+        assert np.max(np.abs(b.damping - D)) < 1e-6
+    # the y mode is uncoupled (classical): EPMC = eom's frequency = state-space damping ratio
+    by = next(b for b in nm.backbones if b.mode.name == "y")
+    assert abs(by.omega[0] - w_eom[1]) < 1e-6 * w_eom[1]
+    assert abs(by.damping[0] - zeta[1]) < 1e-6
+    # the coupled modes: EPMC's D differs from the state-space ratio by the damping coupling (documented)
+    bx = nm.backbones[0]
+    assert 1e-4 < abs(bx.damping[0] - zeta[0]) < 5e-3
+
+
+def test_friction_2d_small_amplitude_is_the_stuck_linear_mode():
+    cfg = load_config("configs/2d_friction.toml")
+    _, model = cfg.build()
+    nm = nonlinear_modes(model, cfg.hb, settings=ModeSettings(amplitude_max=0.06, points=30))
+    rep = eom_report(model)
+    w_stuck = [r["omega_rad_s"] for r in rep["modes"]["jenkins_stuck"]["modes"]]
+    assert [b.mode.motion for b in nm.backbones] == ["lateral", "bounce", "rocking"]
+    for b, w in zip(nm.backbones, w_stuck):
+        assert b.success
+        assert abs(b.omega[0] - w) < 1e-6 * w
+        assert abs(b.damping[0]) < 1e-9
+    # the friction dampers slip within the clearance in the translational modes: damping appears,
+    # the frequency drops toward the springs-only value
+    for b in nm.backbones[:2]:
+        assert b.damping[-1] > 0.01 and b.omega[-1] < 0.97 * b.omega[0]

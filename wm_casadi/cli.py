@@ -266,6 +266,42 @@ def cmd_sweep(args) -> int:
     return 0 if res.success else 1
 
 
+def cmd_modes(args) -> int:
+    from .config import load_config
+    from .modes import ModeSettings, nonlinear_modes, write_modes
+
+    cfg = load_config(args.config, args.set)
+    lo, hi = args.amplitudes if args.amplitudes else (0.0, 0.0)
+    if args.amplitudes and not 0 < lo < hi:
+        raise ConfigError(f"--amplitudes {lo:g} {hi:g}: need 0 < LO < HI")
+    settings = ModeSettings(amplitude_min=lo, amplitude_max=hi, clearance=cfg.output.clearance,
+                            fine_points=cfg.output.fine_points, **({"points": args.points} if args.points else {}))
+    _, model = cfg.build()
+    selectors = [s for m in (args.mode or ()) for s in m.split(",") if s.strip()]
+    nm = nonlinear_modes(model, cfg.hb, selectors, settings)
+    out = Path(args.out) if args.out else _default_out(args.config, "_modes")
+    write_modes(nm, out, plots=not args.no_plots and cfg.output.plots,
+                title=f"{Path(args.config).name}: nonlinear modes (EPMC, H = {cfg.hb.harmonics}, N = {nm.epmc.hb.N})",
+                extra={"config": cfg.resolved()})
+    print(f"modes: {len(nm.backbones)} backbone(s) in {nm.wall_time:.2f} s -> {out}")
+    for b in nm.backbones:
+        md = b.mode
+        line = (f"  {md.index + 1}: {md.motion:<8s} ({md.name}) linear {md.omega:.5g} rad/s "
+                f"({md.omega * 30 / 3.141592653589793:.1f} rpm), D = {md.D:.4g}")
+        if len(b):
+            i = int(b.damping.argmax())
+            line += (f"; at {b.amplitude[-1]:.4g}: {b.omega[-1]:.5g} rad/s, D = {b.damping[-1]:.4g}; "
+                     f"max D = {b.damping[i]:.4g} at {b.amplitude[i]:.4g}")
+        print(line + ("" if b.success else f"  INCOMPLETE: {b.message}"))
+    for m in nm.modes:
+        if m.status != "stiff":
+            print(f"  {m.index + 1}: {m.name} skipped ({m.status} stiffness: a mechanism, no vibration mode)")
+    if not nm.success:
+        print("wm-casadi: modes: " + "; ".join(b.message for b in nm.backbones if not b.success), file=sys.stderr)
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wm-casadi", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -350,6 +386,19 @@ def build_parser() -> argparse.ArgumentParser:
     gw.add_argument("--progress", dest="progress", action="store_true", default=None)
     gw.add_argument("--no-progress", dest="progress", action="store_false")
     sw.set_defaults(func=cmd_sweep)
+
+    mo = sub.add_parser("modes", help="nonlinear modes (EPMC): backbone curves and amplitude-dependent damping")
+    common(mo)
+    mo.add_argument("--mode", action="append", metavar="NAME|N",
+                    help="mode by eom's number, eom's name or motion (lateral, bounce, rocking, pitch, ...); "
+                         "repeatable or comma-separated (default: every stiff mode)")
+    mo.add_argument("--amplitudes", type=float, nargs=2, metavar=("LO", "HI"),
+                    help="modal amplitude range, m (rad for a rotational modal DOF); default "
+                         "1e-3 x clearance .. clearance")
+    mo.add_argument("--points", type=int, default=None, help="amplitude steps aimed at over the range (default 40)")
+    mo.add_argument("--out", help="output folder (default out/<config name>_modes)")
+    mo.add_argument("--no-plots", action="store_true", help="skip modes.png")
+    mo.set_defaults(func=cmd_modes)
     return p
 
 

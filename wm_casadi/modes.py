@@ -738,3 +738,59 @@ def nonlinear_modes(model: SymbolicModel, hb_settings: HBSettings, selectors=Non
     chosen = select_modes(mlist, selectors)
     bbs = [backbone(epmc, m, s) for m in chosen]
     return NonlinearModes(bbs, mlist, epmc, s, wall_time=time.perf_counter() - t1, build_time=t1 - t0)
+
+
+# ----------------------------------------------------------------------------- output
+def plot_modes(nm: NonlinearModes, title: str = ""):
+    """Figure: modal frequency and damping ratio against amplitude, one colour per mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    drum = bool(nm.epmc.model.n_force)
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
+    units = nm.epmc.model.dof_units
+    dofs = nm.epmc.model.dofs
+    for k, b in enumerate(nm.backbones):
+        if not len(b):
+            continue
+        j = b.mode.modal_dof
+        col = f"C{k % 10}"
+        ls = "--" if units[j] == "rad" else "-"
+        lab = f"{b.mode.index + 1}: {b.mode.motion} ({b.mode.name}; {dofs[j]} [{units[j]}])"
+        axes[0].plot(b.amplitude, b.rpm if drum else b.omega, ls, color=col, label=lab)
+        axes[1].plot(b.amplitude, b.damping, ls, color=col, label=lab)
+    axes[0].set_ylabel("modal frequency [rpm]" if drum else "modal frequency [rad/s]")
+    axes[1].set_ylabel("modal damping ratio D [-]")
+    axes[1].set_xlabel("modal amplitude max|q - mean| of the modal DOF [m, dashed: rad]")
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def write_modes(nm: NonlinearModes, out_dir, plots: bool = True, title: str = "", extra: dict | None = None) -> list:
+    """Write modes.csv, modes.json (summary) and modes.png into ``out_dir`` (each atomically)."""
+    from pathlib import Path
+
+    from .io import save_figure, write_csv, write_json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [write_csv(out / "modes.csv", nm.table())]
+    if plots and any(len(b) for b in nm.backbones):
+        import matplotlib.pyplot as plt
+
+        fig = plot_modes(nm, title)
+        paths.append(save_figure(fig, out / "modes.png"))
+        plt.close(fig)
+    doc = nm.summary()
+    if extra:
+        doc.update(extra)
+    paths.append(write_json(out / "modes.json", doc))
+    return paths

@@ -9,7 +9,7 @@ from wm_casadi.config import from_dict, load_config
 from wm_casadi.eom import eom_report
 from wm_casadi.hb import HBSettings
 from wm_casadi.jenkins import jenkins_energy_per_cycle, jenkins_first_harmonic
-from wm_casadi.modes import (EPMC, ModeSettings, damping_peak, linear_epmc, nonlinear_modes,
+from wm_casadi.modes import (ModeSettings, damping_peak, linear_epmc, nonlinear_modes, predict_peak,
                              state_space_damping)
 
 
@@ -220,3 +220,76 @@ def test_friction_2d_small_amplitude_is_the_stuck_linear_mode():
     # the frequency drops toward the springs-only value
     for b in nm.backbones[:2]:
         assert b.damping[-1] > 0.01 and b.omega[-1] < 0.97 * b.omega[0]
+
+
+# ------------------------------------------------------------------------------------ peak prediction
+def _frf_peak(cfg, column):
+    from wm_casadi.run import run
+
+    r = run(cfg, progress=False, stability=False)
+    assert r.success
+    i = int(np.argmax(r.table[column]))
+    return r.table[column][i], r.table["omega"][i]
+
+
+def test_peak_prediction_jenkins_oscillator_within_2_percent():
+    # one DOF: single-nonlinear-mode theory only neglects the higher harmonics' share of the forcing
+    cfg = load_config("configs/jenkins_oscillator.toml", ["continuation.omega_min=0.6", "continuation.omega_max=1.6"])
+    _, model = cfg.build()
+    nm = nonlinear_modes(model, cfg.hb, settings=ModeSettings(amplitude_min=0.05, amplitude_max=20.0, points=40))
+    pk = predict_peak(nm.epmc, nm.backbones[0])
+    a_frf, w_frf = _frf_peak(cfg, "amp_q")
+    assert pk["within_range"]
+    assert abs(pk["amplitude"] - a_frf) < 0.02 * a_frf          # measured: 0.06 %
+    assert abs(pk["omega"] - w_frf) < 0.02 * w_frf
+
+
+def test_peak_prediction_linear_drum_uncoupled_modes():
+    # gravity-free small-angle drum, classical damping: x and y are independent oscillators under the
+    # rotating unbalance, so the single-mode prediction of each is the exact FRF peak
+    cfg = load_config("configs/2d_linear_viscous.toml",
+                      ["model.gravity=false", "params.theta_k=40.0", "params.theta_c=50.0",
+                       "continuation.omega_min=4.0", "continuation.omega_max=16.0"])
+    _, model = cfg.build()
+    nm = nonlinear_modes(model, cfg.hb, settings=ModeSettings(amplitude_min=1e-3, amplitude_max=0.2, points=40))
+    for b in nm.backbones:
+        d = model.dofs[b.mode.modal_dof]
+        pk = predict_peak(nm.epmc, b)
+        a_frf, w_frf = _frf_peak(cfg, f"amp_{d}")
+        assert pk["within_range"]
+        # the continuation's points resolve the FRF peak to its step; the prediction is continuous
+        assert abs(pk["amplitude"] - a_frf) < 2e-3 * a_frf
+        assert abs(pk["omega"] - w_frf) < 1e-2 * w_frf
+
+
+def test_peak_prediction_friction_drum_documented_difference():
+    """2D friction drum (configs/2d_friction.toml) near its first resonance: NOT within 2 %.
+
+    The rotating unbalance excites the lateral (x+theta, 13.0 rad/s stuck) and the bounce (y,
+    13.7 rad/s) modes at once, 5 % apart, and both slip the same two dampers: the forced
+    response is a two-mode motion, which single-nonlinear-mode theory does not describe.
+    Measured (H = 3, N = 128): bounce predicted 0.0690 m at 12.12 rad/s vs FRF 0.0779 m at
+    11.53 rad/s (-11 %, speed +5 %); lateral 0.0673 m at 11.44 rad/s vs FRF 0.0465 m at
+    11.98 rad/s (+45 %, speed -4.5 %).
+    The lateral FRF peak is lower than the lateral mode predicts because the bounce motion
+    slips the dampers too (more dissipation), the bounce peak higher because the lateral
+    motion's share of the slip is not counted against the bounce mode's forcing.
+    """
+    cfg = load_config("configs/2d_friction.toml", ["continuation.omega_min=6.0", "continuation.omega_max=20.0",
+                                                   'output.stability="off"'])
+    _, model = cfg.build()
+    nm = nonlinear_modes(model, cfg.hb, ["bounce", "lateral"],
+                         ModeSettings(amplitude_max=0.3, points=60))
+    from wm_casadi.run import run
+
+    r = run(cfg, progress=False, stability=False)
+    tb = r.table
+    near = tb["omega"] < 14.0                                     # the first resonance, not the rocking one
+    res = {}
+    for b in nm.backbones:
+        d = model.dofs[b.mode.modal_dof]
+        pk = predict_peak(nm.epmc, b)
+        i = int(np.argmax(np.where(near, tb[f"amp_{d}"], 0.0)))
+        res[b.mode.motion] = (pk["amplitude"] / tb[f"amp_{d}"][i] - 1.0, pk["omega"] / tb["omega"][i] - 1.0)
+    assert -0.15 < res["bounce"][0] < -0.07 and abs(res["bounce"][1]) < 0.08
+    assert 0.35 < res["lateral"][0] < 0.55 and abs(res["lateral"][1]) < 0.08

@@ -61,7 +61,7 @@ class ModeSettings:
     ----------
     amplitude_min : float
         Smallest modal amplitude (first-harmonic amplitude of the modal DOF), m or rad
-        (> 0); the start from the linear mode is made here. 0: ``1e-3 amplitude_max``.
+        (> 0); the start from the linear mode is made here. 0: ``1e-2 amplitude_max``.
     amplitude_max : float
         Largest modal amplitude, m or rad; 0: the clearance for a translational modal DOF
         (``clearance``), the angle that moves the radius of gyration by the clearance for
@@ -82,6 +82,11 @@ class ModeSettings:
         Clearance used for the default ``amplitude_max``, m (> 0).
     fine_points : int
         Uniform phases per period used for the amplitude max|q - mean| of the output (>= 16).
+    max_damping_step : float
+        Largest change of D between consecutive points (> 0): resolves the slip onset,
+        where D rises from zero over a short amplitude range.
+    max_frequency_step : float
+        Largest relative change of omega between consecutive points (> 0).
     """
 
     amplitude_min: float = 0.0
@@ -90,9 +95,11 @@ class ModeSettings:
     max_points: int = 2000
     tol: float = 1e-10
     max_iters: int = 20
-    min_step: float = 1e-7
+    min_step: float = 1e-4
     clearance: float = 0.06
     fine_points: int = 512
+    max_damping_step: float = 0.005
+    max_frequency_step: float = 0.005
 
     def __post_init__(self):
         def num(name, lo, lo_open=True, integer=False):
@@ -114,6 +121,8 @@ class ModeSettings:
         num("min_step", 0.0)
         num("clearance", 0.0)
         num("fine_points", 16, lo_open=False, integer=True)
+        num("max_damping_step", 0.0)
+        num("max_frequency_step", 0.0)
 
 
 # ----------------------------------------------------------------------------- model
@@ -554,7 +563,7 @@ def default_amplitudes(epmc: EPMC, mode: LinearMode, settings: ModeSettings):
             amax = settings.clearance / r_g
         else:
             amax = settings.clearance
-    amin = settings.amplitude_min or 1e-3 * amax
+    amin = settings.amplitude_min or 1e-2 * amax
     if amin >= amax:
         raise ConfigError(f"modes amplitudes {amin:g} .. {amax:g}: the lower must be below the upper")
     return float(amin), float(amax)
@@ -665,9 +674,16 @@ def backbone(epmc: EPMC, mode: LinearMode, settings: ModeSettings | None = None)
                 return finish(False, f"corrector failed at amplitude {a_new:.6g} with a step below "
                                      f"min_step = {s.min_step:g} ({r.message})")
             continue
+        # resolution: a step that changes D or omega by more than twice the limit is redone shorter
+        change = max(abs(r.x[-1] - y[-1]) / s.max_damping_step,
+                     abs(r.x[-2] - y[-2]) / max(abs(y[-2]), 1e-300) / s.max_frequency_step)
+        if change > 2.0 and h > 4 * s.min_step:
+            h *= 0.5
+            continue
         y, J, la = r.x, r.jac, ln
         pts.append(y); amps.append(a_new); res.append(r.residual); its.append(r.iterations)
-        h = min(h_max, h * (1.5 if r.iterations <= 3 else (1.0 if r.iterations <= 6 else 0.5)))
+        grow = 1.5 if r.iterations <= 3 else (1.0 if r.iterations <= 6 else 0.5)
+        h = min(h_max, h * min(grow, max(0.5, 1.0 / max(change, 1e-12))))
     return finish(True, f"reached amplitude {amax:g}")
 
 
@@ -712,6 +728,108 @@ def damping_peak(epmc: EPMC, bb: Backbone, settings: ModeSettings | None = None,
     amp = _dof_amplitudes(epmc, y[:-2], om, s.fine_points)[bb.mode.modal_dof]
     return {"amplitude_h1": math.exp(best["l"]), "amplitude": float(amp), "omega": float(om),
             "damping_ratio": float(y[-1])}
+
+
+def forcing_harmonic(epmc: EPMC, omegas) -> np.ndarray:
+    """First harmonic of the excitation the autonomous model dropped, at speeds ``omegas`` (rad/s).
+
+    The excitation is the original residual minus the unforced one at the static
+    equilibrium at rest, f(tau) ~ Re(F e^{i tau}); F = (1/pi) int f (cos tau - i sin tau) dtau
+    on 64 phases.
+
+    Returns
+    -------
+    np.ndarray (complex), shape (len(omegas), n_dof)
+        N or N m.
+    """
+    m, a = epmc.model, epmc.auto
+    n, nh = m.n_dof, m.n_hyst
+    if "_forcing_fn" not in epmc.__dict__:
+        args = [m.q, m.qd, m.qdd, m.tau, m.omega, m.p, m.fh]
+        f_ex = m.residual - ca.substitute(a.residual, ca.vertcat(*[v for v in (a.q, a.qd, a.qdd, a.tau, a.p, a.fh)]),
+                                          ca.vertcat(m.q, m.qd, m.qdd, m.tau, m.p, m.fh))
+        epmc._forcing_fn = ca.Function("forcing", args, [f_ex])
+    f = epmc._forcing_fn
+    tau = 2 * np.pi * np.arange(64) / 64
+    z = np.zeros(n)
+    fmap = f.map(len(tau))
+    out = []
+    for om in np.atleast_1d(np.asarray(omegas, float)):
+        F = np.asarray(fmap(np.tile(epmc.equilibrium.q[:, None], len(tau)), np.zeros((n, len(tau))),
+                            np.zeros((n, len(tau))), tau[None, :], om, epmc.p, np.zeros((nh, len(tau)))))
+        out.append((F @ np.cos(tau) - 1j * (F @ np.sin(tau))) / 32.0)
+    del z
+    return np.array(out)
+
+
+def predict_peak(epmc: EPMC, bb: Backbone, n_omega: int = 801) -> dict:
+    """Forced resonance peak under the model's excitation by single-nonlinear-mode theory.
+
+    With the first-harmonic shape phi(a) of the mode (modal-DOF component 1, complex),
+    the modal mass m(a) = phi^H M phi and the modal force F(Omega) = phi^H F_ex(Omega),
+    a forced response of modal amplitude a at speed Omega exists where
+
+        a m(a) |omega(a)^2 - Omega^2 + 2 i D(a) omega(a) Omega| = |F(Omega)|.
+
+    The peak is the largest amplitude reached from the small-amplitude end: the first
+    amplitude where min over Omega of the left side over the right side exceeds 1 (for a
+    force growing as Omega^2, at Omega = omega / sqrt(1 - 2 D^2)).
+
+    Returns
+    -------
+    dict
+        ``amplitude_h1``, ``amplitude`` (modal DOF's max|q - mean|, m or rad), ``omega``
+        and ``rpm`` of the peak, ``damping_ratio`` and ``modal_frequency`` there,
+        ``within_range`` (False: the backbone ends before the peak; the values are at its
+        end), ``ratio`` (the min-ratio at every backbone point).
+    """
+    if len(bb) < 2:
+        return {}
+    hb = epmc.hb
+    j = bb.mode.modal_dof
+    om_lo, om_hi = 0.5 * float(bb.omega.min()), 1.6 * float(bb.omega.max())
+    grid = np.linspace(om_lo, om_hi, n_omega)
+    Fg = forcing_harmonic(epmc, grid)                                     # (n_omega, n_dof)
+    ratio = np.zeros(len(bb))
+    w_at = np.zeros(len(bb))
+    for i in range(len(bb)):
+        Xm = hb.coefficient_matrix(bb.x[i])
+        a = bb.amplitude_h1[i]
+        phi = (Xm[:, 2] - 1j * Xm[:, 1]) / a                             # q1 = Re(a phi e^{i tau})
+        mm = float(np.real(phi.conj() @ epmc.M @ phi))
+        w, D = bb.omega[i], bb.damping[i]
+        lhs = a * mm * np.abs(w * w - grid ** 2 + 2j * D * w * grid)
+        rhs = np.abs(Fg @ phi.conj())
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = np.where(rhs > 0, lhs / rhs, np.inf)
+        k = min(max(int(np.argmin(g)), 1), n_omega - 2)
+        # parabola through the three grid values around the minimum
+        g0, g1, g2 = g[k - 1], g[k], g[k + 1]
+        den = g0 - 2 * g1 + g2
+        dk = 0.5 * (g0 - g2) / den if np.isfinite(den) and den > 0 else 0.0
+        dk = min(max(dk, -1.0), 1.0)
+        ratio[i] = g1 - 0.25 * (g0 - g2) * dk
+        w_at[i] = grid[k] + dk * (grid[1] - grid[0])
+    above = np.nonzero(ratio > 1.0)[0]
+    if not len(above) or above[0] == 0:
+        i = len(bb) - 1 if not len(above) else 0
+        return {"amplitude_h1": float(bb.amplitude_h1[i]), "amplitude": float(bb.amplitude[i]),
+                "omega": float(w_at[i]), "rpm": float(w_at[i] * RPM), "damping_ratio": float(bb.damping[i]),
+                "modal_frequency": float(bb.omega[i]), "within_range": False, "ratio": ratio}
+    i = int(above[0])
+    # log(ratio) is smooth in log(amplitude) (and linear for a linear mode): interpolate its crossing of 0
+    la = np.log(bb.amplitude_h1[i - 1:i + 1])
+    lr = np.log(ratio[i - 1:i + 1])
+    t = (0.0 - lr[0]) / (lr[1] - lr[0]) if np.all(ratio[i - 1:i + 1] > 0) else \
+        (1.0 - ratio[i - 1]) / (ratio[i] - ratio[i - 1])
+
+    def lerp(v):
+        return float(v[i - 1] + t * (v[i] - v[i - 1]))
+
+    return {"amplitude_h1": float(math.exp(la[0] + t * (la[1] - la[0]))),
+            "amplitude": float(math.exp(lerp(np.log(bb.amplitude)))), "omega": lerp(w_at),
+            "rpm": lerp(w_at) * RPM, "damping_ratio": lerp(bb.damping), "modal_frequency": lerp(bb.omega),
+            "within_range": True, "ratio": ratio}
 
 
 def nonlinear_modes(model: SymbolicModel, hb_settings: HBSettings, selectors=None,

@@ -46,6 +46,17 @@ class OutputSettings:
         Hill's stability of every point: ``"auto"`` (stability column; bifurcations
         located by bisection except for models with Jenkins elements, where they are
         listed at the branch points), ``"full"`` (always locate) or ``"off"``.
+    backbone : bool
+        Also compute the nonlinear modes (EPMC, :mod:`wm_casadi.modes`): their backbones
+        are drawn over the response (``backbone.png``, ``backbone.csv``) and each mode's
+        single-nonlinear-mode peak prediction is reported beside the FRF peak.
+    damping_amplitude : float
+        Modal amplitude (m, or rad for a rotational modal DOF) at which the damping ratio
+        of ``damping_mode`` is reported (summary ``modal_damping``; study metric and sweep
+        column ``damping_ratio``); 0 (default) = off.
+    damping_mode : str
+        The mode for ``damping_amplitude``: eom's number, name or motion (``bounce``,
+        ``lateral``, ...); empty: the lowest stiff mode.
     """
 
     plots: bool = True
@@ -53,8 +64,19 @@ class OutputSettings:
     clearance: float = 0.06
     max_mean_angle: float = 0.1
     stability: str = "auto"
+    backbone: bool = False
+    damping_amplitude: float = 0.0
+    damping_mode: str = ""
 
     def __post_init__(self):
+        if not isinstance(self.backbone, bool):
+            raise ConfigError(f"output.backbone = {self.backbone!r}: must be true or false")
+        v = self.damping_amplitude
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise ConfigError(f"output.damping_amplitude = {v!r}: must be a finite number >= 0 (m or rad; 0 = off)")
+        if not isinstance(self.damping_mode, (str, int)) or isinstance(self.damping_mode, bool):
+            raise ConfigError(f"output.damping_mode = {self.damping_mode!r}: must be a mode number or name")
+        self.damping_mode = str(self.damping_mode)
         if self.stability not in ("auto", "full", "off"):
             raise ConfigError(f"output.stability = {self.stability!r}: must be 'auto', 'full' or 'off'")
         if not isinstance(self.plots, bool):

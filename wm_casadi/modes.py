@@ -912,3 +912,143 @@ def write_modes(nm: NonlinearModes, out_dir, plots: bool = True, title: str = ""
         doc.update(extra)
     paths.append(write_json(out / "modes.json", doc))
     return paths
+
+
+# ----------------------------------------------------------------------------- run integration
+def modal_damping(epmc: EPMC, amplitude: float, selector: str = "", settings: ModeSettings | None = None,
+                  mlist: list | None = None) -> dict:
+    """Damping ratio of one mode at a stated modal amplitude (the design quantity of issue 15).
+
+    Parameters
+    ----------
+    epmc : EPMC
+    amplitude : float
+        Modal DOF's max|q - mean|, m or rad (> 0).
+    selector : str
+        The mode (eom number, name or motion); empty: the lowest stiff mode.
+    settings : ModeSettings, optional
+        Step control; the amplitude range is set here (1e-2 .. 1.05 x ``amplitude``).
+
+    Returns
+    -------
+    dict
+        ``mode``, ``name``, ``motion``, ``modal_dof``, ``amplitude``, ``damping_ratio``,
+        ``omega`` (rad/s), ``rpm``, ``success``, ``message``; NaN values if the backbone did
+        not reach the amplitude.
+    """
+    mlist = mlist if mlist is not None else linear_mode_list(epmc)
+    md = select_modes(mlist, [selector] if selector else None)[0]
+    s = dataclasses.replace(settings or ModeSettings(), amplitude_min=1e-2 * amplitude, amplitude_max=1.05 * amplitude)
+    bb = backbone(epmc, md, s)
+    D, om = bb.damping_at(amplitude), bb.omega_at(amplitude)
+    return {"mode": md.index + 1, "name": md.name, "motion": md.motion, "modal_dof": epmc.model.dofs[md.modal_dof],
+            "amplitude": float(amplitude), "damping_ratio": D, "omega": om, "rpm": om * RPM,
+            "success": bool(bb.success and math.isfinite(D)), "message": bb.message, "wall_time_s": bb.wall_time}
+
+
+def _frf_peak_near(table: dict, column: str, omega: float) -> dict:
+    """The FRF local maximum of ``column`` closest in speed to ``omega`` (rad/s)."""
+    from .postprocess import local_maxima
+
+    cands = local_maxima(table, column, min_rel=0.0)
+    if not cands:
+        return {}
+    # the resonance, not a ripple next to it: the largest maximum within 15 % in speed
+    near = [c for c in cands if abs(c["omega"] - omega) <= 0.15 * omega]
+    best = max(near, key=lambda c: c["value"]) if near else min(cands, key=lambda c: abs(c["omega"] - omega))
+    return {"value": best["value"], "omega": best["omega"], "rpm": best["rpm"]}
+
+
+def response_modes(config, model: SymbolicModel, table: dict, p=None, hb_settings: HBSettings | None = None) -> dict:
+    """Nonlinear modes beside a frequency response (``[output] backbone`` / ``damping_amplitude``).
+
+    With ``backbone``: every stiff mode continued up to twice the largest FRF amplitude of
+    its modal DOF (at least to the clearance), and its single-nonlinear-mode peak prediction
+    reported beside the FRF local maximum of that DOF nearest in speed. With
+    ``damping_amplitude``: :func:`modal_damping` of ``damping_mode`` at that amplitude.
+
+    Returns
+    -------
+    dict
+        ``nonlinear_modes`` (list of per-mode dicts, for summary.json), ``modal_damping``
+        (dict or absent), ``modes`` (:class:`NonlinearModes` or None, for the plot),
+        ``time_s``.
+    """
+    out_cfg = config.output
+    t0 = time.perf_counter()
+    epmc = EPMC(model, hb_settings or config.hb, p)
+    mlist = linear_mode_list(epmc)
+    base = ModeSettings(clearance=out_cfg.clearance, fine_points=out_cfg.fine_points)
+    res = {"modes": None}
+    if out_cfg.backbone:
+        bbs, recs = [], []
+        for md in select_modes(mlist):
+            d = model.dofs[md.modal_dof]
+            a_frf = float(np.max(table[f"amp_{d}"])) if len(table.get(f"amp_{d}", ())) else 0.0
+            amin, amax = default_amplitudes(epmc, md, base)
+            amax = max(amax, 2.0 * a_frf)
+            bb = backbone(epmc, md, dataclasses.replace(base, amplitude_min=1e-2 * amax, amplitude_max=amax))
+            bbs.append(bb)
+            pk = predict_peak(epmc, bb)
+            pk.pop("ratio", None)
+            frf = _frf_peak_near(table, f"amp_{d}", pk["omega"]) if pk else {}
+            rec = {"mode": md.index + 1, "name": md.name, "motion": md.motion, "modal_dof": d,
+                   "omega_linear": md.omega, "damping_linear": md.D, "backbone_points": len(bb),
+                   "backbone_success": bb.success, "backbone_message": bb.message,
+                   "predicted_peak": pk, "frf_peak": frf}
+            if pk and frf:
+                rec["difference"] = {"amplitude_rel": pk["amplitude"] / frf["value"] - 1.0,
+                                     "omega_rel": pk["omega"] / frf["omega"] - 1.0}
+            recs.append(rec)
+        res["modes"] = NonlinearModes(bbs, mlist, epmc, base, wall_time=time.perf_counter() - t0)
+        res["nonlinear_modes"] = recs
+    if out_cfg.damping_amplitude:
+        res["modal_damping"] = modal_damping(epmc, out_cfg.damping_amplitude, out_cfg.damping_mode, base, mlist)
+    res["time_s"] = time.perf_counter() - t0
+    return res
+
+
+def plot_backbones(table: dict, nm: NonlinearModes, recs: list, title: str = ""):
+    """FRF amplitude of each mode's modal DOF against speed with the backbones (omega(a)) overlaid."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = nm.epmc.model
+    drum = bool(m.n_force)
+    xk, scale = ("rpm", RPM) if drum else ("omega", 1.0)
+    units = sorted({m.dof_units[b.mode.modal_dof] for b in nm.backbones})
+    fig, axes = plt.subplots(len(units), 1, figsize=(8, 3.6 * len(units)), squeeze=False)
+    for ax, u in zip(axes[:, 0], units):
+        shown = set()
+        for k, (b, rec) in enumerate(zip(nm.backbones, recs)):
+            j = b.mode.modal_dof
+            if m.dof_units[j] != u:
+                continue
+            d = m.dofs[j]
+            col = f"C{k % 10}"
+            if d not in shown:
+                ax.plot(table[xk], table[f"amp_{d}"], "-", color="0.55", lw=0.9)
+                ax.text(table[xk][int(np.argmax(table[f"amp_{d}"]))], float(np.max(table[f"amp_{d}"])),
+                        f" FRF {d}", fontsize=7, color="0.35")
+                shown.add(d)
+            ax.plot(b.omega * scale, b.amplitude, "--", color=col, lw=1.4,
+                    label=f"{b.mode.index + 1}: {b.mode.motion} ({b.mode.name}) backbone")
+            pk = rec.get("predicted_peak") or {}
+            if pk:
+                ax.plot(pk["omega"] * scale, pk["amplitude"], "o", mfc="none", mec=col, ms=7,
+                        label=f"predicted peak {d}: {pk['amplitude']:.4g} {u}")
+            fr = rec.get("frf_peak") or {}
+            if fr:
+                ax.plot(fr["omega"] * scale, fr["value"], "x", color=col, ms=7)
+        lo, hi = np.min(table[xk]), np.max(table[xk])
+        ax.set_xlim(lo, hi)
+        ax.set_ylabel(f"amplitude of the modal DOF [{u}]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[-1, 0].set_xlabel("drum speed [rpm]" if drum else "frequency [rad/s]")
+    fig.suptitle((title + "\n" if title else "") + "FRF (grey), backbones (dashed), predicted (o) and FRF (x) peaks",
+                 fontsize=9)
+    fig.tight_layout()
+    return fig

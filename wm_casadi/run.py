@@ -152,7 +152,18 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     if stab is not None:
         summary["bifurcations"] = [b.to_dict() for b in stab.bifurcations]
         summary["stability"] = stab.summary()
-    return RunResult(config, fr, table, summary, bool(fr.success))
+    extra = {}
+    if config.output.backbone or config.output.damping_amplitude:
+        # nonlinear modes (issue 15): backbones with peak predictions, damping at an amplitude
+        from .modes import response_modes
+
+        nmr = response_modes(config, model, table, fr.p)
+        extra["modes"] = nmr["modes"]
+        for k in ("nonlinear_modes", "modal_damping"):
+            if k in nmr:
+                summary[k] = nmr[k]
+        summary["solver"]["modes_time_s"] = nmr["time_s"]
+    return RunResult(config, fr, table, summary, bool(fr.success), extra)
 
 
 def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
@@ -162,10 +173,11 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
     m = result.response.hb.model
     paths = [write_csv(out / "frf.csv", result.table)]
     do_plots = result.config.output.plots if plots is None else plots
+    cfg = result.config
+    title = ""
     if do_plots and len(result.response):
         from .plotting import save_response_plots
 
-        cfg = result.config
         title = (f"{cfg.kind} {cfg.options.get('damper', '')} "
                  f"(H = {cfg.hb.harmonics}, N = {result.response.hb.N}, {cfg.hb.quadrature}"
                  + (f", gravity {'on' if cfg.options.get('gravity', True) else 'off'}" if m.n_force else "") + ")")
@@ -177,5 +189,17 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
                                      bifurcations=(result.summary.get("bifurcations", ()) if m.n_hyst == 0 else
                                                    [b for b in result.summary.get("bifurcations", ())
                                                     if b.get("kind") == "fold"]))
+    nm = result.extra.get("modes")
+    if nm is not None:
+        paths.append(write_csv(out / "backbone.csv", nm.table()))
+        if do_plots and len(result.response):
+            import matplotlib.pyplot as plt
+
+            from .io import save_figure
+            from .modes import plot_backbones
+
+            fig = plot_backbones(result.table, nm, result.summary.get("nonlinear_modes", []), title)
+            paths.append(save_figure(fig, out / "backbone.png"))
+            plt.close(fig)
     paths.append(write_json(out / "summary.json", result.summary))
     return paths

@@ -293,3 +293,64 @@ def test_peak_prediction_friction_drum_documented_difference():
         res[b.mode.motion] = (pk["amplitude"] / tb[f"amp_{d}"][i] - 1.0, pk["omega"] / tb["omega"][i] - 1.0)
     assert -0.15 < res["bounce"][0] < -0.07 and abs(res["bounce"][1]) < 0.08
     assert 0.35 < res["lateral"][0] < 0.55 and abs(res["lateral"][1]) < 0.08
+
+
+# ------------------------------------------------------------------------------------ integration
+def test_run_backbone_overlay_and_damping_quantity(tmp_path):
+    from wm_casadi.io import read_csv
+    from wm_casadi.run import run, write_run
+
+    cfg = load_config("configs/2d_linear_viscous.toml",
+                      ["model.gravity=false", "params.theta_k=40.0", "params.theta_c=50.0",
+                       "continuation.omega_min=4.0", "continuation.omega_max=16.0", "output.backbone=true",
+                       "output.damping_amplitude=0.01", 'output.damping_mode="lateral"'])
+    r = run(cfg, progress=False, stability=False)
+    s = r.summary
+    assert [m["motion"] for m in s["nonlinear_modes"]] == ["bounce", "lateral"]
+    for m in s["nonlinear_modes"]:
+        assert m["predicted_peak"]["within_range"]
+        assert abs(m["difference"]["amplitude_rel"]) < 2e-3
+    md = s["modal_damping"]
+    # linear model: the damping ratio at any amplitude is the linear one
+    lat = next(b for b in r.extra["modes"].backbones if b.mode.motion == "lateral")
+    assert md["motion"] == "lateral" and md["success"] and abs(md["damping_ratio"] - lat.mode.D) < 1e-9
+    paths = {p.name for p in write_run(r, tmp_path)}
+    assert {"backbone.csv", "backbone.png", "frf.csv", "summary.json"} <= paths
+    t = read_csv(tmp_path / "backbone.csv")
+    assert set(t["motion"]) == {"bounce", "lateral"} and np.all(np.isfinite(t["damping_ratio"]))
+
+
+def test_sweep_case_reports_damping_ratio():
+    from wm_casadi.sweep import harmonic_balance_for, run_case
+
+    cfg = load_config("configs/2d_friction.toml",
+                      ["hb.harmonics=1", "hb.points=32", "continuation.omega_min=8.0", "continuation.omega_max=10.0",
+                       "output.damping_amplitude=0.02", 'output.damping_mode="bounce"'])
+    _, model = cfg.build()
+    hb, _ = harmonic_balance_for(cfg, model)
+    rows = {}
+    for mu in (20.0, 100.0):
+        rows[mu] = run_case(cfg, hb, model.with_params(muN=mu))
+    # muN = 100 N: the dampers stick at 20 mm (kd * 0.02 sin 45 = 57 N < muN): no damping
+    assert abs(rows[100.0]["damping_ratio"]) < 1e-9
+    # muN = 20 N: they slip; equal to the modes command's value
+    nm = nonlinear_modes(model, cfg.hb, ["bounce"], ModeSettings(amplitude_min=2e-4, amplitude_max=0.021),
+                         p=model.with_params(muN=20.0))
+    assert rows[20.0]["damping_ratio"] > 0.05
+    assert abs(rows[20.0]["damping_ratio"] - nm.backbones[0].damping_at(0.02)) < 2e-3
+
+
+def test_cli_modes(tmp_path):
+    from wm_casadi.cli import main
+    from wm_casadi.io import read_csv
+
+    out = tmp_path / "m"
+    assert main(["modes", "configs/2d_friction.toml", "--mode", "bounce", "--mode", "1",
+                 "--amplitudes", "0.001", "0.05", "--out", str(out)]) == 0
+    t = read_csv(out / "modes.csv")
+    assert list(dict.fromkeys(t["motion"])) == ["bounce", "lateral"]
+    assert (out / "modes.png").exists() and (out / "modes.json").exists()
+    for k in ("amplitude", "omega", "rpm", "damping_ratio", "energy_per_cycle", "harmonic_1", "harmonic_3"):
+        assert k in t
+    assert main(["modes", "configs/2d_friction.toml", "--mode", "nope", "--out", str(out)]) == 2
+    assert main(["modes", "configs/2d_friction_thesis.toml", "--mode", "theta", "--out", str(out)]) == 2

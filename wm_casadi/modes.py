@@ -1052,3 +1052,24 @@ def plot_backbones(table: dict, nm: NonlinearModes, recs: list, title: str = "")
                  fontsize=9)
     fig.tight_layout()
     return fig
+
+
+#: per-process cache for sweeps: id of the forced HB -> (forced HB, unforced model, its HB)
+_EPMC_CACHE: dict = {}
+
+
+def modal_damping_case(hb: HarmonicBalance, p, output) -> dict:
+    """:func:`modal_damping` for one sweep case on a cached forced HB (its unforced HB built once per process).
+
+    ``output`` is the case's :class:`~wm_casadi.config.OutputSettings` (``damping_amplitude``,
+    ``damping_mode``, ``clearance``, ``fine_points``).
+    """
+    key = id(hb)
+    hit = _EPMC_CACHE.get(key)
+    if hit is None or hit[0] is not hb:
+        auto = autonomous_model(hb.model)
+        hit = (hb, auto, HarmonicBalance(auto, hb.settings))
+        _EPMC_CACHE[key] = hit
+    epmc = EPMC(hb.model, hb.settings, p, auto=hit[1], hb=hit[2])
+    base = ModeSettings(clearance=output.clearance, fine_points=output.fine_points)
+    return modal_damping(epmc, output.damping_amplitude, output.damping_mode, base)

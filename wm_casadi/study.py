@@ -185,7 +185,8 @@ def _case_summary(res):
     s = res["summary"]
     return {"ok": True, "success": s["success"], "message": s["message"], "peaks": s["peaks"],
             "folds": len(s["folds"]), "gaps": s.get("gaps", []), "warnings": s["warnings"],
-            "wall_time_s": s["solver"]["wall_time_s"], "points": s["solver"]["points"]}
+            "wall_time_s": s["solver"]["wall_time_s"], "points": s["solver"]["points"],
+            **({"modal_damping": s["modal_damping"]} if "modal_damping" in s else {})}
 
 
 def write_study(study: Study, out, collected: dict) -> dict:
@@ -281,6 +282,10 @@ def write_study(study: Study, out, collected: dict) -> dict:
                 if res["ok"] and metric in res["summary"]["peaks"]:
                     pk = res["summary"]["peaks"][metric]
                     ys.append(pk["value"]); rp.append(pk["rpm"])
+                elif res["ok"] and metric == "damping_ratio" and "modal_damping" in res["summary"]:
+                    # not a maximum over the branch: the modal damping at output.damping_amplitude
+                    md = res["summary"]["modal_damping"]
+                    ys.append(md["damping_ratio"]); rp.append(md["rpm"])
                 else:
                     ys.append(math.nan); rp.append(math.nan)
             grid_cols[f"{case.label} max {metric}"] = ys

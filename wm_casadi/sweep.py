@@ -447,7 +447,9 @@ def run_case(cfg, hb, p) -> dict:
     dict
         status, message, max_F_total / rpm_max_F_total (models with cabinet forces),
         max_<dof> / rpm_max_<dof> (m or rad, the largest |q| over a period including the mean),
-        folds, gaps, points, warnings.
+        folds, gaps, points, warnings; with ``output.damping_amplitude`` also damping_ratio and
+        damping_rpm (the modal damping ratio of ``output.damping_mode`` at that amplitude and
+        the modal frequency there, :func:`wm_casadi.modes.modal_damping`).
     """
     from .continuation import frequency_response
     from .postprocess import peaks, response_table
@@ -470,6 +472,14 @@ def run_case(cfg, hb, p) -> dict:
     warnings = drift_warnings(table, m.dofs, m.dof_units, cfg.output.clearance,
                               cfg.output.max_mean_angle) if m.n_force else []
     row.update(folds=len(fr.folds), gaps=len(fr.gaps), points=len(fr), warnings="; ".join(warnings))
+    if cfg.output.damping_amplitude:
+        # the damping ratio of the critical mode at the stated amplitude (nonlinear modes, issue 15)
+        from .modes import modal_damping_case
+
+        md = modal_damping_case(hb, p, cfg.output)
+        row["damping_ratio"], row["damping_rpm"] = md["damping_ratio"], md["rpm"]
+        if not md["success"]:
+            row["warnings"] = "; ".join(w for w in (row["warnings"], f"modal damping: {md['message']}") if w)
     return row
 
 
@@ -512,6 +522,8 @@ def _row_columns(sweep: Sweep) -> list:
         cols += ["max_F_total", "rpm_max_F_total"]
     for d in sweep.dofs:
         cols += [f"max_{d}", f"rpm_max_{d}"]
+    if (sweep.base_doc.get("output") or {}).get("damping_amplitude"):
+        cols += ["damping_ratio", "damping_rpm"]
     return cols + ["folds", "gaps", "points", "message", "warnings", "error", "time_s"]
 
 

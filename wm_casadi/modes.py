@@ -671,8 +671,18 @@ def backbone(epmc: EPMC, mode: LinearMode, settings: ModeSettings | None = None)
         if not r.success or r.jac is None:
             h *= 0.5
             if h < s.min_step:
-                return finish(False, f"corrector failed at amplitude {a_new:.6g} with a step below "
-                                     f"min_step = {s.min_step:g} ({r.message})")
+                why = f"corrector failed at amplitude {a_new:.6g} with a step below min_step = {s.min_step:g}"
+                if len(pts) >= 6:
+                    # d omega / d log(a) blowing up means the backbone turns back in amplitude there
+                    # (a fold of the nonlinear mode, e.g. a mean shift or a modal interaction); the
+                    # natural-parameter continuation in amplitude does not follow it
+                    Yp = np.array(pts)
+                    slope = np.abs(np.diff(Yp[:, n]) / np.diff(np.log(amps))) * sol.w_ref
+                    ref = float(np.median(slope[:-3]))
+                    if slope[-1] > 10.0 * max(ref, 1e-12):
+                        why += (f"; the backbone turns back in amplitude here (|d omega/d log a| = "
+                                f"{slope[-1]:.3g} rad/s, median before {ref:.3g}): a fold of the mode, not followed")
+                return finish(False, f"{why} ({r.message})")
             continue
         # resolution: a step that changes D or omega by more than twice the limit is redone shorter
         change = max(abs(r.x[-1] - y[-1]) / s.max_damping_step,

@@ -208,7 +208,7 @@ def test_linear_2d_nonclassical_damping():
 def test_friction_2d_small_amplitude_is_the_stuck_linear_mode():
     cfg = load_config("configs/2d_friction.toml")
     _, model = cfg.build()
-    nm = nonlinear_modes(model, cfg.hb, settings=ModeSettings(amplitude_max=0.06, points=30))
+    nm = nonlinear_modes(model, cfg.hb, settings=ModeSettings(amplitude_min=1e-5, amplitude_max=0.06, points=30))
     rep = eom_report(model)
     w_stuck = [r["omega_rad_s"] for r in rep["modes"]["jenkins_stuck"]["modes"]]
     assert [b.mode.motion for b in nm.backbones] == ["lateral", "bounce", "rocking"]

@@ -94,7 +94,7 @@ class ModeSettings:
     points: int = 40
     max_points: int = 2000
     tol: float = 1e-10
-    max_iters: int = 20
+    max_iters: int = 12
     min_step: float = 1e-4
     clearance: float = 0.06
     fine_points: int = 512
@@ -408,6 +408,8 @@ class Backbone:
         Seconds spent.
     evaluations : int
         HB residual-and-Jacobian evaluations.
+    dof_amplitudes : np.ndarray
+        max|q - mean| of every DOF at every point (points x DOFs), m or rad.
     """
 
     mode: LinearMode
@@ -423,6 +425,7 @@ class Backbone:
     message: str
     wall_time: float = 0.0
     evaluations: int = 0
+    dof_amplitudes: np.ndarray | None = None
 
     @property
     def rpm(self) -> np.ndarray:
@@ -504,7 +507,7 @@ class NonlinearModes:
                 cols["damping_ratio"].append(b.damping[i])
                 cols["energy_per_cycle"].append(b.energy[i])
                 Xm = hb.coefficient_matrix(b.x[i])
-                amps = _dof_amplitudes(self.epmc, b.x[i], b.omega[i], self.settings.fine_points)
+                amps = b.dof_amplitudes[i]
                 for j, d in enumerate(dofs):
                     cols[f"mean_{d}"].append(Xm[j, 0])
                     cols[f"amp_{d}"].append(amps[j])
@@ -543,11 +546,22 @@ class NonlinearModes:
 
 
 def _dof_amplitudes(epmc: EPMC, x, omega, n_fine) -> np.ndarray:
+    """max|q_j - mean_j| of every DOF (m or rad) at one point (``x`` 1-D) or many (``x`` rows, ``omega`` array).
+
+    The signals come from the HB's fine-grid sampler, mapped over the points in one call.
+    """
     from .postprocess import amplitude
 
-    sig = epmc.hb.sample(x, omega, epmc.p, n_fine)
-    X0 = epmc.hb.coefficient_matrix(np.asarray(x, float))[:, 0]
-    return np.array([float(amplitude(sig["q"][j][None, :], np.array([X0[j]]))[0]) for j in range(len(X0))])
+    x = np.atleast_2d(np.asarray(x, float))
+    om = np.atleast_1d(np.asarray(omega, float))
+    npt = len(om)
+    if npt == 0:
+        return np.zeros((0, epmc.hb.n_dof))
+    f = epmc.hb.sampler(n_fine)
+    q = np.asarray(f.map(npt)(x.T, om[None, :], epmc.p)[0]).reshape(epmc.hb.n_dof, npt, n_fine)
+    X0 = np.array([epmc.hb.coefficient_matrix(x[i])[:, 0] for i in range(npt)])      # (npt, n_dof)
+    A = np.stack([amplitude(q[j], X0[:, j]) for j in range(epmc.hb.n_dof)], axis=1)  # (npt, n_dof)
+    return A[0] if np.ndim(omega) == 0 else A
 
 
 def default_amplitudes(epmc: EPMC, mode: LinearMode, settings: ModeSettings):
@@ -641,10 +655,11 @@ def backbone(epmc: EPMC, mode: LinearMode, settings: ModeSettings | None = None)
         x = Y[:, :n]
         om = Y[:, n] * sol.w_ref
         D = Y[:, n + 1]
-        amp = np.array([_dof_amplitudes(epmc, x[i], om[i], s.fine_points)[mode.modal_dof] for i in range(len(Y))])
+        dof_amp = _dof_amplitudes(epmc, x, om, s.fine_points)
+        amp = dof_amp[:, mode.modal_dof] if len(Y) else np.zeros(0)
         E = np.array([epmc.energy_per_cycle(x[i], om[i], D[i]) for i in range(len(Y))])
         return Backbone(mode, amp, np.array(amps), om, D, E, x, np.array(res), np.array(its, int), ok, msg,
-                        time.perf_counter() - t0, sol.evals)
+                        time.perf_counter() - t0, sol.evals, dof_amp)
 
     la, l_end = math.log(amin), math.log(amax)
     h_max = (l_end - la) / s.points
@@ -735,7 +750,7 @@ def damping_peak(epmc: EPMC, bb: Backbone, settings: ModeSettings | None = None,
         return {}
     y = best["y"]
     om = y[-2] * sol.w_ref
-    amp = _dof_amplitudes(epmc, y[:-2], om, s.fine_points)[bb.mode.modal_dof]
+    amp = _dof_amplitudes(epmc, y[:-2], float(om), s.fine_points)[bb.mode.modal_dof]
     return {"amplitude_h1": math.exp(best["l"]), "amplitude": float(amp), "omega": float(om),
             "damping_ratio": float(y[-1])}
 

@@ -354,3 +354,29 @@ def test_cli_modes(tmp_path):
         assert k in t
     assert main(["modes", "configs/2d_friction.toml", "--mode", "nope", "--out", str(out)]) == 2
     assert main(["modes", "configs/2d_friction_thesis.toml", "--mode", "theta", "--out", str(out)]) == 2
+
+
+def test_study_grid_metric_damping_ratio(tmp_path):
+    from wm_casadi.study import load_study, run_study, write_study
+
+    from pathlib import Path
+
+    cfg = Path("configs/2d_friction.toml").resolve()
+    f = tmp_path / "s.toml"
+    f.write_text(f'''[study]
+title = "bounce damping at 20 mm"
+base = "{cfg}"
+stability = false
+set = ["hb.harmonics=1", "hb.points=32", "continuation.omega_min=8.0", "continuation.omega_max=10.0",
+       "output.damping_amplitude=0.02", 'output.damping_mode="bounce"']
+
+[grid]
+param = "params.muN"
+values = [20.0, 100.0]
+metric = "damping_ratio"
+''')
+    st = load_study(f)
+    summary = write_study(st, tmp_path / "out", run_study(st, workers=1, progress=False))
+    col = summary["grid"]["table"]["base damping_ratio"]
+    assert col[0] > 0.05 and abs(col[1]) < 1e-9
+    assert all(c["modal_damping"]["motion"] == "bounce" for c in summary["cases"])

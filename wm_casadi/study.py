@@ -288,13 +288,15 @@ def write_study(study: Study, out, collected: dict) -> dict:
                     ys.append(md["damping_ratio"]); rp.append(md["rpm"])
                 else:
                     ys.append(math.nan); rp.append(math.nan)
-            grid_cols[f"{case.label} max {metric}"] = ys
+            # the modal damping is a value at a stated amplitude, not a maximum over the branch
+            grid_cols[f"{case.label} {'' if metric == 'damping_ratio' else 'max '}{metric}"] = ys
             grid_cols[f"{case.label} rpm"] = rp
             ax.plot(vals, ys, "o" + case.style, label=case.label, ms=3)
         write_csv(out / "grid.csv", grid_cols)
         summary["grid"] = {"param": study.grid["param"], "metric": metric, "table": grid_cols}
         ax.set_xlabel(study.grid.get("label", study.grid["param"]))
-        ax.set_ylabel(f"max {_label(metric)}")
+        ax.set_ylabel("modal damping ratio at output.damping_amplitude" if metric == "damping_ratio"
+                      else f"max {_label(metric)}")
         if study.grid.get("log"):
             ax.set_xscale("log")
         ax.grid(alpha=0.3)

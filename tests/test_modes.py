@@ -380,3 +380,19 @@ metric = "damping_ratio"
     col = summary["grid"]["table"]["base damping_ratio"]
     assert col[0] > 0.05 and abs(col[1]) < 1e-9
     assert all(c["modal_damping"]["motion"] == "bounce" for c in summary["cases"])
+
+
+def test_backbone_followed_past_a_fold_in_amplitude():
+    # the 2D rocking mode turns back in amplitude near 0.295 rad (its mean bounce offset grows)
+    cfg = load_config("configs/2d_friction.toml")
+    _, model = cfg.build()
+    nm = nonlinear_modes(model, cfg.hb, ["rocking"], ModeSettings(amplitude_min=0.05, amplitude_max=0.6, points=20))
+    b = nm.backbones[0]
+    k = int(np.argmax(b.amplitude_h1))
+    assert 0.28 < b.amplitude_h1[k] < 0.31 and k < len(b) - 3
+    assert "fold" in b.message
+    # past the fold: smaller amplitude, lower frequency, larger mean offset; still EPMC solutions
+    assert b.amplitude_h1[-1] < b.amplitude_h1[k] and b.omega[-1] < b.omega[k] - 0.3
+    assert np.max(b.residual) < 1e-6
+    # the single-valued part is what damping_at interpolates
+    assert math.isnan(b.damping_at(0.35)) and abs(b.omega_at(0.1) - np.interp(0.1, b.amplitude[:k], b.omega[:k])) < 1e-3

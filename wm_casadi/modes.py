@@ -434,21 +434,29 @@ class Backbone:
     def __len__(self):
         return len(self.omega)
 
+    def _leading(self):
+        """Points up to the first turning point in amplitude (the backbone is single-valued there)."""
+        a = self.amplitude_h1
+        back = np.nonzero(np.diff(a) <= 0)[0]
+        k = int(back[0]) + 1 if len(back) else len(a)
+        am = self.amplitude[:k]
+        order = np.argsort(am)
+        return am[order], order
+
     def damping_at(self, amplitude: float) -> float:
-        """D interpolated (linearly in log amplitude) at a max|q - mean| amplitude; NaN outside the range."""
-        a = self.amplitude
-        if not len(a) or amplitude < a.min() or amplitude > a.max():
+        """D interpolated (linearly in log amplitude) at a max|q - mean| amplitude, on the backbone up to its
+        first turning point in amplitude; NaN outside that range."""
+        a, order = self._leading()
+        if not len(a) or amplitude < a[0] or amplitude > a[-1]:
             return float("nan")
-        order = np.argsort(a)
-        return float(np.interp(math.log(amplitude), np.log(a[order]), self.damping[order]))
+        return float(np.interp(math.log(amplitude), np.log(a), self.damping[order]))
 
     def omega_at(self, amplitude: float) -> float:
-        """omega (rad/s) interpolated at a max|q - mean| amplitude; NaN outside the range."""
-        a = self.amplitude
-        if not len(a) or amplitude < a.min() or amplitude > a.max():
+        """omega (rad/s) interpolated like :meth:`damping_at`; NaN outside the range."""
+        a, order = self._leading()
+        if not len(a) or amplitude < a[0] or amplitude > a[-1]:
             return float("nan")
-        order = np.argsort(a)
-        return float(np.interp(math.log(amplitude), np.log(a[order]), self.omega[order]))
+        return float(np.interp(math.log(amplitude), np.log(a), self.omega[order]))
 
 
 @dataclass
@@ -685,6 +693,9 @@ def backbone(epmc: EPMC, mode: LinearMode, settings: ModeSettings | None = None)
         r = sol.solve(yp, a_new)
         if not r.success or r.jac is None:
             h *= 0.5
+            if h < 16 * s.min_step and _turning(pts, amps, n, sol.w_ref) and len(pts) < s.max_points:
+                # the backbone turns back in amplitude: follow it by pseudo-arc-length in (y, log a)
+                return _past_fold(epmc, mode, s, sol, pts, amps, res, its, y, J, la, l_end, h_max, finish)
             if h < s.min_step:
                 why = f"corrector failed at amplitude {a_new:.6g} with a step below min_step = {s.min_step:g}"
                 if len(pts) >= 6:
@@ -710,6 +721,104 @@ def backbone(epmc: EPMC, mode: LinearMode, settings: ModeSettings | None = None)
         grow = 1.5 if r.iterations <= 3 else (1.0 if r.iterations <= 6 else 0.5)
         h = min(h_max, h * min(grow, max(0.5, 1.0 / max(change, 1e-12))))
     return finish(True, f"reached amplitude {amax:g}")
+
+
+def _turning(pts, amps, n, w_ref) -> bool:
+    """Whether |d omega / d log a| of the last step is 10x its median before: the backbone is folding."""
+    if len(pts) < 6:
+        return False
+    Yp = np.array(pts)
+    slope = np.abs(np.diff(Yp[:, n]) / np.diff(np.log(amps))) * w_ref
+    return bool(slope[-1] > 10.0 * max(float(np.median(slope[:-3])), 1e-12))
+
+
+def _past_fold(epmc, mode, s, sol, pts, amps, res, its, y, J, la, l_end, h_max, finish):
+    """Pseudo-arc-length continuation of a backbone in z = (X, omega, D, log a) from a fold in amplitude.
+
+    Coordinates are scaled per step (the coefficients by the current amplitude, D by 0.1)
+    so the arc length measures relative changes like the log-amplitude steps before; the
+    tangent is the continuation's bordered null vector (``continuation.bordered_tangent``).
+    Stops at ``amplitude_max`` (landed on by a fixed-amplitude solve), when the backbone
+    returns below its start amplitude, or when the step falls below ``min_step``.
+    """
+    from .continuation import bordered_tangent
+
+    n = sol.n
+    la0 = math.log(amps[0])
+    n_folds = 0
+
+    def Gz(z):
+        a = math.exp(z[-1])
+        G, Jy = sol.G(z[:-1], a)
+        col = np.zeros(n + 2)
+        col[-1] = -a / sol.xs
+        return G, np.hstack([Jy, col[:, None]])
+
+    z = np.append(y, la)
+    b = np.zeros(n + 2)
+    b[-1] = amps[-1] / sol.xs
+    dy = np.linalg.lstsq(J, b, rcond=None)[0]
+
+    def scales(zk):
+        return np.concatenate([np.full(n, math.exp(zk[-1]) / sol.xs), [1.0, 0.1, 1.0]])
+
+    sc = scales(z)
+    t = np.append(dy, 1.0) / sc
+    t /= np.linalg.norm(t)
+    _, Jz = Gz(z)
+    t = bordered_tangent(Jz * sc[None, :], t)
+    if t[-1] < 0:
+        t = -t
+    ds = h_max / 4.0
+    while True:
+        if len(pts) >= s.max_points:
+            return finish(False, f"stopped after max_points = {s.max_points} at amplitude {math.exp(z[-1]):.4g} "
+                                 f"past {n_folds} fold(s) in amplitude")
+        uk, tk = z / sc, t
+
+        def H(u, uk=uk, tk=tk, sc=sc):
+            G, Jzz = Gz(u * sc)
+            return np.append(G, tk @ (u - uk) - ds), np.vstack([Jzz * sc[None, :], tk[None, :]])
+
+        tol = s.tol * max(math.exp(z[-1]) / sol.xs, 1e-300)
+        r = newton(H, uk + ds * tk, tol=tol, max_iters=s.max_iters, max_step=2.0 * ds)
+        zn = r.x * sc if r.success else None
+        ok = r.success and r.jac is not None
+        if ok:
+            change = max(abs(zn[-2] - z[-2]) / s.max_damping_step,
+                         abs(zn[-3] - z[-3]) / max(abs(z[-3]), 1e-300) / s.max_frequency_step)
+            if change > 2.0 and ds > 4 * s.min_step:
+                ok = False
+        if not ok:
+            ds *= 0.5
+            if ds < s.min_step:
+                return finish(False, f"arc-length corrector failed at amplitude {math.exp(z[-1]):.6g} past "
+                                     f"{n_folds} fold(s) in amplitude ({r.message})")
+            continue
+        if zn[-1] >= l_end:
+            # land on amplitude_max between the last two points
+            f = (l_end - z[-1]) / (zn[-1] - z[-1])
+            rl = sol.solve(z[:-1] + f * (zn[:-1] - z[:-1]), math.exp(l_end))
+            if rl.success:
+                pts.append(rl.x); amps.append(math.exp(l_end)); res.append(rl.residual); its.append(rl.iterations)
+                return finish(True, f"reached amplitude {math.exp(l_end):g} past {n_folds} fold(s) in amplitude")
+            ds *= 0.5
+            continue
+        tn = bordered_tangent(r.jac[:n + 2], tk)      # the corrector's Jacobian at the new point (scaled)
+        if np.sign(tn[-1]) != np.sign(tk[-1]):
+            n_folds += 1
+        z = zn
+        pts.append(z[:-1].copy()); amps.append(math.exp(z[-1])); res.append(r.residual); its.append(r.iterations)
+        if z[-1] < la0:
+            return finish(False, f"the backbone returned below the start amplitude after {n_folds} fold(s) "
+                                 "in amplitude")
+        # re-scale the coordinates to the new amplitude; the tangent follows
+        sc_new = scales(z)
+        t = tn * sc / sc_new
+        t /= np.linalg.norm(t)
+        sc = sc_new
+        grow = 1.5 if r.iterations <= 3 else (1.0 if r.iterations <= 6 else 0.5)
+        ds = min(h_max, ds * grow)
 
 
 def damping_peak(epmc: EPMC, bb: Backbone, settings: ModeSettings | None = None, xtol: float = 1e-10) -> dict:

@@ -15,8 +15,9 @@ the unbalance removed, plus the EPMC term) are solved for the Fourier coefficien
   modal amplitude ``a``;
 * phase condition: the sine coefficient of the first harmonic of the modal DOF is zero.
 
-``a`` is continued from a small amplitude, where the start is the linear mode, up to
-the requested amplitude. ``D`` is the damping ratio a linear viscous mode with the
+``a`` is continued in log a from a small amplitude, where the start is the linear
+mode, up to the requested amplitude; where the backbone turns back in amplitude it is
+followed by pseudo-arc-length past the fold. ``D`` is the damping ratio a linear viscous mode with the
 same energy dissipated per cycle would have: the energy the EPMC term feeds in per
 cycle, ``E = 2 D omega^2 int_0^{2 pi} q'^T M q' dtau``, is the energy the suspension
 dissipates. ``M`` is the constant mass matrix at the static equilibrium.
@@ -36,7 +37,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -880,19 +881,18 @@ def forcing_harmonic(epmc: EPMC, omegas) -> np.ndarray:
     n, nh = m.n_dof, m.n_hyst
     if "_forcing_fn" not in epmc.__dict__:
         args = [m.q, m.qd, m.qdd, m.tau, m.omega, m.p, m.fh]
-        f_ex = m.residual - ca.substitute(a.residual, ca.vertcat(*[v for v in (a.q, a.qd, a.qdd, a.tau, a.p, a.fh)]),
+        # a prebuilt unforced model may carry its own symbols: express it in the model's
+        f_ex = m.residual - ca.substitute(a.residual, ca.vertcat(a.q, a.qd, a.qdd, a.tau, a.p, a.fh),
                                           ca.vertcat(m.q, m.qd, m.qdd, m.tau, m.p, m.fh))
         epmc._forcing_fn = ca.Function("forcing", args, [f_ex])
     f = epmc._forcing_fn
     tau = 2 * np.pi * np.arange(64) / 64
-    z = np.zeros(n)
     fmap = f.map(len(tau))
     out = []
     for om in np.atleast_1d(np.asarray(omegas, float)):
         F = np.asarray(fmap(np.tile(epmc.equilibrium.q[:, None], len(tau)), np.zeros((n, len(tau))),
                             np.zeros((n, len(tau))), tau[None, :], om, epmc.p, np.zeros((nh, len(tau)))))
-        out.append((F @ np.cos(tau) - 1j * (F @ np.sin(tau))) / 32.0)
-    del z
+        out.append((F @ np.cos(tau) - 1j * (F @ np.sin(tau))) / 32.0)   # (1/pi) * (2 pi / 64) = 1/32
     return np.array(out)
 
 

@@ -354,6 +354,11 @@ def test_cli_modes(tmp_path):
         assert k in t
     assert main(["modes", "configs/2d_friction.toml", "--mode", "nope", "--out", str(out)]) == 2
     assert main(["modes", "configs/2d_friction_thesis.toml", "--mode", "theta", "--out", str(out)]) == 2
+    # a bad damping mode in a run fails before the continuation and writes nothing
+    bad = tmp_path / "bad"
+    assert main(["run", "configs/2d_friction.toml", "--set", "output.damping_amplitude=0.02",
+                 "--set", "output.damping_mode=nope", "--out", str(bad)]) == 2
+    assert not bad.exists()
 
 
 def test_study_grid_metric_damping_ratio(tmp_path):

@@ -342,7 +342,7 @@ def linear_mode_list(epmc: EPMC) -> list:
     return out
 
 
-def select_modes(mlist: list, selectors=None) -> list:
+def select_modes(mlist: list, selectors=None, where: str = "--mode") -> list:
     """Modes picked by 1-based index, eom name or motion name (all stiff modes if none given).
 
     Raises
@@ -359,7 +359,7 @@ def select_modes(mlist: list, selectors=None) -> list:
         if s.isdigit():
             k = int(s)
             if not 1 <= k <= len(mlist):
-                raise ConfigError(f"--mode {s}: must be 1..{len(mlist)}")
+                raise ConfigError(f"{where} {s}: must be 1..{len(mlist)}")
             hit = mlist[k - 1]
         else:
             for m in mlist:
@@ -368,9 +368,9 @@ def select_modes(mlist: list, selectors=None) -> list:
                     break
         if hit is None:
             names = ", ".join(f"{m.index + 1} = {m.motion} ({m.name})" for m in mlist)
-            raise ConfigError(f"--mode {s!r}: no such mode; modes: {names}")
+            raise ConfigError(f"{where} {s!r}: no such mode; modes: {names}")
         if hit.status != "stiff":
-            raise ConfigError(f"--mode {s!r}: mode {hit.index + 1} ({hit.name}) has {hit.status} stiffness "
+            raise ConfigError(f"{where} {s!r}: mode {hit.index + 1} ({hit.name}) has {hit.status} stiffness "
                               "(a mechanism): it has no vibration mode")
         if hit not in out:
             out.append(hit)
@@ -1012,7 +1012,10 @@ def plot_modes(nm: NonlinearModes, title: str = ""):
         ls = "--" if units[j] == "rad" else "-"
         lab = f"{b.mode.index + 1}: {b.mode.motion} ({b.mode.name}; {dofs[j]} [{units[j]}])"
         axes[0].plot(b.amplitude, b.rpm if drum else b.omega, ls, color=col, label=lab)
-        axes[1].plot(b.amplitude, b.damping, ls, color=col, label=lab)
+        # D of a mode whose dampers stick is zero to round-off: draw it as zero, not as 1e-16 noise
+        axes[1].plot(b.amplitude, np.where(np.abs(b.damping) < 1e-12, 0.0, b.damping), ls, color=col, label=lab)
+    lo, hi = axes[1].get_ylim()
+    axes[1].set_ylim(min(lo, -0.002), max(hi, 0.02))
     axes[0].set_ylabel("modal frequency [rpm]" if drum else "modal frequency [rad/s]")
     axes[1].set_ylabel("modal damping ratio D [-]")
     axes[1].set_xlabel("modal amplitude max|q - mean| of the modal DOF [m, dashed: rad]")
@@ -1049,6 +1052,24 @@ def write_modes(nm: NonlinearModes, out_dir, plots: bool = True, title: str = ""
 
 
 # ----------------------------------------------------------------------------- run integration
+def check_mode_selector(model: SymbolicModel, selector: str, p=None) -> None:
+    """Raise :class:`ConfigError` before any computation if ``selector`` names no stiff mode of ``model``.
+
+    Uses the linearisation only (no HB build): the same modes, names and statuses as
+    :func:`linear_mode_list`.
+    """
+    auto = autonomous_model(model)
+    pv = np.asarray(model.param_values if p is None else p, float)
+    lin = linearize(auto, q0=static_equilibrium(auto, pv).q, p=pv)
+    motions = dof_motions(auto)
+    md = linear_modes(lin.M, lin.K_stuck, auto.dofs, motions=motions)
+    alias = motions or (MOTIONS_2D if set(auto.dofs) <= set(MOTIONS_2D) else {})
+    mlist = [LinearMode(i, md.names[i], alias.get(auto.dofs[j], auto.dofs[j]), j, float(md.omega[i]), 0.0, 0.0,
+                        np.zeros(auto.n_dof, complex), md.status[i])
+             for i, j in ((i, int(np.argmax(md.energy_share[:, i]))) for i in range(len(md.eigenvalues)))]
+    select_modes(mlist, [selector] if selector else None, where="output.damping_mode =")
+
+
 def modal_damping(epmc: EPMC, amplitude: float, selector: str = "", settings: ModeSettings | None = None,
                   mlist: list | None = None) -> dict:
     """Damping ratio of one mode at a stated modal amplitude (the design quantity of issue 15).
@@ -1071,7 +1092,7 @@ def modal_damping(epmc: EPMC, amplitude: float, selector: str = "", settings: Mo
         not reach the amplitude.
     """
     mlist = mlist if mlist is not None else linear_mode_list(epmc)
-    md = select_modes(mlist, [selector] if selector else None)[0]
+    md = select_modes(mlist, [selector] if selector else None, where="output.damping_mode =")[0]
     s = dataclasses.replace(settings or ModeSettings(), amplitude_min=1e-2 * amplitude, amplitude_max=1.05 * amplitude)
     bb = backbone(epmc, md, s)
     D, om = bb.damping_at(amplitude), bb.omega_at(amplitude)

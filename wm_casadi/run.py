@@ -77,6 +77,10 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     """
     t0 = time.perf_counter()
     definition, model = config.build()
+    if config.output.damping_amplitude:
+        from .modes import check_mode_selector
+
+        check_mode_selector(model, config.output.damping_mode)  # a bad mode name fails before the run
     hb = HarmonicBalance(model, config.hb)
     t_build = time.perf_counter() - t0
     c = config.continuation

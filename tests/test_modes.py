@@ -23,7 +23,7 @@ def test_duffing_backbone_h1_closed_form():
     m, c, k, k3 = 2.0, 0.1, 3.0, 0.7
     model = _oscillator(m=m, c=c, k=k, k3=k3, F=1.0)
     nm = nonlinear_modes(model, HBSettings(harmonics=1, points=16),
-                         settings=ModeSettings(amplitude_min=0.01, amplitude_max=3.0))
+                         settings=ModeSettings(amplitude_min=0.01, amplitude_max=3.0, tol=1e-12))
     b = nm.backbones[0]
     assert b.success and len(b) > 20
     a = b.amplitude_h1

@@ -315,6 +315,10 @@ def load_sweep(path) -> Sweep:
     base_doc = apply_overrides(read_toml(base), _override_list(sw.get("set"), "sweep.set"))
     cfg = from_dict(base_doc, source=str(base))  # the base itself must be a valid run config
     _, model = cfg.build()
+    if cfg.output.damping_amplitude:
+        from .modes import check_mode_selector
+
+        check_mode_selector(model, cfg.output.damping_mode)  # a bad mode name fails before any case runs
     clearance = sw.get("clearance", cfg.output.clearance)
     if not _number(clearance) or clearance <= 0:
         raise ConfigError(f"sweep.clearance = {clearance!r}: must be a number > 0 (m)")

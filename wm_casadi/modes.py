@@ -322,23 +322,35 @@ class LinearMode:
     status: str
 
 
-def linear_mode_list(epmc: EPMC) -> list:
-    """The modes of the linearisation of ``epmc`` (stuck stiffness), in eom's order."""
-    m = epmc.auto
-    lin = epmc.lin
+def linear_mode_list(epmc: EPMC, epmc_values: bool = True) -> list:
+    """The modes of the linearisation of ``epmc`` (stuck stiffness), in eom's order.
+
+    ``epmc_values = False`` skips the linear EPMC frequencies, damping ratios and shapes
+    (names and statuses only, e.g. to validate a mode selector).
+    """
+    return _mode_list(epmc.auto, epmc.lin, epmc_values)
+
+
+def _mode_list(m: SymbolicModel, lin, epmc_values: bool = True) -> list:
     motions = dof_motions(m)
     md = linear_modes(lin.M, lin.K_stuck, m.dofs, motions=motions)
     alias = motions or (MOTIONS_2D if set(m.dofs) <= set(MOTIONS_2D) else {})
     out = []
     for i in range(len(md.eigenvalues)):
         j = int(np.argmax(md.energy_share[:, i]))
-        if md.status[i] == "stiff":
+        if md.status[i] == "stiff" and epmc_values:
             om, D, phi = linear_epmc(lin.M, lin.C, lin.K_stuck, float(md.omega[i]), md.shapes[:, i])
             phi = phi / phi[j]
         else:
             om, D, phi = 0.0, float("nan"), md.shapes[:, i].astype(complex)
         out.append(LinearMode(i, md.names[i], alias.get(m.dofs[j], m.dofs[j]), j, float(md.omega[i]),
                               float(om), float(D), phi, md.status[i]))
+    # two modes dominated by the same DOF (the gasket drum's two roll modes): number the later ones
+    seen = {}
+    for md_ in out:
+        seen[md_.motion] = seen.get(md_.motion, 0) + 1
+        if seen[md_.motion] > 1:
+            md_.motion = f"{md_.motion}-{seen[md_.motion]}"
     return out
 
 
@@ -1061,12 +1073,7 @@ def check_mode_selector(model: SymbolicModel, selector: str, p=None) -> None:
     auto = autonomous_model(model)
     pv = np.asarray(model.param_values if p is None else p, float)
     lin = linearize(auto, q0=static_equilibrium(auto, pv).q, p=pv)
-    motions = dof_motions(auto)
-    md = linear_modes(lin.M, lin.K_stuck, auto.dofs, motions=motions)
-    alias = motions or (MOTIONS_2D if set(auto.dofs) <= set(MOTIONS_2D) else {})
-    mlist = [LinearMode(i, md.names[i], alias.get(auto.dofs[j], auto.dofs[j]), j, float(md.omega[i]), 0.0, 0.0,
-                        np.zeros(auto.n_dof, complex), md.status[i])
-             for i, j in ((i, int(np.argmax(md.energy_share[:, i]))) for i in range(len(md.eigenvalues)))]
+    mlist = _mode_list(auto, lin, epmc_values=False)
     select_modes(mlist, [selector] if selector else None, where="output.damping_mode =")
 
 

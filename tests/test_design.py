@@ -368,3 +368,24 @@ def test_pareto_front_matches_closed_form_epsilon_constraint():
         assert p["max_displacement"]["x"] <= L * (1 + 1e-3)
     # the tighter clearance costs force
     assert front[1]["max_total_force_N"] > front[0]["max_total_force_N"] > 419.0
+
+
+def test_friction_ipopt_alone_reaches_the_scanned_optimum(friction_result):
+    """Issue 12 item 4: with design.polish = 0 IPOPT (reduced space) ends within 0.5 % of the best
+    verified design found independently: k and kd sit at their bounds (checked by the KKT moves
+    above), so a bounded Brent search over muN of the full-continuation objective is the reference."""
+    prob, r = friction_result
+    assert prob.settings.polish == 0 and prob.settings.formulation == "reduced"
+    last = r.solves[-1]
+    assert last["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level"), last["status"]
+    assert r.design["k"] == pytest.approx(6000.0, rel=1e-6)
+    assert r.design["kd"] == pytest.approx(200000.0, rel=1e-6)
+
+    def obj(mu):
+        return prob.verify({"k": 6000.0, "muN": float(mu), "kd": 200000.0}).max_total_force_N
+
+    ref = minimize_scalar(obj, bounds=(60.0, 110.0), method="bounded", options={"xatol": 0.05})
+    F = r.verified.max_total_force_N
+    assert F <= ref.fun * 1.005, (F, ref.fun, ref.x)
+    # the NLP's objective is the verified one at its solution
+    assert last["t"] == pytest.approx(F, rel=1e-3)

@@ -510,6 +510,21 @@ class HarmonicBalance:
         p = self.model.param_values if p is None else p
         return np.asarray(self.f_jacobian_p(x, omega, p))
 
+    def residual_vjp_p(self, x, omega, p, lam) -> np.ndarray:
+        """lam^T dR/dp (n_p,): one reverse-mode sweep of the scaled residual (adjoint sensitivities).
+
+        Costs a few residual evaluations whatever the number of parameters, unlike
+        :meth:`jacobian_p`, whose forward sweep grows with n_p.
+        """
+        if "_f_vjp_p" not in self.__dict__:
+            xs, om, ps = self._sym
+            lam_s = ca.MX.sym("lam", self.n_x)
+            f = ca.Function("hb_vjp_p", [xs, om, ps, lam_s], [ca.gradient(ca.dot(lam_s, self._R_mx), ps)])
+            if self.graph == "sx":
+                f = f.expand()
+            self._f_vjp_p = f
+        return np.asarray(self._f_vjp_p(x, omega, p, lam)).ravel()
+
     def scale(self, X_phys: np.ndarray) -> np.ndarray:
         """Scaled unknowns from physical coefficients (flattened, same layout)."""
         return np.asarray(X_phys, float) / self.x_scale

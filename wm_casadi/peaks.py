@@ -309,8 +309,7 @@ class PeakTracker:
             border = pk.t0
         A = np.vstack([J, border[None, :]])
         lam = np.linalg.solve(A.T, my)
-        Rp = self.hb.jacobian_p(x, om, p)
-        return mz.grad_p - lam[:n] @ Rp
+        return mz.grad_p - self.hb.residual_vjp_p(x, om, p, lam[:n])
 
 
 def peaks_from_branch(fr, table: dict, column: str, threshold: float, omega_end: float | None = None,

@@ -73,7 +73,7 @@ def test_console_script_exit_code(tmp_path):
     cmd = [exe] if exe else [sys.executable, "-m", "wm_casadi.cli"]
     p = subprocess.run(cmd + ["run", str(DUFFING), "--set", "params.k=-1", "--out", str(tmp_path / "x")],
                        capture_output=True, text=True)
-    assert p.returncode == 2 and "params.k" in p.stderr and "[0, inf]" in p.stderr
+    assert p.returncode == 2 and "params.k" in p.stderr and "[0, inf)" in p.stderr
     assert not (tmp_path / "x").exists()
 
 

@@ -31,7 +31,7 @@ set = ["hb.harmonics=1", "hb.points=16", "output.fine_points=64"]
 
 [grid]
 "params.F" = [0.1, 0.18]
-"params.m" = [1.0, -1.0, 2.0]
+"params.m" = [1.0, 0.5, 2.0]
 """
 
 
@@ -77,10 +77,10 @@ def reference(tmp_path_factory):
 # ---------------------------------------------------------------- validation
 @pytest.mark.parametrize("edit, key", [
     (("[sweep]", "[sweep]\ncolour = 1"), "sweep.colour"),
-    (('"params.m" = [1.0, -1.0, 2.0]', '"params.mass" = [1.0]'), "grid.params.mass"),
-    (('"params.m" = [1.0, -1.0, 2.0]', '"params.m" = []'), "grid.params.m"),
-    (('"params.m" = [1.0, -1.0, 2.0]', '"params.m" = {start = 1.0, stop = 2.0}'), "grid.params.m.num"),
-    (('"params.m" = [1.0, -1.0, 2.0]', '"physics.m" = [1.0]'), "grid.physics.m"),
+    (('"params.m" = [1.0, 0.5, 2.0]', '"params.mass" = [1.0]'), "grid.params.mass"),
+    (('"params.m" = [1.0, 0.5, 2.0]', '"params.m" = []'), "grid.params.m"),
+    (('"params.m" = [1.0, 0.5, 2.0]', '"params.m" = {start = 1.0, stop = 2.0}'), "grid.params.m.num"),
+    (('"params.m" = [1.0, 0.5, 2.0]', '"physics.m" = [1.0]'), "grid.physics.m"),
     (("[grid]", "[grid]\n[monte_carlo]\nn = 3\nseed = 1\n[monte_carlo.vary]\n\"params.m\" = "
       "{dist = \"uniform\", low = 1.0, high = 2.0}\n[grid2]"), "grid2"),
 ])
@@ -106,7 +106,7 @@ def test_bad_distributions(tmp_path, dist, key):
 
 
 def test_cli_bad_sweep_exits_2_and_writes_nothing(tmp_path, capsys):
-    p = _write(tmp_path, GRID.replace('"params.m" = [1.0, -1.0, 2.0]', '"params.m" = []'))
+    p = _write(tmp_path, GRID.replace('"params.m" = [1.0, 0.5, 2.0]', '"params.m" = []'))
     out = tmp_path / "out"
     assert main(["sweep", str(p), "--out", str(out), "--no-progress"]) == 2
     assert "grid.params.m" in capsys.readouterr().err
@@ -114,30 +114,35 @@ def test_cli_bad_sweep_exits_2_and_writes_nothing(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------- local runs
-def test_failed_cases_recorded_others_match_closed_form(reference):
+def test_cases_match_closed_form(reference):
     sw, res, t = reference
     assert res.success and len(t["case"]) == 6
     assert list(t["case"]) == list(range(6))
     for i in range(6):
         F, m = t["F"][i], t["m"][i]
-        if m < 0:
-            assert t["status"][i] == "failed" and "params.m" in t["error"][i]
-            assert math.isnan(t["max_q"][i]) and t["folds"][i] == -1
-        else:
-            assert t["status"][i] == "ok" and t["error"][i] == ""
-            # the hardening Duffing curve bends over: two folds around the peak
-            assert t["folds"][i] == 2
-            assert t["max_q"][i] == pytest.approx(duffing_peak(F, m), rel=5e-3)
-            # the peak sits at the backbone speed sqrt((k + 3/4 k3 A^2)/m)
-            A = duffing_peak(F, m)
-            w = math.sqrt((K + 0.75 * K3 * A * A) / m)
-            assert t["rpm_max_q"][i] * 2 * math.pi / 60 == pytest.approx(w, rel=1e-2)
-    assert res.counts == {"ok": 4, "not-converged": 0, "failed": 2}
+        assert t["status"][i] == "ok" and t["error"][i] == ""
+        # the hardening Duffing curve bends over: two folds around the peak
+        assert t["folds"][i] == 2
+        assert t["max_q"][i] == pytest.approx(duffing_peak(F, m), rel=5e-3)
+        # the peak sits at the backbone speed sqrt((k + 3/4 k3 A^2)/m)
+        A = duffing_peak(F, m)
+        w = math.sqrt((K + 0.75 * K3 * A * A) / m)
+        assert t["rpm_max_q"][i] * 2 * math.pi / 60 == pytest.approx(w, rel=1e-2)
+    assert res.counts == {"ok": 6, "not-converged": 0, "failed": 0}
     # the 2-parameter grid gives a heat map
     assert [f.name for f in res.figures] == ["heatmap_F_m.png"]
     # one HarmonicBalance per worker process serves all parameter values
     recs = [json.loads(s) for s in (res.table_path.parent / JOURNAL).read_text().splitlines()]
     assert len({r["case_id"] for r in recs}) == 6
+
+
+def test_out_of_range_grid_value_refused_before_running(tmp_path):
+    """A grid value outside a parameter's range is a mistake in the file, not a failed case (issue 13)."""
+    with pytest.raises(ConfigError) as exc:
+        load_sweep(_write(tmp_path, GRID.replace("[1.0, 0.5, 2.0]", "[1.0, -1.0, 2.0]")))
+    assert str(exc.value).startswith("grid case 1") and "params.m = -1" in str(exc.value)
+    assert "(0, inf)" in str(exc.value)  # the allowed range is named
+
 
 
 def test_existing_results_need_resume(reference, tmp_path):

@@ -1,8 +1,12 @@
 """Command-line interface: ``wm-casadi run | eom | ...``.
 
-Bad input (unknown keys, values out of range, missing files) prints one line
-``wm-casadi: error: <message>`` and exits with code 2 before anything is written.
-A continuation that stops early writes what it computed and exits with code 1.
+Bad input (unknown keys, values out of range, missing files, unusable output
+folders, problems too large for this machine) prints one line
+``wm-casadi: error: <message>`` and exits with code 2 before anything is computed
+or written. A continuation that stops early writes what it computed and exits
+with code 1. SIGINT exits with 130 and SIGTERM with 143, leaving the result
+folder as it was (a sweep keeps its journal and marks itself interrupted).
+A result folder is written as one set (see :class:`wm_casadi.io.ResultFolder`).
 """
 from __future__ import annotations
 
@@ -18,14 +22,50 @@ def _default_out(config_path: str, sub: str = "") -> Path:
     return Path("out") / (f"{stem}{sub}")
 
 
+def _folder(args, default: Path, command: str):
+    """The checked (not yet written) result folder of a command: ``--out`` or ``default``."""
+    from .io import ResultFolder
+
+    out = Path(args.out) if args.out else default
+    src = getattr(args, "config", None) or getattr(args, "study", None)
+    return ResultFolder(out, "--out", info={"command": command, "input": str(src),
+                                            "overrides": list(getattr(args, "set", []) or [])})
+
+
+def _number(kind, lo=None, lo_open=False, hi=None):
+    """argparse type: a finite int/float within bounds (argparse prints usage + one error line, exit 2)."""
+    import math
+
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: not {'an integer' if kind is int else 'a number'}")
+        if kind is float and not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number")
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            raise argparse.ArgumentTypeError(f"{text}: must be {'>' if lo_open else '>='} {lo:g}")
+        if hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"{text}: must be <= {hi:g}")
+        return v
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
 def cmd_run(args) -> int:
     from .config import load_config
     from .run import run, write_run
 
-    cfg = load_config(args.config, args.set)
-    result = run(cfg, progress=args.progress)
-    out = Path(args.out) if args.out else _default_out(args.config)
-    write_run(result, out, plots=False if args.no_plots else None)
+    from .resources import check_hb
+
+    cfg = load_config(args.config, args.set, check_design=True)
+    check_hb(cfg)
+    folder = _folder(args, _default_out(args.config), "run")
+    out = folder.folder
+    with folder as stage:
+        result = run(cfg, progress=args.progress)
+        write_run(result, stage, plots=False if args.no_plots else None)
     s = result.summary
     print(f"{len(result.response)} points, {len(s['folds'])} folds, "
           f"{s['solver']['wall_time_s']:.2f} s continuation -> {out}")
@@ -64,10 +104,6 @@ def cmd_verify(args) -> int:
 
     from .config import load_config
     from .continuation import RPM
-    from .hb import HarmonicBalance
-    from .continuation import frequency_response
-    from .io import write_json
-    from .verify import VerifySettings, plot_verify, verify_branch
 
     cfg = load_config(args.config, args.set)
     oms = [r / RPM for r in args.rpm]
@@ -76,27 +112,13 @@ def cmd_verify(args) -> int:
         if not c.omega_min <= om <= c.omega_max:
             raise ConfigError(f"--rpm {r:g}: outside the continuation range "
                               f"{c.omega_min * RPM:.4g}..{c.omega_max * RPM:.4g} rpm of the config")
-    if args.max_periods < 10:
-        raise ConfigError(f"--max-periods {args.max_periods}: must be >= 10")
-    _, model = cfg.build()
-    hb = HarmonicBalance(model, cfg.hb)
-    fr = frequency_response(hb, c)
-    vs = VerifySettings(max_periods=args.max_periods, from_rest=not args.no_rest)
-    res = verify_branch(fr, oms, vs)
-    out = Path(args.out) if args.out else _default_out(args.config, "_verify")
-    doc = {"config": cfg.resolved(), "success": res.success, "message": res.message,
-           "hb_continuation_time_s": res.hb_time_s, "hb_points": len(fr),
-           "hb_time_per_point_s": res.hb_time_s / max(len(fr), 1), "verify_time_s": res.verify_time_s,
-           "method": {"integrator": "scipy DOP853 with exact stick/slip events (wm_casadi.timesim)",
-                      "rtol": vs.rtol, "steady_state_tol": vs.tol,
-                      "monodromy": "shooting Newton + central finite differences over one period, "
-                                   f"eps = {vs.eps:g} of each state scale",
-                      "hill": "wm_casadi.stability (AFT Jacobian for Jenkins elements)"},
-           "points": [p.to_dict(model.dofs) for p in res.points]}
-    write_json(out / "verify.json", doc)
-    if not args.no_plots and res.points:
-        plot_verify(res, model, out / "verify.png", title=f"{Path(args.config).name}: HB (lines) vs time "
-                    "integration (o from HB, x from rest)")
+    from .resources import check_hb
+
+    check_hb(cfg)
+    folder = _folder(args, _default_out(args.config, "_verify"), "verify")
+    out = folder.folder
+    with folder as stage:
+        res, doc, model = _verify(cfg, args, oms, stage)
     print(f"verify: {len(res.points)} HB solutions at {len(oms)} speeds -> {out}")
     for p in res.points:
         st = "stable" if p.hill.stable else "unstable"
@@ -114,32 +136,87 @@ def cmd_verify(args) -> int:
     return 0
 
 
+def _verify(cfg, args, oms, out):
+    """The computation of ``verify`` writing into ``out``: (VerifyResult, verify.json document, model)."""
+    from .continuation import frequency_response
+    from .hb import HarmonicBalance
+    from .io import write_json
+    from .verify import VerifySettings, plot_verify, verify_branch
+
+    c = cfg.continuation
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    fr = frequency_response(hb, c)
+    vs = VerifySettings(max_periods=args.max_periods, from_rest=not args.no_rest)
+    res = verify_branch(fr, oms, vs)
+    doc = {"config": cfg.resolved(), "success": res.success, "message": res.message,
+           "hb_continuation_time_s": res.hb_time_s, "hb_points": len(fr),
+           "hb_time_per_point_s": res.hb_time_s / max(len(fr), 1), "verify_time_s": res.verify_time_s,
+           "method": {"integrator": "scipy DOP853 with exact stick/slip events (wm_casadi.timesim)",
+                      "rtol": vs.rtol, "steady_state_tol": vs.tol,
+                      "monodromy": "shooting Newton + central finite differences over one period, "
+                                   f"eps = {vs.eps:g} of each state scale",
+                      "hill": "wm_casadi.stability (AFT Jacobian for Jenkins elements)"},
+           "points": [p.to_dict(model.dofs) for p in res.points]}
+    write_json(out / "verify.json", doc)
+    if not args.no_plots and res.points:
+        plot_verify(res, model, out / "verify.png", title=f"{Path(args.config).name}: HB (lines) vs time "
+                    "integration (o from HB, x from rest)")
+    return res, doc, model
+
+
 def cmd_runup(args) -> int:
     from .config import load_config
-    from .continuation import RPM, frequency_response
-    from .hb import HarmonicBalance
-    from .io import write_csv, write_json
-    from .postprocess import response_table
-    from .runup import RunupSettings, plot_runup, simulate_runup
-    from .stability import branch_stability
+    from .continuation import RPM
+    from .resources import check_hb, check_runup
+    from .runup import RunupSettings
 
     cfg = load_config(args.config, args.set)
     c = cfg.continuation
     om0 = (args.from_rpm / RPM) if args.from_rpm is not None else c.omega_min
     settings = RunupSettings(om0, args.to_rpm / RPM, args.seconds, start=args.start)
+    check_runup(settings)
+    if not args.no_hb or args.start == "hb":
+        check_hb(cfg)
+    folder = _folder(args, _default_out(args.config, "_runup"), "runup")
+    out = folder.folder
+    with folder as stage:
+        res, summ, key = _runup(cfg, args, settings, stage)
+    env = res.envelope
+    print(f"runup: {len(env['t'])} revolutions in {res.time_s:.2f} s -> {out}")
+    if "runup_max" in summ:
+        print(f"  run-up max {key} = {summ['runup_max']['value']:.6g} at {summ['runup_max']['rpm']:.1f} rpm")
+    if "hb_max" in summ:
+        print(f"  HB max     {key} = {summ['hb_max']['value']:.6g} at {summ['hb_max']['rpm']:.1f} rpm")
+    if not res.success:
+        print(f"wm-casadi: runup: {res.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _runup(cfg, args, settings, out):
+    """The computation of ``runup`` writing into ``out``: (RunupResult, runup.json document, max key)."""
+    import dataclasses
+
+    from .continuation import RPM, frequency_response
+    from .hb import HarmonicBalance
+    from .io import write_csv, write_json
+    from .postprocess import response_table
+    from .runup import plot_runup, simulate_runup
+    from .stability import branch_stability
+
+    c = cfg.continuation
+    om0 = settings.omega_start
     _, model = cfg.build()
     hb = HarmonicBalance(model, cfg.hb)
     res = simulate_runup(hb, settings)
     table = None
     if not args.no_hb:
-        import dataclasses
-
         cs = dataclasses.replace(c, omega_min=min(c.omega_min, om0), omega_max=max(settings.omega_end, om0 * 1.0001))
         fr = frequency_response(hb, cs)
         table = response_table(fr, cfg.output.fine_points)
         if len(fr):
             table["stable"] = branch_stability(fr).stable
-    out = Path(args.out) if args.out else _default_out(args.config, "_runup")
     write_csv(out / "runup.csv", res.envelope)
     if table is not None:
         write_csv(out / "runup_hb.csv", table)
@@ -161,24 +238,22 @@ def cmd_runup(args) -> int:
         plot_runup(res, model, table, out / "runup.png",
                    title=f"{Path(args.config).name}: run-up {settings.omega_start * RPM:.0f} -> "
                          f"{settings.omega_end * RPM:.0f} rpm in {settings.seconds:g} s over the HB curve")
-    print(f"runup: {len(env['t'])} revolutions in {res.time_s:.2f} s -> {out}")
-    if "runup_max" in summ:
-        print(f"  run-up max {key} = {summ['runup_max']['value']:.6g} at {summ['runup_max']['rpm']:.1f} rpm")
-    if "hb_max" in summ:
-        print(f"  HB max     {key} = {summ['hb_max']['value']:.6g} at {summ['hb_max']['rpm']:.1f} rpm")
-    if not res.success:
-        print(f"wm-casadi: runup: {res.message}", file=sys.stderr)
-        return 1
-    return 0
+    return res, summ, key
 
 
 def cmd_study(args) -> int:
     from .study import load_study, run_study, write_study
 
+    from .resources import check_hb
+
     study = load_study(args.study)
-    out = Path(args.out) if args.out else Path("out") / "studies" / Path(args.study).stem
-    collected = run_study(study, workers=args.workers, progress=args.progress)
-    summary = write_study(study, out, collected)
+    for job in _study_configs(study):
+        check_hb(job)
+    folder = _folder(args, Path("out") / "studies" / Path(args.study).stem, "study")
+    out = folder.folder
+    with folder as stage:
+        collected = run_study(study, workers=args.workers, progress=args.progress)
+        summary = write_study(study, stage, collected)
     failed = [c for c in summary["cases"] if not c.get("ok") or not c.get("success")]
     for c in summary["cases"]:
         tag = c["label"] + (f" @ {c['grid_value']:g}" if "grid_value" in c else "")
@@ -196,14 +271,21 @@ def cmd_study(args) -> int:
     return 1 if failed else 0
 
 
+def _study_configs(study):
+    from .study import _config, _jobs
+
+    return [_config(study, ov) for _, ov in _jobs(study)]
+
+
 def cmd_draw(args) -> int:
     from .config import load_config
     from .draw import draw_config
 
     cfg = load_config(args.config, args.set)
-    out = Path(args.out) if args.out else _default_out(args.config)
-    d = draw_config(cfg, out / "geometry.png")
-    print(f"draw: {d.kind} geometry, {len(d.elements)} elements -> {d.path}")
+    folder = _folder(args, _default_out(args.config), "draw")
+    with folder as stage:
+        d = draw_config(cfg, stage / "geometry.png")
+    print(f"draw: {d.kind} geometry, {len(d.elements)} elements -> {folder.folder / 'geometry.png'}")
     return 0
 
 
@@ -213,16 +295,16 @@ def cmd_optimize(args) -> int:
     cfg = load_design_config(args.config, args.set)
     from .design import parse_design
 
+    from .resources import check_hb
+
     parse_design(cfg)  # validate [design] before anything is written
-    if args.starts < 1:
-        raise ConfigError(f"--starts {args.starts}: must be >= 1")
-    for v in args.pareto or ():
-        if v <= 0:
-            raise ConfigError(f"--pareto {v:g}: clearances must be > 0 m")
-    out = Path(args.out) if args.out else _default_out(args.config, "_design")
+    check_hb(cfg)
+    folder = _folder(args, _default_out(args.config, "_design"), "optimize")
+    out = folder.folder
     log = (lambda m: print(m, file=sys.stderr)) if args.verbose else None
-    doc = run_design(cfg, out, starts=args.starts, with_baseline=args.baseline,
-                     pareto_clearances=args.pareto, plots=not args.no_plots, log=log)
+    with folder as stage:
+        doc = run_design(cfg, stage, starts=args.starts, with_baseline=args.baseline,
+                         pareto_clearances=args.pareto, plots=not args.no_plots, log=log)
     d = ", ".join(f"{k} = {v:.6g}" for k, v in doc["design"].items())
     print(f"optimize: {d} -> {out}")
     print(f"  verified max F_total = {doc['max_total_force_N']:.6g} N at {doc['max_total_force_rpm']:.1f} rpm; "
@@ -292,7 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     st = sub.add_parser("study", help="run a set of configurations and draw the overlay figure")
     st.add_argument("study", help="study TOML file (studies/*.toml)")
     st.add_argument("--out", help="output folder (default out/studies/<study name>)")
-    st.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    st.add_argument("--workers", type=_number(int, 1), default=None,
+                    help="parallel processes (default: all cores)")
     gs = st.add_mutually_exclusive_group()
     gs.add_argument("--progress", dest="progress", action="store_true", default=None)
     gs.add_argument("--no-progress", dest="progress", action="store_false")
@@ -300,18 +383,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("verify", help="check HB solutions by time integration: steady state and Floquet multipliers")
     common(v)
-    v.add_argument("--rpm", type=float, nargs="+", required=True, metavar="R", help="drum speeds, rpm")
+    v.add_argument("--rpm", type=_number(float, 0, lo_open=True), nargs="+", required=True, metavar="R",
+                   help="drum speeds, rpm")
     v.add_argument("--out", help="output folder (default out/<config name>_verify)")
-    v.add_argument("--max-periods", type=int, default=3000, help="periods allowed to reach a steady state")
+    v.add_argument("--max-periods", type=_number(int, 10, hi=10_000_000), default=3000,
+                   help="periods allowed to reach a steady state (>= 10)")
     v.add_argument("--no-rest", action="store_true", help="skip the integration from rest")
     v.add_argument("--no-plots", action="store_true", help="skip the PNG plot")
     v.set_defaults(func=cmd_verify)
 
     u = sub.add_parser("runup", help="time integration of a linear spin ramp over the steady-state HB curve")
     common(u)
-    u.add_argument("--to-rpm", type=float, required=True, help="final speed, rpm")
-    u.add_argument("--seconds", type=float, required=True, help="ramp duration, s")
-    u.add_argument("--from-rpm", type=float, default=None, help="start speed, rpm (default continuation.omega_min)")
+    u.add_argument("--to-rpm", type=_number(float, 0, lo_open=True), required=True, help="final speed, rpm")
+    u.add_argument("--seconds", type=_number(float, 0, lo_open=True), required=True, help="ramp duration, s")
+    u.add_argument("--from-rpm", type=_number(float, 0, lo_open=True), default=None,
+                   help="start speed, rpm (default continuation.omega_min)")
     u.add_argument("--start", choices=("hb", "rest"), default="hb",
                    help="start on the HB steady state at the start speed (default) or from rest")
     u.add_argument("--out", help="output folder (default out/<config name>_runup)")
@@ -326,9 +412,10 @@ def build_parser() -> argparse.ArgumentParser:
     op = sub.add_parser("optimize", help="min-max transmitted-force design by IPOPT ([design] section)")
     common(op)
     op.add_argument("--out", help="output folder (default out/<config name>_design)")
-    op.add_argument("--starts", type=int, default=1, help="multi-start: number of starts (processes)")
+    op.add_argument("--starts", type=_number(int, 1, hi=1000), default=1,
+                    help="multi-start: number of starts (processes)")
     op.add_argument("--baseline", action="store_true", help="also run the differential-evolution baseline")
-    op.add_argument("--pareto", type=float, nargs="+", metavar="M",
+    op.add_argument("--pareto", type=_number(float, 0, lo_open=True), nargs="+", metavar="M",
                     help="epsilon-constraint sweep over these clearance limits, m")
     op.add_argument("--no-plots", action="store_true", help="skip PNG plots")
     op.add_argument("--verbose", action="store_true", help="progress lines on stderr")
@@ -337,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="grid or Monte-Carlo sweep of frequency responses (local pool or dask)")
     sw.add_argument("sweep", help="sweep TOML file (sweeps/*.toml)")
     sw.add_argument("--out", help="output folder (default out/sweeps/<sweep name>)")
-    sw.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    sw.add_argument("--workers", type=_number(int, 1), default=None, help="worker processes (default: all cores)")
     sw.add_argument("--backend", choices=("local", "dask"), default="local",
                     help="local process pool (default) or dask.distributed")
     sw.add_argument("--scheduler", default="local", metavar="ADDRESS|local",
@@ -354,13 +441,53 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run one command; returns the exit status (0 ok, 1 incomplete, 2 bad input, 130/143 interrupted)."""
+    import os
+    import signal
+
+    from . import interrupt
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    with interrupt.handlers():
+        try:
+            rc = args.func(args)
+            interrupt.check()  # a signal swallowed by CasADi in the last step still counts
+            return rc
+        except ConfigError as exc:
+            if interrupt.requested():
+                return _interrupted(interrupt, args)
+            print(f"wm-casadi: error: {exc}", file=sys.stderr)
+            return 2
+        except BrokenPipeError:
+            # the reader of stdout went away (``| head -1``): the results are written; no traceback,
+            # and no second error when Python flushes stdout at exit
+            try:
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, sys.stdout.fileno())
+            except OSError:  # pragma: no cover
+                pass
+            return 128 + signal.SIGPIPE
+        except BaseException:
+            # CasADi turns an exception raised by the signal handler into a SystemError or a
+            # RuntimeError; after a signal any exception is the interruption
+            if interrupt.requested():
+                return _interrupted(interrupt, args)
+            raise
+
+
+def _interrupted(interrupt, args) -> int:
+    import signal
+
+    name = signal.Signals(interrupt.requested()).name
+    where = "" if args.command == "eom" else (
+        "; the sweep folder keeps the finished cases (--resume continues)" if args.command == "sweep"
+        else "; nothing written (the result folder is as it was)")
     try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"wm-casadi: error: {exc}", file=sys.stderr)
-        return 2
+        print(f"wm-casadi: interrupted by {name}{where}", file=sys.stderr)
+    except (OSError, ValueError):  # pragma: no cover - stderr closed
+        pass
+    return interrupt.exit_code()
 
 
 if __name__ == "__main__":  # pragma: no cover

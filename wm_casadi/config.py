@@ -24,7 +24,7 @@ from .continuation import ContinuationSettings
 from .errors import ConfigError
 from .hb import HBSettings
 
-SECTIONS = ("model", "params", "hb", "continuation", "output", "design", "study")
+SECTIONS = ("model", "params", "hb", "continuation", "output", "design")
 
 
 @dataclass
@@ -198,10 +198,14 @@ def from_dict(doc: dict, source: str = "<dict>", default_omega=None, allow_secti
         if not isinstance(val, dict):
             raise ConfigError(f"{sec}: must be a table ([{sec}])")
     model = dict(doc.get("model", {}))
+    from .models import kinds, model_class
+
     if "kind" not in model:
         raise ConfigError("model.kind: missing; set e.g. kind = \"oscillator\" or \"2d\"")
     kind = model.pop("kind")
-    from .models import model_class
+    if not isinstance(kind, str):
+        raise ConfigError(f"model.kind = {kind!r}: must be a string, one of "
+                          + ", ".join(repr(k) for k in kinds()))
 
     cls = model_class(kind)
     params = dict(doc.get("params", {}))
@@ -218,16 +222,40 @@ def from_dict(doc: dict, source: str = "<dict>", default_omega=None, allow_secti
                      output=output, raw=doc, source=source)
 
 
-def read_toml(path: str | os.PathLike) -> dict:
-    """Read a TOML file; ConfigError with the path on a syntax error or a missing file."""
+#: largest input file read (a TOML config of a few kB; a bigger file is a mistake, e.g. a data file)
+MAX_INPUT_BYTES = 10 * 2**20
+
+
+def read_toml(path: str | os.PathLike, what: str = "config file") -> dict:
+    """Read a TOML file.
+
+    Raises
+    ------
+    ConfigError
+        With the path on a missing, unreadable or oversized file, a folder, bytes that
+        are not UTF-8, or a TOML syntax error.
+    """
+    if not isinstance(path, (str, os.PathLike)):
+        raise ConfigError(f"{what} = {path!r}: must be a path (a string)")
     path = Path(path)
     try:
+        if path.is_dir():
+            raise ConfigError(f"{path}: is a folder, not a {what}")
+        size = path.stat().st_size
+        if size > MAX_INPUT_BYTES:
+            raise ConfigError(f"{path}: {size} bytes, larger than the {MAX_INPUT_BYTES} bytes a {what} may have")
         with open(path, "rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
+        raise ConfigError(f"{path}: no such {what}") from None
+    except PermissionError:
+        raise ConfigError(f"{path}: {what} not readable (permission denied)") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file (bytes that are not UTF-8 at offset {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
 
 
 def read_sectioned(path: str | os.PathLike, kind: str, sections: tuple, keys) -> tuple:
@@ -248,7 +276,16 @@ def read_sectioned(path: str | os.PathLike, kind: str, sections: tuple, keys) ->
     return doc, table
 
 
-def load_config(path: str | os.PathLike, overrides: Iterable[str] = ()) -> RunConfig:
-    """Read, override and validate a run config file."""
+def load_config(path: str | os.PathLike, overrides: Iterable[str] = (), check_design: bool = False) -> RunConfig:
+    """Read, override and validate a run config file.
+
+    ``check_design`` also validates a ``[design]`` section if there is one (``run`` ignores
+    it, but a typo there should not wait for ``optimize`` to be found).
+    """
     doc = apply_overrides(read_toml(path), overrides)
-    return from_dict(doc, source=str(path))
+    cfg = from_dict(doc, source=str(path))
+    if check_design and doc.get("design"):
+        from .design import parse_design
+
+        parse_design(cfg)
+    return cfg

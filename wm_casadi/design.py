@@ -101,6 +101,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from . import interrupt
 from .config import RunConfig, from_dict, read_toml, apply_overrides
 from .continuation import (RPM, ContinuationSettings, _Counter, _null_direction, bordered_tangent,
                            frequency_response, solve_fixed)
@@ -854,6 +855,7 @@ class DesignProblem:
             args = {"lam_x0": warm["lam_x"], "lam_g0": warm["lam_g"]}
         t_start = time.perf_counter()
         sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg), **args)
+        interrupt.check()  # CasADi ends IPOPT on Ctrl-C/SIGTERM but swallows it: stop the command (issue 13)
         wall = time.perf_counter() - t_start
         st = solver.stats()
         wv = np.asarray(sol["x"]).ravel()

@@ -54,8 +54,9 @@ class ParamSpec:
     upper_open: bool = False
 
     def range_text(self) -> str:
-        lo = "(" if self.lower_open else "["
-        hi = ")" if self.upper_open else "]"
+        # an infinite bound is never allowed (values must be finite): show it open
+        lo = "(" if self.lower_open or math.isinf(self.lower) else "["
+        hi = ")" if self.upper_open or math.isinf(self.upper) else "]"
         return f"{lo}{self.lower:g}, {self.upper:g}{hi}" + (f" {self.unit}" if self.unit else "")
 
     def check(self, value: Any, where: str = "params") -> float:

@@ -80,20 +80,25 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     hb = HarmonicBalance(model, config.hb)
     t_build = time.perf_counter() - t0
     c = config.continuation
+    from . import interrupt
+
     bar = None
-    cb = None
+    state = {"top": c.omega_min}
+
+    def cb(om):
+        # called after every continuation step: a signal that CasADi swallowed (it catches the
+        # exception the handler raises inside its evaluations) stops the run here
+        interrupt.check()
+        if bar is not None and om > state["top"]:
+            bar.update(om - state["top"])
+            state["top"] = om
+
     if progress is not False:
         from tqdm import tqdm
 
         bar = tqdm(total=round(c.omega_max - c.omega_min, 3), unit="rad/s", desc="continuation",
                    disable=None if progress is None else not progress, file=sys.stderr, leave=False,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} rad/s [{elapsed}<{remaining}]")
-        state = {"top": c.omega_min}
-
-        def cb(om):
-            if om > state["top"]:
-                bar.update(om - state["top"])
-                state["top"] = om
     try:
         fr = frequency_response(hb, c, progress=cb)
     finally:

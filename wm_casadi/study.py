@@ -90,43 +90,115 @@ def load_study(path) -> Study:
     doc, st = read_sectioned(path, "study", ("study", "case", "grid"), STUDY_KEYS)
     if "base" not in st:
         raise ConfigError("study.base: missing (path of the base run config, relative to the study file)")
+    if not isinstance(st["base"], str) or not st["base"].strip():
+        raise ConfigError(f"study.base = {st['base']!r}: must be a path (a string), relative to the study file")
     base = (path.parent / st["base"]).resolve()
+    raw_cases = doc.get("case", [])
+    if isinstance(raw_cases, dict):
+        raise ConfigError("case: written as [case]; each case is an array-of-tables entry [[case]]")
+    if not isinstance(raw_cases, list) or not all(isinstance(c, dict) for c in raw_cases):
+        raise ConfigError("case: must be a list of [[case]] tables")
     cases = []
-    for i, c in enumerate(doc.get("case", [])):
+    for i, c in enumerate(raw_cases):
         bad = sorted(set(c) - CASE_KEYS)
         if bad:
             raise ConfigError(f"case[{i}].{bad[0]}: unknown key; allowed: label, set, style")
+        for k in ("label", "style"):
+            if k in c and not isinstance(c[k], str):
+                raise ConfigError(f"case[{i}].{k} = {c[k]!r}: must be a string")
         cases.append(StudyCase(str(c.get("label", f"case {i + 1}")), _override_list(c.get("set"), f"case[{i}].set"),
                                str(c.get("style", "-"))))
     if not cases:
         cases = [StudyCase("base", [])]
+    labels = [c.label for c in cases]
+    dup = [x for i, x in enumerate(labels) if x in labels[:i]]
+    if dup:
+        raise ConfigError(f"case: label {dup[0]!r} given twice; each case needs its own label")
     grid = doc.get("grid")
     if grid is not None:
+        if not isinstance(grid, dict):
+            raise ConfigError("grid: must be a table [grid] with param, values and metric")
         bad = sorted(set(grid) - GRID_KEYS)
         if bad:
             raise ConfigError(f"grid.{bad[0]}: unknown key; allowed: {', '.join(sorted(GRID_KEYS))}")
         for k in ("param", "values", "metric"):
             if k not in grid:
                 raise ConfigError(f"grid.{k}: missing")
+        if not isinstance(grid["param"], str) or grid["param"].count(".") != 1:
+            raise ConfigError(f"grid.param = {grid['param']!r}: must be a 'section.key' name, e.g. \"params.muN\"")
         vals = grid["values"]
-        if not isinstance(vals, list) or not vals or not all(isinstance(v, (int, float)) for v in vals):
-            raise ConfigError("grid.values: must be a non-empty list of numbers")
+        if not isinstance(vals, list) or not vals or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in vals):
+            raise ConfigError("grid.values: must be a non-empty list of finite numbers")
+        if len({float(v) for v in vals}) != len(vals):
+            raise ConfigError("grid.values: repeated value; give each value once")
+        for k in ("label",):
+            if k in grid and not isinstance(grid[k], str):
+                raise ConfigError(f"grid.{k} = {grid[k]!r}: must be a string")
+        if "log" in grid and not isinstance(grid["log"], bool):
+            raise ConfigError(f"grid.log = {grid['log']!r}: must be true or false")
+        if grid.get("log") and min(vals) <= 0:
+            raise ConfigError("grid.values: log = true needs values > 0")
     quantities = st.get("quantities", ["F_total"])
-    if not isinstance(quantities, list) or not quantities:
+    if not isinstance(quantities, list) or not quantities or not all(isinstance(q, str) for q in quantities):
         raise ConfigError("study.quantities: must be a non-empty list of frf.csv column names")
+    for k in ("title", "figure", "description"):
+        if k in st and not isinstance(st[k], str):
+            raise ConfigError(f"study.{k} = {st[k]!r}: must be a string")
+    x = st.get("x", "rpm")
+    if x not in ("rpm", "omega"):
+        raise ConfigError(f"study.x = {x!r}: must be 'rpm' or 'omega'")
+    xlim = st.get("xlim")
+    if xlim is not None and not (isinstance(xlim, list) and len(xlim) == 2 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in xlim)
+            and xlim[0] < xlim[1]):
+        raise ConfigError(f"study.xlim = {xlim!r}: must be [low, high] with finite numbers low < high")
+    for k in ("logy", "stability"):
+        if k in st and not isinstance(st[k], bool):
+            raise ConfigError(f"study.{k} = {st[k]!r}: must be true or false")
+    workers = st.get("workers", 0)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise ConfigError(f"study.workers = {workers!r}: must be an integer >= 0 (0 = all cores)")
     study = Study(title=str(st.get("title", path.stem)), figure=str(st.get("figure", "")),
                   description=str(st.get("description", "")), base=base, quantities=list(quantities),
                   overrides=_override_list(st.get("set"), "study.set"), cases=cases,
-                  x=str(st.get("x", "rpm")), xlim=tuple(st["xlim"]) if "xlim" in st else None,
+                  x=x, xlim=tuple(xlim) if xlim is not None else None,
                   logy=bool(st.get("logy", False)), grid=grid, source=str(path),
-                  workers=int(st.get("workers", 0)), stability=bool(st.get("stability", True)))
-    for job in _jobs(study):  # validate every configuration before anything runs
-        _config(study, job[1])
+                  workers=workers, stability=bool(st.get("stability", True)))
+    known = set()
+    for (ci, gi), ov in _jobs(study):  # validate every configuration before anything runs
+        try:
+            cfg = _config(study, ov)
+        except ConfigError as exc:
+            if str(exc).startswith("--set"):  # the override came from this file, not the command line
+                where = study.cases[ci].label + (f" @ {study.grid['param']} = {study.grid['values'][gi]!r}"
+                                                 if gi is not None else "")
+                raise ConfigError(f"case {where!r}: {str(exc)[len('--set '):]}") from None
+            if gi is not None:
+                raise ConfigError(f"grid.values = {study.grid['values'][gi]!r} ({study.grid['param']}, "
+                                  f"case {study.cases[ci].label!r}): {exc}") from None
+            raise
+        known |= _columns(cfg)
+    for q in study.quantities:
+        if q not in known:
+            raise ConfigError(f"study.quantities: {q!r} is not an output column; allowed: " + ", ".join(sorted(known)))
+    peak = {q for q in known if not q.startswith("mean_")}  # the run summary's peak quantities
+    if study.grid is not None and study.grid["metric"] not in peak:
+        raise ConfigError(f"grid.metric = {study.grid['metric']!r}: not a peak quantity; allowed: "
+                          + ", ".join(sorted(peak)))
     return study
 
 
+def _columns(cfg) -> set:
+    """frf.csv columns whose maxima a study may draw (the peak quantities of a run)."""
+    _, model = cfg.build()
+    cols = {f"{k}_{d}" for d in model.dofs for k in ("amp", "max", "mean")}
+    cols |= set(model.force_components) | ({"F_total", "F_peak"} if model.n_force else set())
+    return cols
+
+
 def _config(study: Study, overrides):
-    doc = apply_overrides(read_toml(study.base), overrides)
+    doc = apply_overrides(read_toml(study.base, "base run config"), overrides)
     return from_dict(doc, source=str(study.base))
 
 

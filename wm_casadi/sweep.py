@@ -216,8 +216,12 @@ def _grid_values(spec, where):
             raise ConfigError(f"{where}: values must be numbers, strings or booleans")
         if any(isinstance(v, float) and not math.isfinite(v) for v in spec):
             raise ConfigError(f"{where}: values must be finite")
-        if len({json.dumps(v) for v in spec}) != len(spec):
-            raise ConfigError(f"{where}: repeated value")
+        # 80 and 80.0 are the same case (TOML keeps the int); booleans are not numbers here
+        norm = [json.dumps(float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v)
+                for v in spec]
+        dup = [v for i, v in enumerate(spec) if norm[i] in norm[:i]]
+        if dup:
+            raise ConfigError(f"{where}: repeated value {dup[0]!r}; give each value once")
         return list(spec)
     if isinstance(spec, dict):
         bad = sorted(set(spec) - RANGE_KEYS)
@@ -365,12 +369,28 @@ def load_sweep(path) -> Sweep:
         values = [{k: draws[k][i] for k in params} for i in range(n)]
         kind = "monte_carlo"
     cases, seen = [], {}
+    from .resources import check_hb
+
+    checked_hb = set()
     for i, v in enumerate(values):
         cid = case_id(v)
         if cid in seen:
             raise ConfigError(f"{kind}: cases {seen[cid]} and {i} have the same parameters")
         seen[cid] = i
         cases.append(SweepCase(i, cid, v))
+        # every case must be a valid run config before the first one runs: a value out of
+        # range is a mistake in the sweep file, not a failed case
+        where = "grid" if kind == "grid" else "monte_carlo draw"
+        try:
+            ccfg = from_dict(apply_overrides(base_doc, [f"{k}={_fmt(x)}" for k, x in v.items()]),
+                             source=f"sweep case {i}")
+        except ConfigError as exc:
+            vals = ", ".join(f"{k} = {x!r}" for k, x in v.items())
+            raise ConfigError(f"{where} case {i} ({vals}): {exc}") from None
+        key = _canon(asdict(ccfg.hb))
+        if key not in checked_hb:
+            checked_hb.add(key)
+            check_hb(ccfg)
     short = [k.split(".")[1] for k in params]
     columns = [s if short.count(s) == 1 else k for s, k in zip(short, params)]
     return Sweep(title=str(sw.get("title", path.stem)), description=str(sw.get("description", "")),
@@ -602,9 +622,21 @@ class Journal:
             data = data[: data.rfind(b"\n") + 1]
             with open(self.path, "r+b") as fh:
                 fh.truncate(len(data))
-        for line in data.decode().splitlines():
+        try:
+            text = data.decode()
+        except UnicodeDecodeError:
+            raise ConfigError(f"--resume: {self.path} is not a sweep journal (not UTF-8 text); "
+                              "choose another --out or remove the folder") from None
+        for n, line in enumerate(text.splitlines(), 1):
             if line.strip():
-                rec = json.loads(line)
+                try:
+                    rec = json.loads(line)
+                    ok = isinstance(rec, dict) and isinstance(rec.get("case_id"), str)
+                except ValueError:
+                    ok = False
+                if not ok:
+                    raise ConfigError(f"--resume: {self.path} line {n} is not a sweep journal record; "
+                                      "the folder is damaged: choose another --out or remove the folder")
                 out[rec["case_id"]] = rec
         return out
 
@@ -767,7 +799,10 @@ def _manifest(sweep: Sweep, **extra) -> dict:
 
 def prepare_output(sweep: Sweep, out, resume: bool) -> dict:
     """Check the output folder (before anything is written); returns the journal records to keep."""
+    from .io import check_output_folder
+
     out = Path(out)
+    check_output_folder(out)
     jpath = out / JOURNAL
     if not resume:
         if jpath.exists() and jpath.stat().st_size > 0:
@@ -776,7 +811,13 @@ def prepare_output(sweep: Sweep, out, resume: bool) -> dict:
         return {}
     man = out / MANIFEST
     if man.exists():
-        old = json.loads(man.read_text())
+        try:
+            old = json.loads(man.read_text(encoding="utf-8"))
+            if not isinstance(old, dict):
+                raise ValueError("not a table")
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"--resume: {man} is damaged ({exc}); choose another --out or remove the folder") \
+                from None
         if old.get("fingerprint") != sweep.fingerprint:
             raise ConfigError(f"--resume: {out} holds a sweep of a different base config "
                               f"(fingerprint {old.get('fingerprint')} != {sweep.fingerprint}); choose another --out")
@@ -820,7 +861,19 @@ def run_sweep(sweep: Sweep, out, workers: int | None = None, backend: str = "loc
         except ImportError:
             raise ConfigError("--backend dask: dask.distributed is not installed; "
                               "pip install 'wm_casadi[dask]'") from None
+    from .io import FolderLock
+
     out = Path(out)
+    prepare_output(sweep, out, resume)  # the path checks, before the lock creates anything
+    # one process per sweep folder: a second sweep into it is refused (the journal is not
+    # shared); the lock is released however this process ends
+    with FolderLock(out):
+        return _run_sweep_locked(sweep, out, workers, backend, scheduler, resume, progress, fmt, plots,
+                                 flush_every, flush_seconds, on_record)
+
+
+def _run_sweep_locked(sweep, out, workers, backend, scheduler, resume, progress, fmt, plots, flush_every,
+                      flush_seconds, on_record) -> SweepResult:
     kept = prepare_output(sweep, out, resume)
     ids = {c.case_id for c in sweep.cases}
     done = {k: v for k, v in kept.items() if k in ids}
@@ -869,7 +922,12 @@ def run_sweep(sweep: Sweep, out, workers: int | None = None, backend: str = "loc
     interrupted = False
     # SIGTERM (e.g. a batch scheduler) is handled like Ctrl-C: stop, keep what is done
     old_term = None
-    if hasattr(signal, "SIGTERM") and _is_main_thread():
+    from . import interrupt
+
+    # the CLI's handler (wm_casadi.interrupt) already turns SIGTERM into an interrupt and
+    # records which signal it was (exit 143): keep it
+    if hasattr(signal, "SIGTERM") and _is_main_thread() and \
+            signal.getsignal(signal.SIGTERM) is not interrupt._handler:
         old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         if todo:
@@ -893,14 +951,17 @@ def run_sweep(sweep: Sweep, out, workers: int | None = None, backend: str = "loc
     msg = (f"{len(final)}/{len(sweep.cases)} cases done" + (" (interrupted; rerun with --resume)" if interrupted
                                                               else "") + ", " +
            ", ".join(f"{v} {k}" for k, v in counts.items()))
+    if counts["failed"]:
+        msg += f"; {counts['failed']} case(s) FAILED"
     figs = []
     if plots and complete and not interrupted:
         figs = plot_sweep(sweep, table_columns(sweep, final), out)
     write_json(out / MANIFEST, _manifest(sweep, backend=backend, workers=n,
-                                         status="complete" if complete else "incomplete", counts=counts,
+                                         status="interrupted" if interrupted else (
+                                             "complete" if complete else "incomplete"), counts=counts,
                                          computed=state["computed"], wall_time_s=wall,
                                          table=table_path.name, figures=[p.name for p in figs]))
-    return SweepResult(success=complete and not interrupted, message=msg, rows=final, table_path=table_path,
+    return SweepResult(success=complete and not interrupted and not counts["failed"], message=msg, rows=final, table_path=table_path,
                        counts=counts, computed=state["computed"], wall_time_s=wall, interrupted=interrupted,
                        figures=figs)
 

@@ -1,0 +1,98 @@
+"""SIGINT / SIGTERM handling that survives CasADi and IPOPT.
+
+The CLI installs :func:`handlers` around every command. The first signal records
+itself (:func:`requested`) and raises :class:`Interrupted` (a ``KeyboardInterrupt``)
+in the main thread. That is enough in pure-Python code, but not inside CasADi:
+
+* while IPOPT iterates, CasADi polls Python's signal handlers; the exception our
+  handler raises there is caught by CasADi, which prints a ``KeyboardInterrupt``
+  warning and returns from the solve with ``NonIpopt_Exception_Thrown`` as if
+  nothing special had happened;
+* inside other CasADi evaluations it may surface as a ``SystemError``.
+
+So code that calls CasADi solvers calls :func:`check` right after the call, which
+raises :class:`Interrupted` again when a signal arrived during the call, and the CLI
+treats *any* exception raised after a signal as the interruption (exit 130 for
+SIGINT, 143 for SIGTERM). A second signal while the first is being handled ends
+the process at once (``os._exit``), for a clean-up that hangs.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import sys
+import threading
+
+__all__ = ["Interrupted", "check", "exit_code", "handlers", "requested", "reset"]
+
+#: signal number of the first interrupt received since :func:`reset`, or None
+_state = {"signum": None}
+
+
+class Interrupted(KeyboardInterrupt):
+    """A SIGINT or SIGTERM asked the command to stop.
+
+    Attributes
+    ----------
+    signum : int
+        The signal number.
+    """
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def requested() -> int | None:
+    """Signal number of the interrupt received since :func:`reset`, or None."""
+    return _state["signum"]
+
+
+def reset() -> None:
+    """Forget a received interrupt (a new command starts)."""
+    _state["signum"] = None
+
+
+def check() -> None:
+    """Raise :class:`Interrupted` if a SIGINT/SIGTERM arrived (call after every CasADi solve)."""
+    if _state["signum"] is not None:
+        raise Interrupted(_state["signum"])
+
+
+def exit_code(signum: int | None = None) -> int:
+    """Shell convention 128 + signal number: 130 for SIGINT, 143 for SIGTERM."""
+    s = _state["signum"] if signum is None else signum
+    return 128 + int(s if s is not None else signal.SIGINT)
+
+
+def _handler(signum, frame):
+    if _state["signum"] is not None:
+        # second signal: the first one's clean-up is taking too long; stop without it
+        try:
+            sys.stderr.write(f"\nwm-casadi: {signal.Signals(signum).name} again: stopping now\n")
+            sys.stderr.flush()
+        finally:
+            os._exit(128 + signum)
+    _state["signum"] = signum
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def handlers(signals=(signal.SIGINT, signal.SIGTERM)):
+    """Install the interrupt handler for ``signals`` (main thread only) and restore the old ones.
+
+    Outside the main thread (e.g. a test runner's worker thread) nothing is installed.
+    """
+    reset()
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {}
+    for s in signals:
+        old[s] = signal.signal(s, _handler)
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -25,6 +25,10 @@ from .errors import ConfigError
 from .hb import HBSettings
 
 SECTIONS = ("model", "params", "hb", "continuation", "output", "design")
+#: largest continuation speed, rad/s (about 95 000 rpm; MODEL.md: drums run below 150 rad/s)
+MAX_OMEGA = 1e4
+#: largest number of branch points one continuation may store
+MAX_POINTS = 1_000_000
 
 
 @dataclass
@@ -217,6 +221,12 @@ def from_dict(doc: dict, source: str = "<dict>", default_omega=None, allow_secti
     cont.setdefault("omega_min", float(lo))
     cont.setdefault("omega_max", float(hi))
     continuation = _dataclass_from(ContinuationSettings, "continuation", cont)
+    # bounds of what one run may ask for (issue 13): the speeds of any drum, and the number
+    # of stored branch points (each a vector of the HB unknowns)
+    if continuation.omega_max > MAX_OMEGA:
+        raise ConfigError(f"continuation.omega_max = {continuation.omega_max:g}: must be <= {MAX_OMEGA:g} rad/s")
+    if continuation.max_points > MAX_POINTS:
+        raise ConfigError(f"continuation.max_points = {continuation.max_points}: must be <= {MAX_POINTS}")
     output = _dataclass_from(OutputSettings, "output", dict(doc.get("output", {})))
     return RunConfig(kind=kind, options=model, params=params, hb=hb, continuation=continuation,
                      output=output, raw=doc, source=source)

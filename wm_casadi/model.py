@@ -24,6 +24,10 @@ import numpy as np
 from .errors import ConfigError
 
 
+#: magnitude bounds of a non-zero numeric parameter (see :meth:`ParamSpec.check`)
+PARAM_MIN_MAGNITUDE = 1e-12
+PARAM_MAX_MAGNITUDE = 1e12
+
 @dataclass(frozen=True)
 class ParamSpec:
     """A numeric model parameter with its physical range.
@@ -71,6 +75,12 @@ class ParamSpec:
         bad_hi = v >= self.upper if self.upper_open else v > self.upper
         if bad_lo or bad_hi:
             raise ConfigError(f"{key} = {v:g}: must be in {self.range_text()}")
+        # beyond these magnitudes the products in the equations of motion and in their
+        # Jacobians overflow or underflow double precision (a mass of 1e307 gave inf in
+        # the Floquet matrices): no physical drum needs them
+        if v != 0 and not (PARAM_MIN_MAGNITUDE <= abs(v) <= PARAM_MAX_MAGNITUDE):
+            raise ConfigError(f"{key} = {v:g}: must be in {self.range_text()} with a magnitude between "
+                              f"{PARAM_MIN_MAGNITUDE:g} and {PARAM_MAX_MAGNITUDE:g} (or 0)")
         return v
 
 

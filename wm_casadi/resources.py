@@ -91,12 +91,15 @@ def check_hb(cfg, limit: float | None = None) -> float:
     n = _n_dof(cfg)
     est = hb_memory_estimate(n, s.harmonics, s.n_points, s.mean)
     if est > lim:
-        H = s.harmonics
-        while H > 1:
-            H -= 1
-            pts = s.points if s.points and s.points >= 2 * H + 1 else max(64, 4 * (2 * H + 1))
-            if hb_memory_estimate(n, H, pts, s.mean) <= lim:
-                break
+        def fits(h):
+            pts = s.points if s.points and s.points >= 2 * h + 1 else max(64, 4 * (2 * h + 1))
+            return hb_memory_estimate(n, h, pts, s.mean) <= lim
+
+        lo, hi = 0, s.harmonics  # the largest H that fits, by bisection (H may be huge)
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+        H = lo
         raise ConfigError(
             f"hb.harmonics = {s.harmonics}, hb.points = {s.n_points}: the HB build of {n * (2 * s.harmonics + 1)} "
             f"unknowns needs about {est / 1e9:.3g} GB, more than the {lim / 1e9:.3g} GB available "

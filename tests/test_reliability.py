@@ -311,3 +311,137 @@ def test_result_folder_exception_keeps_target(tmp_path):
     with FolderLock(out):
         with pytest.raises(ConfigError, match="being written"):
             ResultFolder(out).__enter__()
+
+
+# ---------------------------------------------------------------- 5. sweep workers
+SWEEP = f'''
+[sweep]
+base = "{DUFFING.as_posix()}"
+set = ["hb.harmonics=1", "hb.points=16", "output.fine_points=64"]
+[grid]
+"params.F" = [0.1, 0.12, 0.14, 0.16, 0.18, 0.2]
+'''
+
+
+def _children(pid):
+    """Live (non-zombie) child processes of ``pid``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                st = (d / "stat").read_text()
+            except OSError:
+                continue
+            fields = st[st.rfind(")") + 2:].split()
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.append(int(d.name))
+    return out
+
+
+def _workers(pid):
+    """Spawned multiprocessing workers among the children of ``pid`` (not the resource tracker)."""
+    out = []
+    for c in _children(pid):
+        try:
+            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes():
+                out.append(c)
+        except OSError:
+            pass
+    return out
+
+
+def _alive(pid):
+    try:
+        st = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return st[st.rfind(")") + 2:].split()[0] != "Z"
+
+
+def test_worker_deaths_charge_only_the_running_case_and_resume_retries_it(tmp_path):
+    """One worker; its process is killed three times while it runs the first case.
+
+    The first case is recorded as failed (its worker died 3 times), no other case is
+    charged, the sweep reports the failure, and --resume computes that case again.
+    """
+    import threading
+
+    from wm_casadi.sweep import MAX_ATTEMPTS, load_sweep, run_sweep
+
+    p = tmp_path / "s.toml"
+    p.write_text(SWEEP)
+    sw = load_sweep(p)
+    killed, stop = [], threading.Event()
+
+    def killer():
+        me = os.getpid()
+        while not stop.is_set() and len(killed) < MAX_ATTEMPTS:
+            for c in _workers(me):
+                if c not in killed and len(killed) < MAX_ATTEMPTS:
+                    time.sleep(0.3)  # it has received its case (sent right after the start)
+                    os.kill(c, signal.SIGKILL)
+                    killed.append(c)
+            time.sleep(0.05)
+
+    th = threading.Thread(target=killer, daemon=True)
+    th.start()
+    try:
+        res = run_sweep(sw, tmp_path / "o", workers=1, progress=False, plots=False, fmt="csv")
+    finally:
+        stop.set()
+        th.join()
+    assert len(killed) == MAX_ATTEMPTS
+    failed = [r for r in res.rows if r["status"] == "failed"]
+    assert [r["case"] for r in failed] == [0] and "died 3 times" in failed[0]["error"]
+    assert res.counts == {"ok": 5, "not-converged": 0, "failed": 1}
+    assert not res.success and "1 case(s) FAILED" in res.message
+    res2 = run_sweep(sw, tmp_path / "o", workers=1, progress=False, plots=False, fmt="csv", resume=True)
+    assert res2.computed == 1 and res2.success and res2.counts["failed"] == 0
+
+
+def test_cli_sweep_failure_exit_1_with_count(tmp_path):
+    """A case that fails inside its worker makes the sweep exit non-zero, naming the count."""
+    p = tmp_path / "s.toml"
+    # a continuation that cannot take a step: every case ends not converged, one fails outright
+    p.write_text(SWEEP)
+    from wm_casadi.sweep import JOURNAL
+
+    out = tmp_path / "o"
+    out.mkdir()
+    # a resumed journal holding one failed record of the sweep: the sweep is complete but failed
+    from wm_casadi.sweep import load_sweep
+
+    sw = load_sweep(p)
+    c = sw.cases[0]
+    (out / JOURNAL).write_text(json.dumps({"case": 0, "case_id": c.case_id, "values": c.values,
+                                           "status": "failed", "error": "RuntimeError: x", "message": "",
+                                           "time_s": 0.0}) + "\n")
+    q = cli("sweep", p, "--out", out, "--resume", "--workers", "1", "--no-progress", "--no-plots")
+    so, se = q.communicate(timeout=300)
+    assert q.returncode == 1, se
+    assert "1 case(s) FAILED" in so
+
+
+def test_pool_dies_with_the_sweep_process(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text(SWEEP.replace("hb.harmonics=1", "hb.harmonics=12").replace('"hb.points=16", ', ""))
+    q = cli("sweep", p, "--out", tmp_path / "o", "--workers", "2", "--no-progress", "--no-plots")
+    try:
+        t0 = time.monotonic()
+        kids = []
+        while len(kids) < 2:
+            assert time.monotonic() - t0 < 60 and q.poll() is None
+            time.sleep(0.2)
+            kids = _children(q.pid)
+        time.sleep(1.0)
+        kids = _children(q.pid)  # the workers (and multiprocessing's resource tracker)
+        q.send_signal(signal.SIGKILL)
+        q.wait()
+        t0 = time.monotonic()
+        while any(_alive(k) for k in kids) and time.monotonic() - t0 < 10:
+            time.sleep(0.1)
+        assert not [k for k in kids if _alive(k)]
+    finally:
+        for k in _children(q.pid):
+            os.kill(k, signal.SIGKILL)
+        q.kill()

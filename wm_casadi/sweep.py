@@ -659,26 +659,31 @@ def _tasks(sweep: Sweep, cases) -> list:
              "fingerprint": sweep.fingerprint} for c in cases]
 
 
-def _failed_record(task, error):
-    return {"case": task["index"], "case_id": task["case_id"], "values": task["values"], "status": "failed",
-            "error": error, "message": "", "time_s": math.nan}
+def _failed_record(task, error, worker_died=False):
+    rec = {"case": task["index"], "case_id": task["case_id"], "values": task["values"], "status": "failed",
+           "error": error, "message": "", "time_s": math.nan}
+    if worker_died:
+        rec["worker_died"] = True  # not the case's own fault as far as we know: --resume retries it
+    return rec
 
 
 def _run_local(tasks, workers, on_record, max_inflight=None):
-    """Process pool; a killed worker breaks the pool: it is restarted and the in-flight cases retried."""
+    """Worker processes with one case each at a time; a killed worker is replaced and its case retried.
 
+    ``max_inflight`` is accepted for compatibility and ignored: a worker holds one case, so a
+    worker's death is charged to the case it was running and to no other.
+    """
     import multiprocessing
 
     pending = list(reversed(tasks))
     attempts = {}
-    limit = max_inflight or 2 * workers
     # fresh (spawned) workers with single-threaded BLAS, as dask workers have: one thread per
     # process avoids oversubscription and makes the results bit-identical between the backends
     ctx = multiprocessing.get_context("spawn")
     saved = {k: os.environ.get(k) for k in _THREAD_VARS}
     os.environ.update({k: "1" for k in _THREAD_VARS})
     try:
-        _local_loop(pending, attempts, limit, workers, ctx, on_record)
+        _local_loop(pending, attempts, workers, ctx, on_record)
     finally:
         for k, v in saved.items():
             if v is None:
@@ -687,51 +692,121 @@ def _run_local(tasks, workers, on_record, max_inflight=None):
                 os.environ[k] = v
 
 
-def _local_loop(pending, attempts, limit, workers, ctx, on_record):
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this worker end when the sweep's main process ends, however that ends (even SIGKILL).
 
-    while pending:
-        ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
-        inflight = {}
-        broken = False
+    Linux delivers SIGKILL to us when the parent dies (``PR_SET_PDEATHSIG``); elsewhere, and
+    for the race of a parent that died before the call, a thread polls the parent's pid.
+    """
+    import threading
+
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+    def watch():
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _worker_main(conn, parent_pid: int) -> None:
+    """Local worker: receive a task, send its record back, until None or the pipe closes."""
+    _die_with_parent(parent_pid)
+    # Ctrl-C reaches the whole process group: the main process stops us (and records nothing
+    # of the cases in flight), so a worker does not print its own KeyboardInterrupt
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    while True:
         try:
-            while (pending or inflight) and not broken:
-                while pending and len(inflight) < limit:
-                    t = pending.pop()
-                    inflight[ex.submit(run_case_task, t)] = t
-                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
-                for f in done:
-                    t = inflight.pop(f)
+            task = conn.recv()
+        except (EOFError, OSError):
+            return
+        if task is None:
+            return
+        conn.send(run_case_task(task))
+
+
+def _local_loop(pending, attempts, workers, ctx, on_record):
+    from multiprocessing.connection import wait
+
+    def start():
+        a, b = ctx.Pipe(duplex=True)
+        proc = ctx.Process(target=_worker_main, args=(b, os.getpid()), daemon=True, name="wm-sweep-worker")
+        proc.start()
+        b.close()
+        return {"proc": proc, "conn": a, "task": None}
+
+    pool = [start() for _ in range(max(1, min(workers, len(pending))))]
+    try:
+        while pending or any(w["task"] is not None for w in pool):
+            for i, w in enumerate(pool):
+                if w["task"] is None and pending:
+                    if not w["proc"].is_alive():  # died while idle: nothing to charge
+                        w["proc"].join()
+                        w["conn"].close()
+                        pool[i] = w = start()
                     try:
-                        rec = f.result()
-                    except BrokenProcessPool:
-                        inflight[f] = t
-                        broken = True
-                        continue
-                    except Exception as exc:  # pickling trouble etc.: record, go on
-                        rec = _failed_record(t, f"{type(exc).__name__}: {exc}")
-                    on_record(rec)
-        except BaseException:
-            # Ctrl-C / SIGTERM: stop the workers now rather than after their current case
-            for proc in list((getattr(ex, "_processes", None) or {}).values()):
-                if proc.is_alive():
-                    proc.terminate()
-            ex.shutdown(wait=False, cancel_futures=True)
-            raise
-        ex.shutdown(wait=True, cancel_futures=True)
-        if broken:
-            # every case in flight when a worker died is retried; one that keeps killing
-            # its worker is recorded as failed
-            for f, t in inflight.items():
-                if f.done() and not f.cancelled() and f.exception() is None:
-                    on_record(f.result())
+                        w["conn"].send(pending[-1])
+                    except (BrokenPipeError, ConnectionResetError, EOFError):
+                        continue  # died just now: replaced on the next round, the case stays pending
+                    w["task"] = pending.pop()
+            busy = [w for w in pool if w["task"] is not None]
+            ready = set(wait([w["conn"] for w in busy] + [w["proc"].sentinel for w in busy]))
+            for i, w in enumerate(pool):
+                t = w["task"]
+                if t is None or (w["conn"] not in ready and w["proc"].sentinel not in ready):
                     continue
+                rec = None
+                if w["conn"] in ready:
+                    try:
+                        rec = w["conn"].recv()
+                    except (EOFError, OSError):  # the worker died (the pipe closed with it)
+                        rec = None
+                    except Exception as exc:  # an unpicklable result etc.: record, go on
+                        rec = _failed_record(t, f"{type(exc).__name__}: {exc}")
+                if rec is not None:
+                    w["task"] = None
+                    on_record(rec)
+                    continue
+                # the worker died while running t (killed, out of memory, a crash in C code):
+                # this case and no other is charged; it is retried in a fresh worker
+                w["proc"].join(timeout=5)
+                code = w["proc"].exitcode
+                w["conn"].close()
                 attempts[t["case_id"]] = attempts.get(t["case_id"], 0) + 1
                 if attempts[t["case_id"]] >= MAX_ATTEMPTS:
-                    on_record(_failed_record(t, f"worker process died {MAX_ATTEMPTS} times while running this case"))
+                    on_record(_failed_record(t, f"worker process died {MAX_ATTEMPTS} times while running this "
+                                                f"case (last exit code {code}); --resume retries it",
+                                             worker_died=True))
                 else:
                     pending.append(t)
+                pool[i] = start()
+    finally:
+        # normal end: let the workers exit; Ctrl-C / SIGTERM / an error: stop them now rather
+        # than after their current case
+        for w in pool:
+            try:
+                if w["task"] is None:
+                    w["conn"].send(None)
+            except (OSError, ValueError):
+                pass
+        for w in pool:
+            if w["task"] is not None and w["proc"].is_alive():
+                w["proc"].terminate()
+        for w in pool:
+            w["proc"].join(timeout=5)
+            if w["proc"].is_alive():  # pragma: no cover - ignored SIGTERM
+                w["proc"].kill()
+                w["proc"].join()
+            w["conn"].close()
 
 
 def _dask_client(scheduler, workers):
@@ -876,7 +951,8 @@ def _run_sweep_locked(sweep, out, workers, backend, scheduler, resume, progress,
                       flush_seconds, on_record) -> SweepResult:
     kept = prepare_output(sweep, out, resume)
     ids = {c.case_id for c in sweep.cases}
-    done = {k: v for k, v in kept.items() if k in ids}
+    # a case recorded as failed because its worker died is computed again on --resume
+    done = {k: v for k, v in kept.items() if k in ids and not v.get("worker_died")}
     todo = [c for c in sweep.cases if c.case_id not in done]
     n = workers or sweep.workers or (os.cpu_count() or 1)
     n = max(1, min(n, len(todo))) if todo else 1

@@ -445,3 +445,46 @@ def test_pool_dies_with_the_sweep_process(tmp_path):
         for k in _children(q.pid):
             os.kill(k, signal.SIGKILL)
         q.kill()
+
+
+def test_sigterm_to_sweep_exit_143_journal_kept_manifest_interrupted(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text(SWEEP.replace("hb.harmonics=1", "hb.harmonics=12").replace('"hb.points=16", ', ""))
+    out = tmp_path / "o"
+    q = cli("sweep", p, "--out", out, "--workers", "2", "--no-progress", "--no-plots")
+    t0 = time.monotonic()
+    while len(_workers(q.pid)) < 2:
+        assert time.monotonic() - t0 < 60 and q.poll() is None
+        time.sleep(0.2)
+    kids = _workers(q.pid)
+    # a second sweep into the same folder meanwhile is refused (the journal is not shared)
+    r = cli("sweep", p, "--out", out, "--resume", "--workers", "1", "--no-progress")
+    _, err2 = r.communicate(timeout=120)
+    assert r.returncode == 2
+    one_line_error(err2, "being written by another")
+    q.send_signal(signal.SIGTERM)
+    _, err = q.communicate(timeout=30)
+    assert q.returncode == 143, err
+    assert "Traceback" not in err
+    assert json.loads((out / "sweep.json").read_text())["status"] == "interrupted"
+    assert not [k for k in kids if _alive(k)]
+
+
+def test_sigint_to_study_with_a_pool(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text(STUDY.replace('set = ["hb.harmonics=1"]', 'set = ["hb.harmonics=20", "hb.points=0"]\n'
+                                                          'quantities = ["amp_q"]')
+                 + '[[case]]\nlabel = "a"\n[[case]]\nlabel = "b"\nset = {"params.F" = 0.1}\n')
+    out = tmp_path / "o"
+    q = cli("study", p, "--out", out, "--workers", "2", "--no-progress")
+    t0 = time.monotonic()
+    while len(_children(q.pid)) < 2:
+        assert time.monotonic() - t0 < 60 and q.poll() is None
+        time.sleep(0.2)
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    q.send_signal(signal.SIGINT)
+    _, err = q.communicate(timeout=30)
+    assert q.returncode == 130, err
+    assert time.monotonic() - t0 < 10
+    assert "Traceback" not in err and not out.exists()

@@ -313,10 +313,12 @@ def load_sweep(path) -> Sweep:
     """Read and validate a sweep file (ConfigError naming the key on any problem)."""
     path = Path(path)
     doc, sw = read_sectioned(path, "sweep", ("sweep", "grid", "monte_carlo"), SWEEP_KEYS)
-    if "base" not in sw or not isinstance(sw["base"], str):
+    if "base" not in sw:
         raise ConfigError("sweep.base: missing (path of the base run config, relative to the sweep file)")
+    if not isinstance(sw["base"], str) or not sw["base"].strip():
+        raise ConfigError(f"sweep.base = {sw['base']!r}: must be a path (a string), relative to the sweep file")
     base = (path.parent / sw["base"]).resolve()
-    base_doc = apply_overrides(read_toml(base), _override_list(sw.get("set"), "sweep.set"))
+    base_doc = apply_overrides(read_toml(base, "base run config"), _override_list(sw.get("set"), "sweep.set"))
     cfg = from_dict(base_doc, source=str(base))  # the base itself must be a valid run config
     _, model = cfg.build()
     clearance = sw.get("clearance", cfg.output.clearance)

@@ -281,11 +281,15 @@ def cmd_draw(args) -> int:
     from .config import load_config
     from .draw import draw_config
 
+    from .io import FolderLock, check_output_folder
+
     cfg = load_config(args.config, args.set)
-    folder = _folder(args, _default_out(args.config), "draw")
-    with folder as stage:
-        d = draw_config(cfg, stage / "geometry.png")
-    print(f"draw: {d.kind} geometry, {len(d.elements)} elements -> {folder.folder / 'geometry.png'}")
+    # the drawing goes beside a run's results (same default folder): one file, written
+    # atomically under the folder's lock, instead of replacing the folder
+    out = check_output_folder(Path(args.out) if args.out else _default_out(args.config))
+    with FolderLock(out):
+        d = draw_config(cfg, out / "geometry.png")
+    print(f"draw: {d.kind} geometry, {len(d.elements)} elements -> {d.path}")
     return 0
 
 

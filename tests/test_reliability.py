@@ -488,3 +488,39 @@ def test_sigint_to_study_with_a_pool(tmp_path):
     assert q.returncode == 130, err
     assert time.monotonic() - t0 < 10
     assert "Traceback" not in err and not out.exists()
+
+
+def test_fallback_commit_without_rename_exchange_and_its_recovery(tmp_path, monkeypatch):
+    """Where renameat2 is missing the commit is two renames; a kill between them is recovered."""
+    import wm_casadi.io as wio
+
+    monkeypatch.setattr(wio, "_exchange", lambda a, b: False)
+    out = tmp_path / "o"
+    with ResultFolder(out) as stage:
+        (stage / "a.csv").write_text("old")
+    with ResultFolder(out) as stage:
+        (stage / "b.csv").write_text("new")
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "b.csv"]
+    # a kill after the first rename (target moved aside, new one not yet in place)
+    os.rename(out, tmp_path / ".o.old")
+    (tmp_path / ".o.abcd1234.tmp").mkdir()  # and a killed run's temporary folder
+    with ResultFolder(out) as stage:
+        assert (out / "b.csv").read_text() == "new"  # the old run is back before anything else
+        (stage / "c.csv").write_text("newer")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "c.csv"]
+
+
+@pytest.mark.parametrize("table, key", [
+    ('[grid]\n"params.F" = ["a", "b"]\n', "params.F"),
+    ('[grid]\n"params.m" = {start = -1.0, stop = 1.0, num = 3}\n', "params.m"),
+    ('[monte_carlo]\nn = 20\nseed = 1\n[monte_carlo.vary]\n"params.m" = {dist = "uniform", low = -0.5, high = 1.0}\n',
+     "params.m"),
+])
+def test_sweep_values_out_of_range_or_of_the_wrong_type_refused(tmp_path, capsys, table, key):
+    p = tmp_path / "s.toml"
+    p.write_text(f'[sweep]\nbase = "{DUFFING.as_posix()}"\n' + table)
+    out = tmp_path / "o"
+    assert main(["sweep", str(p), "--out", str(out), "--no-progress"]) == 2
+    one_line_error(capsys.readouterr().err, key)
+    assert not out.exists()

@@ -13,15 +13,36 @@ from threadpoolctl import threadpool_limits as _threadpool_limits
 # with two OpenBLAS threads and 0.45 ms with one. WM_CASADI_BLAS_THREADS overrides.
 _threadpool_limits(limits=int(_os.environ.get("WM_CASADI_BLAS_THREADS", "1")), user_api="blas")
 
-from .continuation import (ContinuationSettings, Fold, FrequencyResponse, NewtonResult, frequency_response,
-                           newton, solve_fixed)
-from .config import RunConfig, load_config
-from .errors import ConfigError, ConvergenceError
-from .hb import HarmonicBalance, HBSettings, quadrature
-from .jenkins import JenkinsDamper, jenkins_first_harmonic, jenkins_force, jenkins_march_function
-from .model import Model, ParamSpec, SymbolicModel
-from .models import build_model
-from .postprocess import amplitude, response_table
+# The public names are imported on first use (PEP 562): ``wm-casadi`` starts without
+# CasADi, so its signal handlers (wm_casadi.interrupt) are in place within a fraction of a
+# second instead of after the ~1 s the solver stack takes to import (issue 13).
+_EXPORTS = {
+    "continuation": ("ContinuationSettings", "Fold", "FrequencyResponse", "NewtonResult", "frequency_response",
+                     "newton", "solve_fixed"),
+    "config": ("RunConfig", "load_config"),
+    "errors": ("ConfigError", "ConvergenceError"),
+    "hb": ("HarmonicBalance", "HBSettings", "quadrature"),
+    "jenkins": ("JenkinsDamper", "jenkins_first_harmonic", "jenkins_force", "jenkins_march_function"),
+    "model": ("Model", "ParamSpec", "SymbolicModel"),
+    "models": ("build_model",),
+    "postprocess": ("amplitude", "response_table"),
+}
+_WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
+
+
+def __getattr__(name):
+    if name in _WHERE:
+        import importlib
+
+        value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))
+
 
 __version__ = "0.1.0"
 

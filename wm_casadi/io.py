@@ -9,7 +9,6 @@ holding the owner's pid) refuses a second process writing the same folder.
 """
 from __future__ import annotations
 
-import contextlib
 import csv
 import ctypes
 import errno

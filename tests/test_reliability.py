@@ -61,6 +61,15 @@ def test_bad_output_paths_refused_before_computing(tmp_path, capsys, make, key):
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
+@pytest.mark.parametrize("out, key", [("/sys/wm-casadi-test", "/sys"), ("", "--out: empty path"),
+                                      ("/proc/wm-casadi-test", "/proc")])
+def test_unwritable_or_empty_output_paths(tmp_path, capsys, out, key):
+    if not os.path.isdir(str(Path(out).parent)) and out:
+        pytest.skip(f"no {Path(out).parent} here")
+    assert main(["run", str(DUFFING), "--out", out, *SLOW]) == 2
+    one_line_error(capsys.readouterr().err, key)
+
+
 def test_working_directory_is_not_a_result_folder(tmp_path, capsys, monkeypatch):
     write_json(tmp_path / "summary.json", {})
     monkeypatch.chdir(tmp_path)

@@ -22,11 +22,20 @@ def _default_out(config_path: str, sub: str = "") -> Path:
     return Path("out") / (f"{stem}{sub}")
 
 
+def _out_path(args, default: Path) -> Path:
+    """``--out`` (refused when given empty) or the command's default folder."""
+    if args.out is None:
+        return default
+    if not args.out.strip():
+        raise ConfigError("--out: empty path; give a folder or leave --out out")
+    return Path(args.out)
+
+
 def _folder(args, default: Path, command: str):
     """The checked (not yet written) result folder of a command: ``--out`` or ``default``."""
     from .io import ResultFolder
 
-    out = Path(args.out) if args.out else default
+    out = _out_path(args, default)
     src = getattr(args, "config", None) or getattr(args, "study", None)
     return ResultFolder(out, "--out", info={"command": command, "input": str(src),
                                             "overrides": list(getattr(args, "set", []) or [])})
@@ -286,7 +295,7 @@ def cmd_draw(args) -> int:
     cfg = load_config(args.config, args.set)
     # the drawing goes beside a run's results (same default folder): one file, written
     # atomically under the folder's lock, instead of replacing the folder
-    out = check_output_folder(Path(args.out) if args.out else _default_out(args.config))
+    out = check_output_folder(_out_path(args, _default_out(args.config)))
     with FolderLock(out):
         d = draw_config(cfg, out / "geometry.png")
     print(f"draw: {d.kind} geometry, {len(d.elements)} elements -> {d.path}")
@@ -335,7 +344,7 @@ def cmd_sweep(args) -> int:
     from .sweep import load_sweep, percentiles, run_sweep, table_columns
 
     sweep = load_sweep(args.sweep)
-    out = Path(args.out) if args.out else Path("out") / "sweeps" / Path(args.sweep).stem
+    out = _out_path(args, Path("out") / "sweeps" / Path(args.sweep).stem)
     res = run_sweep(sweep, out, workers=args.workers, backend=args.backend, scheduler=args.scheduler,
                     resume=args.resume, progress=args.progress, fmt=None if args.format == "auto" else args.format,
                     plots=not args.no_plots)

@@ -240,9 +240,17 @@ class FolderLock:
     def acquire(self) -> "FolderLock":
         import fcntl
 
-        self.folder.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.folder.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"{self.what} {self.folder}: cannot create {self.folder.parent} "
+                              f"({exc.strerror or exc})") from None
         for _ in range(20):
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666 & ~_umask())
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666 & ~_umask())
+            except OSError as exc:  # e.g. /proc or /sys, which access() calls writable for root
+                raise ConfigError(f"{self.what} {self.folder}: cannot write in {self.folder.parent} "
+                                  f"({exc.strerror or exc})") from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -350,7 +358,11 @@ class ResultFolder:
                 os.rename(old, self.folder)
             for p in list(self._leftovers()) + ([old] if old.exists() else []):
                 shutil.rmtree(p, ignore_errors=True)  # we hold the lock: nobody else writes these
-            self.stage = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=parent))
+            try:
+                self.stage = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=parent))
+            except OSError as exc:
+                raise ConfigError(f"{self.what} {self.folder}: cannot write in {parent} "
+                                  f"({exc.strerror or exc})") from None
         except BaseException:
             self.lock.release()
             raise

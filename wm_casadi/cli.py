@@ -303,13 +303,10 @@ def cmd_draw(args) -> int:
 
 
 def cmd_optimize(args) -> int:
-    from .design import load_design_config, run_design
-
-    cfg = load_design_config(args.config, args.set)
-    from .design import parse_design
-
+    from .design import load_design_config, parse_design, run_design
     from .resources import check_hb
 
+    cfg = load_design_config(args.config, args.set)
     parse_design(cfg)  # validate [design] before anything is written
     check_hb(cfg)
     folder = _folder(args, _default_out(args.config, "_design"), "optimize")

@@ -533,3 +533,17 @@ def test_sweep_values_out_of_range_or_of_the_wrong_type_refused(tmp_path, capsys
     assert main(["sweep", str(p), "--out", str(out), "--no-progress"]) == 2
     one_line_error(capsys.readouterr().err, key)
     assert not out.exists()
+
+
+def test_override_errors_in_files_name_the_file_key_not_the_flag(tmp_path, capsys):
+    p = tmp_path / "s.toml"
+    p.write_text(f'[sweep]\nbase = "{DUFFING.as_posix()}"\nset = ["hb.harmonics"]\n[grid]\n"params.F" = [0.1]\n')
+    assert main(["sweep", str(p), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    one_line_error(err, "sweep.set")
+    assert "--set" not in err
+    p.write_text(STUDY + '[[case]]\nlabel = "a"\nset = ["hb.harmonics"]\n')
+    assert main(["study", str(p), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    one_line_error(err, "case 'a'")
+    assert "--set" not in err

@@ -318,7 +318,12 @@ def load_sweep(path) -> Sweep:
     if not isinstance(sw["base"], str) or not sw["base"].strip():
         raise ConfigError(f"sweep.base = {sw['base']!r}: must be a path (a string), relative to the sweep file")
     base = (path.parent / sw["base"]).resolve()
-    base_doc = apply_overrides(read_toml(base, "base run config"), _override_list(sw.get("set"), "sweep.set"))
+    try:
+        base_doc = apply_overrides(read_toml(base, "base run config"), _override_list(sw.get("set"), "sweep.set"))
+    except ConfigError as exc:
+        if str(exc).startswith("--set "):  # the override came from this file, not the command line
+            raise ConfigError("sweep.set: " + str(exc)[len("--set "):]) from None
+        raise
     cfg = from_dict(base_doc, source=str(base))  # the base itself must be a valid run config
     _, model = cfg.build()
     clearance = sw.get("clearance", cfg.output.clearance)

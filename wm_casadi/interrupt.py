@@ -96,3 +96,26 @@ def handlers(signals=(signal.SIGINT, signal.SIGTERM)):
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+def worker_init() -> None:
+    """Initializer for worker pools: leave Ctrl-C and SIGTERM to the main process.
+
+    A Ctrl-C in a terminal reaches the whole process group; a worker that handled it
+    would print a ``KeyboardInterrupt`` traceback per running task. Forked workers would
+    also inherit :func:`_handler`. The main process stops the workers (:func:`stop_pool`).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def stop_pool(executor) -> None:
+    """Stop a ``concurrent.futures.ProcessPoolExecutor`` now: terminate its workers, drop queued tasks.
+
+    ``with ProcessPoolExecutor() as ex:`` waits on exit for the running tasks, which after
+    an interrupt can be minutes; call this from an ``except BaseException:`` before re-raising.
+    """
+    for proc in list((getattr(executor, "_processes", None) or {}).values()):
+        if proc.is_alive():
+            proc.terminate()
+    executor.shutdown(wait=False, cancel_futures=True)

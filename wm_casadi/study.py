@@ -245,31 +245,18 @@ def run_study(study: Study, workers: int | None = None, progress: bool | None = 
         for a in tqdm(args, desc="study", disable=None if progress is None else not progress, leave=False):
             results.append(_run_job(a))
     else:
-        ex = ProcessPoolExecutor(max_workers=n, initializer=_worker_signals)
+        from . import interrupt
+
+        ex = ProcessPoolExecutor(max_workers=n, initializer=interrupt.worker_init)
         try:
             results = list(tqdm(ex.map(_run_job, args), total=len(args), desc="study",
                                 disable=None if progress is None else not progress, leave=False))
         except BaseException:
             # Ctrl-C / SIGTERM / an error: stop the workers now, not after their current case
-            for proc in list((getattr(ex, "_processes", None) or {}).values()):
-                if proc.is_alive():
-                    proc.terminate()
-            ex.shutdown(wait=False, cancel_futures=True)
+            interrupt.stop_pool(ex)
             raise
         ex.shutdown(wait=True)
     return {"jobs": jobs, "results": results}
-
-
-def _worker_signals():
-    """Pool initializer: the main process handles Ctrl-C and SIGTERM (it stops the workers).
-
-    Forked workers inherit the CLI's interrupt handler; a worker of its own would print a
-    KeyboardInterrupt traceback per case on a Ctrl-C of the terminal's process group.
-    """
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _case_summary(res):

@@ -219,8 +219,12 @@ def _grid_values(spec, where):
             raise ConfigError(f"{where}: values must be numbers, strings or booleans")
         if any(isinstance(v, float) and not math.isfinite(v) for v in spec):
             raise ConfigError(f"{where}: values must be finite")
-        if len({json.dumps(v) for v in spec}) != len(spec):
-            raise ConfigError(f"{where}: repeated value")
+        # 80 and 80.0 are the same case (TOML keeps the int); booleans are not numbers here
+        norm = [json.dumps(float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v)
+                for v in spec]
+        dup = [v for i, v in enumerate(spec) if norm[i] in norm[:i]]
+        if dup:
+            raise ConfigError(f"{where}: repeated value {dup[0]!r}; give each value once")
         return list(spec)
     if isinstance(spec, dict):
         bad = sorted(set(spec) - RANGE_KEYS)
@@ -312,10 +316,17 @@ def load_sweep(path) -> Sweep:
     """Read and validate a sweep file (ConfigError naming the key on any problem)."""
     path = Path(path)
     doc, sw = read_sectioned(path, "sweep", ("sweep", "grid", "monte_carlo"), SWEEP_KEYS)
-    if "base" not in sw or not isinstance(sw["base"], str):
+    if "base" not in sw:
         raise ConfigError("sweep.base: missing (path of the base run config, relative to the sweep file)")
+    if not isinstance(sw["base"], str) or not sw["base"].strip():
+        raise ConfigError(f"sweep.base = {sw['base']!r}: must be a path (a string), relative to the sweep file")
     base = (path.parent / sw["base"]).resolve()
-    base_doc = apply_overrides(read_toml(base), _override_list(sw.get("set"), "sweep.set"))
+    try:
+        base_doc = apply_overrides(read_toml(base, "base run config"), _override_list(sw.get("set"), "sweep.set"))
+    except ConfigError as exc:
+        if str(exc).startswith("--set "):  # the override came from this file, not the command line
+            raise ConfigError("sweep.set: " + str(exc)[len("--set "):]) from None
+        raise
     cfg = from_dict(base_doc, source=str(base))  # the base itself must be a valid run config
     definition, model = cfg.build()
     if cfg.output.damping_amplitude:
@@ -372,12 +383,28 @@ def load_sweep(path) -> Sweep:
         values = [{k: draws[k][i] for k in params} for i in range(n)]
         kind = "monte_carlo"
     cases, seen = [], {}
+    from .resources import check_hb
+
+    checked_hb = set()
     for i, v in enumerate(values):
         cid = case_id(v)
         if cid in seen:
             raise ConfigError(f"{kind}: cases {seen[cid]} and {i} have the same parameters")
         seen[cid] = i
         cases.append(SweepCase(i, cid, v))
+        # every case must be a valid run config before the first one runs: a value out of
+        # range is a mistake in the sweep file, not a failed case
+        where = "grid" if kind == "grid" else "monte_carlo draw"
+        try:
+            ccfg = from_dict(apply_overrides(base_doc, [f"{k}={_fmt(x)}" for k, x in v.items()]),
+                             source=f"sweep case {i}")
+        except ConfigError as exc:
+            vals = ", ".join(f"{k} = {x!r}" for k, x in v.items())
+            raise ConfigError(f"{where} case {i} ({vals}): {exc}") from None
+        key = _canon(asdict(ccfg.hb))
+        if key not in checked_hb:
+            checked_hb.add(key)
+            check_hb(ccfg)
     short = [k.split(".")[1] for k in params]
     columns = [s if short.count(s) == 1 else k for s, k in zip(short, params)]
     return Sweep(title=str(sw.get("title", path.stem)), description=str(sw.get("description", "")),
@@ -621,9 +648,21 @@ class Journal:
             data = data[: data.rfind(b"\n") + 1]
             with open(self.path, "r+b") as fh:
                 fh.truncate(len(data))
-        for line in data.decode().splitlines():
+        try:
+            text = data.decode()
+        except UnicodeDecodeError:
+            raise ConfigError(f"--resume: {self.path} is not a sweep journal (not UTF-8 text); "
+                              "choose another --out or remove the folder") from None
+        for n, line in enumerate(text.splitlines(), 1):
             if line.strip():
-                rec = json.loads(line)
+                try:
+                    rec = json.loads(line)
+                    ok = isinstance(rec, dict) and isinstance(rec.get("case_id"), str)
+                except ValueError:
+                    ok = False
+                if not ok:
+                    raise ConfigError(f"--resume: {self.path} line {n} is not a sweep journal record; "
+                                      "the folder is damaged: choose another --out or remove the folder")
                 out[rec["case_id"]] = rec
         return out
 
@@ -646,26 +685,31 @@ def _tasks(sweep: Sweep, cases) -> list:
              "fingerprint": sweep.fingerprint} for c in cases]
 
 
-def _failed_record(task, error):
-    return {"case": task["index"], "case_id": task["case_id"], "values": task["values"], "status": "failed",
-            "error": error, "message": "", "time_s": math.nan}
+def _failed_record(task, error, worker_died=False):
+    rec = {"case": task["index"], "case_id": task["case_id"], "values": task["values"], "status": "failed",
+           "error": error, "message": "", "time_s": math.nan}
+    if worker_died:
+        rec["worker_died"] = True  # not the case's own fault as far as we know: --resume retries it
+    return rec
 
 
 def _run_local(tasks, workers, on_record, max_inflight=None):
-    """Process pool; a killed worker breaks the pool: it is restarted and the in-flight cases retried."""
+    """Worker processes with one case each at a time; a killed worker is replaced and its case retried.
 
+    ``max_inflight`` is accepted for compatibility and ignored: a worker holds one case, so a
+    worker's death is charged to the case it was running and to no other.
+    """
     import multiprocessing
 
     pending = list(reversed(tasks))
     attempts = {}
-    limit = max_inflight or 2 * workers
     # fresh (spawned) workers with single-threaded BLAS, as dask workers have: one thread per
     # process avoids oversubscription and makes the results bit-identical between the backends
     ctx = multiprocessing.get_context("spawn")
     saved = {k: os.environ.get(k) for k in _THREAD_VARS}
     os.environ.update({k: "1" for k in _THREAD_VARS})
     try:
-        _local_loop(pending, attempts, limit, workers, ctx, on_record)
+        _local_loop(pending, attempts, workers, ctx, on_record)
     finally:
         for k, v in saved.items():
             if v is None:
@@ -674,51 +718,121 @@ def _run_local(tasks, workers, on_record, max_inflight=None):
                 os.environ[k] = v
 
 
-def _local_loop(pending, attempts, limit, workers, ctx, on_record):
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this worker end when the sweep's main process ends, however that ends (even SIGKILL).
 
-    while pending:
-        ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
-        inflight = {}
-        broken = False
+    Linux delivers SIGKILL to us when the parent dies (``PR_SET_PDEATHSIG``); elsewhere, and
+    for the race of a parent that died before the call, a thread polls the parent's pid.
+    """
+    import threading
+
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+    def watch():
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _worker_main(conn, parent_pid: int) -> None:
+    """Local worker: receive a task, send its record back, until None or the pipe closes."""
+    _die_with_parent(parent_pid)
+    # Ctrl-C reaches the whole process group: the main process stops us (and records nothing
+    # of the cases in flight), so a worker does not print its own KeyboardInterrupt
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    while True:
         try:
-            while (pending or inflight) and not broken:
-                while pending and len(inflight) < limit:
-                    t = pending.pop()
-                    inflight[ex.submit(run_case_task, t)] = t
-                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
-                for f in done:
-                    t = inflight.pop(f)
+            task = conn.recv()
+        except (EOFError, OSError):
+            return
+        if task is None:
+            return
+        conn.send(run_case_task(task))
+
+
+def _local_loop(pending, attempts, workers, ctx, on_record):
+    from multiprocessing.connection import wait
+
+    def start():
+        a, b = ctx.Pipe(duplex=True)
+        proc = ctx.Process(target=_worker_main, args=(b, os.getpid()), daemon=True, name="wm-sweep-worker")
+        proc.start()
+        b.close()
+        return {"proc": proc, "conn": a, "task": None}
+
+    pool = [start() for _ in range(max(1, min(workers, len(pending))))]
+    try:
+        while pending or any(w["task"] is not None for w in pool):
+            for i, w in enumerate(pool):
+                if w["task"] is None and pending:
+                    if not w["proc"].is_alive():  # died while idle: nothing to charge
+                        w["proc"].join()
+                        w["conn"].close()
+                        pool[i] = w = start()
                     try:
-                        rec = f.result()
-                    except BrokenProcessPool:
-                        inflight[f] = t
-                        broken = True
-                        continue
-                    except Exception as exc:  # pickling trouble etc.: record, go on
-                        rec = _failed_record(t, f"{type(exc).__name__}: {exc}")
-                    on_record(rec)
-        except BaseException:
-            # Ctrl-C / SIGTERM: stop the workers now rather than after their current case
-            for proc in list((getattr(ex, "_processes", None) or {}).values()):
-                if proc.is_alive():
-                    proc.terminate()
-            ex.shutdown(wait=False, cancel_futures=True)
-            raise
-        ex.shutdown(wait=True, cancel_futures=True)
-        if broken:
-            # every case in flight when a worker died is retried; one that keeps killing
-            # its worker is recorded as failed
-            for f, t in inflight.items():
-                if f.done() and not f.cancelled() and f.exception() is None:
-                    on_record(f.result())
+                        w["conn"].send(pending[-1])
+                    except (BrokenPipeError, ConnectionResetError, EOFError):
+                        continue  # died just now: replaced on the next round, the case stays pending
+                    w["task"] = pending.pop()
+            busy = [w for w in pool if w["task"] is not None]
+            ready = set(wait([w["conn"] for w in busy] + [w["proc"].sentinel for w in busy]))
+            for i, w in enumerate(pool):
+                t = w["task"]
+                if t is None or (w["conn"] not in ready and w["proc"].sentinel not in ready):
                     continue
+                rec = None
+                if w["conn"] in ready:
+                    try:
+                        rec = w["conn"].recv()
+                    except (EOFError, OSError):  # the worker died (the pipe closed with it)
+                        rec = None
+                    except Exception as exc:  # an unpicklable result etc.: record, go on
+                        rec = _failed_record(t, f"{type(exc).__name__}: {exc}")
+                if rec is not None:
+                    w["task"] = None
+                    on_record(rec)
+                    continue
+                # the worker died while running t (killed, out of memory, a crash in C code):
+                # this case and no other is charged; it is retried in a fresh worker
+                w["proc"].join(timeout=5)
+                code = w["proc"].exitcode
+                w["conn"].close()
                 attempts[t["case_id"]] = attempts.get(t["case_id"], 0) + 1
                 if attempts[t["case_id"]] >= MAX_ATTEMPTS:
-                    on_record(_failed_record(t, f"worker process died {MAX_ATTEMPTS} times while running this case"))
+                    on_record(_failed_record(t, f"worker process died {MAX_ATTEMPTS} times while running this "
+                                                f"case (last exit code {code}); --resume retries it",
+                                             worker_died=True))
                 else:
                     pending.append(t)
+                pool[i] = start()
+    finally:
+        # normal end: let the workers exit; Ctrl-C / SIGTERM / an error: stop them now rather
+        # than after their current case
+        for w in pool:
+            try:
+                if w["task"] is None:
+                    w["conn"].send(None)
+            except (OSError, ValueError):
+                pass
+        for w in pool:
+            if w["task"] is not None and w["proc"].is_alive():
+                w["proc"].terminate()
+        for w in pool:
+            w["proc"].join(timeout=5)
+            if w["proc"].is_alive():  # pragma: no cover - ignored SIGTERM
+                w["proc"].kill()
+                w["proc"].join()
+            w["conn"].close()
 
 
 def _dask_client(scheduler, workers):
@@ -786,7 +900,10 @@ def _manifest(sweep: Sweep, **extra) -> dict:
 
 def prepare_output(sweep: Sweep, out, resume: bool) -> dict:
     """Check the output folder (before anything is written); returns the journal records to keep."""
+    from .io import check_output_folder
+
     out = Path(out)
+    check_output_folder(out)
     jpath = out / JOURNAL
     if not resume:
         if jpath.exists() and jpath.stat().st_size > 0:
@@ -795,7 +912,13 @@ def prepare_output(sweep: Sweep, out, resume: bool) -> dict:
         return {}
     man = out / MANIFEST
     if man.exists():
-        old = json.loads(man.read_text())
+        try:
+            old = json.loads(man.read_text(encoding="utf-8"))
+            if not isinstance(old, dict):
+                raise ValueError("not a table")
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"--resume: {man} is damaged ({exc}); choose another --out or remove the folder") \
+                from None
         if old.get("fingerprint") != sweep.fingerprint:
             raise ConfigError(f"--resume: {out} holds a sweep of a different base config "
                               f"(fingerprint {old.get('fingerprint')} != {sweep.fingerprint}); choose another --out")
@@ -839,10 +962,23 @@ def run_sweep(sweep: Sweep, out, workers: int | None = None, backend: str = "loc
         except ImportError:
             raise ConfigError("--backend dask: dask.distributed is not installed; "
                               "pip install 'wm_casadi[dask]'") from None
+    from .io import FolderLock
+
     out = Path(out)
+    prepare_output(sweep, out, resume)  # the path checks, before the lock creates anything
+    # one process per sweep folder: a second sweep into it is refused (the journal is not
+    # shared); the lock is released however this process ends
+    with FolderLock(out):
+        return _run_sweep_locked(sweep, out, workers, backend, scheduler, resume, progress, fmt, plots,
+                                 flush_every, flush_seconds, on_record)
+
+
+def _run_sweep_locked(sweep, out, workers, backend, scheduler, resume, progress, fmt, plots, flush_every,
+                      flush_seconds, on_record) -> SweepResult:
     kept = prepare_output(sweep, out, resume)
     ids = {c.case_id for c in sweep.cases}
-    done = {k: v for k, v in kept.items() if k in ids}
+    # a case recorded as failed because its worker died is computed again on --resume
+    done = {k: v for k, v in kept.items() if k in ids and not v.get("worker_died")}
     todo = [c for c in sweep.cases if c.case_id not in done]
     n = workers or sweep.workers or (os.cpu_count() or 1)
     n = max(1, min(n, len(todo))) if todo else 1
@@ -888,7 +1024,12 @@ def run_sweep(sweep: Sweep, out, workers: int | None = None, backend: str = "loc
     interrupted = False
     # SIGTERM (e.g. a batch scheduler) is handled like Ctrl-C: stop, keep what is done
     old_term = None
-    if hasattr(signal, "SIGTERM") and _is_main_thread():
+    from . import interrupt
+
+    # the CLI's handler (wm_casadi.interrupt) already turns SIGTERM into an interrupt and
+    # records which signal it was (exit 143): keep it
+    if hasattr(signal, "SIGTERM") and _is_main_thread() and \
+            signal.getsignal(signal.SIGTERM) is not interrupt._handler:
         old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         if todo:
@@ -912,14 +1053,17 @@ def run_sweep(sweep: Sweep, out, workers: int | None = None, backend: str = "loc
     msg = (f"{len(final)}/{len(sweep.cases)} cases done" + (" (interrupted; rerun with --resume)" if interrupted
                                                               else "") + ", " +
            ", ".join(f"{v} {k}" for k, v in counts.items()))
+    if counts["failed"]:
+        msg += f"; {counts['failed']} case(s) FAILED"
     figs = []
     if plots and complete and not interrupted:
         figs = plot_sweep(sweep, table_columns(sweep, final), out)
     write_json(out / MANIFEST, _manifest(sweep, backend=backend, workers=n,
-                                         status="complete" if complete else "incomplete", counts=counts,
+                                         status="interrupted" if interrupted else (
+                                             "complete" if complete else "incomplete"), counts=counts,
                                          computed=state["computed"], wall_time_s=wall,
                                          table=table_path.name, figures=[p.name for p in figs]))
-    return SweepResult(success=complete and not interrupted, message=msg, rows=final, table_path=table_path,
+    return SweepResult(success=complete and not interrupted and not counts["failed"], message=msg, rows=final, table_path=table_path,
                        counts=counts, computed=state["computed"], wall_time_s=wall, interrupted=interrupted,
                        figures=figs)
 

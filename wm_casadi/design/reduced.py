@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from .. import interrupt
 from ..peaks import PeakTracker, peaks_from_branch
 
 
@@ -282,6 +283,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         t_init = float(np.nanmax(np.where(isF, v0, -np.inf))) if isF.any() else 1.0
         sol = solver(x0=np.append(u0, t_init), lbx=np.append(np.zeros(n), -np.inf),
                      ubx=np.append(np.ones(n), np.inf), lbg=-np.inf, ubg=0.0)
+        interrupt.check()  # CasADi ends IPOPT on Ctrl-C/SIGTERM but swallows it: stop the command
         st = solver.stats()
         status = st.get("return_status", "?")
         iters += int(st.get("iter_count", 0))

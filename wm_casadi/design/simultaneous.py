@@ -45,6 +45,7 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
+from .. import interrupt
 from ..continuation import RPM
 from ..hb import HarmonicBalance, basis, quadrature
 from ..jenkins import march, period_mean
@@ -223,6 +224,7 @@ def solve_nlp(problem: DesignProblem, grid, X0, design0, limits=None, t_scale=No
         args = {"lam_x0": warm["lam_x"], "lam_g0": warm["lam_g"]}
     t_start = time.perf_counter()
     sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg), **args)
+    interrupt.check()  # CasADi ends IPOPT on Ctrl-C/SIGTERM but swallows it: stop the command (issue 13)
     wall = time.perf_counter() - t_start
     st = solver.stats()
     wv = np.asarray(sol["x"]).ravel()

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import os
 
+from .. import interrupt
 from ..config import from_dict
 from .optimization import optimize
 from .problem import DesignProblem
@@ -41,8 +42,14 @@ def multistart(problem: DesignProblem, n: int, workers: int | None = None, limit
     workers = max(1, min(len(pts), workers or os.cpu_count() or 1))
     doc, src = problem.config.raw, problem.config.source
     lim = problem.settings.limits if limits is None else limits
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+    ex = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=interrupt.worker_init)
+    try:
         runs = list(ex.map(_worker, [doc] * len(pts), [src] * len(pts), pts, [lim] * len(pts)))
+    except BaseException:
+        # Ctrl-C / SIGTERM (or a failed start): do not wait for the running starts
+        interrupt.stop_pool(ex)
+        raise
+    ex.shutdown()
     ok = [r for r in runs if r["feasible"] and math.isfinite(r["max_total_force_N"] or math.nan)]
     pick = min(ok or runs, key=lambda r: r["max_total_force_N"] if r["max_total_force_N"] is not None else math.inf)
     return pick, runs

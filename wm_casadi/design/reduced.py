@@ -87,6 +87,11 @@ class _Constraints:
             trial = copy.copy(pk)
             ok = self.tr.locate(trial, p)
             if not ok:
+                # from the reference point of the verified branch, cut afresh (a long IPOPT step)
+                trial = copy.copy(pk)
+                trial.y = None
+                ok = self.tr.locate(trial, p)
+            if not ok:
                 self.failures += 1
                 vals[k] = np.nan
                 continue
@@ -133,7 +138,8 @@ class _ValueCallback(ca.Callback):
 
     def eval(self, arg):
         v, _ = self.cons.evaluate(np.asarray(arg[0]), False)
-        return [ca.DM(np.where(np.isfinite(v), v, 1e3))]
+        # a peak that could not be followed is NaN: IPOPT's line search then shortens the step
+        return [ca.DM(v)]
 
     def has_jacobian(self, *args):
         return True

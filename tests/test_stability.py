@@ -117,9 +117,13 @@ def test_parametric_instability_of_the_drum_is_bracketed_by_ns_and_pd():
     assert abs(b[1].multiplier + 1.0) < 2e-3 and abs(b[2].multiplier + 1.0) < 2e-3
     unstable = fr.omega[bs.stable == 0]
     assert b[0].omega < unstable.min() and unstable.max() < b[2].omega
-    # located points are HB solutions between their neighbours
+    # located points are HB solutions between their neighbours on the refined branch
+    # (the bracket ends of every located change are inserted into it)
+    rf = bs.response
+    assert len(rf) == len(fr) + int(np.sum(bs.inserted))
     for x in b:
-        assert fr.omega[x.index - 1] <= x.omega <= fr.omega[x.index]
+        assert rf.omega[x.index - 1] <= x.omega <= rf.omega[x.index]
+        assert rf.omega[x.index] - rf.omega[x.index - 1] < 1e-3
         assert np.linalg.norm(hb.residual(x.x, x.omega)) < 1e-8
 
 

@@ -85,14 +85,16 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 import scipy.linalg
+import scipy.optimize
 
 from .continuation import RPM, FrequencyResponse, newton
 from .errors import ConfigError
-from .hb import HarmonicBalance, basis
+from .hb import Buffered, HarmonicBalance, basis
 from .jenkins import jenkins_march_function
 
 __all__ = ["StabilitySettings", "HillResult", "Bifurcation", "BranchStability", "HillStability",
-           "hill_matrices", "hill_stability", "branch_stability", "floquet_exponents"]
+           "hill_matrices", "hill_stability", "branch_stability", "floquet_exponents", "Switch",
+           "FloquetResult", "JenkinsMonodromy", "make_analyser", "label_of", "LABEL_CODE"]
 
 
 @dataclass
@@ -111,6 +113,23 @@ class StabilitySettings:
         Locate stability changes along a branch by bisection.
     locate_iters : int
         Bisection steps per change (the secant fraction is known to 2**-iters).
+    scan : float
+        Branch steps longer than ``scan`` times the speed are sampled at that relative
+        spacing before stability changes are located (0 = off).
+    method : str
+        ``"auto"`` (default: the Jenkins monodromy for models with Jenkins elements,
+        Hill's method otherwise), ``"hill"`` or ``"monodromy"``.
+    neutral_tol : float
+        Monodromy method: a multiplier with ``| |mu| - 1 | <= neutral_tol`` is on the unit
+        circle (neutral); unstable if ``|mu| > 1 + neutral_tol``. Well above the
+        integration error (~1e-8), well below the 1e-3 at which a time-domain check
+        can tell (> 0).
+    step : float
+        Monodromy method: Magnus step times the largest |eigenvalue| of the phase-domain
+        state matrix (> 0; 0.2 keeps the multipliers to ~1e-9).
+    grid : int
+        Monodromy method: phases per period at which stick/slip switches are detected
+        before they are located by root finding (>= 16).
     """
 
     selection: str = "symmetry"
@@ -118,6 +137,11 @@ class StabilitySettings:
     zero_tol: float = 1e-6
     locate: bool = True
     locate_iters: int = 12
+    scan: float = 0.02
+    method: str = "auto"
+    neutral_tol: float = 1e-4
+    step: float = 0.2
+    grid: int = 512
 
     def __post_init__(self):
         if self.selection not in ("symmetry", "imag"):
@@ -126,6 +150,16 @@ class StabilitySettings:
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"stability.{k} = {v!r}: must be a finite number > 0")
+        if self.method not in ("auto", "hill", "monodromy"):
+            raise ConfigError(f"stability.method = {self.method!r}: must be 'auto', 'hill' or 'monodromy'")
+        if not (isinstance(self.scan, (int, float)) and math.isfinite(self.scan) and self.scan >= 0):
+            raise ConfigError(f"stability.scan = {self.scan!r}: must be a finite number >= 0")
+        for k in ("neutral_tol", "step"):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"stability.{k} = {v!r}: must be a finite number > 0")
+        if isinstance(self.grid, bool) or not isinstance(self.grid, int) or self.grid < 16:
+            raise ConfigError(f"stability.grid = {self.grid!r}: must be an integer >= 16")
         if not isinstance(self.locate_iters, int) or self.locate_iters < 1:
             raise ConfigError(f"stability.locate_iters = {self.locate_iters!r}: must be an integer >= 1")
 
@@ -171,6 +205,11 @@ class HillResult:
     eigenvalues: np.ndarray
     success: bool = True
     message: str = ""
+
+    @property
+    def label(self) -> str:
+        """``"stable"`` or ``"unstable"`` (Hill's method does not report neutral orbits)."""
+        return "stable" if self.stable else "unstable"
 
 
 @dataclass
@@ -226,15 +265,16 @@ class BranchStability:
     Attributes
     ----------
     stable : np.ndarray of int, shape (n_points,)
-        1 stable, 0 unstable.
+        Per continuation point: 1 stable, 0 unstable, 2 neutral (:data:`LABEL_CODE`).
     growth : np.ndarray, shape (n_points,)
-        ``max Re(lambda) T`` per point.
+        ``max Re(lambda) T`` = log of the largest |multiplier| per point.
     n_unstable, n_neutral : np.ndarray of int
         Per point.
-    exponents, multipliers : np.ndarray of complex, shape (n_points, 2 n_dof)
-        Selected exponents and multipliers per point.
+    exponents, multipliers : np.ndarray of complex, shape (n_points, m)
+        Per point: Hill's selected exponents and multipliers (m = 2 n_dof) or the
+        monodromy's (m = 2 n_dof + n_h).
     bifurcations : list of Bifurcation
-        In branch order.
+        In branch order; ``index`` refers to ``response`` (the refined branch).
     success : bool
         Every point analysed.
     message : str
@@ -244,6 +284,19 @@ class BranchStability:
     time_locate : float
         Seconds spent locating bifurcations.
     settings : StabilitySettings
+    hysteretic : bool
+        The model has Jenkins elements.
+    method : str
+        Class name of the analyser (``"JenkinsMonodromy"`` or ``"HillStability"``).
+    response : FrequencyResponse
+        The branch with the points inserted by the scan and the location of every
+        stability change (``fr`` itself if none were).
+    refined_stable, refined_growth : np.ndarray
+        ``stable`` and ``growth`` of every point of ``response``.
+    inserted : np.ndarray of bool
+        Which points of ``response`` were inserted.
+    scanned : int
+        Points solved to sample long steps.
     """
 
     stable: np.ndarray
@@ -259,21 +312,43 @@ class BranchStability:
     time_locate: float = 0.0
     settings: StabilitySettings = field(default_factory=StabilitySettings)
     hysteretic: bool = False
+    method: str = "HillStability"
+    response: FrequencyResponse | None = None
+    refined_stable: np.ndarray | None = None
+    refined_growth: np.ndarray | None = None
+    inserted: np.ndarray | None = None
+    scanned: int = 0
 
     def summary(self) -> dict:
         """JSON-ready statistics (without the per-point arrays)."""
         n = len(self.stable)
+        st = self.settings
+        codes = self.stable if self.refined_stable is None else self.refined_stable
+        if self.method == "JenkinsMonodromy":
+            method = {"method": "monodromy of the perturbation equations along the HB orbit, with the Jenkins "
+                                "force perturbations as states and the stick/slip switches of the orbit "
+                                "(MODEL.md section 8)",
+                      "neutral_tol": st.neutral_tol, "step": st.step}
+        else:
+            method = {"method": "Hill (quadratic eigenvalue problem of the AD-linearised HB system)",
+                      "selection": st.selection, "tol": st.tol, "zero_tol": st.zero_tol}
         return {
-            "method": "Hill (quadratic eigenvalue problem of the AD-linearised HB system)",
-            "selection": self.settings.selection, "tol": self.settings.tol,
-            "zero_tol": self.settings.zero_tol, "points": int(n),
-            "unstable_points": int(n - int(np.sum(self.stable))),
+            **method,
+            "stable_codes": {"1": "stable", "0": "unstable", "2": "neutral (multipliers on the unit circle "
+                                                                "within neutral_tol, none outside)"},
+            "continuation_points": int(n),
+            "branch_points": int(len(codes)),
+            "inserted_points": int(np.sum(self.inserted)) if self.inserted is not None else 0,
+            "scanned_points": int(self.scanned),
+            "stable_points": int(np.sum(codes == 1)), "unstable_points": int(np.sum(codes == 0)),
+            "neutral_points": int(np.sum(codes == 2)),
             "points_with_neutral_exponents": int(np.sum(self.n_neutral > 0)),
             "success": bool(self.success), "message": self.message,
             "time_points_s": float(self.time_points), "time_locate_s": float(self.time_locate),
-            **({"note": "Jenkins elements: exponents from the AFT Jacobian (no slider state, no "
-                        "stick/slip saltation) are approximate and can misclassify points; check "
-                        "with `wm-casadi verify` (time-domain monodromy)"} if self.hysteretic else {}),
+            **({"note": "Jenkins elements with Hill's method: exponents from the AFT Jacobian (no slider "
+                        "state, no stick/slip saltation) are approximate and can misclassify points; use "
+                        "stability.method = 'monodromy' (the default)"}
+               if self.hysteretic and self.method != "JenkinsMonodromy" else {}),
         }
 
 
@@ -453,8 +528,449 @@ def hill_stability(hb: HarmonicBalance, x, omega: float, p=None,
     return HillStability(hb, settings).analyse(x, omega, p)
 
 
+# ------------------------------------------------------------------ Jenkins monodromy
+@dataclass
+class Switch:
+    """A stick/slip transition of one Jenkins element along the HB orbit.
+
+    Attributes
+    ----------
+    tau : float
+        Phase of the transition in [0, 2 pi), rad.
+    element : int
+        Index of the hysteretic element.
+    kind : str
+        ``"slip+"``/``"slip-"`` (slip starts at f = +muN / -muN) or ``"stick"``.
+    """
+
+    tau: float
+    element: int
+    kind: str
+
+
+@dataclass
+class FloquetResult:
+    """Floquet multipliers of one HB point from the monodromy of the perturbation equations.
+
+    Attributes
+    ----------
+    omega : float
+        Speed, rad/s.
+    multipliers : np.ndarray of complex, shape (2 n_dof + n_h,)
+        Eigenvalues of the monodromy matrix of (dq, dqd, df), sorted by decreasing modulus.
+        An element slipping at tau = 0 contributes an exact zero (its force perturbation
+        is erased there).
+    exponents : np.ndarray of complex
+        ``log(mu) / T`` (1/s), same order; ``-inf`` for a zero multiplier.
+    label : str
+        ``"stable"`` (every ``|mu| < 1 - neutral_tol``), ``"neutral"`` (none outside
+        ``1 + neutral_tol``, at least one on the unit circle within ``neutral_tol``) or
+        ``"unstable"``.
+    stable : bool
+        ``label != "unstable"`` (Lyapunov stable: neutral orbits do not grow).
+    growth : float
+        ``log max |mu|`` (dimensionless; = max Re(lambda) T).
+    n_unstable : int
+        Multipliers with ``|mu| > 1 + neutral_tol``.
+    n_neutral : int
+        Multipliers with ``| |mu| - 1 | <= neutral_tol``.
+    matrix : np.ndarray
+        The monodromy matrix (physical units: m, m/s, N).
+    switches : list of Switch
+        Stick/slip transitions over the period, in phase order.
+    never_slipping : np.ndarray of bool, shape (n_h,)
+        Elements stuck over the whole period (each leaves a free offset: a multiplier 1).
+    steps : int
+        Integration steps over the period.
+    success : bool
+    message : str
+    """
+
+    omega: float
+    multipliers: np.ndarray
+    exponents: np.ndarray
+    label: str
+    stable: bool
+    growth: float
+    n_unstable: int
+    n_neutral: int
+    matrix: np.ndarray
+    switches: list
+    never_slipping: np.ndarray
+    steps: int
+    success: bool = True
+    message: str = ""
+
+
+def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
+    """exp of a stack of small matrices (..., m, m) by scaling and squaring of a Taylor series.
+
+    ``scipy.linalg.expm`` costs ~0.1 ms per 8 x 8 matrix; the steps here have a
+    (balanced) norm well below one, where a degree-12 series after scaling to a norm
+    of 1/4 is exact to round-off, for a dozen batched products.
+    """
+    nrm = float(np.max(np.sum(np.abs(A), axis=-2))) if A.size else 0.0
+    sq = max(0, int(math.ceil(math.log2(nrm / 0.25)))) if nrm > 0.25 else 0
+    B = A / (2.0 ** sq)
+    eye = np.broadcast_to(np.eye(A.shape[-1]), A.shape)
+    E = eye + B / degree
+    for k in range(degree - 1, 0, -1):
+        E = eye + (B @ E) / k
+    for _ in range(sq):
+        E = E @ E
+    return E
+
+
+def _ordered_product(mats: np.ndarray) -> np.ndarray:
+    """M_{K-1} ... M_1 M_0 of a stack (K, m, m) by pairwise (log-depth) batched products."""
+    while len(mats) > 1:
+        if len(mats) % 2:
+            mats = np.concatenate([mats, np.eye(mats.shape[-1])[None]], axis=0)
+        mats = mats[1::2] @ mats[0::2]
+    return mats[0]
+
+
+class JenkinsMonodromy:
+    """Floquet multipliers of HB orbits of models with Jenkins elements (MODEL.md section 8).
+
+    The state of the perturbation is ``z = (dq, dqd, df)`` with one force per element.
+    Along the HB orbit ``q(tau)`` (the Fourier series, so also between collocation
+    points) each element's force is the continuous-time play operator of its
+    elongation ``s(q(tau))``: stick/slip instants are located on the orbit by root
+    finding (slip starts where ``|f| = muN``, sticking where ``ds/dt`` changes sign),
+    starting from the sampled return map. Between them the perturbation obeys
+
+        M dqdd = dr/dq dq + dr/dqd dqd + dr/df df        (r: forces minus inertia)
+        df/dt  = kd d(ds/dt)      while the element sticks,
+        df     = 0                while it slips,
+
+    and at a slip onset ``df`` is reset to zero (the saltation of the switch: the
+    perturbed element reaches its limit earlier or later, after which its force is
+    ``+-muN`` again); at a stick instant the force rate is continuous (``ds/dt = 0``),
+    so nothing jumps and ``df`` grows from zero. The velocity and the acceleration are
+    continuous at every switch (the force is), so ``dq, dqd`` do not jump. This is the
+    exact linearisation of the Jenkins model about the HB orbit; its only errors are
+    the HB orbit's own truncation and the integration error.
+
+    The monodromy over one period is integrated in phase by the fourth-order Magnus
+    method (two Gauss nodes per step, steps ending at every switch), each step's
+    exponential by a Taylor series after a diagonal balancing of the state. The step
+    is ``StabilitySettings.step / rho`` with ``rho`` the largest ``|eigenvalue|`` of the
+    (all-stuck) phase-domain state matrix at 64 phases.
+
+    Parameters
+    ----------
+    hb : HarmonicBalance
+        The discretisation whose solutions are analysed; its model must have
+        constant ``kd`` and ``muN`` (independent of q).
+    settings : StabilitySettings, optional
+    """
+
+    def __init__(self, hb: HarmonicBalance, settings: StabilitySettings | None = None):
+        m = hb.model
+        if not m.n_hyst:
+            raise ConfigError(f"model {m.name!r} has no Jenkins elements: use Hill's method "
+                              "(stability.method = 'hill')")
+        if ca.depends_on(m.kd, m.q) or ca.depends_on(m.muN, m.q):
+            raise ConfigError(f"model {m.name!r}: the Jenkins monodromy needs kd and muN independent of q")
+        self.hb = hb
+        self.settings = settings or StabilitySettings()
+        self.n_dof, self.n_h = m.n_dof, m.n_hyst
+        self.n_state = 2 * m.n_dof + m.n_hyst
+        self._fn = self._functions(hb)
+
+    @staticmethod
+    def _functions(hb):
+        cache = hb.__dict__.get("_monodromy_fn")
+        if cache is not None:
+            return cache
+        m = hb.model
+        q, qd, qdd = m.q, m.qd, m.qdd
+        Js = ca.jacobian(m.s_h, q)
+        sd = ca.mtimes(Js, qd)
+        elem = ca.Function("jm_elem", [q, qd, m.p], [m.s_h, sd, m.kd, m.muN])
+        lin = ca.Function("jm_lin", m.sample_inputs(),
+                          [ca.densify(-ca.jacobian(m.residual, qdd)), ca.densify(ca.jacobian(m.residual, q)),
+                           ca.densify(ca.jacobian(m.residual, qd)), ca.densify(ca.jacobian(m.residual, m.fh)),
+                           ca.densify(ca.jacobian(sd, q)), ca.densify(Js)], {"cse": True})
+        cache = {"elem": elem, "lin": lin, "maps": {}}
+        hb.__dict__["_monodromy_fn"] = cache
+        return cache
+
+    def _map(self, name, n):
+        key = (name, n)
+        maps = self._fn["maps"]
+        if key not in maps:
+            maps[key] = self._fn[name].map(n)
+            if len(maps) > 64:
+                maps.pop(next(iter(maps)))
+        return maps[key]
+
+    # ---- orbit
+    def _orbit(self, Xm, omega, tau):
+        E0, E1, E2 = basis(self.hb.H, np.atleast_1d(np.asarray(tau, float)))
+        return Xm @ E0, omega * (Xm @ E1), omega ** 2 * (Xm @ E2)
+
+    def _elements(self, Xm, omega, p, tau):
+        q, qd, _ = self._orbit(Xm, omega, tau)
+        n = q.shape[1]
+        s, sd, kd, mu = (np.asarray(v) for v in self._map("elem", n)(q, qd, p))
+        return s.reshape(self.n_h, n), sd.reshape(self.n_h, n), kd[:, 0], mu[:, 0]
+
+    def _march(self, Xm, omega, p, grid: int):
+        """Continuous-time play operator of every element along the HB orbit.
+
+        Returns
+        -------
+        (pieces, switches, never, kd, muN)
+            ``pieces[i]``: list of ``(tau_start, tau_end, mode, f_ref, s_ref)`` covering
+            [0, 2 pi) (mode 0 stuck with ``f = f_ref + kd (s - s_ref)``, +-1 slipping),
+            ``switches``: list of :class:`Switch` in phase order, ``never``: elements
+            that never slip.
+        """
+        nh = self.n_h
+        two_pi = 2.0 * math.pi
+        tg = two_pi * np.arange(grid) / grid
+        S, SD, KD, MU = self._elements(Xm, omega, p, tg)
+        # the HB's own convention for a never-slipping element: f = kd (s - mean s), mean
+        # over the collocation quadrature
+        Sc, _, _, _ = self._elements(Xm, omega, p, self.hb.tau)
+        wts = self.hb.weights / np.sum(self.hb.weights)
+        s_mean = Sc @ wts
+        ev1 = self._scalar_elements(Xm, omega, p)
+        march = jenkins_march_function(grid, None)
+        # three periods of samples: the walk starts inside the first and runs for two
+        t3 = np.concatenate([tg, tg + two_pi, tg + 2 * two_pi, [3 * two_pi]])
+        pieces, switches, never = [], [], np.zeros(nh, bool)
+        for i in range(nh):
+            kd, mu = float(KD[i]), float(MU[i])
+            if not (kd > 0 and mu > 0):
+                # no force at all (f = 0 identically): like an element that always slips
+                pieces.append([(0.0, two_pi, 1, 0.0, 0.0)])
+                continue
+            s, sd = S[i], SD[i]
+            f = np.asarray(march(s, kd, mu)).ravel()
+            slip = np.abs(f) >= mu * (1.0 - 1e-12)
+            if not np.any(slip):
+                never[i] = True
+                pieces.append([(0.0, two_pi, 0, 0.0, float(s_mean[i]))])
+                continue
+            s3 = np.concatenate([s, s, s, s[:1]])
+            sd3 = np.concatenate([sd, sd, sd, sd[:1]])
+            j0 = int(np.argmax(slip))
+            mode = 1 if f[j0] > 0 else -1
+            fr = sr = 0.0
+            events = []                     # (t, kind, f_ref, s_ref) along the walk
+            k, a = j0, tg[j0]
+            k_end = j0 + 2 * grid
+            while k < k_end and len(events) < 4 * grid:
+                # next grid point past which the current mode cannot hold (vectorised scan)
+                if mode == 0:
+                    bad = np.abs(fr + kd * (s3[k + 1:k_end + 1] - sr)) > mu
+                else:
+                    bad = mode * sd3[k + 1:k_end + 1] < 0
+                if not bad.any():
+                    break
+                k += int(np.argmax(bad))
+                a, b = max(a, t3[k]), t3[k + 1]
+                if mode == 0:
+                    sig = 1 if fr + kd * (s3[k + 1] - sr) > 0 else -1
+
+                    def g(t, sig=sig, fr=fr, sr=sr):
+                        return sig * (fr + kd * (ev1(t)[0][i] - sr)) - mu
+
+                    t_s = a if g(a) >= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-13, rtol=1e-15)
+                    mode = sig
+                    events.append((t_s, "slip+" if sig > 0 else "slip-", 0.0, 0.0))
+                else:
+                    def g(t, sig=mode):
+                        return sig * ev1(t)[1][i]
+
+                    t_s = a if g(a) <= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-13, rtol=1e-15)
+                    fr, sr = mode * mu, float(ev1(t_s)[0][i])
+                    mode = 0
+                    events.append((t_s, "stick", fr, sr))
+                a = t_s
+            # the walk is exact after its first stick; keep its last period
+            t_end = tg[j0] + 2 * two_pi
+            last = [e for e in events if e[0] >= t_end - two_pi]
+            if not last:
+                never[i] = True     # the sampled map slipped, the continuous one does not
+                pieces.append([(0.0, two_pi, 0, 0.0, float(s_mean[i]))])
+                continue
+            ev = sorted(((e[0] % two_pi, e[1], e[2], e[3]) for e in last), key=lambda e: e[0])
+            # state on [0, first switch): the one after the last switch of the period
+            _, kind, fr, sr = ev[-1]
+            mode = 0 if kind == "stick" else (1 if kind == "slip+" else -1)
+            segs, t0 = [], 0.0
+            for t, kind, fr2, sr2 in ev:
+                segs.append((t0, t, mode, fr, sr))
+                switches.append(Switch(float(t), i, kind))
+                mode = 0 if kind == "stick" else (1 if kind == "slip+" else -1)
+                fr, sr, t0 = fr2, sr2, t
+            segs.append((t0, two_pi, mode, fr, sr))
+            pieces.append(segs)
+        switches.sort(key=lambda w: w.tau)
+        return pieces, switches, never, KD, MU
+
+    def _scalar_elements(self, Xm, omega, p):
+        """tau -> (s_h, ds_h/dt) at one phase, through a zero-copy buffer (~10 us per call)."""
+        buf = self._fn.get("elem_buf")
+        if buf is None:
+            f = self._fn["elem"]
+            buf = Buffered(f, [self.n_dof, self.n_dof, self.hb.n_p], [(self.n_h,)] * 4)
+            self._fn["elem_buf"] = buf
+        h = np.arange(1, self.hb.H + 1)
+        X0, Xs, Xc = Xm[:, 0], Xm[:, 1::2], Xm[:, 2::2]
+
+        def ev(t):
+            sn, cs = np.sin(h * t), np.cos(h * t)
+            q = X0 + Xs @ sn + Xc @ cs
+            qd = omega * (Xs @ (h * cs) - Xc @ (h * sn))
+            out = buf(q, qd, p)
+            return out[0], out[1]
+
+        return ev
+
+    # ---- perturbation equations
+    def _state_matrices(self, Xm, omega, p, tau, modes, fref, sref, KD, MU):
+        """Phase-domain state matrices d z / d tau at phases ``tau`` (L,), element modes (n_h, L)."""
+        n, nh, L = self.n_dof, self.n_h, len(tau)
+        q, qd, qdd = self._orbit(Xm, omega, tau)
+        S, _, _, _ = self._elements(Xm, omega, p, tau)
+        fh = np.where(modes == 0, fref + KD[:, None] * (S - sref), modes * MU[:, None])
+        Mm, Aq, Av, Df, Gq, Gv = (np.asarray(v) for v in
+                                  self._map("lin", L)(q, qd, qdd, tau[None, :], omega, p, fh))
+        Mm = Mm.reshape(n, L, n).transpose(1, 0, 2)
+        Aq = Aq.reshape(n, L, n).transpose(1, 0, 2)
+        Av = Av.reshape(n, L, n).transpose(1, 0, 2)
+        Df = Df.reshape(n, L, nh).transpose(1, 0, 2)
+        Gq = Gq.reshape(nh, L, n).transpose(1, 0, 2)
+        Gv = Gv.reshape(nh, L, n).transpose(1, 0, 2)
+        rhs = np.linalg.solve(Mm, np.concatenate([Aq, Av, Df], axis=2))
+        A = np.zeros((L, self.n_state, self.n_state))
+        A[:, :n, n:2 * n] = np.eye(n)
+        A[:, n:2 * n, :] = rhs
+        stuck = (modes == 0).T[:, :, None]                      # (L, nh, 1)
+        A[:, 2 * n:, :n] = KD[None, :, None] * Gq * stuck
+        A[:, 2 * n:, n:2 * n] = KD[None, :, None] * Gv * stuck
+        return A / omega
+
+    def analyse(self, x, omega: float, p=None) -> FloquetResult:
+        """Monodromy matrix and Floquet multipliers of the HB solution ``x`` at ``omega`` (rad/s)."""
+        hb, st = self.hb, self.settings
+        p = np.asarray(hb.model.param_values if p is None else p, float)
+        omega = float(omega)
+        Xm = hb.coefficient_matrix(np.asarray(x, float))
+        n, nh, ns = self.n_dof, self.n_h, self.n_state
+        pieces, switches, never, KD, MU = self._march(Xm, omega, p, st.grid)
+        # step size from the stiffest (all-stuck) state matrix
+        t64 = 2.0 * math.pi * (np.arange(64) + 0.5) / 64
+        A64 = self._state_matrices(Xm, omega, p, t64, np.zeros((nh, 64), int), np.zeros((nh, 1)),
+                                   np.zeros((nh, 1)), KD, MU)
+        rho = float(np.max(np.abs(np.linalg.eigvals(A64))))
+        h_max = st.step / max(rho, 1e-12)
+        # breakpoints: every switch; on each piece between them the modes are constant
+        cuts = np.unique(np.concatenate([[0.0, 2.0 * math.pi], [w.tau for w in switches]]))
+        lo, hi, kinds = [], [], []
+        resets = {}
+        for w in switches:
+            if w.kind != "stick":
+                resets.setdefault(w.tau, []).append(w.element)
+        seq_reset = []
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            if b - a <= 1e-15:
+                continue
+            k = max(1, int(math.ceil((b - a) / h_max)))
+            e = np.linspace(a, b, k + 1)
+            lo.append(e[:-1])
+            hi.append(e[1:])
+            seq_reset.append((len(np.concatenate(lo)), resets.get(b, [])))
+        lo, hi = np.concatenate(lo), np.concatenate(hi)
+        K = len(lo)
+        h = hi - lo
+        mid = 0.5 * (lo + hi)
+        c = h / (2.0 * math.sqrt(3.0))
+        nodes = np.concatenate([mid - c, mid + c])
+        # element modes at the step midpoints (constant over a step)
+        modes = np.zeros((nh, K), int)
+        fref = np.zeros((nh, K))
+        sref = np.zeros((nh, K))
+        for i, segs in enumerate(pieces):
+            for (a, b, md, fr, sr) in segs:
+                sel = (mid >= a) & (mid < b)
+                modes[i, sel], fref[i, sel], sref[i, sel] = md, fr, sr
+        A = self._state_matrices(Xm, omega, p, nodes, np.tile(modes, 2), np.tile(fref, 2),
+                                 np.tile(sref, 2), KD, MU)
+        A1, A2 = A[:K], A[K:]
+        # diagonal balancing (a similarity: the multipliers do not change) keeps the
+        # Taylor series of every step well scaled although q, qd and f differ in units
+        _, (d, _) = scipy.linalg.matrix_balance(np.mean(np.abs(A), axis=0), permute=False, separate=True)
+        B1 = A1 * (1.0 / d)[None, :, None] * d[None, None, :]
+        B2 = A2 * (1.0 / d)[None, :, None] * d[None, None, :]
+        hh = h[:, None, None]
+        Om = 0.5 * hh * (B1 + B2) + (math.sqrt(3.0) / 12.0) * hh ** 2 * (B2 @ B1 - B1 @ B2)
+        E = _expm_taylor(Om)
+        # slip onsets reset the element's force perturbation (zero its row after the step);
+        # an element slipping at tau = 0 has none to start with
+        for end, elems in seq_reset:
+            for i in elems:
+                E[end - 1, 2 * n + i, :] = 0.0
+        Phi = _ordered_product(E)
+        for i, segs in enumerate(pieces):
+            if segs[0][2] != 0:
+                Phi[:, 2 * n + i] = 0.0
+        Phi = Phi * d[:, None] / d[None, :]
+        return self._result(omega, Phi, switches, never, K)
+
+    def _result(self, omega, Phi, switches, never, steps) -> FloquetResult:
+        st = self.settings
+        mu = np.linalg.eigvals(Phi)
+        mu = mu[np.argsort(-np.abs(mu), kind="stable")]
+        T = 2.0 * math.pi / omega
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = np.log(mu.astype(complex)) / T
+        a = np.abs(mu)
+        ok = bool(np.all(np.isfinite(mu)))
+        tol = st.neutral_tol
+        n_un = int(np.sum(a > 1.0 + tol))
+        n_neu = int(np.sum(np.abs(a - 1.0) <= tol))
+        label = "unstable" if n_un else ("neutral" if n_neu else "stable")
+        growth = float(np.log(a.max())) if ok and a.max() > 0 else -math.inf
+        return FloquetResult(omega=omega, multipliers=mu, exponents=lam, label=label,
+                             stable=label != "unstable", growth=growth, n_unstable=n_un, n_neutral=n_neu,
+                             matrix=Phi, switches=switches, never_slipping=never, steps=int(steps),
+                             success=ok, message="" if ok else "monodromy matrix not finite")
+
+    __call__ = analyse
+
+
 # ---------------------------------------------------------------------------- branches
+#: codes of the ``stable`` column
+LABEL_CODE = {"unstable": 0, "stable": 1, "neutral": 2}
+
+
+def label_of(result) -> str:
+    """``"stable"``, ``"unstable"`` or ``"neutral"`` of a HillResult or FloquetResult."""
+    return getattr(result, "label", None) or ("stable" if result.stable else "unstable")
+
+
+def make_analyser(hb: HarmonicBalance, settings: StabilitySettings | None = None):
+    """The stability analyser that ``settings.method`` selects for ``hb``.
+
+    ``"auto"``: :class:`JenkinsMonodromy` for models with Jenkins elements (Hill's
+    method on the AFT Jacobian is not a stability test for them, MODEL.md section 8),
+    :class:`HillStability` otherwise.
+    """
+    s = settings or StabilitySettings()
+    method = s.method
+    if method == "auto":
+        method = "monodromy" if hb.model.n_hyst else "hill"
+    return JenkinsMonodromy(hb, s) if method == "monodromy" else HillStability(hb, s)
+
+
 def _secant_solver(hb, p, oscale, ya, yb, tol):
+    """HB solution at fraction ``frac`` of the secant ya -> yb: R = 0 and d.(y - ya) = frac |d|^2."""
     d = yb - ya
     dd = float(d @ d)
 
@@ -471,16 +987,28 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
     return solve
 
 
-def _classify(before: HillResult, after: HillResult, at: HillResult):
-    """Kind and crossing multiplier of a change of the unstable count."""
-    dn = abs(after.n_unstable - before.n_unstable)
-    mu = at.multipliers
-    # the crossing multiplier is the one closest to the unit circle at the located point
-    j = int(np.argmin(np.abs(np.abs(mu) - 1.0))) if len(mu) else 0
-    mc = complex(mu[j]) if len(mu) else complex("nan")
-    lam = at.exponents[j] if len(mu) else complex("nan")
-    T = 2 * math.pi / at.omega
-    theta = abs(math.remainder(lam.imag * T, 2 * math.pi)) if np.isfinite(lam) else math.nan
+def _classify(lo, hi):
+    """Kind and crossing multiplier of a label change between the bracket ends ``lo``, ``hi``.
+
+    The crossing multipliers are those outside the unit circle on the side with more
+    of them; the one nearest the circle is taken. Its angle names the bifurcation:
+    ``fold`` (+1), ``period-doubling`` (-1), ``neimark-sacker`` (a complex pair).
+    Without a change of the unstable count the change is a ``neutral-boundary``
+    (multipliers reach the unit circle from inside, e.g. every element stops slipping).
+    """
+    if lo.n_unstable == hi.n_unstable:
+        r = hi if label_of(hi) == "neutral" else lo
+        a = np.abs(r.multipliers)
+        j = int(np.argmin(np.abs(a - 1.0))) if len(a) else 0
+        return "neutral-boundary", complex(r.multipliers[j]) if len(a) else complex("nan")
+    un = hi if hi.n_unstable > lo.n_unstable else lo
+    mu = np.asarray(un.multipliers)
+    a = np.abs(mu)
+    out = np.nonzero(a > 1.0)[0]
+    j = out[int(np.argmin(a[out]))] if len(out) else int(np.argmin(np.abs(a - 1.0)))
+    mc = complex(mu[j])
+    theta = abs(math.atan2(mc.imag, mc.real))
+    dn = abs(hi.n_unstable - lo.n_unstable)
     if dn >= 2 and 1e-3 < theta < math.pi - 1e-3:
         kind = "neimark-sacker"
     elif theta > math.pi / 2:
@@ -490,88 +1018,179 @@ def _classify(before: HillResult, after: HillResult, at: HillResult):
     return kind, mc
 
 
+@dataclass
+class _Pt:
+    """One point of the refined branch: a continuation point (origin >= 0) or an inserted one."""
+
+    x: np.ndarray
+    omega: float
+    segment: int
+    res: object
+    origin: int = -1
+    residual: float = 0.0
+    iters: int = 0
+
+
 def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None = None,
-                     hill: HillStability | None = None) -> BranchStability:
-    """Hill's stability of every point of a branch and its bifurcations.
+                     hill=None) -> BranchStability:
+    """Stability of every point of a branch, stability changes located between points.
+
+    1. every continuation point is analysed (:func:`make_analyser`);
+    2. steps longer than ``settings.scan`` times the speed are sampled at that spacing
+       (HB solutions on the secant), so that a stability zone inside one long step
+       (e.g. a parametric instability of a stuck friction suspension) is seen;
+    3. every change of the label or of the number of multipliers outside the unit
+       circle between neighbours is located by bisection on the secant and classified (:func:`_classify`); both bracket ends are inserted into the branch.
 
     Parameters
     ----------
     fr : FrequencyResponse
         The branch (its ``hb``, ``p`` and continuation ``settings`` are used).
     settings : StabilitySettings, optional
-    hill : HillStability, optional
+    hill : HillStability or JenkinsMonodromy, optional
         Reuse a built analyser.
 
     Returns
     -------
     BranchStability
+        Per-point arrays aligned with ``fr``; ``response`` / ``refined_stable`` the
+        branch with the inserted points.
     """
     s = settings or StabilitySettings()
     hb = fr.hb
-    hill = hill or HillStability(hb, s)
-    hill.settings = s
+    an = hill or make_analyser(hb, s)
+    an.settings = s
     n = len(fr)
-    nd2 = 2 * hb.n_dof
+    seg = np.zeros(n, int) if fr.segment is None or len(fr.segment) != n else np.asarray(fr.segment, int)
     t0 = time.perf_counter()
-    res = [hill.analyse(fr.x[i], fr.omega[i], fr.p) for i in range(n)]
+    pts = [_Pt(fr.x[i].copy(), float(fr.omega[i]), int(seg[i]), an.analyse(fr.x[i], fr.omega[i], fr.p), i,
+               float(fr.residual[i]), int(fr.newton_iters[i])) for i in range(n)]
+    res = [pt.res for pt in pts]
     t1 = time.perf_counter()
-
-    def pad(a):
-        out = np.full(nd2, np.nan + 0j)
-        out[:len(a)] = a[:nd2]
-        return out
-
-    lam = np.array([pad(r.exponents) for r in res]).reshape(n, nd2)
-    mu = np.array([pad(r.multipliers) for r in res]).reshape(n, nd2)
-    stable = np.array([int(r.stable) for r in res], int)
-    n_un = np.array([r.n_unstable for r in res], int)
-    bifs: list = []
     cs = fr.settings
     oscale = (cs.omega_scale or (cs.omega_max - cs.omega_min)) if cs is not None else 1.0
     tol = cs.tol if cs is not None else 1e-9
-    for i in range(1, n):
-        if n_un[i] == n_un[i - 1]:
+
+    def y_of(pt):
+        return np.append(pt.x, pt.omega / oscale)
+
+    def solved(rc, segment):
+        x = rc.x[:-1].copy()
+        om = float(rc.x[-1] * oscale)
+        return _Pt(x, om, segment, an.analyse(x, om, fr.p), -1,
+                   float(np.linalg.norm(hb.residual(x, om, fr.p))), int(rc.iterations))
+
+    # 2. scan long steps
+    n_scan = 0
+    if s.scan > 0 and n > 1:
+        out = [pts[0]]
+        for a, b in zip(pts[:-1], pts[1:]):
+            lim = s.scan * max(abs(a.omega), abs(b.omega))
+            if a.segment == b.segment and abs(b.omega - a.omega) > lim:
+                m = int(math.ceil(abs(b.omega - a.omega) / lim))
+                ya, yb = y_of(a), y_of(b)
+                solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)
+                for k in range(1, m):
+                    fk = k / m
+                    rc = solve(fk, ya + fk * (yb - ya))
+                    if rc.success:
+                        out.append(solved(rc, a.segment))
+                        n_scan += 1
+            out.append(b)
+        pts = out
+    # 3. locate label changes
+    bifs = []
+    located = []
+    i = 1
+    while i < len(pts):
+        a, b = pts[i - 1], pts[i]
+        # a change of the label or of the number of multipliers outside the unit circle
+        la, lb = (label_of(a.res), a.res.n_unstable), (label_of(b.res), b.res.n_unstable)
+        if a.segment != b.segment or la == lb:
+            i += 1
             continue
-        ya = np.append(fr.x[i - 1], fr.omega[i - 1] / oscale)
-        yb = np.append(fr.x[i], fr.omega[i] / oscale)
-        lo, hi = 0.0, 1.0
-        r_lo, r_hi = res[i - 1], res[i]
-        y_lo, y_hi = ya, yb
+        lo_pt, hi_pt = a, b
         if s.locate:
+            ya, yb = y_of(a), y_of(b)
             solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)
+            lo, hi = 0.0, 1.0
             for _ in range(s.locate_iters):
                 mid = 0.5 * (lo + hi)
-                rc = solve(mid, y_lo + (mid - lo) / (hi - lo) * (y_hi - y_lo))
+                yl, yh = y_of(lo_pt), y_of(hi_pt)
+                rc = solve(mid, yl + (mid - lo) / (hi - lo) * (yh - yl))
                 if not rc.success:
                     break
-                r_mid = hill.analyse(rc.x[:-1], rc.x[-1] * oscale, fr.p)
-                if r_mid.n_unstable == r_lo.n_unstable:
-                    lo, r_lo, y_lo = mid, r_mid, rc.x
+                m_pt = solved(rc, a.segment)
+                if (label_of(m_pt.res), m_pt.res.n_unstable) == la:
+                    lo, lo_pt = mid, m_pt
                 else:
-                    hi, r_hi, y_hi = mid, r_mid, rc.x
-        # the crossing multiplier's modulus is ~ linear in the fraction: interpolate |mu| = 1
-        g_lo, g_hi = r_lo.growth, r_hi.growth
-        at = r_hi if abs(g_hi) < abs(g_lo) else r_lo
-        kind, mc = _classify(res[i - 1], res[i], at)
-        frac = 0.5 * (lo + hi)
-        y_at = 0.5 * (y_lo + y_hi)
-        om = float(y_at[-1] * oscale)
-        bifs.append(Bifurcation(kind=kind, index=i, fraction=frac, omega=om, rpm=om * RPM,
-                                multiplier=mc, n_unstable_before=int(n_un[i - 1]),
-                                n_unstable_after=int(n_un[i]), x=y_at[:-1].copy()))
-    seen = {b.index for b in bifs if b.kind == "fold"}
+                    hi, hi_pt = mid, m_pt
+        kind, mc = _classify(lo_pt.res, hi_pt.res)
+        new = [q for q in (lo_pt, hi_pt) if q is not a and q is not b]
+        pts[i:i] = new
+        j_hi = next(k for k in range(i - 1, len(pts)) if pts[k] is hi_pt)
+        om = 0.5 * (lo_pt.omega + hi_pt.omega)
+        bifs.append(Bifurcation(kind=kind, index=j_hi, fraction=0.5, omega=om, rpm=om * RPM, multiplier=mc,
+                                n_unstable_before=int(lo_pt.res.n_unstable),
+                                n_unstable_after=int(hi_pt.res.n_unstable),
+                                x=0.5 * (lo_pt.x + hi_pt.x)))
+        located.append((lo_pt, hi_pt))
+        # the change from lo_pt to hi_pt is done; continue after hi_pt (a further change
+        # between hi_pt and b is looked at next)
+        i = j_hi + 1
+    # continuation folds without a located stability change
+    where = {pt.origin: k for k, pt in enumerate(pts) if pt.origin >= 0}
     for f in fr.folds:
-        if not any(abs(f.index - j) <= 1 for j in seen):
-            bifs.append(Bifurcation(kind="fold", index=f.index, fraction=0.5, omega=f.omega, rpm=f.rpm,
-                                    multiplier=complex(1.0, 0.0), n_unstable_before=int(n_un[f.index - 1]),
-                                    n_unstable_after=int(n_un[min(f.index, n - 1)]),
-                                    detected_by="continuation"))
-    bifs.sort(key=lambda b: (b.index, b.fraction))
+        k = where.get(f.index, where.get(min(f.index, n - 1), 0))
+        if not any(b.kind == "fold" and abs(b.index - k) <= 2 for b in bifs):
+            bifs.append(Bifurcation(kind="fold", index=k, fraction=0.5, omega=f.omega, rpm=f.rpm,
+                                    multiplier=complex(1.0, 0.0),
+                                    n_unstable_before=int(pts[max(k - 1, 0)].res.n_unstable),
+                                    n_unstable_after=int(pts[k].res.n_unstable), detected_by="continuation"))
+    bifs.sort(key=lambda bf: (bf.index, bf.fraction))
     t2 = time.perf_counter()
-    failed = [i for i, r in enumerate(res) if not r.success]
+    refined = _refined_response(fr, pts, where)
+    nm = len(res[0].multipliers) if res else 0
+
+    def pad(v):
+        out = np.full(nm, np.nan + 0j)
+        out[:min(len(v), nm)] = v[:nm]
+        return out
+
+    failed = [k for k, r in enumerate(res) if not r.success]
     msg = "all points analysed" if not failed else f"{len(failed)} points: {res[failed[0]].message}"
-    return BranchStability(stable=stable, growth=np.array([r.growth for r in res]), n_unstable=n_un,
-                           n_neutral=np.array([r.n_neutral for r in res], int), exponents=lam,
-                           multipliers=mu, bifurcations=bifs, success=not failed, message=msg,
-                           time_points=t1 - t0, time_locate=t2 - t1, settings=s,
-                           hysteretic=bool(hb.model.n_hyst))
+    code = np.array([LABEL_CODE[label_of(r)] for r in res], int)
+    return BranchStability(
+        stable=code, growth=np.array([r.growth for r in res]), n_unstable=np.array([r.n_unstable for r in res], int),
+        n_neutral=np.array([r.n_neutral for r in res], int),
+        exponents=np.array([pad(r.exponents) for r in res]).reshape(n, nm),
+        multipliers=np.array([pad(r.multipliers) for r in res]).reshape(n, nm), bifurcations=bifs,
+        success=not failed, message=msg, time_points=t1 - t0, time_locate=t2 - t1, settings=s,
+        hysteretic=bool(hb.model.n_hyst), method=type(an).__name__, response=refined,
+        refined_stable=np.array([LABEL_CODE[label_of(pt.res)] for pt in pts], int),
+        refined_growth=np.array([pt.res.growth for pt in pts]),
+        inserted=np.array([pt.origin < 0 for pt in pts], bool), scanned=n_scan)
+
+
+def _refined_response(fr: FrequencyResponse, pts: list, where: dict) -> FrequencyResponse:
+    """``fr`` with the points inserted by :func:`branch_stability` (folds and gaps re-indexed)."""
+    import dataclasses
+
+    if all(pt.origin >= 0 for pt in pts):
+        return fr
+    n = len(fr)
+    prev = 0
+    tan = []
+    for pt in pts:
+        prev = pt.origin if pt.origin >= 0 else prev
+        tan.append(fr.tangent_omega[prev] if len(fr.tangent_omega) == n else 0.0)
+
+    def remap(i):
+        return where.get(i, where.get(min(i, n - 1), i))
+
+    return dataclasses.replace(
+        fr, omega=np.array([pt.omega for pt in pts]), x=np.array([pt.x for pt in pts]),
+        residual=np.array([pt.residual for pt in pts]), newton_iters=np.array([pt.iters for pt in pts], int),
+        tangent_omega=np.array(tan), segment=np.array([pt.segment for pt in pts], int),
+        folds=[dataclasses.replace(f, index=remap(f.index)) for f in fr.folds],
+        gaps=[dataclasses.replace(g, index=remap(g.index)) for g in fr.gaps])

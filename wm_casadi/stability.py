@@ -127,9 +127,6 @@ class StabilitySettings:
     step : float
         Monodromy method: Magnus step times the largest |eigenvalue| of the phase-domain
         state matrix (> 0; 0.2 keeps the multipliers to ~1e-9).
-    grid : int
-        Monodromy method: phases per period at which stick/slip switches are detected
-        before they are located by root finding (>= 16).
     """
 
     selection: str = "symmetry"
@@ -141,7 +138,6 @@ class StabilitySettings:
     method: str = "auto"
     neutral_tol: float = 1e-4
     step: float = 0.2
-    grid: int = 512
 
     def __post_init__(self):
         if self.selection not in ("symmetry", "imag"):
@@ -158,8 +154,6 @@ class StabilitySettings:
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"stability.{k} = {v!r}: must be a finite number > 0")
-        if isinstance(self.grid, bool) or not isinstance(self.grid, int) or self.grid < 16:
-            raise ConfigError(f"stability.grid = {self.grid!r}: must be an integer >= 16")
         if not isinstance(self.locate_iters, int) or self.locate_iters < 1:
             raise ConfigError(f"stability.locate_iters = {self.locate_iters!r}: must be an integer >= 1")
 
@@ -717,8 +711,12 @@ class JenkinsMonodromy:
         s, sd, kd, mu = (np.asarray(v) for v in self._map("elem", n)(q, qd, p))
         return s.reshape(self.n_h, n), sd.reshape(self.n_h, n), kd[:, 0], mu[:, 0]
 
-    def _march(self, Xm, omega, p, grid: int):
+    def _march(self, Xm, omega, p):
         """Continuous-time play operator of every element along the HB orbit.
+
+        Switches are detected where the HB itself sees them, at its collocation phases
+        (a slip shorter than the sample spacing is absent from the HB force, so from
+        the orbit's model too), and then located between two phases by root finding.
 
         Returns
         -------
@@ -730,17 +728,18 @@ class JenkinsMonodromy:
         """
         nh = self.n_h
         two_pi = 2.0 * math.pi
-        tg = two_pi * np.arange(grid) / grid
+        tg = np.asarray(self.hb.tau, float)
+        grid = len(tg)
         S, SD, KD, MU = self._elements(Xm, omega, p, tg)
         # the HB's own convention for a never-slipping element: f = kd (s - mean s), mean
         # over the collocation quadrature
-        Sc, _, _, _ = self._elements(Xm, omega, p, self.hb.tau)
         wts = self.hb.weights / np.sum(self.hb.weights)
-        s_mean = Sc @ wts
+        s_mean = S @ wts
         ev1 = self._scalar_elements(Xm, omega, p)
-        march = jenkins_march_function(grid, None)
+        wkey = None if self.hb.settings.quadrature == "uniform" else tuple(float(v) for v in self.hb.weights)
+        march = jenkins_march_function(grid, wkey)
         # three periods of samples: the walk starts inside the first and runs for two
-        t3 = np.concatenate([tg, tg + two_pi, tg + 2 * two_pi, [3 * two_pi]])
+        t3 = np.concatenate([tg, tg + two_pi, tg + 2 * two_pi, [tg[0] + 3 * two_pi]])
         pieces, switches, never = [], [], np.zeros(nh, bool)
         for i in range(nh):
             kd, mu = float(KD[i]), float(MU[i])
@@ -761,7 +760,7 @@ class JenkinsMonodromy:
             mode = 1 if f[j0] > 0 else -1
             fr = sr = 0.0
             events = []                     # (t, kind, f_ref, s_ref) along the walk
-            k, a = j0, tg[j0]
+            k, a = j0, t3[j0]
             k_end = j0 + 2 * grid
             while k < k_end and len(events) < 4 * grid:
                 # next grid point past which the current mode cannot hold (vectorised scan)
@@ -863,7 +862,7 @@ class JenkinsMonodromy:
         omega = float(omega)
         Xm = hb.coefficient_matrix(np.asarray(x, float))
         n, nh, ns = self.n_dof, self.n_h, self.n_state
-        pieces, switches, never, KD, MU = self._march(Xm, omega, p, st.grid)
+        pieces, switches, never, KD, MU = self._march(Xm, omega, p)
         # step size from the stiffest (all-stuck) state matrix
         t64 = 2.0 * math.pi * (np.arange(64) + 0.5) / 64
         A64 = self._state_matrices(Xm, omega, p, t64, np.zeros((nh, 64), int), np.zeros((nh, 1)),

@@ -1,0 +1,160 @@
+"""The Jenkins monodromy (stability.JenkinsMonodromy) against independent references: the
+time-domain shooting monodromy of the same equations with the damper forces as states
+(verify.periodic_orbit), and the closed-form multipliers of a stuck Jenkins oscillator."""
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wm_casadi import HarmonicBalance, HBSettings, build_model
+from wm_casadi.config import load_config
+from wm_casadi.continuation import frequency_response, solve_fixed
+from wm_casadi.postprocess import amplitude
+from wm_casadi.stability import JenkinsMonodromy, StabilitySettings, branch_stability, make_analyser
+from wm_casadi.timesim import TimeIntegrator, initial_state_from_hb
+from wm_casadi.verify import VerifySettings, _state_scale, periodic_orbit
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def _shoot(hb, integ, x, om, iters=2):
+    """Time-domain monodromy (finite differences of event-located integrations) at an HB state."""
+    st = initial_state_from_hb(hb, x, om)
+    amp = amplitude(hb.sample(x, om, n_fine=256)["q"])
+    return periodic_orbit(integ, om, st, _state_scale(hb.model, integ, st, om, amp),
+                          VerifySettings(rtol=1e-10, shooting_iters=iters, shooting_tol=1e-7))
+
+
+def _lift(hb_from, hb_to, x):
+    """Scaled unknowns of ``hb_to`` with the harmonics of ``x`` (higher ones zero)."""
+    Xm = np.zeros((hb_to.n_dof, 2 * hb_to.H + 1))
+    X = hb_from.coefficient_matrix(x)
+    Xm[:, :X.shape[1]] = X
+    return hb_to.scale(Xm.ravel(order="F"))
+
+
+def _time_switches(integ, state, om):
+    """Stick/slip transitions per element over one period of the time-domain orbit."""
+    r = integ.run(state, 2 * math.pi / om, om, rtol=1e-11)
+    return sorted((e.element, e.kind) for e in r.events)
+
+
+def test_main_job_labels_and_multipliers_match_shooting():
+    """configs/2d_friction.toml (the README's main job): at 24 points spread over its branch the
+    monodromy's label equals the shooting's wherever the shooting's max|mu| is outside 1 +- 1e-3,
+    and max|mu| agrees to 1e-3, on the orbit re-solved at H = 15 (the HB truncation at H = 3
+    moves max|mu| by up to ~1e-2 near the friction resonance; see the H = 3 check below).
+
+    Where the HB orbit and the time-domain orbit through its state do not have the same
+    stick/slip transitions (a nearly grazing slip that one has and the other has not), they
+    are different orbits with different multipliers: such points are counted, not compared."""
+    cfg = load_config(CONFIGS / "2d_friction.toml")
+    _, model = cfg.build()
+    hb3 = HarmonicBalance(model, cfg.hb)
+    fr = frequency_response(hb3, cfg.continuation)
+    assert fr.success and len(fr) > 400
+    hb = HarmonicBalance(model, HBSettings(harmonics=15, points=1024))
+    jm3, jm = JenkinsMonodromy(hb3), JenkinsMonodromy(hb)
+    integ = TimeIntegrator(model, fr.p)
+    rows, grazing = [], []
+    for i in np.linspace(0, len(fr) - 1, 24).astype(int):
+        om = float(fr.omega[i])
+        r = solve_fixed(hb, om, _lift(hb3, hb, fr.x[i]), fr.p)
+        if not r.success:
+            continue
+        # the H = 15 state is on the time-domain orbit to ~1e-9 at most points; where it is not,
+        # shooting Newton refines it (except where a stuck damper's free offset makes the
+        # orbit one of a family and the shooting equations singular: the better one is kept)
+        mono = _shoot(hb, integ, r.x, om, iters=0)
+        if mono.return_error > 1e-7:
+            mono = min(mono, _shoot(hb, integ, r.x, om, iters=2), key=lambda m: m.return_error)
+        assert mono.return_error < 1e-4, (om, mono.message)
+        m15 = jm.analyse(r.x, om, fr.p)
+        if sorted((w.element, w.kind) for w in m15.switches) != _time_switches(integ, mono.state, om):
+            grazing.append(om)
+            continue
+        ref = float(np.max(np.abs(mono.multipliers)))
+        rows.append((om, ref, m15, jm3.analyse(fr.x[i], om, fr.p)))
+    dmax = max(abs(np.max(np.abs(m15.multipliers)) - ref) for _, ref, m15, _ in rows)
+    print(f"compared {len(rows)} points, {len(grazing)} with another switch sequence {grazing}, "
+          f"max |max|mu| - shooting| = {dmax:.2e}")
+    assert len(rows) >= 20 and len(grazing) <= 2, (len(rows), grazing)
+    decided = [(om, ref, m15, m3) for om, ref, m15, m3 in rows if abs(ref - 1.0) > 1e-3]
+    labels = {("unstable" if ref > 1 else "stable") for _, ref, _, _ in decided}
+    assert labels == {"stable", "unstable"}        # both kinds are checked
+    for om, ref, m15, m3 in decided:
+        assert m15.label == ("unstable" if ref > 1 else "stable"), (om, ref, m15.label)
+    for om, ref, m15, _ in rows:
+        assert abs(np.max(np.abs(m15.multipliers)) - ref) < 1e-3, (om, ref)
+    # the main job itself (H = 3): the label holds at all but at most one decided point
+    wrong3 = [om for om, ref, _, m3 in decided if m3.label != ("unstable" if ref > 1 else "stable")]
+    assert len(wrong3) <= 1, wrong3
+    # the stuck ends of the branch (dampers never slip, no viscous damping) are neutral
+    for om, ref, m15, m3 in rows:
+        if om < 5.0 or om > 100.0:
+            assert m3.label == m15.label == "neutral" and abs(ref - 1.0) < 1e-3
+
+
+OSC = dict(m=1.0, c=0.02, k=1.0, kd=1.0, muN=0.1)
+
+
+def _osc(H=5, N=256, **kw):
+    _, model = build_model("oscillator", {**OSC, **kw})
+    return HarmonicBalance(model, HBSettings(harmonics=H, points=N))
+
+
+def test_stuck_jenkins_oscillator_is_neutral_with_the_linear_multipliers():
+    hb = _osc(F=0.01)                     # amplitude ~0.005 m: kd A << muN, never slips
+    om = 0.8
+    x = solve_fixed(hb, om).x
+    r = JenkinsMonodromy(hb).analyse(x, om)
+    assert r.label == "neutral" and r.stable and bool(r.never_slipping[0]) and not r.switches
+    # closed form: the free slider offset (multiplier 1) and exp(lambda T), m l^2 + c l + k + kd = 0
+    lam = np.roots([OSC["m"], OSC["c"], OSC["k"] + OSC["kd"]])
+    ref = np.concatenate([[1.0], np.exp(lam * 2 * math.pi / om)])
+    got = r.multipliers
+    assert np.max(np.abs(np.sort_complex(got) - np.sort_complex(ref))) < 1e-9
+    # undamped: every multiplier on the unit circle
+    hb0 = _osc(F=0.01, c=0.0)
+    r0 = JenkinsMonodromy(hb0).analyse(solve_fixed(hb0, om).x, om)
+    assert r0.label == "neutral" and r0.n_neutral == 3
+    assert np.max(np.abs(np.abs(r0.multipliers) - 1.0)) < 1e-9
+
+
+def test_slipping_jenkins_oscillator_below_resonance_is_stable_as_shooting_says():
+    # below resonance the higher harmonics of the stick/slip orbit matter: max|mu| at 0.3 rad/s
+    # is 1.4e-2 off the shooting's at H = 5, 2e-3 at H = 9, 5e-4 at H = 15 (the HB orbit's
+    # truncation error, converging slowly because of the kinks at the switches)
+    hb = _osc(H=9, N=256, F=0.3)
+    integ = TimeIntegrator(hb.model)
+    jm = JenkinsMonodromy(hb)
+    for om in (0.3, 0.6):
+        x = solve_fixed(hb, om).x
+        r = jm.analyse(x, om)
+        assert len(r.switches) == 4 and not r.never_slipping[0]    # slip+, stick, slip-, stick
+        assert r.label == "stable" and r.n_neutral == 0
+        mono = _shoot(hb, integ, x, om, iters=3)
+        assert mono.success, mono.message
+        ref = float(np.max(np.abs(mono.multipliers)))
+        assert ref < 0.999 and abs(np.max(np.abs(r.multipliers)) - ref) < 4e-3, (om, ref)
+    # the old AFT-Jacobian Hill's method is not a stability test here (MODEL.md section 8)
+    assert make_analyser(hb).__class__ is JenkinsMonodromy
+
+
+def test_monodromy_is_converged_in_the_step():
+    hb = _osc(F=0.3)
+    x = solve_fixed(hb, 0.6).x
+    a = JenkinsMonodromy(hb).analyse(x, 0.6)
+    b = JenkinsMonodromy(hb, StabilitySettings(step=0.02)).analyse(x, 0.6)
+    assert b.steps > 5 * a.steps
+    assert np.max(np.abs(np.sort_complex(a.multipliers) - np.sort_complex(b.multipliers))) < 1e-8
+
+
+@pytest.mark.parametrize("bad", [dict(method="shooting"), dict(neutral_tol=0.0), dict(step=-1.0),
+                                 dict(scan=-0.1)])
+def test_stability_settings_reject_bad_values(bad):
+    from wm_casadi.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="stability."):
+        StabilitySettings(**bad)

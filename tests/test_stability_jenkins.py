@@ -158,3 +158,27 @@ def test_stability_settings_reject_bad_values(bad):
 
     with pytest.raises(ConfigError, match="stability."):
         StabilitySettings(**bad)
+
+
+def test_run_locates_the_whole_parametric_zone_of_the_viscous_gravity_drum():
+    """configs/2d_viscous.toml (gravity on): the parametric instability lies inside a few long
+    continuation steps; the scan and the bisection put its ends at 238-239 and 311-314 rpm
+    (time-domain monodromy confirms 27 rad/s = 258 rpm unstable, test_verify.py) and every
+    row between them is unstable."""
+    from wm_casadi.run import run
+
+    cfg = load_config(CONFIGS / "2d_viscous.toml")
+    res = run(cfg, progress=False)
+    t = res.table
+    b = [x for x in res.summary["bifurcations"] if x["detected_by"] == "stability"]
+    ns = [x for x in b if x["kind"] == "neimark-sacker"]
+    assert len(ns) == 1 and 238.0 <= ns[0]["rpm"] <= 239.0
+    assert ns[0]["n_unstable_before"] == 0 and ns[0]["n_unstable_after"] == 2
+    end = [x for x in b if x["n_unstable_after"] == 0]
+    assert len(end) == 1 and end[0]["kind"] == "period-doubling" and 311.0 <= end[0]["rpm"] <= 314.0
+    inside = (t["rpm"] > ns[0]["rpm"] + 0.01) & (t["rpm"] < end[0]["rpm"] - 0.01)
+    outside = (t["rpm"] < ns[0]["rpm"] - 0.01) | (t["rpm"] > end[0]["rpm"] + 0.01)
+    assert inside.sum() >= 10 and np.all(t["stable"][inside] == 0) and np.all(t["stable"][outside] == 1)
+    assert res.summary["solver"]["branch_points"] == len(t["rpm"]) > res.summary["solver"]["continuation_points"]
+    assert res.summary["solver"]["collocation_points"] == 64
+    assert int(np.sum(t["inserted"])) == res.summary["stability"]["inserted_points"] > 0

@@ -12,16 +12,21 @@ from .io import save_figure  # noqa: E402
 UNIT = {"m": "m", "rad": "rad"}
 
 
+#: line style of each ``stable`` code (wm_casadi.stability.LABEL_CODE): stable solid, unstable
+#: dashed, neutral (multipliers on the unit circle, e.g. every damper stuck) dotted
+STABILITY_STYLE = {1: "-", 0: "--", 2: ":"}
+
+
 def _segments(x, y, stable):
-    """Split a curve into runs of equal stability (for dashed unstable parts)."""
+    """Split a curve into runs of equal stability code (1 stable, 0 unstable, 2 neutral)."""
     if stable is None:
-        yield x, y, True
+        yield x, y, 1
         return
     start = 0
     for i in range(1, len(x) + 1):
         if i == len(x) or stable[i] != stable[start]:
             hi = min(i + 1, len(x))
-            yield x[start:hi], y[start:hi], bool(stable[start])
+            yield x[start:hi], y[start:hi], int(stable[start])
             start = i
 
 
@@ -30,7 +35,7 @@ def _curve(ax, x, y, stable=None, **kw):
     color = kw.pop("color", None)
     first = True
     for xs, ys, st in _segments(x, y, stable):
-        (ln,) = ax.plot(xs, ys, "-" if st else "--", color=color, label=label if first else None, **kw)
+        (ln,) = ax.plot(xs, ys, STABILITY_STYLE.get(st, "-"), color=color, label=label if first else None, **kw)
         color = ln.get_color()
         first = False
     return color
@@ -68,7 +73,7 @@ def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title=
                   note=None, bifurcations=()):
     """Figure of amplitudes, mean offsets and (if any) transmitted forces against rpm.
 
-    Unstable parts (``stable`` = 0) are dashed; ``bifurcations`` (see
+    Unstable parts (``stable`` = 0) are dashed, neutral ones (2) dotted; ``bifurcations`` (see
     :class:`wm_casadi.stability.Bifurcation`, as dicts) are marked.
     """
     has_force = bool(force_components)

@@ -23,7 +23,8 @@ class RunResult:
     ----------
     config : RunConfig
     response : FrequencyResponse
-        The continuation branch.
+        The branch: the continuation's points and those added by the stability analysis
+        (``table["inserted"]``), in branch order.
     table : dict
         Output columns (see :func:`wm_casadi.postprocess.response_table`).
     summary : dict
@@ -72,8 +73,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     progress : bool, optional
         Show a progress bar (default: only on an interactive terminal).
     stability : bool
-        Hill's stability of every point (the ``stable`` column); False skips it
-        (it dominates the run time of many-harmonic friction branches).
+        Stability of every point (the ``stable`` column: 1 stable, 0 unstable, 2 neutral)
+        and the stability changes located between points; False skips it.
     """
     t0 = time.perf_counter()
     definition, model = config.build()
@@ -100,20 +101,23 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
         if bar is not None:
             bar.close()
     t_cont = time.perf_counter() - t0 - t_build
-    table = response_table(fr, config.output.fine_points)
-    # Hill's stability of every point (issue 6): 1 stable / 0 unstable, bifurcations located
+    # stability of every point (MODEL.md section 8): the Jenkins monodromy for friction
+    # models, Hill's method for smooth ones; long steps scanned and every stability change
+    # located by bisection and added to the branch (the table then has more rows than the
+    # continuation had points; the ``inserted`` column marks them)
     from .stability import StabilitySettings, branch_stability
 
     mode = config.output.stability
     stab = None
+    branch = fr
     if stability and mode != "off" and len(fr):
-        # Hill's exponents of friction models come from the AFT Jacobian and are approximate;
-        # locating their many (often spurious) changes by bisection costs more than the branch
-        locate = mode == "full" or model.n_hyst == 0
-        stab = branch_stability(fr, StabilitySettings(locate=locate))
+        stab = branch_stability(fr, StabilitySettings())
+        branch = stab.response
+    table = response_table(branch, config.output.fine_points)
     if stab is not None:
-        table["stable"] = stab.stable
-        table["floquet_growth"] = stab.growth
+        table["stable"] = stab.refined_stable
+        table["floquet_growth"] = stab.refined_growth
+        table["inserted"] = stab.inserted.astype(int)
     t_post = time.perf_counter() - t0 - t_build - t_cont
     quantities = [f"amp_{d}" for d in model.dofs] + [f"max_{d}" for d in model.dofs]
     quantities += list(model.force_components) + (["F_total", "F_peak"] if model.n_force else [])
@@ -127,7 +131,7 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
                         "mean drift (offered only for comparison with the thesis)")
     if not fr.success:
         warnings.append(fr.message)
-    for g in fr.gaps:
+    for g in branch.gaps:
         warnings.append(f"gap in the branch from {g.omega_from:.5g} to {g.omega_to:.5g} rad/s "
                         f"({g.omega_from * RPM:.1f}-{g.omega_to * RPM:.1f} rpm): {g.reason}")
     summary = {
@@ -137,13 +141,16 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
         "message": fr.message,
         "non_physical": not config.hb.mean,
         "peaks": peaks(table, quantities),
-        "folds": [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in fr.folds],
+        "folds": [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in branch.folds],
         "gaps": [{"index": g.index, "omega_from": g.omega_from, "omega_to": g.omega_to,
-                  "rpm_from": g.omega_from * RPM, "rpm_to": g.omega_to * RPM, "reason": g.reason} for g in fr.gaps],
+                  "rpm_from": g.omega_from * RPM, "rpm_to": g.omega_to * RPM, "reason": g.reason}
+                 for g in branch.gaps],
         "warnings": warnings,
-        "solver": {**fr.stats(), "build_time_s": t_build, "postprocess_time_s": t_post,
-                   "harmonics": hb.H, "points": hb.N, "quadrature": config.hb.quadrature, "unknowns": hb.n_x,
-                   "graph": hb.graph},
+        "solver": {**{k: v for k, v in fr.stats().items() if k != "points"},
+                   "continuation_points": len(fr), "branch_points": len(branch),
+                   "build_time_s": t_build, "postprocess_time_s": t_post,
+                   "harmonics": hb.H, "collocation_points": hb.N, "quadrature": config.hb.quadrature,
+                   "unknowns": hb.n_x, "graph": hb.graph},
         "model_info": model.info,
         "config": config.resolved(),
     }
@@ -152,7 +159,7 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     if stab is not None:
         summary["bifurcations"] = [b.to_dict() for b in stab.bifurcations]
         summary["stability"] = stab.summary()
-    return RunResult(config, fr, table, summary, bool(fr.success))
+    return RunResult(config, branch, table, summary, bool(fr.success))
 
 
 def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
@@ -169,13 +176,14 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
         title = (f"{cfg.kind} {cfg.options.get('damper', '')} "
                  f"(H = {cfg.hb.harmonics}, N = {result.response.hb.N}, {cfg.hb.quadrature}"
                  + (f", gravity {'on' if cfg.options.get('gravity', True) else 'off'}" if m.n_force else "") + ")")
+        if "stable" in result.table:
+            title += "\nline: solid stable, dashed unstable, dotted neutral (multipliers on the unit circle)"
         note = None
         if result.summary["warnings"]:
             note = "; ".join(w.split(":")[0] for w in result.summary["warnings"])
         paths += save_response_plots(out, result.table, m.dofs, m.dof_units, m.force_components,
                                      result.summary["folds"], title, result.table.get("stable"), note,
-                                     bifurcations=(result.summary.get("bifurcations", ()) if m.n_hyst == 0 else
-                                                   [b for b in result.summary.get("bifurcations", ())
-                                                    if b.get("kind") == "fold"]))
+                                     bifurcations=[b for b in result.summary.get("bifurcations", ())
+                                                   if b.get("kind") != "neutral-boundary"])
     paths.append(write_json(out / "summary.json", result.summary))
     return paths

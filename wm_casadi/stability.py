@@ -989,8 +989,8 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
 def _classify(lo, hi):
     """Kind and crossing multiplier of a label change between the bracket ends ``lo``, ``hi``.
 
-    The crossing multipliers are those outside the unit circle on the side with more
-    of them; the one nearest the circle is taken. Its angle names the bifurcation:
+    The crossing multiplier is outside the unit circle on the side with more unstable
+    ones and inside on the other (see the code for the pairing). Its angle names the bifurcation:
     ``fold`` (+1), ``period-doubling`` (-1), ``neimark-sacker`` (a complex pair).
     Without a change of the unstable count the change is a ``neutral-boundary``
     (multipliers reach the unit circle from inside, e.g. every element stops slipping).
@@ -1000,11 +1000,22 @@ def _classify(lo, hi):
         a = np.abs(r.multipliers)
         j = int(np.argmin(np.abs(a - 1.0))) if len(a) else 0
         return "neutral-boundary", complex(r.multipliers[j]) if len(a) else complex("nan")
-    un = hi if hi.n_unstable > lo.n_unstable else lo
+    un, st = (hi, lo) if hi.n_unstable > lo.n_unstable else (lo, hi)
     mu = np.asarray(un.multipliers)
     a = np.abs(mu)
-    out = np.nonzero(a > 1.0)[0]
-    j = out[int(np.argmin(a[out]))] if len(out) else int(np.argmin(np.abs(a - 1.0)))
+    # the crossing multiplier: outside the circle on one side, its nearest partner inside on
+    # the other, the pair whose moduli differ most (a stuck element's free offset sits at 1
+    # on both sides and is never taken)
+    mo = np.asarray(st.multipliers)
+    j, best = None, -1.0
+    for k in np.nonzero(a > 1.0)[0]:
+        if len(mo):
+            o = mo[int(np.argmin(np.abs(mo - mu[k])))]
+            if abs(o) <= 1.0 and a[k] - abs(o) > best:
+                j, best = int(k), a[k] - abs(o)
+    if j is None:
+        out = np.nonzero(a > 1.0)[0]
+        j = out[int(np.argmin(a[out]))] if len(out) else int(np.argmin(np.abs(a - 1.0)))
     mc = complex(mu[j])
     theta = abs(math.atan2(mc.imag, mc.real))
     dn = abs(hi.n_unstable - lo.n_unstable)

@@ -185,7 +185,7 @@ def _case_summary(res):
     s = res["summary"]
     return {"ok": True, "success": s["success"], "message": s["message"], "peaks": s["peaks"],
             "folds": len(s["folds"]), "gaps": s.get("gaps", []), "warnings": s["warnings"],
-            "wall_time_s": s["solver"]["wall_time_s"], "points": s["solver"]["points"]}
+            "wall_time_s": s["solver"]["wall_time_s"], "points": s["solver"].get("branch_points", s["solver"].get("points"))}
 
 
 def write_study(study: Study, out, collected: dict) -> dict:

@@ -81,7 +81,10 @@ set = {{ "params.k" = 8000.0 }}
         for c in values:
             cfg = load_config(BASE, ["model.gravity=false", "continuation.omega_max=30",
                                      "output.fine_points=64", f"params.c={c}", f"params.k={k}"])
-            ref.append(np.max(run(cfg, progress=False, stability=False).table["F_total"]))
+            one = run(cfg, progress=False, stability=False)
+            # the study reports the maximum located between the branch points, as run does
+            ref.append(one.summary["peaks"]["F_total"]["value"])
+            assert ref[-1] >= np.max(one.table["F_total"])
         np.testing.assert_allclose(col, ref, rtol=1e-12)
     assert (out / "grid_F_total.png").stat().st_size > 0
 

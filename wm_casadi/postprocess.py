@@ -222,3 +222,114 @@ def refine_peaks(fr: FrequencyResponse, cols: dict, column: str, fine_points: in
         out.append(RefinedPeak(column, float(best["value"]), float(best["omega"]), float(best["omega"] * RPM),
                                float(v[i]), best["x"], evals[0]))
     return sorted(out, key=lambda r: -r.value)
+
+
+@dataclass
+class LocatedMaximum:
+    """The maximum of an output column along the branch, located between continuation points.
+
+    Attributes
+    ----------
+    column : str
+        Column name (``F_total``, ``F_peak``, ``amp_<dof>``, ``max_<dof>``, ...).
+    value : float
+        The located maximum (the column's unit).
+    omega, rpm : float
+        Where it occurs (rad/s, rpm).
+    table_value, table_omega : float
+        The largest value among the branch points and its speed (rad/s).
+    located : bool
+        Whether a search between points was made (False: a branch with fewer than two
+        points, or the largest value at a branch end that is also a range end).
+    evaluations : int
+        HB solves spent (each a few Newton iterations).
+    """
+
+    column: str
+    value: float
+    omega: float
+    rpm: float
+    table_value: float
+    table_omega: float
+    located: bool
+    evaluations: int
+
+    def to_dict(self) -> dict:
+        return {"value": self.value, "omega": self.omega, "rpm": self.rpm, "table_value": self.table_value,
+                "table_omega": self.table_omega, "located": self.located, "evaluations": self.evaluations}
+
+
+def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 512,
+                  xtol: float = 1e-7) -> dict:
+    """Maxima of output columns located between the continuation points around the largest one.
+
+    The branch between points ``i-1``, ``i`` and ``i``, ``i+1`` (``i`` the largest value) is
+    followed exactly: the HB solution at fraction ``s`` of the secant ``y_a -> y_b`` in the
+    continuation's scaled unknowns (``R = 0`` and ``d . (y - y_a) = s |d|^2``, so also through a
+    fold, where a search in the speed cannot go), and ``s`` is found by a bounded scalar search
+    (Brent, tolerance ``xtol``). The located value therefore does not depend on where the
+    continuation happened to put its points: two equivalent models report the same maximum.
+
+    Parameters
+    ----------
+    fr : FrequencyResponse
+        The branch ``cols`` was computed from (same points, same order).
+    cols : dict
+        Output columns (:func:`response_table`).
+    names : iterable of str
+        Columns to locate.
+    fine_points : int
+        Phase samples of the output quantities (as in the table).
+    xtol : float
+        Tolerance of the secant fraction.
+
+    Returns
+    -------
+    dict of str -> LocatedMaximum
+    """
+    from .stability import _secant_solver   # (stability imports this package's continuation)
+
+    hb = fr.hb
+    n = len(fr)
+    cs = fr.settings
+    oscale = (cs.omega_scale or (cs.omega_max - cs.omega_min)) if cs is not None else 1.0
+    tol = cs.tol if cs is not None else 1e-9
+    seg = np.zeros(n, int) if fr.segment is None or len(fr.segment) != n else np.asarray(fr.segment)
+    cache = {}
+    out = {}
+    for name in names:
+        v = np.asarray(cols.get(name, ()), float)
+        if len(v) == 0 or not np.any(np.isfinite(v)):
+            continue
+        i = int(np.nanargmax(v))
+        best = LocatedMaximum(name, float(v[i]), float(fr.omega[i]), float(fr.omega[i] * RPM), float(v[i]),
+                              float(fr.omega[i]), False, 0)
+        for a, b in ((i - 1, i), (i, i + 1)):
+            if a < 0 or b >= n or seg[a] != seg[b]:
+                continue
+            best.located = True
+            ya = np.append(fr.x[a], fr.omega[a] / oscale)
+            yb = np.append(fr.x[b], fr.omega[b] / oscale)
+            solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)
+
+            def value(frac, a=a, b=b, ya=ya, yb=yb, solve=solve):
+                key = (a, b, round(float(frac), 12))
+                if key not in cache:
+                    rc = solve(frac, ya + frac * (yb - ya))
+                    best.evaluations += 1
+                    if not rc.success:
+                        cache[key] = None
+                    else:
+                        om = float(rc.x[-1] * oscale)
+                        cache[key] = (om, point_columns(hb, rc.x[:-1], om, fr.p, fine_points))
+                got = cache[key]
+                if got is None:
+                    return np.inf
+                om, pc = got
+                if pc[name] > best.value:
+                    best.value, best.omega, best.rpm = float(pc[name]), om, om * RPM
+                return -pc[name]
+
+            minimize_scalar(value, bounds=(0.0, 1.0), method="bounded", options={"xatol": xtol})
+        out[name] = best
+    return out

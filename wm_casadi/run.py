@@ -12,7 +12,7 @@ from .config import RunConfig
 from .continuation import RPM, FrequencyResponse, frequency_response
 from .hb import HarmonicBalance
 from .io import write_csv, write_json
-from .postprocess import local_maxima, peaks, response_table
+from .postprocess import local_maxima, locate_maxima, response_table
 
 
 @dataclass
@@ -140,7 +140,10 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
         "success": bool(fr.success),
         "message": fr.message,
         "non_physical": not config.hb.mean,
-        "peaks": peaks(table, quantities),
+        # maxima located between the branch points (the table's rows are where the
+        # continuation stepped; ``table_value`` is the largest row)
+        "peaks": {k: v.to_dict() for k, v in locate_maxima(branch, table, quantities,
+                                                           config.output.fine_points).items()},
         "folds": [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in branch.folds],
         "gaps": [{"index": g.index, "omega_from": g.omega_from, "omega_to": g.omega_to,
                   "rpm_from": g.omega_from * RPM, "rpm_to": g.omega_to * RPM, "reason": g.reason}

@@ -447,17 +447,19 @@ def run_case(cfg, hb, p) -> dict:
     dict
         status, message, max_F_total / rpm_max_F_total (models with cabinet forces),
         max_<dof> / rpm_max_<dof> (m or rad, the largest |q| over a period including the mean),
+        all located between the continuation points (:func:`~wm_casadi.postprocess.locate_maxima`),
         folds, gaps, points, warnings.
     """
     from .continuation import frequency_response
-    from .postprocess import peaks, response_table
+    from .postprocess import locate_maxima, response_table
     from .run import drift_warnings
 
     m = hb.model
     fr = frequency_response(hb, cfg.continuation, p=np.asarray(p, float))
     table = response_table(fr, cfg.output.fine_points)
     names = [f"max_{d}" for d in m.dofs] + (["F_total"] if m.n_force else [])
-    pk = peaks(table, names)
+    # maxima located between the branch points, as run reports them
+    pk = {k: v.to_dict() for k, v in locate_maxima(fr, table, names, cfg.output.fine_points).items()}
     row = {"status": "ok" if fr.success else "not-converged", "message": fr.message}
     if m.n_force:
         v = pk.get("F_total")

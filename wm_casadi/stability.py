@@ -650,7 +650,7 @@ class JenkinsMonodromy:
     method (two Gauss nodes per step, steps ending at every switch), each step's
     exponential by a Taylor series after a diagonal balancing of the state. The step
     is ``StabilitySettings.step / rho`` with ``rho`` the largest ``|eigenvalue|`` of the
-    (all-stuck) phase-domain state matrix at 64 phases.
+    (all-stuck) phase-domain state matrix at 16 phases.
 
     Parameters
     ----------
@@ -778,14 +778,14 @@ class JenkinsMonodromy:
                     def g(t, sig=sig, fr=fr, sr=sr):
                         return sig * (fr + kd * (ev1(t)[0][i] - sr)) - mu
 
-                    t_s = a if g(a) >= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-13, rtol=1e-15)
+                    t_s = a if g(a) >= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-11, rtol=1e-15)
                     mode = sig
                     events.append((t_s, "slip+" if sig > 0 else "slip-", 0.0, 0.0))
                 else:
                     def g(t, sig=mode):
                         return sig * ev1(t)[1][i]
 
-                    t_s = a if g(a) <= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-13, rtol=1e-15)
+                    t_s = a if g(a) <= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-11, rtol=1e-15)
                     fr, sr = mode * mu, float(ev1(t_s)[0][i])
                     mode = 0
                     events.append((t_s, "stick", fr, sr))
@@ -864,10 +864,10 @@ class JenkinsMonodromy:
         n, nh, ns = self.n_dof, self.n_h, self.n_state
         pieces, switches, never, KD, MU = self._march(Xm, omega, p)
         # step size from the stiffest (all-stuck) state matrix
-        t64 = 2.0 * math.pi * (np.arange(64) + 0.5) / 64
-        A64 = self._state_matrices(Xm, omega, p, t64, np.zeros((nh, 64), int), np.zeros((nh, 1)),
+        t16 = 2.0 * math.pi * (np.arange(16) + 0.5) / 16
+        A16 = self._state_matrices(Xm, omega, p, t16, np.zeros((nh, 16), int), np.zeros((nh, 1)),
                                    np.zeros((nh, 1)), KD, MU)
-        rho = float(np.max(np.abs(np.linalg.eigvals(A64))))
+        rho = float(np.max(np.abs(np.linalg.eigvals(A16))))
         h_max = st.step / max(rho, 1e-12)
         # breakpoints: every switch; on each piece between them the modes are constant
         cuts = np.unique(np.concatenate([[0.0, 2.0 * math.pi], [w.tau for w in switches]]))

@@ -566,43 +566,84 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
         speed reached and the gap is listed; ``success`` is False, with a
         message naming the speed reached, when that fails too.
     """
-    s = settings
-    p = np.asarray(hb.model.param_values if p is None else p, dtype=float)
-    t0 = time.perf_counter()
-    oscale = s.omega_scale or (s.omega_max - s.omega_min)
-    F = _Counter(hb, p, oscale)
-    n = hb.n_x
-    e_w = np.append(np.zeros(n), 1.0)
+    return _Tracer(hb, settings, p, progress).run(x0)
 
-    pts, res, its, tw, seg = [], [], [], [], []
-    folds: list = []
-    gaps: list = []
-    stats = {"rejected": 0, "lm": 0, "kinks": 0}
 
-    def finish(success, message):
-        P = np.array(pts) if pts else np.zeros((0, n + 1))
+class _Tracer:
+    """The state of one continuation and its pieces (see :func:`frequency_response`).
+
+    * start: :meth:`start` (fixed-speed solve at ``omega_min``; :meth:`fixed_homotopy`
+      for a mechanism whose mean is not held at rest);
+    * predictor: :meth:`predict` (tangent step, landing on ``omega_max``);
+    * corrector: :meth:`correct` (Newton on the bordered plane, the sphere for sharp
+      kinks, one-sided null directions at a corner of the piecewise-smooth residual);
+    * step control: :meth:`control_step` (from the corrector's effort), :meth:`reject`
+      (halve after a failure);
+    * restart: :meth:`restart` (past the highest speed reached, after a stall, a corrector
+      failure at ``step_min`` or a branch turning back below ``omega_min``; a gap each).
+    """
+
+    def __init__(self, hb: HarmonicBalance, settings: ContinuationSettings, p, progress):
+        s = self.s = settings
+        self.hb = hb
+        self.p = np.asarray(hb.model.param_values if p is None else p, dtype=float)
+        self.t0 = time.perf_counter()
+        self.oscale = s.omega_scale or (s.omega_max - s.omega_min)
+        self.F = _Counter(hb, self.p, self.oscale)
+        self.n = hb.n_x
+        self.e_w = np.append(np.zeros(self.n), 1.0)
+        self.progress = progress
+        self.pts, self.res, self.its, self.tw, self.seg = [], [], [], [], []
+        self.folds: list = []
+        self.gaps: list = []
+        self.stats = {"rejected": 0, "lm": 0, "kinks": 0}
+        self.mean_idx = np.arange(hb.n_dof) if hb.settings.mean else np.zeros(0, int)
+        self.w_end = s.omega_max / self.oscale
+        self.w_lo = s.omega_min / self.oscale
+        self.cos_max = math.cos(math.radians(s.max_angle))
+        # current point, tangent, step; exact [dR/dX, dR/dw] at the last accepted point
+        self.y = self.t = None
+        self.ds = s.step
+        self.J_last = None
+        self.top = None
+
+    # ------------------------------------------------------------------ bookkeeping
+    def finish(self, success, message) -> FrequencyResponse:
+        n, st = self.n, self.stats
+        P = np.array(self.pts) if self.pts else np.zeros((0, n + 1))
         return FrequencyResponse(
-            omega=P[:, -1] * oscale, x=P[:, :-1], residual=np.array(res), newton_iters=np.array(its, int),
-            folds=folds, success=success, message=message, hb=hb, p=p, tangent_omega=np.array(tw),
-            n_evaluations=F.n, n_residuals=F.n_r, wall_time=time.perf_counter() - t0, rejected_steps=stats["rejected"],
-            lm_points=stats["lm"], kinks=stats["kinks"], gaps=gaps, segment=np.array(seg, int), settings=s)
+            omega=P[:, -1] * self.oscale, x=P[:, :-1], residual=np.array(self.res),
+            newton_iters=np.array(self.its, int), folds=self.folds, success=success, message=message,
+            hb=self.hb, p=self.p, tangent_omega=np.array(self.tw), n_evaluations=self.F.n,
+            n_residuals=self.F.n_r, wall_time=time.perf_counter() - self.t0, rejected_steps=st["rejected"],
+            lm_points=st["lm"], kinks=st["kinks"], gaps=self.gaps, segment=np.array(self.seg, int),
+            settings=self.s)
 
-    def accept(y, r: NewtonResult, t):
-        pts.append(np.array(y)); res.append(r.residual); its.append(r.iterations)
-        tw.append(t[-1]); seg.append(len(gaps))
-        stats["lm"] += r.lm_steps > 0
-        if progress:
-            progress(y[-1] * oscale)
+    def accept(self, y, r: NewtonResult, t):
+        self.pts.append(np.array(y)); self.res.append(r.residual); self.its.append(r.iterations)
+        self.tw.append(t[-1]); self.seg.append(len(self.gaps))
+        self.stats["lm"] += r.lm_steps > 0
+        if self.progress:
+            self.progress(y[-1] * self.oscale)
 
-    def fixed(x_guess, w):
+    def tangent(self, y, t_ref, jac=None):
+        if jac is None:
+            R, Jx, Jo = self.F(y)
+            jac = np.hstack([Jx, Jo[:, None]])
+        return bordered_tangent(jac[:self.n], t_ref)
+
+    def forward_tangent(self, y):
+        t = self.tangent(y, self.e_w)
+        return -t if t[-1] < 0 else t
+
+    # ------------------------------------------------------------ fixed-speed solves
+    def fixed(self, x_guess, w):
         def fun(x):
-            R, Jx, _ = F(np.append(x, w))
+            R, Jx, _ = self.F(np.append(x, w))
             return R, Jx
-        return newton(fun, x_guess, tol=s.tol, max_iters=max(50, s.max_iters))
+        return newton(fun, x_guess, tol=self.s.tol, max_iters=max(50, self.s.max_iters))
 
-    mean_idx = np.arange(hb.n_dof) if hb.settings.mean else np.zeros(0, int)
-
-    def fixed_homotopy(w):
+    def fixed_homotopy(self, w):
         """Solve at speed w from rest through an artificial stiffness on the mean, relaxed to zero.
 
         A mechanism has no stiffness along its zero-energy path, so Newton from rest
@@ -611,6 +652,8 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
         down to eps = 0, because as eps shrinks the mean drifts far along the path
         and the eps-path may fold.
         """
+        s, n, F, mean_idx, hb = self.s, self.n, self.F, self.mean_idx, self.hb
+
         def fun(z):
             x, eps = z[:-1], z[-1]
             R, Jx, _ = F(np.append(x, w))
@@ -634,7 +677,7 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             zp = z + h * tz
             if zp[-1] < 0.0:
                 # land on eps = 0
-                rr = fixed(z[:-1] + (zp[:-1] - z[:-1]) * z[-1] / (z[-1] - zp[-1]), w)
+                rr = self.fixed(z[:-1] + (zp[:-1] - z[:-1]) * z[-1] / (z[-1] - zp[-1]), w)
                 if rr.success:
                     return rr
                 h *= 0.5
@@ -661,90 +704,90 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             h = min(0.5, h * (1.5 if rc.iterations <= 3 else 0.7))
         return NewtonResult(z[:-1], False, "artificial-stiffness homotopy: too many steps", 0, float("nan"))
 
-    def tangent(y, t_ref, jac=None):
-        if jac is None:
-            R, Jx, Jo = F(y)
-            jac = np.hstack([Jx, Jo[:, None]])
-        return bordered_tangent(jac[:n], t_ref)
+    def start(self, x0):
+        """First point at omega_min; None if there is no solution (then ``self.message``)."""
+        s = self.s
+        w0 = self.w_lo
+        r0 = self.fixed(self.hb.zero() if x0 is None else np.asarray(x0, float), w0)
+        if not r0.success and len(self.mean_idx):
+            # a mechanism: nothing holds the mean at rest, anchor it and let go (see fixed_homotopy)
+            r0 = self.fixed_homotopy(w0)
+        if not r0.success:
+            self.message = (f"no solution at omega_min = {s.omega_min:g} rad/s "
+                            f"({s.omega_min * RPM:.1f} rpm): {r0.message}")
+            return None
+        y = np.append(r0.x, w0)
+        t = self.forward_tangent(y)
+        self.accept(y, r0, t)
+        self.y, self.t = y, t
+        self.top = {"w": y[-1], "y": y.copy(), "since": 0}
+        return y
 
-    w0 = s.omega_min / oscale
-    r0 = fixed(hb.zero() if x0 is None else np.asarray(x0, float), w0)
-    if not r0.success and len(mean_idx):
-        # a mechanism: nothing holds the mean at rest, anchor it and let go (see fixed_homotopy)
-        r0 = fixed_homotopy(w0)
-    if not r0.success:
-        return finish(False, f"no solution at omega_min = {s.omega_min:g} rad/s "
-                             f"({s.omega_min * RPM:.1f} rpm): {r0.message}")
-    y = np.append(r0.x, w0)
-    t = tangent(y, e_w)
-    if t[-1] < 0:
-        t = -t
-    accept(y, r0, t)
-    ds = s.step
-    w_end = s.omega_max / oscale
-    w_lo = s.omega_min / oscale
-    cos_max = math.cos(math.radians(s.max_angle))
-    top = {"w": y[-1], "y": y.copy(), "since": 0}
-    J_last = None  # exact [dR/dX, dR/dw] at the last accepted point
-    jac_n = None
-
-    def jump(reason):
+    # ------------------------------------------------------------------- restart
+    def jump(self, reason):
         """Restart past the highest speed reached; returns (y, t) or None."""
-        if len(gaps) >= s.max_jumps:
+        s, top = self.s, self.top
+        if len(self.gaps) >= s.max_jumps:
             return None
         yb = top["y"]
         for k in range(7):
-            w = min(yb[-1] * (1.0 + s.jump * 2 ** k), w_end)
+            w = min(yb[-1] * (1.0 + s.jump * 2 ** k), self.w_end)
             if w <= yb[-1]:
                 return None
-            r = fixed(yb[:-1], w)
+            r = self.fixed(yb[:-1], w)
             if not r.success:
                 # no solution near the old one (a fold of a mechanism's drifting branch):
                 # start afresh from rest, as at omega_min
-                r = fixed(hb.zero(), w)
-            if not r.success and len(mean_idx):
-                r = fixed_homotopy(w)
+                r = self.fixed(self.hb.zero(), w)
+            if not r.success and len(self.mean_idx):
+                r = self.fixed_homotopy(w)
             if r.success:
-                gaps.append(Gap(len(pts), float(yb[-1] * oscale), float(w * oscale), reason))
+                self.gaps.append(Gap(len(self.pts), float(yb[-1] * self.oscale), float(w * self.oscale), reason))
                 yn = np.append(r.x, w)
-                tn = tangent(yn, e_w)
-                if tn[-1] < 0:
-                    tn = -tn
-                accept(yn, r, tn)
+                tn = self.forward_tangent(yn)
+                self.accept(yn, r, tn)
                 top.update(w=w, y=yn.copy(), since=0)
                 return yn, tn
         return None
 
-    while True:
-        if len(pts) >= s.max_points:
-            return finish(False, f"stopped after max_points = {s.max_points} at Omega = "
-                                 f"{y[-1] * oscale:.4g} rad/s ({y[-1] * oscale * RPM:.1f} rpm)")
-        if top["since"] > s.stall_points:
-            om = top["w"] * oscale
-            restart = jump(f"stalled: {s.stall_points} points without passing {om:.6g} rad/s")
-            if restart is None:
-                # no solution just beyond the highest speed: that was a genuine fold, keep following
-                top["since"] = 0
-            else:
-                y, t = restart
-                J_last = None
-                ds = s.step
-                continue
-        yp = y + ds * t
-        if yp[-1] > w_end and t[-1] > 0:
-            # land exactly on omega_max
-            frac = (w_end - y[-1]) / (yp[-1] - y[-1]) if yp[-1] != y[-1] else 1.0
-            rend = fixed(y[:-1] + frac * (yp[:-1] - y[:-1]), w_end)
-            if rend.success and np.linalg.norm(np.append(rend.x, w_end) - y) <= 2 * ds:
-                accept(np.append(rend.x, w_end), rend, t)
-                return finish(True, f"reached omega_max = {s.omega_max:g} rad/s"
-                              + (f" with {len(gaps)} gap(s)" if gaps else ""))
-            ds *= 0.5
-            if ds < s.step_min:
-                return finish(False, f"could not land on omega_max from Omega = {y[-1] * oscale:.6g} rad/s")
-            continue
+    def restart(self, reason) -> bool:
+        """Jump past the highest speed reached and reset the step; False if that failed."""
+        got = self.jump(reason)
+        if got is None:
+            return False
+        self.y, self.t = got
+        self.J_last = None
+        self.ds = self.s.step
+        return True
 
-        yk, tk = y, t
+    # ----------------------------------------------------------------- predictor
+    def predict(self):
+        """Tangent predictor; lands exactly on omega_max when the step passes it.
+
+        Returns ``("point", yp)``, ``("done", None)`` (omega_max reached and accepted) or
+        ``("retry", None)`` (step halved).
+        """
+        s, y, t, ds = self.s, self.y, self.t, self.ds
+        yp = y + ds * t
+        if yp[-1] > self.w_end and t[-1] > 0:
+            w_end = self.w_end
+            frac = (w_end - y[-1]) / (yp[-1] - y[-1]) if yp[-1] != y[-1] else 1.0
+            rend = self.fixed(y[:-1] + frac * (yp[:-1] - y[:-1]), w_end)
+            if rend.success and np.linalg.norm(np.append(rend.x, w_end) - y) <= 2 * ds:
+                self.accept(np.append(rend.x, w_end), rend, t)
+                return "done", None
+            self.ds *= 0.5
+            return "retry", None
+        return "point", yp
+
+    # ----------------------------------------------------------------- corrector
+    def correct(self, yp):
+        """Corrector from the prediction ``yp``.
+
+        Returns (ok, rc, yn, tn, jac_n): success, the Newton result, the new point, its
+        tangent and the exact extended Jacobian there (None if not available).
+        """
+        s, F, yk, tk, ds = self.s, self.F, self.y, self.t, self.ds
 
         def G_plane(z):
             R, Jx, Jo = F(z)
@@ -763,7 +806,8 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             dz = z - yk
             return np.append(F.r(z), 0.5 * (dz @ dz - ds * ds) / ds)
 
-        ok, rc, tn, yn = False, None, None, None
+        ok, rc, tn, yn, jac_n = False, None, None, None, None
+        J_last = self.J_last
         # the sphere fallback is for sharp kinks, which matter once the step is small
         tries = (G_plane, G_sphere) if ds <= 1e-2 else (G_plane,)
         for G in (tries if s.method == "pseudo" else (G_sphere,)):
@@ -786,62 +830,106 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
             if jac_n is None:
                 _, Jx_n, Jo_n = F(yn)
                 jac_n = np.hstack([Jx_n, Jo_n[:, None]])
-            tn = tangent(yn, sec / max(np.linalg.norm(sec), 1e-300), jac_n)
+            tn = self.tangent(yn, sec / max(np.linalg.norm(sec), 1e-300), jac_n)
             # a non-smooth force (stick-slip onset) puts genuine kinks in the branch:
             # once the step is tiny a sharp turn is a kink, not a jump to another branch
-            ok = bool(np.all(np.isfinite(tn)) and (float(tn @ tk) >= cos_max or ds <= 100 * s.step_min))
+            ok = bool(np.all(np.isfinite(tn)) and (float(tn @ tk) >= self.cos_max or ds <= 100 * s.step_min))
             if ok:
                 break
         if not ok and ds <= 1e3 * s.step_min:
             # still failing at a tiny step: the point sits on a corner of the piecewise-smooth
             # residual (a Jenkins element exactly at its slip threshold). Leave along the
             # null directions of the one-sided Jacobians there.
+            pts = self.pts
             rec = _kink_step(F, yk, tk, pts[-2] if len(pts) > 1 else None, max(ds, 10 * s.step_min), s)
             if rec is not None:
                 rc, yn, tn = rec
                 jac_n = None  # one-sided at a corner: let the next corrector start afresh
                 ok = True
-                stats["kinks"] += 1
-        if not ok:
-            stats["rejected"] += 1
-            ds *= 0.5
-            if ds < s.step_min:
-                om = y[-1] * oscale
-                why = rc.message if not rc.success else "tangent turned by more than max_angle"
-                msg = (f"continuation stopped at Omega = {om:.6g} rad/s ({om * RPM:.2f} rpm): "
-                       f"corrector failed with step < step_min = {s.step_min:g} ({why})")
-                restart = jump(msg)
-                if restart is None:
-                    return finish(False, msg)
-                y, t = restart
-                J_last = None
-                ds = s.step
-            continue
+                self.stats["kinks"] += 1
+        return ok, rc, yn, tn, jac_n
+
+    # -------------------------------------------------------------- step control
+    def reject(self, rc):
+        """Halve the step after a failed correction; past step_min restart or give up.
+
+        Returns None to go on, or the final FrequencyResponse.
+        """
+        s = self.s
+        self.stats["rejected"] += 1
+        self.ds *= 0.5
+        if self.ds < s.step_min:
+            om = self.y[-1] * self.oscale
+            why = rc.message if not rc.success else "tangent turned by more than max_angle"
+            msg = (f"continuation stopped at Omega = {om:.6g} rad/s ({om * RPM:.2f} rpm): "
+                   f"corrector failed with step < step_min = {s.step_min:g} ({why})")
+            if not self.restart(msg):
+                return self.finish(False, msg)
+        return None
+
+    def control_step(self, rc):
+        """Next step from the corrector's effort (a Broyden step costs a residual, a
+        fraction of a Newton step's Jacobian)."""
+        s = self.s
+        effort = rc.iterations - 0.75 * rc.broyden_steps
+        ratio = s.target_iters / max(effort, 1)
+        self.ds = float(min(s.step_max, self.ds * min(2.0, max(0.5, ratio))))
+
+    def record_fold(self, yk, tk, tn):
+        """A sign change of dw/ds across the step is a turning point; locate it."""
         if np.sign(tn[-1]) != np.sign(tk[-1]) and tk[-1] != 0:
             # dw/ds taken linear across the step locates the turning point
             a, b = tk[-1], tn[-1]
-            sig = ds * a / (a - b)
-            w_f = yk[-1] + a * sig + 0.5 * (b - a) / ds * sig * sig
-            om_f = float(w_f * oscale)
-            folds.append(Fold(len(pts), om_f, om_f * RPM, "turn back" if a > 0 else "turn forward"))
-        y, t = yn, tn
-        J_last = np.array(jac_n[:n]) if jac_n is not None else None
-        accept(y, rc, t)
-        if y[-1] > top["w"] * (1.0 + 1e-9):
-            top.update(w=y[-1], y=y.copy(), since=0)
-        else:
-            top["since"] += 1
-        if y[-1] < w_lo and t[-1] < 0:
-            msg = (f"branch turned back below omega_min = {s.omega_min:g} rad/s after reaching "
-                   f"{top['w'] * oscale:.6g} rad/s")
-            restart = jump(msg)
-            if restart is None:
-                return finish(False, msg)
-            y, t = restart
-            J_last = None
-            ds = s.step
-            continue
-        # a Broyden step costs a residual, a fraction of a Newton step's Jacobian
-        effort = rc.iterations - 0.75 * rc.broyden_steps
-        ratio = s.target_iters / max(effort, 1)
-        ds = float(min(s.step_max, ds * min(2.0, max(0.5, ratio))))
+            sig = self.ds * a / (a - b)
+            w_f = yk[-1] + a * sig + 0.5 * (b - a) / self.ds * sig * sig
+            om_f = float(w_f * self.oscale)
+            self.folds.append(Fold(len(self.pts), om_f, om_f * RPM, "turn back" if a > 0 else "turn forward"))
+
+    # ------------------------------------------------------------------ main loop
+    def run(self, x0) -> FrequencyResponse:
+        s = self.s
+        if self.start(x0) is None:
+            return self.finish(False, self.message)
+        while True:
+            if len(self.pts) >= s.max_points:
+                return self.finish(False, f"stopped after max_points = {s.max_points} at Omega = "
+                                          f"{self.y[-1] * self.oscale:.4g} rad/s "
+                                          f"({self.y[-1] * self.oscale * RPM:.1f} rpm)")
+            top = self.top
+            if top["since"] > s.stall_points:
+                om = top["w"] * self.oscale
+                if self.restart(f"stalled: {s.stall_points} points without passing {om:.6g} rad/s"):
+                    continue
+                # no solution just beyond the highest speed: that was a genuine fold, keep following
+                top["since"] = 0
+            what, yp = self.predict()
+            if what == "done":
+                return self.finish(True, f"reached omega_max = {s.omega_max:g} rad/s"
+                                   + (f" with {len(self.gaps)} gap(s)" if self.gaps else ""))
+            if what == "retry":
+                if self.ds < s.step_min:
+                    return self.finish(False, f"could not land on omega_max from Omega = "
+                                              f"{self.y[-1] * self.oscale:.6g} rad/s")
+                continue
+            yk, tk = self.y, self.t
+            ok, rc, yn, tn, jac_n = self.correct(yp)
+            if not ok:
+                done = self.reject(rc)
+                if done is not None:
+                    return done
+                continue
+            self.record_fold(yk, tk, tn)
+            self.y, self.t = yn, tn
+            self.J_last = np.array(jac_n[:self.n]) if jac_n is not None else None
+            self.accept(yn, rc, tn)
+            if yn[-1] > top["w"] * (1.0 + 1e-9):
+                top.update(w=yn[-1], y=yn.copy(), since=0)
+            else:
+                top["since"] += 1
+            if yn[-1] < self.w_lo and tn[-1] < 0:
+                msg = (f"branch turned back below omega_min = {s.omega_min:g} rad/s after reaching "
+                       f"{top['w'] * self.oscale:.6g} rad/s")
+                if not self.restart(msg):
+                    return self.finish(False, msg)
+                continue
+            self.control_step(rc)

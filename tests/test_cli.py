@@ -27,7 +27,9 @@ def test_run_writes_csv_summary_and_plot(tmp_path):
     assert summary["success"] and len(summary["folds"]) == 2
     assert summary["config"]["hb"]["harmonics"] == 3
     pk = summary["peaks"]["amp_q"]
-    assert pk["value"] == pytest.approx(cols["amp_q"].max())
+    # the peak is located between the branch points (issue 18): at least the largest row
+    assert pk["table_value"] == pytest.approx(cols["amp_q"].max())
+    assert cols["amp_q"].max() <= pk["value"] <= cols["amp_q"].max() * (1 + 1e-3)
     assert (out / "response.png").stat().st_size > 10000
     assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporaries
 

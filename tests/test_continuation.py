@@ -91,3 +91,31 @@ def test_newton_levenberg_marquardt_on_singular_system():
 
     r = newton(fun, np.array([1.0, 0.0]), tol=1e-10, max_iters=100)
     assert r.success and abs(r.x[1] - 1.0) < 1e-9 and abs(r.x[0]) < 1e-4
+
+
+def test_restart_is_backfilled_so_the_speed_range_is_covered():
+    """configs/2d_friction_thesis.toml leaves its branch at 31.81 rad/s and restarts at 31.87: the
+    restarted branch is followed backwards below 31.81 (issue 18, item 5), and without the
+    backfill the range between is not covered."""
+    from pathlib import Path
+
+    from wm_casadi.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "2d_friction_thesis.toml",
+                      ["continuation.omega_max=33"])
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    fr = frequency_response(hb, cfg.continuation)
+    assert fr.success and len(fr.gaps) == 1
+    g = fr.gaps[0]
+    assert g.backfilled and g.omega_to > g.omega_from
+    new = fr.omega[fr.segment == 1]
+    assert new[0] < g.omega_from and np.any(np.isclose(new, g.omega_to))
+    # every residual is converged on the backfilled piece too
+    assert np.all(fr.residual[fr.segment == 1] < 1e-8)
+    import dataclasses
+
+    off = frequency_response(hb, dataclasses.replace(cfg.continuation, backfill=0))
+    assert not off.gaps[0].backfilled
+    assert off.omega[off.segment == 1][0] == pytest.approx(g.omega_to)
+    assert len(fr) > len(off)

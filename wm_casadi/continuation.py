@@ -80,6 +80,12 @@ class ContinuationSettings:
         costs 5-30 residuals); otherwise full Newton. The tangent at each new
         point is taken from an exact Jacobian (the corrector's own when its last
         step was a Newton step).
+    backfill : int
+        After a restart, follow the new branch backwards for at most this many points;
+        if it comes back below the speed where the old one was left, those points are
+        put before the restart point and the gap is closed (the speed range between
+        is covered, by a branch not connected to the one before; ``Gap.backfilled``).
+        0 disables.
     """
 
     omega_min: float = 0.1
@@ -98,6 +104,7 @@ class ContinuationSettings:
     jump: float = 0.002
     stall_points: int = 300
     broyden: bool = True
+    backfill: int = 400
 
     def __post_init__(self):
         self.validate()
@@ -134,6 +141,7 @@ class ContinuationSettings:
         num("max_jumps", 0, integer=True)
         num("jump", 0.0, lo_open=True)
         num("stall_points", 10, integer=True)
+        num("backfill", 0, integer=True)
         if not isinstance(self.broyden, bool):
             raise ConfigError(f"continuation.broyden = {self.broyden!r}: must be true or false")
 
@@ -375,12 +383,16 @@ class Gap:
         Highest speed reached before the gap and the speed solved after it, rad/s.
     reason : str
         Why the branch could not be followed there.
+    backfilled : bool
+        The branch after the restart was followed backwards below ``omega_from``: the
+        speed range is covered (``index`` is then the first of those points).
     """
 
     index: int
     omega_from: float
     omega_to: float
     reason: str
+    backfilled: bool = False
 
 
 @dataclass
@@ -742,13 +754,51 @@ class _Tracer:
             if not r.success and len(self.mean_idx):
                 r = self.fixed_homotopy(w)
             if r.success:
-                self.gaps.append(Gap(len(self.pts), float(yb[-1] * self.oscale), float(w * self.oscale), reason))
+                gap = Gap(len(self.pts), float(yb[-1] * self.oscale), float(w * self.oscale), reason)
+                self.gaps.append(gap)
                 yn = np.append(r.x, w)
                 tn = self.forward_tangent(yn)
+                back = self.backfill(yn, tn, yb[-1])
+                for yy, rr, tt in back:
+                    self.accept(yy, rr, tt)
+                gap.backfilled = bool(back)
                 self.accept(yn, r, tn)
                 top.update(w=w, y=yn.copy(), since=0)
                 return yn, tn
         return None
+
+    def backfill(self, y0, t0, w_stop):
+        """Follow the branch through ``y0`` backwards (against ``t0``) until below ``w_stop``.
+
+        Returns the points in forward order (with forward tangents) if it got there within
+        ``settings.backfill`` points, else an empty list. Uses the same corrector and step
+        control as the forward continuation; the forward state is restored.
+        """
+        s = self.s
+        if not s.backfill:
+            return []
+        saved = (self.y, self.t, self.ds, self.J_last)
+        self.y, self.t, self.ds, self.J_last = y0, -t0, s.step, None
+        got = []
+        try:
+            while len(got) < s.backfill:
+                ok, rc, yn, tn, jac_n = self.correct(self.y + self.ds * self.t)
+                if not ok:
+                    self.ds *= 0.5
+                    if self.ds < s.step_min:
+                        return []
+                    continue
+                self.y, self.t = yn, tn
+                self.J_last = np.array(jac_n[:self.n]) if jac_n is not None else None
+                got.append((yn, rc, -tn))
+                if yn[-1] < w_stop:
+                    return got[::-1]
+                if yn[-1] < self.w_lo or yn[-1] > self.w_end:
+                    return []
+                self.control_step(rc)
+            return []
+        finally:
+            self.y, self.t, self.ds, self.J_last = saved
 
     def restart(self, reason) -> bool:
         """Jump past the highest speed reached and reset the step; False if that failed."""

@@ -132,8 +132,15 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     if not fr.success:
         warnings.append(fr.message)
     for g in branch.gaps:
-        warnings.append(f"gap in the branch from {g.omega_from:.5g} to {g.omega_to:.5g} rad/s "
-                        f"({g.omega_from * RPM:.1f}-{g.omega_to * RPM:.1f} rpm): {g.reason}")
+        if g.backfilled:
+            # the restarted branch was followed back below the speed where the old one was
+            # left: the range is covered, by two branch pieces that are not connected
+            warnings.append(f"branch restarted at {g.omega_to:.5g} rad/s after {g.omega_from:.5g} rad/s "
+                            f"({g.omega_from * RPM:.1f}-{g.omega_to * RPM:.1f} rpm) and followed back "
+                            f"below it (range covered, pieces not connected): {g.reason}")
+        else:
+            warnings.append(f"gap in the branch from {g.omega_from:.5g} to {g.omega_to:.5g} rad/s "
+                            f"({g.omega_from * RPM:.1f}-{g.omega_to * RPM:.1f} rpm): {g.reason}")
     summary = {
         "model": model.name,
         "kind": config.kind,
@@ -146,8 +153,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
                                                            config.output.fine_points).items()},
         "folds": [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in branch.folds],
         "gaps": [{"index": g.index, "omega_from": g.omega_from, "omega_to": g.omega_to,
-                  "rpm_from": g.omega_from * RPM, "rpm_to": g.omega_to * RPM, "reason": g.reason}
-                 for g in branch.gaps],
+                  "rpm_from": g.omega_from * RPM, "rpm_to": g.omega_to * RPM, "reason": g.reason,
+                  "backfilled": bool(g.backfilled)} for g in branch.gaps],
         "warnings": warnings,
         "solver": {**{k: v for k, v in fr.stats().items() if k != "points"},
                    "continuation_points": len(fr), "branch_points": len(branch),

@@ -1,4 +1,10 @@
-"""Stability of harmonic-balance solutions by Hill's method, and bifurcations along a branch.
+"""Stability of harmonic-balance solutions, and bifurcations along a branch.
+
+Two analysers: :class:`JenkinsMonodromy` (the default for models with Jenkins elements:
+the monodromy matrix of the perturbation equations along the HB orbit with the element
+forces as states, MODEL.md section 8; see its docstring) and :class:`HillStability`
+(smooth models). :func:`branch_stability` labels every point ``stable`` / ``unstable`` /
+``neutral`` (codes 1 / 0 / 2), samples long steps and locates every change.
 
 Hill's method
 -------------
@@ -60,7 +66,8 @@ method: it treats the element as a periodic, memoryless-in-lambda stiffness
 along the *periodic* orbit. It is exact at lambda = 0 (folds, the HB Jacobian
 itself) but ignores the element's own state (the slider position) and the
 saltation at stick/slip switches, so for friction models the exponents are
-approximate; the time-domain monodromy in :mod:`wm_casadi.verify` includes them.
+approximate (and can be wrong in both directions); :class:`JenkinsMonodromy` includes them
+and is what ``method = "auto"`` uses for such models.
 A never-slipping element carries ``kd (s - mean s)`` in the HB model, so its
 AFT Jacobian has no stiffness for the mean harmonic.
 
@@ -68,7 +75,7 @@ Bifurcations
 ------------
 Along a branch the number of exponents with ``Re(lambda) T > tol`` changes where
 a multiplier leaves or enters the unit circle. Each change between consecutive
-points is located by bisection on the secant between them: the solution at
+points (and of the label, e.g. stable to neutral) is located by bisection on the secant between them: the solution at
 fraction ``s`` solves ``R(X, Omega) = 0`` with ``d . (y - y_a) = s |d|^2`` (bordered
 Newton, ``d = y_b - y_a`` in the continuation's scaled unknowns), the test is the
 unstable count. It is classified by the crossing multiplier: a real one at +1 is a

@@ -118,8 +118,10 @@ class StabilitySettings:
         Exponents with ``|lambda| * T < zero_tol`` are counted as neutral (> 0).
     locate : bool
         Locate stability changes along a branch by bisection.
-    locate_iters : int
-        Bisection steps per change (the secant fraction is known to 2**-iters).
+    locate_iters : int or None
+        Bisection steps per change (the secant fraction is known to 2**-iters); None:
+        12 with Hill's method, 8 with the monodromy (a friction branch has many changes,
+        and 2**-8 of a step is below 0.02 rpm at the scan spacing).
     scan : float
         Branch steps longer than ``scan`` times the speed are sampled at that relative
         spacing before stability changes are located (0 = off).
@@ -140,7 +142,7 @@ class StabilitySettings:
     tol: float = 1e-6
     zero_tol: float = 1e-6
     locate: bool = True
-    locate_iters: int = 12
+    locate_iters: int | None = None
     scan: float = 0.02
     method: str = "auto"
     neutral_tol: float = 1e-4
@@ -161,7 +163,8 @@ class StabilitySettings:
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"stability.{k} = {v!r}: must be a finite number > 0")
-        if not isinstance(self.locate_iters, int) or self.locate_iters < 1:
+        if self.locate_iters is not None and (isinstance(self.locate_iters, bool) or
+                                              not isinstance(self.locate_iters, int) or self.locate_iters < 1):
             raise ConfigError(f"stability.locate_iters = {self.locate_iters!r}: must be an integer >= 1")
 
 
@@ -1131,7 +1134,8 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
             ya, yb = y_of(a), y_of(b)
             solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)
             lo, hi = 0.0, 1.0
-            for _ in range(s.locate_iters):
+            iters = s.locate_iters or (8 if isinstance(an, JenkinsMonodromy) else 12)
+            for _ in range(iters):
                 mid = 0.5 * (lo + hi)
                 yl, yh = y_of(lo_pt), y_of(hi_pt)
                 rc = solve(mid, yl + (mid - lo) / (hi - lo) * (yh - yl))

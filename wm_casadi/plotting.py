@@ -18,16 +18,21 @@ from .io import save_figure  # noqa: E402
 UNIT = {"m": "m", "rad": "rad"}
 
 
+#: line style of each ``stable`` code (wm_casadi.stability.LABEL_CODE): stable solid, unstable
+#: dashed, neutral (multipliers on the unit circle, e.g. every damper stuck) dotted
+STABILITY_STYLE = {1: "-", 0: "--", 2: ":"}
+
+
 def _segments(x, y, stable):
-    """Split a curve into runs of equal stability (for dashed unstable parts)."""
+    """Split a curve into runs of equal stability code (1 stable, 0 unstable, 2 neutral)."""
     if stable is None:
-        yield x, y, True
+        yield x, y, 1
         return
     start = 0
     for i in range(1, len(x) + 1):
         if i == len(x) or stable[i] != stable[start]:
             hi = min(i + 1, len(x))
-            yield x[start:hi], y[start:hi], bool(stable[start])
+            yield x[start:hi], y[start:hi], int(stable[start])
             start = i
 
 
@@ -36,7 +41,7 @@ def _curve(ax, x, y, stable=None, **kw):
     color = kw.pop("color", None)
     first = True
     for xs, ys, st in _segments(x, y, stable):
-        (ln,) = ax.plot(xs, ys, "-" if st else "--", color=color, label=label if first else None, **kw)
+        (ln,) = ax.plot(xs, ys, STABILITY_STYLE.get(st, "-"), color=color, label=label if first else None, **kw)
         color = ln.get_color()
         first = False
     return color
@@ -270,7 +275,7 @@ def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title=
     figure has two columns: the resonance region (0 to 2.5 times the highest
     natural frequency, with those frequencies marked) beside the full speed
     range, rows sharing their y axis. Unstable parts (``stable`` = 0) are
-    dashed; folds and ``bifurcations`` (see
+    dashed, neutral ones (2) dotted; folds and ``bifurcations`` (see
     :class:`wm_casadi.stability.Bifurcation`, as dicts) are marked, markers
     closer than a few per cent of the panel merged into one with a count.
     """

@@ -103,8 +103,9 @@ def test_eom_names_and_matrices():
     units = {p["name"]: p["unit"] for p in rep["params"]}
     assert units["k3_1"] == "N/m^3" and units["muN_2"] == "N"
     eqs = {e["dof"]: e["rhs"] for e in rep["equations"]}
-    assert "F cos(Omega t)" in eqs["x3"] and "F cos" not in eqs["x1"]
-    assert "- f_e1" in eqs["x1"] and "+ f_e1" in eqs["x2"]           # s = x1 - x2 pulls x1 back
+    assert "F*cos(tau)" in eqs["x3"] and "cos(tau)" not in eqs["x1"]
+    # the cubic element's force k3 (x1 - x2)^3 pulls x1 back and x2 forward
+    assert "- k3_1*(x1 - x2)³" in eqs["x1"] and "+ k3_1*(x1 - x2)³" in eqs["x2"]
     assert "f_J2" in eqs["x3"]
     assert rep["hysteretic_elements"][0]["force"] == "f_J2"
     M, K, C = hand_matrices(3, 1.0, 2.0, 0.1, 0.0, 0.0, [(2, 0, 0.25, 0.0)])
@@ -118,7 +119,7 @@ def test_eom_names_and_matrices():
     Ks[2, 2] += 0.5
     np.testing.assert_allclose(rep["linearization"]["K_stuck"], Ks, atol=1e-12)
     text = format_eom(rep)
-    assert "k3_1 = 0.4 N/m^3" in text and "f_e1 = k3_1 (x1 - x2)^3" in text
+    assert "k3_1 = 0.4 N/m^3" in text and "k3_1*(x1 - x2)³" in text
 
 
 def test_shipped_configs_and_param_override(tmp_path):

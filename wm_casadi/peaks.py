@@ -232,7 +232,7 @@ class PeakTracker:
             R, J = self._jac_y(y, p)
             return np.append(R, t0 @ (y - y0) - sigma), np.vstack([J, t0[None, :]])
 
-        r = newton(fun, y_start, tol=1e-10, max_iters=30)
+        r = newton(fun, y_start, tol=1e-10, max_iters=15)
         return r.x, r.success
 
     def solve_end(self, y_start, p, omega_end):
@@ -241,7 +241,7 @@ class PeakTracker:
             self.evaluations += 1
             return R, J
 
-        r = newton(fun, y_start[:-1], tol=1e-10, max_iters=30)
+        r = newton(fun, y_start[:-1], tol=1e-10, max_iters=15)
         return np.append(r.x, omega_end / OMEGA_SCALE), r.success
 
     def measure(self, y, p, column, with_grad=False) -> Measure:

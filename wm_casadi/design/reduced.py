@@ -49,6 +49,11 @@ class ReducedSettings:
         IPOPT tolerance (objective in units of F_ref).
     verify_tol : float
         Accepted relative gap between the verified maximum and the NLP's objective.
+    trust_radius : float
+        Each IPOPT solve keeps the design within this fraction of the box around its start
+        (a trust region, doubled after a solve that ends on it, halved after one whose
+        verification disagrees): L-BFGS's first steps can cross the whole box, where every
+        peak would have to be followed from far away.
     """
 
     track_rel: float = 0.98
@@ -57,6 +62,7 @@ class ReducedSettings:
     max_iter: int = 60
     tol: float = 1e-7
     verify_tol: float = 1e-3
+    trust_radius: float = 0.2
 
 
 class _Constraints:
@@ -241,7 +247,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         The start design's verification, if already computed.
     """
     ds = problem.settings
-    s = settings or ReducedSettings(max_outer=ds.max_refinements + 1, max_iter=ds.max_iter,
+    s = settings or ReducedSettings(max_outer=max(ds.max_refinements + 1, 8), max_iter=ds.max_iter,
                                     verify_tol=min(ds.verify_tol, 1e-3))
     limits = problem.settings.limits if limits is None else limits
     log = log or (lambda msg: None)
@@ -262,10 +268,12 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     msg = ""
     success = False
     best = ver if ver.feasible else None
+    radius = s.trust_radius
     for outer in range(s.max_outer):
         if best is not None and ver is not best:
             # a solve that ended on a design whose verification disagrees restarts from the best verified one
             ver, design = best, dict(best.design)
+            radius *= 0.5
         peaks = _track(problem, ver, limits, s)
         cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace)
         log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
@@ -287,8 +295,9 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         u0 = problem.to_u(design)
         v0, _ = cons.evaluate(u0, False)
         t_init = float(np.nanmax(np.where(isF, v0, -np.inf))) if isF.any() else 1.0
-        sol = solver(x0=np.append(u0, t_init), lbx=np.append(np.zeros(n), -np.inf),
-                     ubx=np.append(np.ones(n), np.inf), lbg=-np.inf, ubg=0.0)
+        lo_u, hi_u = np.maximum(0.0, u0 - radius), np.minimum(1.0, u0 + radius)
+        sol = solver(x0=np.append(u0, t_init), lbx=np.append(lo_u, -np.inf),
+                     ubx=np.append(hi_u, np.inf), lbg=-np.inf, ubg=0.0)
         interrupt.check()  # CasADi ends IPOPT on Ctrl-C/SIGTERM but swallows it: stop the command
         st = solver.stats()
         status = st.get("return_status", "?")
@@ -328,17 +337,22 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         if ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N):
             best = ver
         ok_status = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+        uo = wopt[:n]
+        on_trust = bool(np.any(((uo - lo_u < 1e-6) & (lo_u > 0)) | ((hi_u - uo < 1e-6) & (hi_u < 1))))
+        if on_trust:
+            radius = min(1.0, 2 * radius)
         if status in ("Invalid_Number_Detected", "Restoration_Failed", "Error_In_Step_Computation") and \
                 int(st.get("iter_count", 0)) == 0:
             msg = (f"IPOPT {status} at its first iteration (peak tracking failed at the start design: "
                    f"{cons.failures} failed evaluations); best verified design kept")
             break
-        if ver.complete and ver.feasible and abs(gap) <= s.verify_tol and ok_status:
+        if ver.complete and ver.feasible and abs(gap) <= s.verify_tol and ok_status and not on_trust:
             success = True
             msg = f"IPOPT {status}; the verified maximum equals the NLP objective to {abs(gap):.1e}"
             break
         msg = (f"IPOPT {status}; verified {ver.max_total_force_N:.4f} N against the NLP objective {obj:.4f} N"
-               + ("" if ver.feasible else "; verified design breaks a limit"))
+               + ("" if ver.feasible else "; verified design breaks a limit")
+               + ("; the last solve ended on its trust region" if on_trust else ""))
     return ReducedResult(design, obj, ver, success, msg, status, iters,
                          problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves)
 

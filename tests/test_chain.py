@@ -147,7 +147,7 @@ BAD = [
     ({"elements": [{"type": "cubic", "dofs": [1, 2, 3], "k3": 1.0}]}, "elements[1].dofs = [1, 2, 3]: must be a list of 1 or 2"),
     ({"elements": [{"type": "cubic", "k3": 1.0}]}, "elements[1].dofs: missing"),
     ({"elements": [{"type": "jenkins", "dofs": [2], "kd": 1.0}]}, "elements[1].muN: missing"),
-    ({"elements": [{"type": "jenkins", "dofs": [2], "kd": -1.0, "muN": 0.1}]}, "elements[1].kd = -1: must be in (0, inf] N/m"),
+    ({"elements": [{"type": "jenkins", "dofs": [2], "kd": -1.0, "muN": 0.1}]}, "elements[1].kd = -1: must be in (0, inf) N/m"),
     ({"elements": [{"type": "cubic", "dofs": [2], "k3": 1.0, "c": 2.0}]}, "elements[1].c: unknown key for a cubic element"),
     ({"elements": {"type": "cubic"}}, "elements: must be a list of tables"),
     ({"params": {"kd_1": 1.0}}, "params.kd_1: unknown parameter for model kind 'chain'"),

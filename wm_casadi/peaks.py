@@ -294,6 +294,30 @@ class PeakTracker:
         pk.y, pk.value, pk.omega = y, v, y[-1] * OMEGA_SCALE
         return True
 
+    def follow(self, pk: TrackedPeak, p_from, p_to, depth: int = 4) -> bool:
+        """Locate ``pk`` at ``p_to`` from its solution at ``p_from``, halving the parameter step on failure.
+
+        A homotopy in the design: a long step (an IPOPT trial point) can move a sharp friction peak
+        farther than Newton reaches from the old solution; intermediate designs keep each solve
+        close to the last.
+        """
+        import copy
+
+        trial = copy.copy(pk)
+        if self.locate(trial, p_to):
+            pk.__dict__.update(trial.__dict__)
+            return True
+        if depth <= 0:
+            return False
+        mid = 0.5 * (np.asarray(p_from, float) + np.asarray(p_to, float))
+        trial = copy.copy(pk)
+        if not self.follow(trial, p_from, mid, depth - 1):
+            return False
+        if not self.follow(trial, mid, p_to, depth - 1):
+            return False
+        pk.__dict__.update(trial.__dict__)
+        return True
+
     def gradient(self, pk: TrackedPeak, p) -> np.ndarray:
         """d value / d p (physical parameters) at the located peak (envelope + adjoint)."""
         y = pk.y

@@ -68,9 +68,13 @@ class ReducedSettings:
 class _Constraints:
     """Values and Jacobian of the tracked peaks as functions of u, cached per u."""
 
-    def __init__(self, problem, tracker: PeakTracker, peaks: list, limits: dict, F_ref: float, log=None):
+    def __init__(self, problem, tracker: PeakTracker, peaks: list, limits: dict, F_ref: float, log=None,
+                 p0=None):
         self.pb, self.tr, self.peaks, self.limits, self.F_ref = problem, tracker, peaks, limits, F_ref
         self.log = log
+        self.peaks0 = [copy.copy(pk) for pk in peaks]
+        self.p0 = np.asarray(p0, float)
+        self._p_ok = [self.p0.copy() for _ in peaks]
         self._u = None
         self._val = None
         self._jac = None
@@ -91,12 +95,14 @@ class _Constraints:
         vals = np.zeros(len(self.peaks))
         for k, pk in enumerate(self.peaks):
             trial = copy.copy(pk)
-            ok = self.tr.locate(trial, p)
+            # from the last accepted design's solution, halving the design step where Newton fails
+            ok = self.tr.follow(trial, self._p_ok[k], p, depth=3)
             if not ok:
-                # from the reference point of the verified branch, cut afresh (a long IPOPT step)
-                trial = copy.copy(pk)
-                trial.y = None
-                ok = self.tr.locate(trial, p)
+                # from the reference point of the verified branch (the tracking's start design)
+                trial = copy.copy(self.peaks0[k])
+                ok = self.tr.follow(trial, self.p0, p, depth=3)
+            if ok:
+                self._p_ok[k] = p.copy()
             if not ok:
                 self.failures += 1
                 vals[k] = np.nan
@@ -275,7 +281,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             ver, design = best, dict(best.design)
             radius *= 0.5
         peaks = _track(problem, ver, limits, s)
-        cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace)
+        cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace, p0=problem.p_of(design))
         log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
             f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
         m = len(peaks)

@@ -356,7 +356,13 @@ def peaks_from_branch(fr, table: dict, column: str, threshold: float, omega_end:
     Y = np.hstack([fr.x, (fr.omega / OMEGA_SCALE)[:, None]])
     out = []
     idx = [i for i in range(1, n - 1) if v[i] >= v[i - 1] and v[i] > v[i + 1] and v[i] >= threshold]
-    for i in sorted(idx, key=lambda i: -v[i])[:max_count]:
+    kept = []
+    for i in sorted(idx, key=lambda i: -v[i]):
+        # a zigzag of the branch (stick/slip corners) repeats one peak at nearly one point
+        if not any(abs(fr.omega[i] - fr.omega[j]) <= 1e-3 * fr.omega[j] and abs(v[i] - v[j]) <= 1e-3 * v[j]
+                   for j in kept):
+            kept.append(i)
+    for i in kept[:max_count]:
         t = Y[i + 1] - Y[i - 1]
         t /= np.linalg.norm(t)
         hw = 1.5 * max(abs(t @ (Y[i + 1] - Y[i])), abs(t @ (Y[i] - Y[i - 1])))

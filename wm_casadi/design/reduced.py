@@ -253,7 +253,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         The start design's verification, if already computed.
     """
     ds = problem.settings
-    s = settings or ReducedSettings(max_outer=max(ds.max_refinements + 1, 8), max_iter=ds.max_iter,
+    s = settings or ReducedSettings(max_outer=max(ds.max_refinements + 1, 8), max_iter=min(ds.max_iter, 100),
                                     verify_tol=min(ds.verify_tol, 1e-3))
     limits = problem.settings.limits if limits is None else limits
     log = log or (lambda msg: None)
@@ -340,7 +340,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                        "verification": ver})
         log(f"reduced NLP solve {outer + 1}: {status}, {st.get('iter_count', 0)} iterations, objective "
             f"{obj:.4f} N, verified {ver.max_total_force_N:.4f} N ({gap:+.2e}), feasible {ver.feasible}")
-        if ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N):
+        improved = ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N)
+        if improved:
             best = ver
         ok_status = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
         uo = wopt[:n]
@@ -351,6 +352,12 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 int(st.get("iter_count", 0)) == 0:
             msg = (f"IPOPT {status} at its first iteration (peak tracking failed at the start design: "
                    f"{cons.failures} failed evaluations); best verified design kept")
+            break
+        if status == "Infeasible_Problem_Detected" or (not ok_status and not improved):
+            # another solve from the same point would end the same way
+            msg = (f"IPOPT {status}" + (": no design within the bounds meets the limits" if status ==
+                                        "Infeasible_Problem_Detected" else " without a better verified design")
+                   + "; best verified design kept")
             break
         if ver.complete and ver.feasible and abs(gap) <= s.verify_tol and ok_status and not on_trust:
             success = True

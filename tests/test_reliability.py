@@ -223,7 +223,7 @@ def test_sigint_while_ipopt_iterates_stops_optimize(tmp_path):
     out = tmp_path / "design"
     # print_level 5: IPOPT's iteration table on stdout tells when it is iterating
     p = cli("optimize", OPT, "--out", out, "--no-plots", "--set", "design.print_level=5",
-            "--set", "design.grid_points=400", "--set", "design.tol=1e-14")
+            "--set", "design.grid_points=400", "--set", "design.tol=1e-14", "--set", "design.formulation=simultaneous")
     try:
         _wait_for(p, "iter    objective", 300)
         _wait_for(p, "   2  ", 60)  # a few iterations in

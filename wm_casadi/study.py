@@ -166,9 +166,11 @@ def load_study(path) -> Study:
                   logy=bool(st.get("logy", False)), grid=grid, source=str(path),
                   workers=workers, stability=bool(st.get("stability", True)))
     known = set()
+    damping = True
     for (ci, gi), ov in _jobs(study):  # validate every configuration before anything runs
         try:
             cfg = _config(study, ov)
+            damping = damping and bool(cfg.output.damping_amplitude)
         except ConfigError as exc:
             if str(exc).startswith("--set"):  # the override came from this file, not the command line
                 where = study.cases[ci].label + (f" @ {study.grid['param']} = {study.grid['values'][gi]!r}"
@@ -183,6 +185,8 @@ def load_study(path) -> Study:
         if q not in known:
             raise ConfigError(f"study.quantities: {q!r} is not an output column; allowed: " + ", ".join(sorted(known)))
     peak = {q for q in known if not q.startswith("mean_")}  # the run summary's peak quantities
+    if damping:
+        peak.add("damping_ratio")  # the modal damping ratio at output.damping_amplitude (issue 15)
     if study.grid is not None and study.grid["metric"] not in peak:
         raise ConfigError(f"grid.metric = {study.grid['metric']!r}: not a peak quantity; allowed: "
                           + ", ".join(sorted(peak)))

@@ -293,7 +293,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         nlp = {"x": w, "f": w[n], "g": gexpr}
         opts = {"ipopt.hessian_approximation": "limited-memory", "ipopt.max_iter": s.max_iter,
                 "ipopt.tol": s.tol, "ipopt.acceptable_tol": 1e-5, "ipopt.acceptable_iter": 5,
-                "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.print_level": int(ds.print_level), "print_time": False, "ipopt.sb": "yes",
                 "ipopt.mu_strategy": "adaptive"}
         solver = ca.nlpsol("reduced_design", "ipopt", nlp, opts)
         t_solve = time.perf_counter()

@@ -82,6 +82,15 @@ def _int_list(value: Any, key: str, n: int, lengths: tuple) -> list:
     return list(value)
 
 
+
+def _link(A: np.ndarray, i: int, j, value: float) -> None:
+    """Add a two-point link of stiffness (or damping) ``value`` between DOFs i and j (0-based; j None = ground)."""
+    A[i, i] += value
+    if j is not None:
+        A[j, j] += value
+        A[i, j] -= value
+        A[j, i] -= value
+
 class Chain(Model):
     """Chain of n masses with linear links, nonlinear ``[[elements]]`` and harmonic forcing.
 
@@ -176,29 +185,27 @@ class Chain(Model):
         """
         v = self.values if values is None else values
         n = self.opts["masses"]
-        K = np.zeros((n, n))
-
-        def link(A, i, j, k):  # 0-based; j None = ground
-            A[i, i] += k
-            if j is not None:
-                A[j, j] += k
-                A[i, j] -= k
-                A[j, i] -= k
-
-        for i in range(n - 1):
-            link(K, i, i + 1, v["k"])
-        for i, _ in self._grounded_ends(n):
-            link(K, i, None, v["k"])
-        for i in range(n):
-            link(K, i, None, v["k_ground"])
-        for idx, e in enumerate(self.elements, start=1):
-            if e["type"] == "spring":
-                link(K, *self._ends(e), v[f"k_{idx}"])
+        K = self._link_matrix(n, v, "k", "spring")
         Ks = K.copy()
         for idx, e in enumerate(self.elements, start=1):
             if e["type"] == "jenkins":
-                link(Ks, *self._ends(e), v[f"kd_{idx}"])
+                _link(Ks, *self._ends(e), v[f"kd_{idx}"])
         return v["m"] * np.eye(n), K, Ks
+
+    def _link_matrix(self, n: int, v, key: str, element_type: str) -> np.ndarray:
+        """Stiffness (``key`` = "k", spring elements) or damping ("c", damper elements) matrix of the
+        linear links: neighbours, grounded ends, every mass to ground, and the elements of that type."""
+        A = np.zeros((n, n))
+        for i in range(n - 1):
+            _link(A, i, i + 1, v[key])
+        for i, _ in self._grounded_ends(n):
+            _link(A, i, None, v[key])
+        for i in range(n):
+            _link(A, i, None, v[f"{key}_ground"])
+        for idx, e in enumerate(self.elements, start=1):
+            if e["type"] == element_type:
+                _link(A, *self._ends(e), v[f"{key}_{idx}"])
+        return A
 
     @staticmethod
     def _ends(e):
@@ -219,26 +226,8 @@ class Chain(Model):
         steps; the peak alone over-scales the off-resonant parts. Jenkins elements are
         taken as stuck; the peak is capped at 1e4 static deflections (undamped chains).
         """
-        v = self.values
         n = len(fvec)
-        C = np.zeros((n, n))
-
-        def link(i, j, c):
-            C[i, i] += c
-            if j is not None:
-                C[j, j] += c
-                C[i, j] -= c
-                C[j, i] -= c
-
-        for i in range(n - 1):
-            link(i, i + 1, v["c"])
-        for i, _ in self._grounded_ends(n):
-            link(i, None, v["c"])
-        for i in range(n):
-            link(i, None, v["c_ground"])
-        for idx, e in enumerate(self.elements, start=1):
-            if e["type"] == "damper":
-                link(*self._ends(e), v[f"c_{idx}"])
+        C = self._link_matrix(n, self.values, "c", "damper")
         static = float(np.max(np.abs(np.linalg.solve(Ks, fvec))))
         peak = static
         for lam in np.linalg.eigvalsh(np.linalg.solve(M, Ks))[:20]:

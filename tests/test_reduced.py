@@ -12,27 +12,10 @@ from scipy.optimize import minimize_scalar
 
 from wm_casadi.design import DesignProblem, load_design_config, optimize, solve_reduced
 from wm_casadi.peaks import PeakTracker, peaks_from_branch
+from test_design import _closed_form_max  # the closed-form linear viscous max over speed
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ROOT / "configs"
-
-
-def _closed_form_max(c, k=6000.0, m_t=46.0, m2e=0.6, theta=np.pi / 4):
-    """max over 1..150 rad/s of F_total of the linear viscous drum (as in tests/test_design.py)."""
-    def ftot(om):
-        s = 0.0
-        for w in (np.cos(theta) ** 2, np.sin(theta) ** 2):
-            kx, cx = 2 * k * w, 2 * c * w
-            X = m2e * om ** 2 / np.sqrt((kx - m_t * om ** 2) ** 2 + (cx * om) ** 2)
-            s = s + (X * np.hypot(kx, cx * om)) ** 2
-        return np.sqrt(s)
-
-    om = np.linspace(1.0, 150.0, 60001)
-    v = ftot(om)
-    i = int(np.argmax(v[:-1]))
-    r = minimize_scalar(lambda w: -ftot(w), bounds=(om[max(i - 1, 0)], om[i + 1]), method="bounded",
-                        options={"xatol": 1e-10})
-    return max(-r.fun, v[-1])
 
 
 def test_reduced_linear_viscous_equals_closed_form_optimum():
@@ -62,6 +45,18 @@ def _objective_and_gradient(prob, design, tracker):
     return ver, top, tracker.gradient(top, p)[prob.idx]
 
 
+def _central_difference(tr, top, p, i, h):
+    """(value(p_i + h) - value(p_i - h)) / 2h of the peak ``top`` re-located at both designs."""
+    vals = []
+    for sgn in (1, -1):
+        pp = p.copy()
+        pp[i] += sgn * h
+        pk = copy.deepcopy(top)
+        assert tr.locate(pk, pp)
+        vals.append(pk.value)
+    return (vals[0] - vals[1]) / (2 * h)
+
+
 @pytest.mark.parametrize("config,sets,design,rel_step", [
     ("opt_2d_linear_viscous.toml", [], {"k": 7000.0, "c": 220.0}, 1e-5),
     ("opt_2d_friction.toml", ["hb.points=64", "hb.jenkins='located'", "output.fine_points=512"],
@@ -78,15 +73,7 @@ def test_implicit_function_gradient_equals_central_differences(config, sets, des
     assert top.value == pytest.approx(ver.max_total_force_N, rel=1e-4)
     p = prob.p_of(design)
     for j, (name, i) in enumerate(zip(prob.free, prob.idx)):
-        h = rel_step * abs(p[i])
-        vals = []
-        for sgn in (1, -1):
-            pp = p.copy()
-            pp[i] += sgn * h
-            pk = copy.deepcopy(top)
-            assert tr.locate(pk, pp)
-            vals.append(pk.value)
-        fd = (vals[0] - vals[1]) / (2 * h)
+        fd = _central_difference(tr, top, p, i, rel_step * abs(p[i]))
         # relative to the gradient's size: a parameter the peak hardly depends on is compared absolutely
         assert g[j] == pytest.approx(fd, rel=1e-4, abs=1e-4 * np.max(np.abs(g * np.abs(p[prob.idx])))
                                      / abs(p[i])), name
@@ -132,15 +119,7 @@ def test_sampled_transitions_break_the_envelope_gradient():
         _, top, g = _objective_and_gradient(prob, design, tr)
         p = prob.p_of(design)
         i = prob.model.param_index("muN")
-        h = 1e-6 * p[i]
-        vals = []
-        for sgn in (1, -1):
-            pp = p.copy()
-            pp[i] += sgn * h
-            pk = copy.deepcopy(top)
-            assert tr.locate(pk, pp)
-            vals.append(pk.value)
-        fd = (vals[0] - vals[1]) / (2 * h)
+        fd = _central_difference(tr, top, p, i, 1e-6 * p[i])
         errs[jenkins] = abs(g[prob.free.index("muN")] - fd) / abs(fd)
     assert errs["located"] < 1e-5
     assert errs["sampled"] > 1e-3

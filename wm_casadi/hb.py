@@ -430,9 +430,8 @@ class HarmonicBalance:
             M = np.zeros((n * n, nh * nh))
             M[lrows] = A[la, lb] @ Z0 + omega * (B[la, lb] @ Z1) + omega ** 2 * (C[la, lb] @ Z2)
         v = np.einsum("abj,bj->aj", B, Qp) + 2.0 * omega * np.einsum("abj,bj->aj", C, Qpp) + W
-        if self._located:
-            M += 0  # the march's part is added in the final layout below
-        elif self.model.n_hyst:
+        # with located transitions the march's part is added in the final layout below
+        if self.model.n_hyst and not self._located:
             # The kept pass of the march has d f_j / d s = kd (e_j - e_c), c the last saturated
             # step (or kd (e_j - mean) if none), and zero where step j saturates itself.
             # All elements at once (a Python loop over them costs more than the arithmetic).

@@ -266,8 +266,6 @@ def jenkins_located_march_function(n_points: int) -> ca.Function:
     for sweep in range(2):
         for j in range(N):
             if not (sweep or j):
-                if sweep:
-                    out[0] = f
                 continue
             i = j - 1 if j else N - 1
             s0, s1 = s[i], s[j]
@@ -378,7 +376,9 @@ def jenkins_located_jacobian(s, m, f, trace, kd: float, muN: float):
     th = u / v
     inside = (th > 0) & (th < 1)
     th = np.clip(th, 0.0, 1.0)
-    # d alpha, d beta = a * D f_i + b * kd (e_sj - e_si)  (see the derivation in the docstring above)
+    # the triangle's sample shares alpha = delta (2 - th)/6, beta = delta (1 + th)/6 with
+    # delta = (1 - th) u, th = u / v, u = lim - f_i, v = kd (s_j - s_i) give
+    # d alpha, d beta = a * D f_i + b * kd (e_sj - e_si)
     a_al = np.where(inside, ((2 - th) * (2 * th - 1) + th * (1 - th)) / 6, 0.0)
     b_al = np.where(inside, th ** 2 * (3 - 2 * th) / 6, 0.0)
     a_be = np.where(inside, ((1 + th) * (2 * th - 1) - th * (1 - th)) / 6, 0.0)

@@ -27,7 +27,8 @@ a tracked peak equals the verified one.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import copy
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -192,7 +193,6 @@ class TrackedPeak:
     value: float = float("nan")
     omega: float = float("nan")
     y: np.ndarray | None = None
-    history: list = field(default_factory=list)
 
 
 class PeakTracker:
@@ -275,10 +275,9 @@ class PeakTracker:
                 return -v
 
             h = pk.half_width
-            # the bounded Brent search gives up on an inf; start from the centre's solution
-            f(0.0) if not cache else None
-            res = minimize_scalar(f, bounds=(-h, h), method="bounded",
-                                  options={"xatol": self.xtol * max(1.0, np.linalg.norm(pk.y0))})
+            f(0.0)  # the centre's solution first: Brent's own first trial is off-centre
+            minimize_scalar(f, bounds=(-h, h), method="bounded",
+                            options={"xatol": self.xtol * max(1.0, np.linalg.norm(pk.y0))})
             if not cache:
                 return False
             sig = max(cache, key=lambda s: cache[s][0])
@@ -290,7 +289,6 @@ class PeakTracker:
             pk.t0 = self.tangent(y, p, pk.t0)
             pk.y0 = y.copy()
             y_guess = y
-            del res
         pk.y, pk.value, pk.omega = y, v, y[-1] * OMEGA_SCALE
         return True
 
@@ -301,8 +299,6 @@ class PeakTracker:
         farther than Newton reaches from the old solution; intermediate designs keep each solve
         close to the last.
         """
-        import copy
-
         trial = copy.copy(pk)
         if self.locate(trial, p_to):
             pk.__dict__.update(trial.__dict__)
@@ -326,11 +322,8 @@ class PeakTracker:
         my = np.append(mz.grad_x, mz.grad_omega * OMEGA_SCALE)
         _, J = self._jac_y(y, p)
         n = self.hb.n_x
-        border = np.zeros(n + 1)
-        if pk.end:
-            border[-1] = 1.0
-        else:
-            border = pk.t0
+        # the cut that parameterises the branch there: the section, or Omega fixed at the range end
+        border = np.eye(n + 1)[-1] if pk.end else pk.t0
         A = np.vstack([J, border[None, :]])
         lam = np.linalg.solve(A.T, my)
         return mz.grad_p - self.hb.residual_vjp_p(x, om, p, lam[:n])

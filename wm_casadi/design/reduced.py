@@ -94,22 +94,21 @@ class _Constraints:
         p = self.pb.p_of(self.pb.from_u(u))
         vals = np.zeros(len(self.peaks))
         for k, pk in enumerate(self.peaks):
-            trial = copy.copy(pk)
             # from the last accepted design's solution, halving the design step where Newton fails
-            ok = self.tr.follow(trial, self._p_ok[k], p, depth=3)
+            # (follow updates the peak only when it succeeds)
+            ok = self.tr.follow(pk, self._p_ok[k], p, depth=3)
             if not ok:
                 # from the reference point of the verified branch (the tracking's start design)
-                trial = copy.copy(self.peaks0[k])
-                ok = self.tr.follow(trial, self.p0, p, depth=3)
-            if ok:
-                self._p_ok[k] = p.copy()
+                pk = copy.copy(self.peaks0[k])
+                ok = self.tr.follow(pk, self.p0, p, depth=3)
             if not ok:
                 self.failures += 1
                 vals[k] = np.nan
                 continue
-            self.peaks[k] = trial
-            a, b = self._scale(trial)
-            vals[k] = trial.value * a + b
+            self._p_ok[k] = p.copy()
+            self.peaks[k] = pk
+            a, b = self._scale(pk)
+            vals[k] = pk.value * a + b
         jac = None
         if need_jac and np.all(np.isfinite(vals)):
             span = self.pb.hi - self.pb.lo

@@ -54,13 +54,13 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
         doc["optimum_vs_thesis_N"] = res.verified.max_total_force_N - thesis.max_total_force_N
     if s.converged_check and res.verified.complete:
         # a friction optimum judged at one H / N can be a few per cent off: raise both until it stops moving
-        conv = {"optimum": converged_verification(prob, res.design, first=res.verified, rel=s.converged_tol,
-                                                  max_harmonics=s.converged_max_harmonics,
-                                                  max_points=s.converged_max_points)}
+        def converged(design, first):
+            return converged_verification(prob, design, first=first, rel=s.converged_tol,
+                                          max_harmonics=s.converged_max_harmonics, max_points=s.converged_max_points)
+
+        conv = {"optimum": converged(res.design, res.verified)}
         if thesis is not None and thesis.complete:
-            conv["thesis_design"] = converged_verification(prob, s.thesis, first=thesis, rel=s.converged_tol,
-                                                           max_harmonics=s.converged_max_harmonics,
-                                                           max_points=s.converged_max_points)
+            conv["thesis_design"] = converged(s.thesis, thesis)
         doc["converged_verification"] = {k: c.to_dict() for k, c in conv.items()}
         o = conv["optimum"]
         if log:

@@ -109,7 +109,8 @@ def test_located_transitions_remove_the_ripple_of_the_friction_objective():
 
 def test_sampled_transitions_break_the_envelope_gradient():
     """Why the design uses located transitions: with them on the samples the branch's maximum
-    sits on a kink, so the envelope-theorem gradient misses the finite differences by ~1 %."""
+    sits on a kink that jumps from sample to sample, so over a design step of 1e-4 the
+    envelope-theorem gradient misses the finite difference by ~2 % (located: ~1e-6)."""
     errs = {}
     for jenkins in ("sampled", "located"):
         prob = DesignProblem(load_design_config(CFG / "opt_2d_friction.toml",
@@ -119,7 +120,7 @@ def test_sampled_transitions_break_the_envelope_gradient():
         _, top, g = _objective_and_gradient(prob, design, tr)
         p = prob.p_of(design)
         i = prob.model.param_index("muN")
-        fd = _central_difference(tr, top, p, i, 1e-6 * p[i])
+        fd = _central_difference(tr, top, p, i, 1e-4 * p[i])
         errs[jenkins] = abs(g[prob.free.index("muN")] - fd) / abs(fd)
     assert errs["located"] < 1e-5
     assert errs["sampled"] > 1e-3

@@ -9,7 +9,8 @@ end of the speed range. Each such extreme is tracked here as an extended system:
 
 the branch cut by a hyperplane normal to its tangent t0 at a reference point y0,
 and the measured quantity M(y, p) maximised over the section offset sigma (a
-bounded Brent search, the HB equations re-solved by Newton at every trial). The
+bracketing search and regula falsi on the exact slope dM/dsigma, the HB equations
+re-solved by Newton at every trial). The
 hyperplane parameterises the branch whether or not it folds there. At the range
 end the cut is Omega = Omega_max and there is nothing to maximise.
 
@@ -32,7 +33,6 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from .continuation import bordered_tangent, newton
 from .hb import HarmonicBalance, quadrature
@@ -226,14 +226,14 @@ class PeakTracker:
         return bordered_tangent(J, ref)
 
     def solve_section(self, y_start, p, y0, t0, sigma):
-        """Newton on R = 0, t0 . (y - y0) = sigma; returns (y, success)."""
+        """Newton on R = 0, t0 . (y - y0) = sigma; returns (y, success, bordered Jacobian at y)."""
 
         def fun(y):
             R, J = self._jac_y(y, p)
             return np.append(R, t0 @ (y - y0) - sigma), np.vstack([J, t0[None, :]])
 
         r = newton(fun, y_start, tol=1e-10, max_iters=15)
-        return r.x, r.success
+        return r.x, r.success, r.jac
 
     def solve_end(self, y_start, p, omega_end):
         def fun(x):
@@ -248,8 +248,28 @@ class PeakTracker:
         return self.out(y[:-1], y[-1] * OMEGA_SCALE, p, column, with_grad)
 
     # ------------------------------------------------------------ evaluation
-    def locate(self, pk: TrackedPeak, p, recentre: int = 6) -> bool:
-        """Find the maximum of ``pk.column`` along the branch near ``pk`` at parameters p."""
+    def _on_section(self, pk: TrackedPeak, p, sigma, y_guess):
+        """Solution at section offset sigma, the value there and d value / d sigma (None if Newton fails)."""
+        ys = y_guess + (sigma - pk.t0 @ (y_guess - pk.y0)) * pk.t0
+        y, ok, A = self.solve_section(ys, p, pk.y0, pk.t0, sigma)
+        if not ok or A is None:
+            return None
+        m = self.out(y[:-1], y[-1] * OMEGA_SCALE, p, pk.column, True)
+        # branch tangent per unit sigma from the bordered Jacobian Newton ended with
+        e = np.zeros(len(y))
+        e[-1] = 1.0
+        dy = np.linalg.solve(A, e)
+        slope = float(np.append(m.grad_x, m.grad_omega * OMEGA_SCALE) @ dy)
+        return y, m.value, slope
+
+    def locate(self, pk: TrackedPeak, p, recentre: int = 6, max_trials: int = 40) -> bool:
+        """Find the maximum of ``pk.column`` along the branch near ``pk`` at parameters p.
+
+        A bracketing search on the slope d value / d sigma (exact, from the AD Jacobian of the
+        last Newton step and one reverse sweep of the output), then regula falsi (Illinois) on
+        the slope inside the bracket: a smooth maximum is found in a handful of solves, one
+        at a kink (a stick/slip corner of the response) by the bracket shrinking onto it.
+        """
         if pk.end:
             y, ok = self.solve_end(pk.y if pk.y is not None else pk.y0, p, pk.y0[-1] * OMEGA_SCALE)
             if not ok:
@@ -259,29 +279,70 @@ class PeakTracker:
             pk.omega = y[-1] * OMEGA_SCALE
             return True
         y_guess = pk.y if pk.y is not None else pk.y0
+        tol = self.xtol * max(1.0, float(np.linalg.norm(pk.y0)))
         for _ in range(recentre):
-            cache = {}
-            last = [y_guess]
-
-            def f(sig):
-                ys = last[0] + (sig - pk.t0 @ (last[0] - pk.y0)) * pk.t0
-                y, ok = self.solve_section(ys, p, pk.y0, pk.t0, sig)
-                if not ok:
-                    # worse than any solution (values are >= 0) but finite, which Brent needs
-                    return 0.0
-                last[0] = y
-                v = self.measure(y, p, pk.column).value
-                cache[sig] = (v, y)
-                return -v
-
             h = pk.half_width
-            f(0.0)  # the centre's solution first: Brent's own first trial is off-centre
-            minimize_scalar(f, bounds=(-h, h), method="bounded",
-                            options={"xatol": self.xtol * max(1.0, np.linalg.norm(pk.y0))})
-            if not cache:
+            s0 = float(np.clip(pk.t0 @ (y_guess - pk.y0), -h, h))
+            here = self._on_section(pk, p, s0, y_guess)
+            if here is None and s0 != 0.0:
+                s0, here = 0.0, self._on_section(pk, p, 0.0, pk.y0)
+            if here is None:
                 return False
-            sig = max(cache, key=lambda s: cache[s][0])
-            v, y = cache[sig]
+            best = (here[1], s0, here[0])
+            a, (ya, _, ga) = s0, here
+            d = 1.0 if ga > 0 else -1.0
+            step = h / 8
+            bracket = None
+            trials = 0
+            while bracket is None and trials < max_trials:
+                b = float(np.clip(a + d * step, -h, h))
+                if b == a:
+                    break  # at the edge of the interval, still climbing
+                at = self._on_section(pk, p, b, ya)
+                trials += 1
+                if at is None:
+                    step *= 0.25
+                    if step < tol:
+                        break
+                    continue
+                yb, vb, gb = at
+                if vb > best[0]:
+                    best = (vb, b, yb)
+                if gb * d <= 0:
+                    bracket = (a, ga, ya, b, gb, yb)
+                else:
+                    a, ya, ga = b, yb, gb
+                    step *= 2
+            if bracket is not None:
+                a, ga, ya, b, gb, yb = bracket
+                side = 0
+                while abs(b - a) > tol and trials < max_trials:
+                    c = b - gb * (b - a) / (gb - ga) if gb != ga else 0.5 * (a + b)
+                    lo, hi = min(a, b), max(a, b)
+                    if not lo < c < hi:
+                        c = 0.5 * (a + b)
+                    at = self._on_section(pk, p, c, ya if abs(c - a) < abs(c - b) else yb)
+                    trials += 1
+                    if at is None:
+                        c = 0.5 * (a + b)
+                        at = self._on_section(pk, p, c, ya)
+                        trials += 1
+                        if at is None:
+                            break
+                    yc, vc, gc = at
+                    if vc > best[0]:
+                        best = (vc, c, yc)
+                    if gc * ga > 0:
+                        a, ga, ya = c, gc, yc
+                        if side == -1:
+                            gb *= 0.5  # Illinois: keep the retained end from stalling the secant
+                        side = -1
+                    else:
+                        b, gb, yb = c, gc, yc
+                        if side == 1:
+                            ga *= 0.5
+                        side = 1
+            v, sig, y = best
             if abs(sig) < 0.9 * h:
                 pk.y, pk.value, pk.omega = y, v, y[-1] * OMEGA_SCALE
                 return True
@@ -292,26 +353,35 @@ class PeakTracker:
         pk.y, pk.value, pk.omega = y, v, y[-1] * OMEGA_SCALE
         return True
 
-    def follow(self, pk: TrackedPeak, p_from, p_to, depth: int = 4) -> bool:
-        """Locate ``pk`` at ``p_to`` from its solution at ``p_from``, halving the parameter step on failure.
+    def follow(self, pk: TrackedPeak, p_from, p_to, min_fraction: float = 1.0 / 64) -> bool:
+        """Locate ``pk`` at ``p_to`` from its solution at ``p_from`` by a walk in the design.
 
-        A homotopy in the design: a long step (an IPOPT trial point) can move a sharp friction peak
-        farther than Newton reaches from the old solution; intermediate designs keep each solve
-        close to the last.
+        A homotopy in the parameters with step control: a long step (an IPOPT trial point)
+        can move a sharp friction peak farther than Newton reaches from the old solution, so
+        a failed step is cut to a quarter and a successful one doubled, each solve starting
+        from the last peak found, its section re-cut there. ``pk`` is updated only when
+        ``p_to`` is reached; the walk gives up below ``min_fraction`` of the whole step.
         """
-        trial = copy.copy(pk)
-        if self.locate(trial, p_to):
-            pk.__dict__.update(trial.__dict__)
-            return True
-        if depth <= 0:
-            return False
-        mid = 0.5 * (np.asarray(p_from, float) + np.asarray(p_to, float))
-        trial = copy.copy(pk)
-        if not self.follow(trial, p_from, mid, depth - 1):
-            return False
-        if not self.follow(trial, mid, p_to, depth - 1):
-            return False
-        pk.__dict__.update(trial.__dict__)
+        p_from, p_to = np.asarray(p_from, float), np.asarray(p_to, float)
+        cur = copy.copy(pk)
+        t, h = 0.0, 1.0
+        while t < 1.0:
+            h = min(h, 1.0 - t)
+            trial = copy.copy(cur)
+            pt = p_to if t + h >= 1.0 else p_from + (t + h) * (p_to - p_from)
+            if self.locate(trial, pt):
+                t += h
+                h *= 2.0
+                if t < 1.0 and not trial.end:
+                    # the next step starts from this peak: cut the branch there
+                    trial.t0 = self.tangent(trial.y, pt, trial.t0)
+                    trial.y0 = trial.y.copy()
+                cur = trial
+            else:
+                h *= 0.25
+                if h < min_fraction:
+                    return False
+        pk.__dict__.update(cur.__dict__)
         return True
 
     def gradient(self, pk: TrackedPeak, p) -> np.ndarray:

@@ -27,7 +27,10 @@ import casadi as ca
 import numpy as np
 
 from .. import interrupt
-from ..peaks import PeakTracker, peaks_from_branch
+from ..continuation import frequency_response
+from ..peaks import OMEGA_SCALE, PeakTracker, TrackedPeak, peaks_from_branch
+from ..postprocess import response_table
+from .grid import _branch_guess
 
 
 @dataclass
@@ -37,10 +40,14 @@ class ReducedSettings:
     Attributes
     ----------
     track_rel : float
-        Peaks of F_total within this fraction of the branch maximum are tracked (-); a
-        resonance far below the maximum can become the maximum as the damping changes.
+        Peaks of F_total within this fraction of the branch maximum are tracked (-). A
+        lower peak that the design raises to the maximum is found by the verification
+        after the solve, which restarts IPOPT tracking more of them (the fraction raised
+        to 2 f + 0.2, at most 0.98); tracking every small maximum of a stick/slip zigzag
+        from the start costs a Newton search each and can jump between neighbours.
     track_limit_rel : float
-        Displacement peaks above this fraction of their limit are tracked (-).
+        Displacement peaks above this fraction of their limit are tracked (-); a limit
+        broken by a peak below it is found by the verification in the same way.
     max_outer : int
         IPOPT solves, each followed by a full verification.
     max_iter : int
@@ -56,8 +63,8 @@ class ReducedSettings:
         peak would have to be followed from far away.
     """
 
-    track_rel: float = 0.98
-    track_limit_rel: float = 0.1
+    track_rel: float = 0.15
+    track_limit_rel: float = 0.5
     max_outer: int = 4
     max_iter: int = 60
     tol: float = 1e-7
@@ -65,14 +72,46 @@ class ReducedSettings:
     trust_radius: float = 0.2
 
 
+def reseed(problem, tracker: PeakTracker, pk: TrackedPeak, fr_ref, p, width: float = 0.06):
+    """The peak of ``pk.column`` near ``pk`` at parameters p, from a continuation over a window of speeds.
+
+    The fallback when following the peak in the design fails (a stick/slip tongue of the
+    response that changes shape, a maximum that merges with a minimum): the branch is traced
+    over ``pk.omega`` (1 -+ width) at the new design, started from the reference branch
+    ``fr_ref`` at the window's lower end, and its highest local maximum of the column (the
+    window's end for a range-end peak) is located and returned; None when there is none.
+    """
+    cs = copy.copy(problem.cont)
+    cs.omega_min = max(problem.cont.omega_min, pk.omega * (1 - width))
+    cs.omega_max = problem.cont.omega_max if pk.end else min(problem.cont.omega_max, pk.omega * (1 + width))
+    cs.max_points = min(cs.max_points, 600)
+    fr = frequency_response(problem.hb, cs, p=p, x0=_branch_guess(fr_ref, cs.omega_min, problem.hb))
+    tracker.evaluations += fr.n_evaluations
+    if len(fr) < 3:
+        return None
+    tab = response_table(fr, problem.fine)
+    if pk.end:
+        if abs(fr.omega[-1] - cs.omega_max) > 1e-9 * cs.omega_max:
+            return None
+        y = np.append(fr.x[-1], fr.omega[-1] / OMEGA_SCALE)
+        new = TrackedPeak(pk.column, y, None, 0.0, end=True)
+    else:
+        found = peaks_from_branch(fr, tab, pk.column, 0.0, max_count=12)
+        if not found:
+            return None
+        new = max(found, key=lambda q: q.value)
+    return new if tracker.locate(new, p) else None
+
+
 class _Constraints:
     """Values and Jacobian of the tracked peaks as functions of u, cached per u."""
 
     def __init__(self, problem, tracker: PeakTracker, peaks: list, limits: dict, F_ref: float, log=None,
-                 p0=None):
+                 p0=None, fr_ref=None):
         self.pb, self.tr, self.peaks, self.limits, self.F_ref = problem, tracker, peaks, limits, F_ref
         self.log = log
-        self.peaks0 = [copy.copy(pk) for pk in peaks]
+        self.fr_ref = fr_ref
+        self.reseeds = 0
         self.p0 = np.asarray(p0, float)
         self._p_ok = [self.p0.copy() for _ in peaks]
         self._u = None
@@ -88,19 +127,31 @@ class _Constraints:
 
     def evaluate(self, u, need_jac: bool):
         u = np.asarray(u, float).ravel()
-        if self._u is not None and np.array_equal(u, self._u) and (self._jac is not None or not need_jac):
+        same = self._u is not None and np.array_equal(u, self._u)
+        if same and (self._jac is not None or not need_jac):
+            return self._val, self._jac
+        p = self.pb.p_of(self.pb.from_u(u))
+        if same:
+            # the peaks are already located at u: only the gradients are missing (re-tracking
+            # would cost as much again and could land on a neighbouring maximum of a zigzag)
+            self._jac = self._jacobian(p, len(u))
             return self._val, self._jac
         self.calls += 1
-        p = self.pb.p_of(self.pb.from_u(u))
         vals = np.zeros(len(self.peaks))
         for k, pk in enumerate(self.peaks):
-            # from the last accepted design's solution, halving the design step where Newton fails
-            # (follow updates the peak only when it succeeds)
-            ok = self.tr.follow(pk, self._p_ok[k], p, depth=3)
-            if not ok:
-                # from the reference point of the verified branch (the tracking's start design)
-                pk = copy.copy(self.peaks0[k])
-                ok = self.tr.follow(pk, self.p0, p, depth=3)
+            # from the last design where it was located, by a walk in the design (follow updates
+            # the peak only when it succeeds)
+            ok = self.tr.follow(pk, self._p_ok[k], p)
+            if not ok and self.fr_ref is not None:
+                # the branch around it traced again at this design
+                new = reseed(self.pb, self.tr, pk, self.fr_ref, p)
+                self.reseeds += 1
+                ok = new is not None
+                if ok:
+                    pk = new
+                    if self.log:
+                        self.log(f"    {pk.column} peak re-found by a continuation over its speed window: "
+                                 f"{pk.value:.6g} at {pk.omega:.5g} rad/s")
             if not ok:
                 self.failures += 1
                 vals[k] = np.nan
@@ -109,24 +160,30 @@ class _Constraints:
             self.peaks[k] = pk
             a, b = self._scale(pk)
             vals[k] = pk.value * a + b
-        jac = None
-        if need_jac and np.all(np.isfinite(vals)):
-            span = self.pb.hi - self.pb.lo
-            jac = np.zeros((len(self.peaks), len(u)))
-            for k, pk in enumerate(self.peaks):
-                g = self.tr.gradient(pk, p)
-                a, _ = self._scale(pk)
-                jac[k] = a * g[self.pb.idx] * span
-            if not np.all(np.isfinite(jac)):
-                self.failures += 1
-                bad = [self.peaks[k].column for k in range(len(self.peaks)) if not np.all(np.isfinite(jac[k]))]
-                raise FloatingPointError("non-finite implicit-function gradient of the tracked peak(s) "
-                                         + ", ".join(bad) + f" at {self.pb.from_u(u)}")
-        self._u, self._val, self._jac = u.copy(), vals, jac
+        self._u, self._val, self._jac = u.copy(), vals, None
+        if need_jac:
+            self._jac = self._jacobian(p, len(u))
         if self.log:
             self.log(f"    eval {self.calls}: {self.pb.from_u(u)} -> {np.round(vals, 6).tolist()}"
                      f"{' +jac' if need_jac else ''} ({self.tr.evaluations} HB evaluations so far)")
-        return vals, jac
+        return vals, self._jac
+
+    def _jacobian(self, p, n):
+        """d (scaled peak values) / d u at the peaks located last (None if one was not located)."""
+        if not np.all(np.isfinite(self._val)):
+            return None
+        span = self.pb.hi - self.pb.lo
+        jac = np.zeros((len(self.peaks), n))
+        for k, pk in enumerate(self.peaks):
+            g = self.tr.gradient(pk, p)
+            a, _ = self._scale(pk)
+            jac[k] = a * g[self.pb.idx] * span
+        if not np.all(np.isfinite(jac)):
+            self.failures += 1
+            bad = [self.peaks[k].column for k in range(len(self.peaks)) if not np.all(np.isfinite(jac[k]))]
+            raise FloatingPointError("non-finite implicit-function gradient of the tracked peak(s) "
+                                     + ", ".join(bad) + f" at {self.pb.p_of(self.pb.from_u(self._u))}")
+        return jac
 
 
 class _ValueCallback(ca.Callback):
@@ -222,12 +279,12 @@ class ReducedResult:
     solves: list = field(default_factory=list)
 
 
-def _track(problem, ver, limits, s: ReducedSettings) -> list:
+def _track(problem, ver, limits, force_rel: float, limit_rel: dict) -> list:
     fr, tab = ver.response, ver.table
     top = float(np.max(tab["F_total"]))
-    pk = peaks_from_branch(fr, tab, "F_total", (1 - s.track_rel) * top, problem.settings.omega_max, max_count=6)
+    pk = peaks_from_branch(fr, tab, "F_total", (1 - force_rel) * top, problem.settings.omega_max, max_count=6)
     for d, lim in limits.items():
-        pk += peaks_from_branch(fr, tab, f"max_{d}", s.track_limit_rel * lim, problem.settings.omega_max,
+        pk += peaks_from_branch(fr, tab, f"max_{d}", limit_rel[d] * lim, problem.settings.omega_max,
                                 max_count=6)
     return pk
 
@@ -274,13 +331,19 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     success = False
     best = ver if ver.feasible else None
     radius = s.trust_radius
+    # displacement peaks tracked per DOF: above track_limit_rel of the limit, all but the
+    # smallest once a solve's design has broken that limit
+    limit_rel = {d: s.track_limit_rel for d in limits}
+    # and the F_total peaks, more of them after a solve whose verification found a higher one
+    force_rel = s.track_rel
     for outer in range(s.max_outer):
         if best is not None and ver is not best:
             # a solve that ended on a design whose verification disagrees restarts from the best verified one
             ver, design = best, dict(best.design)
             radius *= 0.5
-        peaks = _track(problem, ver, limits, s)
-        cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace, p0=problem.p_of(design))
+        peaks = _track(problem, ver, limits, force_rel, limit_rel)
+        cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace, p0=problem.p_of(design),
+                            fr_ref=ver.response)
         log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
             f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
         m = len(peaks)
@@ -339,6 +402,11 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                        "verification": ver})
         log(f"reduced NLP solve {outer + 1}: {status}, {st.get('iter_count', 0)} iterations, objective "
             f"{obj:.4f} N, verified {ver.max_total_force_N:.4f} N ({gap:+.2e}), feasible {ver.feasible}")
+        for d, lim in limits.items():
+            if ver.complete and ver.max_displacement.get(d, 0.0) > lim * (1 + problem.settings.feasibility_tol):
+                limit_rel[d] = min(limit_rel[d], 0.1)
+        if ver.complete and gap > s.verify_tol:
+            force_rel = min(0.98, 2 * force_rel + 0.2)
         improved = ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N)
         if improved:
             best = ver

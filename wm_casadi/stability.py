@@ -506,6 +506,10 @@ class HillStability:
         self.settings = settings or StabilitySettings()
         self.f = _hill_function(hb)
 
+    def analyse_many(self, xs, omegas, p=None) -> list:
+        """:meth:`analyse` of each solution (a loop)."""
+        return [self.analyse(x, om, p) for x, om in zip(xs, omegas)]
+
     def analyse(self, x, omega: float, p=None) -> HillResult:
         """Floquet exponents and stability of the HB solution ``x`` at speed ``omega`` (rad/s)."""
         hb, s = self.hb, self.settings
@@ -606,6 +610,44 @@ class FloquetResult:
     message: str = ""
 
 
+class _MapBuffer:
+    """A CasADi Function mapped over ``L`` phases, evaluated into preallocated numpy arrays.
+
+    ``reduce``: inputs that are the same at every phase (passed once). Mapped inputs are
+    given as ``(rows, l)`` arrays with ``l <= L`` phases (the rest is padded with the last
+    one); the outputs are ``(rows, cols * L)`` views, reused by the next call.
+    """
+
+    def __init__(self, f: ca.Function, L: int, reduce=()):
+        fm = f.map(f"{f.name()}_{L}", "serial", L, list(reduce), [])
+        self.L = L
+        self.buf, self.trigger = fm.buffer()
+        self.args = [np.zeros(fm.nnz_in(i)) for i in range(fm.n_in())]
+        self.views_in = [a.reshape((f.size1_in(i), -1), order="F") if i not in reduce else a
+                         for i, a in enumerate(self.args)]
+        self.outs = [np.zeros(fm.nnz_out(i)) for i in range(fm.n_out())]
+        for i in range(fm.n_out()):
+            assert fm.nnz_out(i) == fm.numel_out(i), "outputs must be dense"
+        self.views = [o.reshape(fm.size_out(i), order="F") for i, o in enumerate(self.outs)]
+        for i, a in enumerate(self.args):
+            self.buf.set_arg(i, memoryview(a))
+        for i, o in enumerate(self.outs):
+            self.buf.set_res(i, memoryview(o))
+        self.reduce = set(reduce)
+
+    def __call__(self, *args):
+        for i, (a, v) in enumerate(zip(self.views_in, args)):
+            if i in self.reduce:
+                a[:] = np.ravel(v)
+            else:
+                v = np.asarray(v, float)
+                l = v.shape[1]
+                a[:, :l] = v
+                a[:, l:] = v[:, -1:]
+        self.trigger()
+        return self.views
+
+
 def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
     """exp of a stack of small matrices (..., m, m) by scaling and squaring of a Taylor series.
 
@@ -692,12 +734,24 @@ class JenkinsMonodromy:
         q, qd, qdd = m.q, m.qd, m.qdd
         Js = ca.jacobian(m.s_h, q)
         sd = ca.mtimes(Js, qd)
+        sdd = ca.mtimes(ca.jacobian(sd, q), qd) + ca.mtimes(Js, qdd)
         elem = ca.Function("jm_elem", [q, qd, m.p], [m.s_h, sd, m.kd, m.muN])
-        lin = ca.Function("jm_lin", m.sample_inputs(),
-                          [ca.densify(-ca.jacobian(m.residual, qdd)), ca.densify(ca.jacobian(m.residual, q)),
-                           ca.densify(ca.jacobian(m.residual, qd)), ca.densify(ca.jacobian(m.residual, m.fh)),
-                           ca.densify(ca.jacobian(sd, q)), ca.densify(Js)], {"cse": True})
-        cache = {"elem": elem, "lin": lin, "maps": {}}
+        # per phase: the elongations and their first two time derivatives (root finding of the
+        # stick/slip instants, vectorised over phases)
+        elem2 = ca.Function("jm_elem2", [q, qd, qdd, m.p], [ca.densify(v) for v in (m.s_h, sd, sdd, m.kd, m.muN)],
+                            {"cse": True})
+        lin_out = [ca.densify(-ca.jacobian(m.residual, qdd)), ca.densify(ca.jacobian(m.residual, q)),
+                   ca.densify(ca.jacobian(m.residual, qd)), ca.densify(ca.jacobian(m.residual, m.fh)),
+                   ca.densify(ca.jacobian(sd, q)), ca.densify(Js)]
+        lin = ca.Function("jm_lin", m.sample_inputs(), lin_out, {"cse": True})
+        # the same with the element forces of the HB orbit's play operator substituted:
+        # mode 0 stuck, f = f_ref + kd (s - s_ref); +-1 slipping, f = +-muN
+        nh = m.n_hyst
+        md, fr, sr = (ca.SX.sym(k, nh) for k in ("mode", "f_ref", "s_ref"))
+        fh = ca.if_else(md == 0, fr + m.kd * (m.s_h - sr), md * m.muN)
+        state = ca.Function("jm_state", [q, qd, qdd, m.tau, m.omega, m.p, md, fr, sr],
+                            ca.substitute(lin_out, [m.fh], [fh]), {"cse": True})
+        cache = {"elem": elem, "elem2": elem2, "lin": lin, "state": state, "maps": {}}
         hb.__dict__["_monodromy_fn"] = cache
         return cache
 
@@ -710,117 +764,315 @@ class JenkinsMonodromy:
                 maps.pop(next(iter(maps)))
         return maps[key]
 
+    # the inputs that are the same at every column (not mapped): p
+    _REDUCED = {"elem2": (3,), "state": (5,), "march": ()}
+    _CHUNK = 1024
+
+    def _buffered(self, name, L):
+        """A zero-copy buffered map of Function ``name`` over ``L`` columns (rounded up to a multiple of 16)."""
+        Lb = 16 * max(1, -(-int(L) // 16))
+        key = ("buffer", name, Lb)
+        maps = self._fn["maps"]
+        if key not in maps:
+            maps[key] = _MapBuffer(self._fn[name], Lb, self._REDUCED[name])
+        return maps[key]
+
+    def _call(self, name, *args):
+        """Function ``name`` at ``L`` columns: mapped inputs as (rows, L) arrays, reduced ones as values.
+
+        Returns its outputs as (rows, cols * L) arrays (in chunks of ``_CHUNK`` columns through
+        reused buffers)."""
+        red = self._REDUCED[name]
+        L = next(a.shape[1] for i, a in enumerate(args) if i not in red)
+        outs = None
+        for c0 in range(0, L, self._CHUNK):
+            c1 = min(L, c0 + self._CHUNK)
+            got = self._buffered(name, c1 - c0)(*[a if i in red else a[:, c0:c1] for i, a in enumerate(args)])
+            Lb = got[0].shape[1] // (self._fn[name].size2_out(0))
+            part = [g[:, :(c1 - c0) * (g.shape[1] // Lb)].copy() for g in got]
+            if outs is None and c1 == L:
+                return part
+            outs = [[] for _ in part] if outs is None else outs
+            for o, g in zip(outs, part):
+                o.append(g)
+        return [np.concatenate(o, axis=1) for o in outs]
+
     # ---- orbit
-    def _orbit(self, Xm, omega, tau):
-        E0, E1, E2 = basis(self.hb.H, np.atleast_1d(np.asarray(tau, float)))
-        return Xm @ E0, omega * (Xm @ E1), omega ** 2 * (Xm @ E2)
+    def _orbit(self, Xms, om, tau, pt=None):
+        """q, dq/dt, d2q/dt2 (n_dof, L) of the HB orbits at phases ``tau`` (the Fourier series).
 
-    def _elements(self, Xm, omega, p, tau):
-        q, qd, _ = self._orbit(Xm, omega, tau)
-        n = q.shape[1]
-        s, sd, kd, mu = (np.asarray(v) for v in self._map("elem", n)(q, qd, p))
-        return s.reshape(self.n_h, n), sd.reshape(self.n_h, n), kd[:, 0], mu[:, 0]
+        ``pt`` (L,): which orbit (row of ``Xms`` (P, n_dof, 2H + 1), speed ``om[pt]``) each column
+        is on; None: every orbit at every phase (columns point-major, L = P len(tau))."""
+        t = np.atleast_1d(np.asarray(tau, float))
+        h = np.arange(1, self.hb.H + 1, dtype=float)[:, None]
+        ht = h * t[None, :]
+        sn, cs = np.sin(ht), np.cos(ht)
+        if pt is None:
+            Xs, Xc = Xms[:, :, 1::2], Xms[:, :, 2::2]                       # (P, n, H)
+            w = om[:, None, None]
+            q = Xms[:, :, :1] + Xs @ sn + Xc @ cs
+            qd = w * (Xs @ (h * cs) - Xc @ (h * sn))
+            qdd = -w ** 2 * (Xs @ (h * h * sn) + Xc @ (h * h * cs))
+            n = Xms.shape[1]
+            return tuple(v.transpose(1, 0, 2).reshape(n, -1) for v in (q, qd, qdd))
+        X = Xms[pt]                                                          # (L, n, 2H + 1)
+        Xs, Xc = X[:, :, 1::2], X[:, :, 2::2]
+        w = om[pt][None, :]
+        q = X[:, :, 0].T + np.einsum("lnh,hl->nl", Xs, sn) + np.einsum("lnh,hl->nl", Xc, cs)
+        qd = w * (np.einsum("lnh,hl->nl", Xs, h * cs) - np.einsum("lnh,hl->nl", Xc, h * sn))
+        qdd = -w ** 2 * (np.einsum("lnh,hl->nl", Xs, h * h * sn) + np.einsum("lnh,hl->nl", Xc, h * h * cs))
+        return q, qd, qdd
 
-    def _march(self, Xm, omega, p):
-        """Continuous-time play operator of every element along the HB orbit.
+    def _elements(self, Xms, om, p, tau, pt=None):
+        """Elongations, their rates and accelerations (n_h, L) at the columns of :meth:`_orbit`; kd, muN."""
+        q, qd, qdd = self._orbit(Xms, om, tau, pt)
+        s, sd, sdd, kd, mu = self._call("elem2", q, qd, qdd, p)
+        return s, sd, sdd, kd[:, 0].copy(), mu[:, 0].copy()
+
+    def _roots(self, Xms, om, p, pt, elem, lo, hi, level, deriv, g_lo, g_hi, d_lo, d_hi):
+        """Roots in [lo, hi] of ``g(tau) = F_e(tau) - level``, F the elongation (deriv 0) or its rate (1).
+
+        Vectorised over brackets (orbit ``pt[k]``, element ``elem[k]``, ``g_lo[k] * g_hi[k] <= 0``,
+        ``d_lo``, ``d_hi`` the derivatives dg/dtau at the ends): a start at the root of the cubic
+        Hermite interpolant, then Newton steps with the exact derivative (bisection where a step
+        leaves the bracket) until a step is below 1e-7 rad, which leaves an error of ~1e-13.
+        Usually one evaluation. Returns the roots and the elongation there.
+        """
+        lo, hi = np.array(lo, float), np.array(hi, float)
+        if not len(lo):
+            return lo, lo.copy()
+        g_lo, g_hi = np.asarray(g_lo, float), np.asarray(g_hi, float)
+        sgn = np.where(g_hi >= g_lo, 1.0, -1.0)            # sgn * g rises from lo to hi
+        w = hi - lo
+        # root of the cubic Hermite interpolant in u = (tau - lo) / w (Newton from regula falsi)
+        den = g_hi - g_lo
+        u = np.clip(np.where(den != 0, -g_lo / np.where(den != 0, den, 1.0), 0.5), 0.0, 1.0)
+        m0, m1 = np.asarray(d_lo, float) * w, np.asarray(d_hi, float) * w
+        for _ in range(4):
+            u2, u3 = u * u, u * u * u
+            P = (2 * u3 - 3 * u2 + 1) * g_lo + (u3 - 2 * u2 + u) * m0 + (-2 * u3 + 3 * u2) * g_hi + (u3 - u2) * m1
+            dP = (6 * u2 - 6 * u) * g_lo + (3 * u2 - 4 * u + 1) * m0 + (-6 * u2 + 6 * u) * g_hi + (3 * u2 - 2 * u) * m1
+            with np.errstate(divide="ignore", invalid="ignore"):
+                un = u - P / dP
+            u = np.where(np.isfinite(un) & (un >= 0) & (un <= 1), un, u)
+        t = lo + u * w
+        cols = np.arange(len(t))
+        s_t = np.zeros(len(t))
+        wpt = om[pt]
+        for _ in range(40):
+            S, SD, SDD, _, _ = self._elements(Xms, om, p, t, pt)
+            s_t = S[elem, cols]
+            F = SD[elem, cols] if deriv else s_t
+            dF = (SDD[elem, cols] if deriv else SD[elem, cols]) / wpt
+            g = sgn * (F - level)
+            lo = np.where(g <= 0, t, lo)
+            hi = np.where(g >= 0, t, hi)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tn = t - g / (sgn * dF)
+            out = ~np.isfinite(tn) | (tn < lo) | (tn > hi)
+            tn = np.where(out, 0.5 * (lo + hi), tn)
+            step = np.abs(tn - t)
+            if np.all(~out & (step <= 1e-7) | (g == 0) | (hi - lo <= 1e-13)):
+                # quadratic convergence: the last step leaves an error of ~step^2
+                keep = (g == 0) | out
+                s_t = s_t + np.where(keep, 0.0, SD[elem, cols] / wpt * (tn - t))
+                t = np.where(keep, t, tn)
+                break
+            t = tn
+        return t, s_t
+
+    def _march(self, Xms, om, p):
+        """Continuous-time play operator of every element along each HB orbit (all orbits at once).
 
         Switches are detected where the HB itself sees them, at its collocation phases
         (a slip shorter than the sample spacing is absent from the HB force, so from
-        the orbit's model too), and then located between two phases by root finding.
+        the orbit's model too), and then located between two phases by root finding:
+        the stick instants (zeros of ds/dt) first, the slip onsets (|f| = muN) of the kept
+        period after the walk, both by vectorised Newton steps on the exact orbit (every
+        orbit and element together); a switch that shares a sample interval with the
+        previous one is located on the spot (scalar Brent).
 
         Returns
         -------
-        (pieces, switches, never, kd, muN)
-            ``pieces[i]``: list of ``(tau_start, tau_end, mode, f_ref, s_ref)`` covering
-            [0, 2 pi) (mode 0 stuck with ``f = f_ref + kd (s - s_ref)``, +-1 slipping),
-            ``switches``: list of :class:`Switch` in phase order, ``never``: elements
-            that never slip.
+        (marches, kd, muN)
+            ``marches[j] = (pieces, switches, never)`` for orbit j: ``pieces[i]`` a list of
+            ``(tau_start, tau_end, mode, f_ref, s_ref)`` covering [0, 2 pi) (mode 0 stuck with
+            ``f = f_ref + kd (s - s_ref)``, +-1 slipping), ``switches`` the :class:`Switch`es in
+            phase order, ``never`` the elements that never slip.
         """
         nh = self.n_h
+        P = len(om)
         two_pi = 2.0 * math.pi
         tg = np.asarray(self.hb.tau, float)
         grid = len(tg)
-        S, SD, KD, MU = self._elements(Xm, omega, p, tg)
+        S, SD, SDD, KD, MU = self._elements(Xms, om, p, tg)
+        S, SD, SDD = (v.reshape(nh, P, grid) for v in (S, SD, SDD))
         # the HB's own convention for a never-slipping element: f = kd (s - mean s), mean
         # over the collocation quadrature
         wts = self.hb.weights / np.sum(self.hb.weights)
-        s_mean = S @ wts
-        ev1 = self._scalar_elements(Xm, omega, p)
+        s_mean = S @ wts                                                     # (nh, P)
         wkey = None if self.hb.settings.quadrature == "uniform" else tuple(float(v) for v in self.hb.weights)
-        march = jenkins_march_function(grid, wkey)
+        F = self._sampled_march(grid, wkey, S, KD, MU)                       # (nh, P, grid)
         # three periods of samples: the walk starts inside the first and runs for two
         t3 = np.concatenate([tg, tg + two_pi, tg + 2 * two_pi, [tg[0] + 3 * two_pi]])
-        pieces, switches, never = [], [], np.zeros(nh, bool)
-        for i in range(nh):
-            kd, mu = float(KD[i]), float(MU[i])
-            if not (kd > 0 and mu > 0):
-                # no force at all (f = 0 identically): like an element that always slips
-                pieces.append([(0.0, two_pi, 1, 0.0, 0.0)])
-                continue
-            s, sd = S[i], SD[i]
-            f = np.asarray(march(s, kd, mu)).ravel()
-            slip = np.abs(f) >= mu * (1.0 - 1e-12)
-            if not np.any(slip):
-                never[i] = True
-                pieces.append([(0.0, two_pi, 0, 0.0, float(s_mean[i]))])
-                continue
-            s3 = np.concatenate([s, s, s, s[:1]])
-            sd3 = np.concatenate([sd, sd, sd, sd[:1]])
-            j0 = int(np.argmax(slip))
-            mode = 1 if f[j0] > 0 else -1
-            fr = sr = 0.0
-            events = []                     # (t, kind, f_ref, s_ref) along the walk
-            k, a = j0, t3[j0]
-            k_end = j0 + 2 * grid
-            while k < k_end and len(events) < 4 * grid:
-                # next grid point past which the current mode cannot hold (vectorised scan)
-                if mode == 0:
-                    bad = np.abs(fr + kd * (s3[k + 1:k_end + 1] - sr)) > mu
-                else:
-                    bad = mode * sd3[k + 1:k_end + 1] < 0
-                if not bad.any():
-                    break
-                k += int(np.argmax(bad))
-                a, b = max(a, t3[k]), t3[k + 1]
-                if mode == 0:
-                    sig = 1 if fr + kd * (s3[k + 1] - sr) > 0 else -1
+        tnext = np.append(tg[1:], tg[0] + two_pi)
+        # the zeros of ds/dt in every sample interval where it changes sign, all orbits at once
+        SDn, SDDn = np.roll(SD, -1, axis=2), np.roll(SDD, -1, axis=2)
+        ie, pe, je = np.nonzero(SD * SDn < 0)
+        r_t, r_s = self._roots(Xms, om, p, pe, ie, tg[je], tnext[je], 0.0, 1, SD[ie, pe, je], SDn[ie, pe, je],
+                               SDD[ie, pe, je] / om[pe], SDDn[ie, pe, je] / om[pe])
+        ext = {}
+        for i, j_pt, j, t, s in zip(ie.tolist(), pe.tolist(), je.tolist(), r_t.tolist(), r_s.tolist()):
+            ext[(j_pt, i, j)] = (t, s)
+        walks = [[None] * nh for _ in range(P)]
+        pending = []                        # slip onsets to locate: (orbit, element, event index, ...)
+        for j_pt in range(P):
+            ev1 = None
+            for i in range(nh):
+                kd, mu = float(KD[i]), float(MU[i])
+                if not (kd > 0 and mu > 0):
+                    continue                # no force at all (f = 0 identically): always slipping
+                f = F[i, j_pt]
+                slip = np.abs(f) >= mu * (1.0 - 1e-12)
+                if not np.any(slip):
+                    continue
+                if ev1 is None:
+                    ev1 = self._scalar_elements(Xms[j_pt], float(om[j_pt]), p)
+                events, mine = self._walk(i, j_pt, S[i, j_pt], SD[i, j_pt], slip, f, kd, mu, t3, grid, ext, ev1)
+                walks[j_pt][i] = events
+                pending += mine
+        if pending:
+            # slip onsets of the kept periods: sig (fr + kd (s - sr)) = mu, i.e. s = sr + (sig mu - fr) / kd
+            pe = np.array([e[0] for e in pending], int)
+            el = np.array([e[1] for e in pending], int)
+            lev = np.array([e[7] + (e[5] * MU[e[1]] - e[6]) / KD[e[1]] for e in pending])
+            jj = np.array([e[8] for e in pending], int)
+            jn = (jj + 1) % grid
+            t_r, _ = self._roots(Xms, om, p, pe, el, [e[3] for e in pending], [e[4] for e in pending], lev, 0,
+                                 S[el, pe, jj] - lev, S[el, pe, jn] - lev,
+                                 SD[el, pe, jj] / om[pe], SD[el, pe, jn] / om[pe])
+            for e, t in zip(pending, t_r.tolist()):
+                walks[e[0]][e[1]][1][e[2]][0] = t
+        out = []
+        for j_pt in range(P):
+            pieces, switches, never = [], [], np.zeros(nh, bool)
+            for i in range(nh):
+                w = walks[j_pt][i]
+                if w is None:
+                    if not (KD[i] > 0 and MU[i] > 0):
+                        pieces.append([(0.0, two_pi, 1, 0.0, 0.0)])
+                    else:
+                        never[i] = True
+                        pieces.append([(0.0, two_pi, 0, 0.0, float(s_mean[i, j_pt]))])
+                    continue
+                j0, events = w
+                # the walk is exact after its first stick; keep its last period
+                t_end = tg[j0] + 2 * two_pi
+                last = [e for e in events if e[0] >= t_end - two_pi]
+                if not last:
+                    never[i] = True     # the sampled map slipped, the continuous one does not
+                    pieces.append([(0.0, two_pi, 0, 0.0, float(s_mean[i, j_pt]))])
+                    continue
+                ev = sorted(((e[0] % two_pi, e[1], e[2], e[3]) for e in last), key=lambda e: e[0])
+                # state on [0, first switch): the one after the last switch of the period
+                _, kind, fr, sr = ev[-1]
+                mode = 0 if kind == "stick" else (1 if kind == "slip+" else -1)
+                segs, t0 = [], 0.0
+                for t, kind, fr2, sr2 in ev:
+                    segs.append((t0, t, mode, fr, sr))
+                    switches.append(Switch(float(t), i, kind))
+                    mode = 0 if kind == "stick" else (1 if kind == "slip+" else -1)
+                    fr, sr, t0 = fr2, sr2, t
+                segs.append((t0, two_pi, mode, fr, sr))
+                pieces.append(segs)
+            switches.sort(key=lambda w: w.tau)
+            out.append((pieces, switches, never))
+        return out, KD, MU
 
-                    def g(t, sig=sig, fr=fr, sr=sr):
-                        return sig * (fr + kd * (ev1(t)[0][i] - sr)) - mu
+    def _walk(self, i, j_pt, s, sd, slip, f, kd, mu, t3, grid, ext, ev1):
+        """The play operator of element ``i`` along orbit ``j_pt``, walked over two periods of samples.
 
-                    t_s = a if g(a) >= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-11, rtol=1e-15)
-                    mode = sig
-                    events.append((t_s, "slip+" if sig > 0 else "slip-", 0.0, 0.0))
+        Returns ``((j0, events), pending)``: ``events`` ``[tau, kind, f_ref, s_ref]`` along the
+        walk, with provisional times for the slip onsets listed in ``pending`` (those that can be
+        in the kept period; located afterwards, all together).
+        """
+        s3 = np.concatenate([s, s, s, s[:1]])
+        sd3 = np.concatenate([sd, sd, sd, sd[:1]])
+        j0 = int(np.argmax(slip))
+        mode = 1 if f[j0] > 0 else -1
+        fr = sr = 0.0
+        events = []                         # [t, kind, f_ref, s_ref] along the walk
+        k, a = j0, t3[j0]
+        k_end = j0 + 2 * grid
+        k_last = -1                         # sample interval of the last event
+        mine = []                           # this element's provisional slip onsets
+        while k < k_end and len(events) < 4 * grid:
+            # next grid point past which the current mode cannot hold (vectorised scan)
+            if mode == 0:
+                bad = np.abs(fr + kd * (s3[k + 1:k_end + 1] - sr)) > mu
+            else:
+                bad = mode * sd3[k + 1:k_end + 1] < 0
+            if not bad.any():
+                break
+            k += int(np.argmax(bad))
+            same = k == k_last
+            if same and mine and mine[-1][2] == len(events) - 1:
+                # the previous (slip) event is in this interval: locate it now
+                e = mine.pop()
+                a = events[e[2]][0] = self._scalar_root(ev1, i, e[3], e[4], e[5], e[6], e[7], kd, mu)
+            a, b = max(a, t3[k]), t3[k + 1]
+            if mode == 0:
+                sig = 1 if fr + kd * (s3[k + 1] - sr) > 0 else -1
+                g_a = sig * (fr + kd * (s3[k] - sr)) - mu
+                if same:
+                    t_s = self._scalar_root(ev1, i, a, b, sig, fr, sr, kd, mu)
+                elif g_a >= 0:
+                    t_s = a
                 else:
+                    g_b = sig * (fr + kd * (s3[k + 1] - sr)) - mu
+                    t_s = a - g_a * (b - a) / (g_b - g_a)          # provisional: located afterwards
+                    mine.append((j_pt, i, len(events), a, b, sig, fr, sr, k % grid))
+                mode = sig
+                events.append([t_s, "slip+" if sig > 0 else "slip-", 0.0, 0.0])
+            else:
+                r = None if same or a > t3[k] else ext.get((j_pt, i, k % grid))
+                if r is None and not same and mode * sd3[k] <= 0:
+                    t_s, s_s = a, float(s3[k]) if a == t3[k] else float(ev1(a)[0][i])
+                elif r is None:
                     def g(t, sig=mode):
                         return sig * ev1(t)[1][i]
 
                     t_s = a if g(a) <= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-11, rtol=1e-15)
-                    fr, sr = mode * mu, float(ev1(t_s)[0][i])
-                    mode = 0
-                    events.append((t_s, "stick", fr, sr))
-                a = t_s
-            # the walk is exact after its first stick; keep its last period
-            t_end = tg[j0] + 2 * two_pi
-            last = [e for e in events if e[0] >= t_end - two_pi]
-            if not last:
-                never[i] = True     # the sampled map slipped, the continuous one does not
-                pieces.append([(0.0, two_pi, 0, 0.0, float(s_mean[i]))])
-                continue
-            ev = sorted(((e[0] % two_pi, e[1], e[2], e[3]) for e in last), key=lambda e: e[0])
-            # state on [0, first switch): the one after the last switch of the period
-            _, kind, fr, sr = ev[-1]
-            mode = 0 if kind == "stick" else (1 if kind == "slip+" else -1)
-            segs, t0 = [], 0.0
-            for t, kind, fr2, sr2 in ev:
-                segs.append((t0, t, mode, fr, sr))
-                switches.append(Switch(float(t), i, kind))
-                mode = 0 if kind == "stick" else (1 if kind == "slip+" else -1)
-                fr, sr, t0 = fr2, sr2, t
-            segs.append((t0, two_pi, mode, fr, sr))
-            pieces.append(segs)
-        switches.sort(key=lambda w: w.tau)
-        return pieces, switches, never, KD, MU
+                    s_s = float(ev1(t_s)[0][i])
+                else:
+                    t_s, s_s = r[0] + (k // grid) * 2.0 * math.pi, r[1]
+                fr, sr = mode * mu, s_s
+                mode = 0
+                events.append([t_s, "stick", fr, sr])
+            a = t_s
+            k_last = k
+        t_keep = t3[j0] + 2.0 * math.pi     # the kept period starts here
+        return (j0, events), [e for e in mine if e[4] >= t_keep]
+
+    def _sampled_march(self, grid, wkey, S, KD, MU):
+        """The HB's sampled return map of every element on every orbit (n_h, P, grid)."""
+        nh, P = S.shape[0], S.shape[1]
+        if "march" not in self._fn or self._fn["march"].size1_in(0) != grid:
+            self._fn["march"] = jenkins_march_function(grid, wkey)
+            self._fn["maps"] = {k: v for k, v in self._fn["maps"].items() if k[1] != "march"}
+        cols = S.reshape(nh * P, grid).T                                    # one column per (element, orbit)
+        kd = np.repeat(KD, P)[None, :]
+        mu = np.repeat(MU, P)[None, :]
+        (f,) = self._call("march", cols, kd, mu)
+        return f.T.reshape(nh, P, grid)
+
+    @staticmethod
+    def _scalar_root(ev1, i, a, b, sig, fr, sr, kd, mu):
+        """Slip onset of element ``i`` in [a, b]: sig (fr + kd (s - sr)) = mu (scalar Brent)."""
+        def g(t):
+            return sig * (fr + kd * (ev1(t)[0][i] - sr)) - mu
+
+        return a if g(a) >= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-11, rtol=1e-15)
 
     def _scalar_elements(self, Xm, omega, p):
         """tau -> (s_h, ds_h/dt) at one phase, through a zero-copy buffer (~10 us per call)."""
@@ -842,99 +1094,137 @@ class JenkinsMonodromy:
         return ev
 
     # ---- perturbation equations
-    def _state_matrices(self, Xm, omega, p, tau, modes, fref, sref, KD, MU):
-        """Phase-domain state matrices d z / d tau at phases ``tau`` (L,), element modes (n_h, L)."""
+    def _state_matrices(self, Xms, om, p, pt, tau, modes, fref, sref, KD):
+        """Phase-domain state matrices d z / d tau (L, n_state, n_state) at the columns (orbit ``pt``,
+        phase ``tau``), element modes, f_ref and s_ref (n_h, L)."""
         n, nh, L = self.n_dof, self.n_h, len(tau)
-        q, qd, qdd = self._orbit(Xm, omega, tau)
-        S, _, _, _ = self._elements(Xm, omega, p, tau)
-        fh = np.where(modes == 0, fref + KD[:, None] * (S - sref), modes * MU[:, None])
-        Mm, Aq, Av, Df, Gq, Gv = (np.asarray(v) for v in
-                                  self._map("lin", L)(q, qd, qdd, tau[None, :], omega, p, fh))
-        Mm = Mm.reshape(n, L, n).transpose(1, 0, 2)
-        Aq = Aq.reshape(n, L, n).transpose(1, 0, 2)
-        Av = Av.reshape(n, L, n).transpose(1, 0, 2)
-        Df = Df.reshape(n, L, nh).transpose(1, 0, 2)
-        Gq = Gq.reshape(nh, L, n).transpose(1, 0, 2)
-        Gv = Gv.reshape(nh, L, n).transpose(1, 0, 2)
-        rhs = np.linalg.solve(Mm, np.concatenate([Aq, Av, Df], axis=2))
+        q, qd, qdd = self._orbit(Xms, om, tau, pt)
+        outs = self._call("state", q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref)
+        Mm, Aq, Av, Df, Gq, Gv = (o.reshape(o.shape[0], L, -1).transpose(1, 0, 2) for o in outs)
+        rhs = np.concatenate([Aq, Av, Df], axis=2)
+        if np.all(Mm == Mm[:1]):
+            # a constant mass matrix (the drums): one factorisation for every phase
+            rhs = np.linalg.solve(Mm[0], rhs.transpose(1, 0, 2).reshape(n, -1)).reshape(n, L, -1).transpose(1, 0, 2)
+        else:
+            rhs = np.linalg.solve(Mm, rhs)
         A = np.zeros((L, self.n_state, self.n_state))
         A[:, :n, n:2 * n] = np.eye(n)
         A[:, n:2 * n, :] = rhs
         stuck = (modes == 0).T[:, :, None]                      # (L, nh, 1)
         A[:, 2 * n:, :n] = KD[None, :, None] * Gq * stuck
         A[:, 2 * n:, n:2 * n] = KD[None, :, None] * Gv * stuck
-        return A / omega
+        return A / om[pt][:, None, None]
 
     def analyse(self, x, omega: float, p=None) -> FloquetResult:
         """Monodromy matrix and Floquet multipliers of the HB solution ``x`` at ``omega`` (rad/s)."""
+        return self.analyse_many([x], [omega], p)[0]
+
+    def analyse_many(self, xs, omegas, p=None) -> list:
+        """:meth:`analyse` of many HB solutions at once (the same results, vectorised over them).
+
+        The CasADi evaluations (elongations on the grid, the root finding of the switches, the
+        state matrices at every Magnus node), the step exponentials and the eigenvalue problems
+        run on all orbits together; only the walk of each element's play operator and the
+        step bookkeeping are per orbit.
+        """
         hb, st = self.hb, self.settings
         p = np.asarray(hb.model.param_values if p is None else p, float)
-        omega = float(omega)
-        Xm = hb.coefficient_matrix(np.asarray(x, float))
+        om = np.asarray(omegas, float).ravel()
+        P = len(om)
+        if P == 0:
+            return []
+        Xms = np.array([hb.coefficient_matrix(np.asarray(x, float).ravel()) for x in xs])
         n, nh, ns = self.n_dof, self.n_h, self.n_state
-        pieces, switches, never, KD, MU = self._march(Xm, omega, p)
-        # step size from the stiffest (all-stuck) state matrix
+        marches, KD, MU = self._march(Xms, om, p)
+        # step size from the stiffest (all-stuck) state matrix, at 16 phases of each orbit
         t16 = 2.0 * math.pi * (np.arange(16) + 0.5) / 16
-        A16 = self._state_matrices(Xm, omega, p, t16, np.zeros((nh, 16), int), np.zeros((nh, 1)),
-                                   np.zeros((nh, 1)), KD, MU)
-        rho = float(np.max(np.abs(np.linalg.eigvals(A16))))
-        h_max = st.step / max(rho, 1e-12)
-        # breakpoints: every switch; on each piece between them the modes are constant
-        cuts = np.unique(np.concatenate([[0.0, 2.0 * math.pi], [w.tau for w in switches]]))
-        lo, hi, kinds = [], [], []
-        resets = {}
-        for w in switches:
-            if w.kind != "stick":
-                resets.setdefault(w.tau, []).append(w.element)
-        seq_reset = []
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            if b - a <= 1e-15:
-                continue
-            k = max(1, int(math.ceil((b - a) / h_max)))
-            e = np.linspace(a, b, k + 1)
-            lo.append(e[:-1])
-            hi.append(e[1:])
-            seq_reset.append((len(np.concatenate(lo)), resets.get(b, [])))
-        lo, hi = np.concatenate(lo), np.concatenate(hi)
-        K = len(lo)
-        h = hi - lo
-        mid = 0.5 * (lo + hi)
-        c = h / (2.0 * math.sqrt(3.0))
-        nodes = np.concatenate([mid - c, mid + c])
-        # element modes at the step midpoints (constant over a step)
-        modes = np.zeros((nh, K), int)
-        fref = np.zeros((nh, K))
-        sref = np.zeros((nh, K))
-        for i, segs in enumerate(pieces):
-            for (a, b, md, fr, sr) in segs:
-                sel = (mid >= a) & (mid < b)
-                modes[i, sel], fref[i, sel], sref[i, sel] = md, fr, sr
-        A = self._state_matrices(Xm, omega, p, nodes, np.tile(modes, 2), np.tile(fref, 2),
-                                 np.tile(sref, 2), KD, MU)
-        A1, A2 = A[:K], A[K:]
-        # diagonal balancing (a similarity: the multipliers do not change) keeps the
-        # Taylor series of every step well scaled although q, qd and f differ in units
-        _, (d, _) = scipy.linalg.matrix_balance(np.mean(np.abs(A), axis=0), permute=False, separate=True)
-        B1 = A1 * (1.0 / d)[None, :, None] * d[None, None, :]
-        B2 = A2 * (1.0 / d)[None, :, None] * d[None, None, :]
-        hh = h[:, None, None]
-        Om = 0.5 * hh * (B1 + B2) + (math.sqrt(3.0) / 12.0) * hh ** 2 * (B2 @ B1 - B1 @ B2)
-        E = _expm_taylor(Om)
-        # slip onsets reset the element's force perturbation (zero its row after the step);
-        # an element slipping at tau = 0 has none to start with
-        for end, elems in seq_reset:
-            for i in elems:
-                E[end - 1, 2 * n + i, :] = 0.0
-        Phi = _ordered_product(E)
-        for i, segs in enumerate(pieces):
-            if segs[0][2] != 0:
-                Phi[:, 2 * n + i] = 0.0
-        Phi = Phi * d[:, None] / d[None, :]
-        return self._result(omega, Phi, switches, never, K)
+        pt16 = np.repeat(np.arange(P), 16)
+        z16 = np.zeros((nh, 16 * P))
+        A16 = self._state_matrices(Xms, om, p, pt16, np.tile(t16, P), z16, z16, z16, KD)
+        rho = np.max(np.abs(np.linalg.eigvals(A16)).reshape(P, -1), axis=1)
+        plans = []
+        nodes, node_pt, node_md, node_fr, node_sr = [], [], [], [], []
+        for j in range(P):
+            pieces, switches, never = marches[j]
+            h_max = st.step / max(float(rho[j]), 1e-12)
+            # breakpoints: every switch; on each piece between them the modes are constant
+            cuts = np.unique(np.concatenate([[0.0, 2.0 * math.pi], [w.tau for w in switches]]))
+            resets = {}
+            for w in switches:
+                if w.kind != "stick":
+                    resets.setdefault(w.tau, []).append(w.element)
+            lo, hi, seq_reset = [], [], []
+            count = 0
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                if b - a <= 1e-15:
+                    continue
+                k = max(1, int(math.ceil((b - a) / h_max)))
+                e = np.linspace(a, b, k + 1)
+                lo.append(e[:-1])
+                hi.append(e[1:])
+                count += k
+                if b in resets:
+                    seq_reset.append((count, resets[b]))
+            lo, hi = np.concatenate(lo), np.concatenate(hi)
+            K = len(lo)
+            h = hi - lo
+            mid = 0.5 * (lo + hi)
+            c = h / (2.0 * math.sqrt(3.0))
+            # element modes at the step midpoints (constant over a step)
+            modes = np.zeros((nh, K))
+            fref = np.zeros((nh, K))
+            sref = np.zeros((nh, K))
+            for i, segs in enumerate(pieces):
+                for (a, b, md, fr, sr) in segs:
+                    sel = (mid >= a) & (mid < b)
+                    modes[i, sel], fref[i, sel], sref[i, sel] = md, fr, sr
+            nodes += [mid - c, mid + c]
+            node_pt.append(np.full(2 * K, j))
+            node_md.append(np.tile(modes, 2))
+            node_fr.append(np.tile(fref, 2))
+            node_sr.append(np.tile(sref, 2))
+            plans.append((K, h, seq_reset))
+        A = self._state_matrices(Xms, om, p, np.concatenate(node_pt), np.concatenate(nodes),
+                                 np.concatenate(node_md, axis=1), np.concatenate(node_fr, axis=1),
+                                 np.concatenate(node_sr, axis=1), KD)
+        Oms, ds = [], []
+        off = 0
+        for K, h, _ in plans:
+            A1, A2 = A[off:off + K], A[off + K:off + 2 * K]
+            off += 2 * K
+            # diagonal balancing (a similarity: the multipliers do not change) keeps the
+            # Taylor series of every step well scaled although q, qd and f differ in units
+            _, (d, _) = scipy.linalg.matrix_balance(0.5 * (np.mean(np.abs(A1), axis=0) + np.mean(np.abs(A2), axis=0)),
+                                                    permute=False, separate=True)
+            B1 = A1 * (1.0 / d)[None, :, None] * d[None, None, :]
+            B2 = A2 * (1.0 / d)[None, :, None] * d[None, None, :]
+            hh = h[:, None, None]
+            Oms.append(0.5 * hh * (B1 + B2) + (math.sqrt(3.0) / 12.0) * hh ** 2 * (B2 @ B1 - B1 @ B2))
+            ds.append(d)
+        E_all = _expm_taylor(np.concatenate(Oms, axis=0))
+        Phis = []
+        off = 0
+        for j, (K, h, seq_reset) in enumerate(plans):
+            E = E_all[off:off + K]
+            off += K
+            # slip onsets reset the element's force perturbation (zero its row after the step);
+            # an element slipping at tau = 0 has none to start with
+            for end, elems in seq_reset:
+                for i in elems:
+                    E[end - 1, 2 * n + i, :] = 0.0
+            Phi = _ordered_product(E)
+            for i, segs in enumerate(marches[j][0]):
+                if segs[0][2] != 0:
+                    Phi[:, 2 * n + i] = 0.0
+            d = ds[j]
+            Phis.append(Phi * d[:, None] / d[None, :])
+        mus = np.linalg.eigvals(np.array(Phis))
+        return [self._result(float(om[j]), Phis[j], marches[j][1], marches[j][2], plans[j][0], mus[j])
+                for j in range(P)]
 
-    def _result(self, omega, Phi, switches, never, steps) -> FloquetResult:
+    def _result(self, omega, Phi, switches, never, steps, mu=None) -> FloquetResult:
         st = self.settings
-        mu = np.linalg.eigvals(Phi)
+        mu = np.linalg.eigvals(Phi) if mu is None else mu
         mu = mu[np.argsort(-np.abs(mu), kind="stable")]
         T = 2.0 * math.pi / omega
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -979,11 +1269,17 @@ def make_analyser(hb: HarmonicBalance, settings: StabilitySettings | None = None
 
 
 def _secant_solver(hb, p, oscale, ya, yb, tol):
-    """HB solution at fraction ``frac`` of the secant ya -> yb: R = 0 and d.(y - ya) = frac |d|^2."""
+    """HB solution at fraction ``frac`` of the secant ya -> yb: R = 0 and d.(y - ya) = frac |d|^2.
+
+    ``solve(frac, guess, jac0=None)``: with ``jac0`` (the bordered Jacobian at a nearby
+    solution on the same secant, ``result.jac`` of an earlier solve) Newton starts with
+    Broyden steps, which need only residuals; it falls back to exact Jacobians where they
+    do not contract (:func:`~wm_casadi.continuation.newton`).
+    """
     d = yb - ya
     dd = float(d @ d)
 
-    def solve(frac, guess):
+    def solve(frac, guess, jac0=None):
         target = frac * dd
 
         def G(y):
@@ -991,9 +1287,38 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
             return (np.append(R, d @ (y - ya) - target),
                     np.vstack([np.hstack([Jx, (Jo * oscale)[:, None]]), d[None, :]]))
 
-        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd))
+        def G_r(y):
+            return np.append(hb.residual_fast(y[:-1], y[-1] * oscale, p), d @ (y - ya) - target)
+
+        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd),
+                      fun_r=G_r if jac0 is not None else None, jac0=jac0)
 
     return solve
+
+
+def _indicator(res, la, lb, neutral: bool, threshold: float):
+    """A number that changes sign where the label pair (label, n_unstable) goes from ``la`` to ``lb``.
+
+    A change of the unstable count from ``na`` to ``nb``: the log of the ``max(na, nb)``-th
+    largest |multiplier| minus the instability threshold; stable <-> neutral (no unstable
+    multiplier on either side): log max |mu| - log(1 - neutral_tol). Only used to place the
+    next trial of the location (the bracket itself is kept by the labels).
+    """
+    mu = np.abs(np.asarray(res.multipliers))
+    if not len(mu) or not np.all(np.isfinite(mu)):
+        return math.nan
+    mu = np.sort(mu)[::-1]
+    na, nb = la[1], lb[1]
+    if na != nb:
+        k = min(max(na, nb), len(mu)) - 1
+        v, sign = mu[k], (1.0 if nb > na else -1.0)
+    elif neutral:
+        v, sign = mu[0], (1.0 if lb[0] == "neutral" else -1.0)
+    else:
+        return math.nan
+    if not v > 0 or (neutral and abs(v - 1.0) < 1e-9):
+        return math.nan           # a structural multiplier 1 (a stuck element's free offset): no trend
+    return float(np.log(v) - (threshold if na != nb else math.log1p(-threshold))) * sign
 
 
 def _classify(lo, hi):
@@ -1013,16 +1338,18 @@ def _classify(lo, hi):
     un, st = (hi, lo) if hi.n_unstable > lo.n_unstable else (lo, hi)
     mu = np.asarray(un.multipliers)
     a = np.abs(mu)
-    # the crossing multiplier: outside the circle on one side, its nearest partner inside on
-    # the other, the pair whose moduli differ most (a stuck element's free offset sits at 1
-    # on both sides and is never taken)
+    # the crossing multiplier: one of the unstable ones (the largest moduli) on one side, its
+    # nearest partner among the not unstable ones on the other, the pair whose moduli differ
+    # most (a stuck element's free offset sits at 1 on both sides, within round-off, and an
+    # undamped pair on the circle may be a hair outside it: neither is taken)
     mo = np.asarray(st.multipliers)
+    mo = mo[np.argsort(-np.abs(mo), kind="stable")]
     j, best = None, -1.0
-    for k in np.nonzero(a > 1.0)[0]:
+    for k in np.argsort(-a, kind="stable")[:int(un.n_unstable)]:
         if len(mo):
-            o = mo[int(np.argmin(np.abs(mo - mu[k])))]
-            if abs(o) <= 1.0 and a[k] - abs(o) > best:
-                j, best = int(k), a[k] - abs(o)
+            i_o = int(np.argmin(np.abs(mo - mu[k])))
+            if i_o >= st.n_unstable and a[k] - abs(mo[i_o]) > best:
+                j, best = int(k), a[k] - abs(mo[i_o])
     if j is None:
         out = np.nonzero(a > 1.0)[0]
         j = out[int(np.argmin(a[out]))] if len(out) else int(np.argmin(np.abs(a - 1.0)))
@@ -1036,6 +1363,65 @@ def _classify(lo, hi):
     else:
         kind = "fold"
     return kind, mc
+
+
+def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
+    """Bracket of a label change between the points ``a`` (label ``la``) and ``b`` on the secant.
+
+    The bracket in the secant fraction ends no wider than ``2**-iters`` (as after ``iters``
+    bisections), its ends labelled ``la`` and not ``la``, as with plain bisection. Where the
+    crossing multiplier's modulus varies smoothly (:func:`_indicator`), a regula falsi trial
+    lands next to the change and a second one, just across, closes the bracket: 2-4 HB
+    solves instead of ``iters``. Bisection wherever that is not so (a structural switch, e.g.
+    an element that starts to slip, moves a multiplier off exactly 1) or did not halve the bracket.
+
+    A generator: it yields each trial point (a ``_Pt`` without ``res``) and is sent it back
+    analysed, so that the brackets of many changes can share one batched analysis; it
+    returns ``(lo_pt, hi_pt)``.
+    """
+    width = 2.0 ** -iters
+    lo, hi = 0.0, 1.0
+    lo_pt, hi_pt = a, b
+    g_lo, g_hi = _indicator(a.res, la, lb, mono, threshold), _indicator(b.res, la, lb, mono, threshold)
+    jac = None
+    n_try = 0
+    interp_ok = True
+    cross = None                  # after a regula falsi trial: (its fraction, the side it landed on)
+    widths = [hi - lo]
+    while hi - lo > width * (1.0 + 1e-9) and n_try < 2 * iters + 2:
+        w = hi - lo
+        t, kind = 0.5 * (lo + hi), "bisect"
+        halving = len(widths) < 3 or widths[-1] <= 0.5 * widths[-3]
+        if interp_ok and halving and math.isfinite(g_lo) and math.isfinite(g_hi) and g_lo < 0 < g_hi:
+            if cross is not None:
+                t0, side = cross
+                t, kind = t0 + (0.45 if side == "lo" else -0.45) * width, "cross"
+            else:
+                t, kind = lo + w * g_lo / (g_lo - g_hi), "interp"
+            t = min(max(t, lo + 0.4 * width), hi - 0.4 * width)
+        cross = None
+        yl, yh = y_of(lo_pt), y_of(hi_pt)
+        rc = solve(t, yl + (t - lo) / (hi - lo) * (yh - yl), jac)
+        n_try += 1
+        if not rc.success:
+            if kind == "bisect":
+                break
+            interp_ok = False
+            continue
+        jac = rc.jac
+        m_pt = yield unanalysed(rc)
+        g = _indicator(m_pt.res, la, lb, mono, threshold)
+        on_lo = (label_of(m_pt.res), m_pt.res.n_unstable) == la
+        if kind == "interp" and math.isfinite(g) and abs(g) > 0.5 * min(-g_lo, g_hi):
+            interp_ok = False     # the indicator is not close to linear here: bisect
+        if on_lo:
+            lo, lo_pt, g_lo = t, m_pt, (g if math.isfinite(g) and g < 0 else math.nan)
+        else:
+            hi, hi_pt, g_hi = t, m_pt, (g if math.isfinite(g) and g > 0 else math.nan)
+        if kind == "interp":
+            cross = (t, "lo" if on_lo else "hi")
+        widths.append(hi - lo)
+    return lo_pt, hi_pt
 
 
 @dataclass
@@ -1083,9 +1469,10 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     n = len(fr)
     seg = np.zeros(n, int) if fr.segment is None or len(fr.segment) != n else np.asarray(fr.segment, int)
     t0 = time.perf_counter()
-    pts = [_Pt(fr.x[i].copy(), float(fr.omega[i]), int(seg[i]), an.analyse(fr.x[i], fr.omega[i], fr.p), i,
+    many = getattr(an, "analyse_many", None) or (lambda xs, oms, p: [an.analyse(x, o, p) for x, o in zip(xs, oms)])
+    res = many(fr.x, fr.omega, fr.p) if n else []
+    pts = [_Pt(fr.x[i].copy(), float(fr.omega[i]), int(seg[i]), res[i], i,
                float(fr.residual[i]), int(fr.newton_iters[i])) for i in range(n)]
-    res = [pt.res for pt in pts]
     t1 = time.perf_counter()
     cs = fr.settings
     oscale = (cs.omega_scale or (cs.omega_max - cs.omega_min)) if cs is not None else 1.0
@@ -1094,71 +1481,91 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     def y_of(pt):
         return np.append(pt.x, pt.omega / oscale)
 
-    def solved(rc, segment):
+    def unanalysed(rc, segment):
         x = rc.x[:-1].copy()
         om = float(rc.x[-1] * oscale)
-        return _Pt(x, om, segment, an.analyse(x, om, fr.p), -1,
-                   float(np.linalg.norm(hb.residual(x, om, fr.p))), int(rc.iterations))
+        return _Pt(x, om, segment, None, -1, float(np.linalg.norm(hb.residual_fast(x, om, fr.p))),
+                   int(rc.iterations))
 
-    # 2. scan long steps
+    def analyse_all(new):
+        for pt, r in zip(new, many([q.x for q in new], [q.omega for q in new], fr.p) if new else []):
+            pt.res = r
+
+    # 2. scan long steps: every HB solve first, then one batched analysis
     n_scan = 0
     if s.scan > 0 and n > 1:
-        out = [pts[0]]
+        out, new = [pts[0]], []
         for a, b in zip(pts[:-1], pts[1:]):
             lim = s.scan * max(abs(a.omega), abs(b.omega))
             if a.segment == b.segment and abs(b.omega - a.omega) > lim:
                 m = int(math.ceil(abs(b.omega - a.omega) / lim))
                 ya, yb = y_of(a), y_of(b)
                 solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)
+                jac = None
                 for k in range(1, m):
                     fk = k / m
-                    rc = solve(fk, ya + fk * (yb - ya))
+                    # the bordered Jacobian of the last scanned point starts the next solve (Broyden)
+                    rc = solve(fk, ya + fk * (yb - ya), jac)
+                    jac = rc.jac if rc.success else None
                     if rc.success:
-                        out.append(solved(rc, a.segment))
+                        out.append(unanalysed(rc, a.segment))
+                        new.append(out[-1])
                         n_scan += 1
             out.append(b)
+        analyse_all(new)
         pts = out
-    # 3. locate label changes
-    bifs = []
+    # 3. locate label changes: all brackets of a pass advance together (one batched analysis
+    # per round); a change found, a further one between its upper end and the old upper
+    # neighbour is looked at in the next pass (as a walk along the branch would)
+    mono = isinstance(an, JenkinsMonodromy)
+    iters = s.locate_iters or (8 if mono else 12)
+    threshold = math.log1p(s.neutral_tol) if mono else s.tol
+
+    def key(pt):
+        return label_of(pt.res), pt.res.n_unstable
+
     located = []
-    i = 1
-    while i < len(pts):
-        a, b = pts[i - 1], pts[i]
-        # a change of the label or of the number of multipliers outside the unit circle
-        la, lb = (label_of(a.res), a.res.n_unstable), (label_of(b.res), b.res.n_unstable)
-        if a.segment != b.segment or la == lb:
-            i += 1
-            continue
-        lo_pt, hi_pt = a, b
+    todo = [(pts[k - 1], pts[k]) for k in range(1, len(pts))
+            if pts[k - 1].segment == pts[k].segment and key(pts[k - 1]) != key(pts[k])]
+    while todo:
+        found = []
         if s.locate:
-            ya, yb = y_of(a), y_of(b)
-            solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)
-            lo, hi = 0.0, 1.0
-            iters = s.locate_iters or (8 if isinstance(an, JenkinsMonodromy) else 12)
-            for _ in range(iters):
-                mid = 0.5 * (lo + hi)
-                yl, yh = y_of(lo_pt), y_of(hi_pt)
-                rc = solve(mid, yl + (mid - lo) / (hi - lo) * (yh - yl))
-                if not rc.success:
-                    break
-                m_pt = solved(rc, a.segment)
-                if (label_of(m_pt.res), m_pt.res.n_unstable) == la:
-                    lo, lo_pt = mid, m_pt
-                else:
-                    hi, hi_pt = mid, m_pt
+            gens = [_locate(a, b, key(a), key(b), _secant_solver(hb, fr.p, oscale, y_of(a), y_of(b), tol), y_of,
+                            lambda rc, seg=a.segment: unanalysed(rc, seg), iters, mono, threshold) for a, b in todo]
+            ends = [None] * len(gens)
+            req = {}
+            for j, g in enumerate(gens):
+                try:
+                    req[j] = next(g)
+                except StopIteration as e:
+                    ends[j] = e.value
+            while req:
+                analyse_all(list(req.values()))
+                nxt = {}
+                for j, pt in req.items():
+                    try:
+                        nxt[j] = gens[j].send(pt)
+                    except StopIteration as e:
+                        ends[j] = e.value
+                req = nxt
+            found = [(a, b, lo_pt, hi_pt) for (a, b), (lo_pt, hi_pt) in zip(todo, ends)]
+        else:
+            found = [(a, b, a, b) for a, b in todo]
+        todo = []
+        for a, b, lo_pt, hi_pt in found:
+            k = next(i for i in range(len(pts)) if pts[i] is b)
+            pts[k:k] = [q for q in (lo_pt, hi_pt) if q is not a and q is not b]
+            located.append((lo_pt, hi_pt))
+            if hi_pt is not b and key(hi_pt) != key(b):
+                todo.append((hi_pt, b))
+    index = {id(pt): k for k, pt in enumerate(pts)}
+    bifs = []
+    for lo_pt, hi_pt in located:
         kind, mc = _classify(lo_pt.res, hi_pt.res)
-        new = [q for q in (lo_pt, hi_pt) if q is not a and q is not b]
-        pts[i:i] = new
-        j_hi = next(k for k in range(i - 1, len(pts)) if pts[k] is hi_pt)
         om = 0.5 * (lo_pt.omega + hi_pt.omega)
-        bifs.append(Bifurcation(kind=kind, index=j_hi, fraction=0.5, omega=om, rpm=om * RPM, multiplier=mc,
-                                n_unstable_before=int(lo_pt.res.n_unstable),
-                                n_unstable_after=int(hi_pt.res.n_unstable),
-                                x=0.5 * (lo_pt.x + hi_pt.x)))
-        located.append((lo_pt, hi_pt))
-        # the change from lo_pt to hi_pt is done; continue after hi_pt (a further change
-        # between hi_pt and b is looked at next)
-        i = j_hi + 1
+        bifs.append(Bifurcation(kind=kind, index=index[id(hi_pt)], fraction=0.5, omega=om, rpm=om * RPM,
+                                multiplier=mc, n_unstable_before=int(lo_pt.res.n_unstable),
+                                n_unstable_after=int(hi_pt.res.n_unstable), x=0.5 * (lo_pt.x + hi_pt.x)))
     # continuation folds without a located stability change
     where = {pt.origin: k for k, pt in enumerate(pts) if pt.origin >= 0}
     for f in fr.folds:

@@ -74,18 +74,68 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
         cols["newton_iters"] = np.zeros(0, int)
         cols["segment"] = np.zeros(0, int)
         return cols
-    f = hb.sampler(fine_points).map(n)
-    q, qd, s_h, f_h, F, F_eff = (np.asarray(v) for v in f(fr.x.T, fr.omega[None, :], fr.p))
-    M = fine_points
+    q, F, F_eff = _sample_points(hb, fine_points, fr.x, fr.omega, fr.p)
     X0 = np.array([fr.coefficients(i)[:, 0] for i in range(n)])  # (n, n_dof)
-    # map concatenates horizontally: (n_dof, n*M)
-    cols.update(_signal_columns(m, q.reshape(m.n_dof, n, M), F.reshape(m.n_force, n, M), X0,
-                                F_eff.reshape(m.n_force, n, M)))
+    cols.update(_signal_columns(m, q, F, X0, F_eff))
     cols["residual"] = fr.residual.copy()
     cols["newton_iters"] = fr.newton_iters.copy()
     cols["segment"] = (np.zeros(n, int) if fr.segment is None or len(fr.segment) != n
                        else fr.segment.copy())
     return cols
+
+
+_CHUNK = 32
+
+
+def _sample_points(hb, fine_points: int, xs, omegas, p):
+    """q (n_dof, n, M), F and F_eff (n_force, n, M) of solutions ``xs`` (n, n_x) on ``M`` fine phases.
+
+    ``hb.sampler`` mapped over chunks of ``_CHUNK`` points (or one) and evaluated into reused
+    numpy buffers: no map is built per branch length and no CasADi matrix is converted.
+    """
+    from .hb import Buffered
+
+    m = hb.model
+    xs = np.atleast_2d(np.asarray(xs, float))
+    om = np.atleast_1d(np.asarray(omegas, float))
+    n, M = len(om), int(fine_points)
+    cache = hb.__dict__.setdefault("_sample_buffers", {})
+    size = 1 if n == 1 else _CHUNK
+    key = (M, size)
+    if key not in cache:
+        f = hb.sampler(M)
+        sel = [f.name_out().index(k) for k in ("q", "F", "F_eff")]
+        g = ca_function_outputs(f, sel)
+        if size > 1:
+            g = g.map(f"{g.name()}_{size}", "serial", size, [2], [])     # p: the same for every point
+        cache[key] = Buffered(g, [hb.n_x * size, size, hb.n_p],
+                              [(m.n_dof, M * size), (m.n_force, M * size), (m.n_force, M * size)])
+    buf = cache[key]
+    q = np.empty((m.n_dof, n, M))
+    F = np.empty((m.n_force, n, M))
+    Fe = np.empty((m.n_force, n, M))
+    for c0 in range(0, n, size):
+        c1 = min(n, c0 + size)
+        xc = np.empty((size, hb.n_x))
+        oc = np.empty(size)
+        xc[:c1 - c0], oc[:c1 - c0] = xs[c0:c1], om[c0:c1]
+        xc[c1 - c0:], oc[c1 - c0:] = xs[c1 - 1], om[c1 - 1]          # padding
+        vq, vF, vFe = buf(xc, oc, p)
+        k = c1 - c0
+        q[:, c0:c1] = vq.reshape(m.n_dof, size, M)[:, :k]
+        F[:, c0:c1] = vF.reshape(m.n_force, size, M)[:, :k]
+        Fe[:, c0:c1] = vFe.reshape(m.n_force, size, M)[:, :k]
+    return q, F, Fe
+
+
+def ca_function_outputs(f, sel):
+    """The CasADi Function ``f`` restricted to the outputs ``sel`` (dense)."""
+    import casadi as ca
+
+    args = f.mx_in()
+    outs = f.call(args)
+    return ca.Function(f"{f.name()}_sel", args, [ca.densify(outs[i]) for i in sel],
+                       f.name_in(), [f.name_out()[i] for i in sel])
 
 
 def _signal_columns(m, q: np.ndarray, F: np.ndarray, X0: np.ndarray, F_eff: np.ndarray | None = None) -> dict:
@@ -140,10 +190,9 @@ def local_maxima(cols: dict, name: str, min_rel: float = 0.02) -> list:
 def point_columns(hb, x, omega: float, p, fine_points: int = 512) -> dict:
     """The output columns of :func:`response_table` for one solution ``x`` at ``omega`` (rad/s)."""
     m = hb.model
-    q, qd, s_h, f_h, F, F_eff = (np.asarray(v) for v in hb.sampler(fine_points)(x, omega, p))
+    q, F, F_eff = _sample_points(hb, fine_points, np.asarray(x, float).ravel()[None, :], [float(omega)], p)
     X0 = hb.coefficient_matrix(np.asarray(x, float).ravel())[:, 0]
-    cols = _signal_columns(m, q[:, None, :], F.reshape(m.n_force, 1, q.shape[-1]), X0[None, :],
-                           F_eff.reshape(m.n_force, 1, q.shape[-1]))
+    cols = _signal_columns(m, q, F, X0[None, :], F_eff)
     return {k: float(v[0]) for k, v in cols.items()}
 
 
@@ -265,6 +314,10 @@ class LocatedMaximum:
                 "table_omega": self.table_omega, "located": self.located, "evaluations": self.evaluations}
 
 
+#: secant fractions probed in each step beside the largest row (both ends, 1e-4 inside)
+_PROBES = (1e-4, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0 - 1e-4)
+
+
 def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 512,
                   xtol: float = 1e-7) -> dict:
     """Maxima of output columns located between the continuation points around the largest one.
@@ -272,8 +325,10 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
     The branch between points ``i-1``, ``i`` and ``i``, ``i+1`` (``i`` the largest value) is
     followed exactly: the HB solution at fraction ``s`` of the secant ``y_a -> y_b`` in the
     continuation's scaled unknowns (``R = 0`` and ``d . (y - y_a) = s |d|^2``, so also through a
-    fold, where a search in the speed cannot go), and ``s`` is found by a bounded scalar search
-    (Brent, tolerance ``xtol``). The located value therefore does not depend on where the
+    fold, where a search in the speed cannot go), sampled at the fractions ``_PROBES`` (shared by
+    all columns) and, where a probe exceeds the largest row, refined by a bounded scalar search
+    (Brent, tolerance ``xtol``) between the best probe's neighbours; a step whose probes all lie
+    below the largest row has its maximum there. The located value therefore does not depend on where the
     continuation happened to put its points: two equivalent models report the same maximum.
 
     Parameters
@@ -302,6 +357,7 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
     tol = cs.tol if cs is not None else 1e-9
     seg = np.zeros(n, int) if fr.segment is None or len(fr.segment) != n else np.asarray(fr.segment)
     cache = {}
+    solvers = {}
     out = {}
     for name in names:
         v = np.asarray(cols.get(name, ()), float)
@@ -316,16 +372,20 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
             best.located = True
             ya = np.append(fr.x[a], fr.omega[a] / oscale)
             yb = np.append(fr.x[b], fr.omega[b] / oscale)
-            solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)
+            if (a, b) not in solvers:
+                solvers[(a, b)] = [_secant_solver(hb, fr.p, oscale, ya, yb, tol), None]
+            sv = solvers[(a, b)]
 
-            def value(frac, a=a, b=b, ya=ya, yb=yb, solve=solve):
+            def value(frac, a=a, b=b, ya=ya, yb=yb, sv=sv):
                 key = (a, b, round(float(frac), 12))
                 if key not in cache:
-                    rc = solve(frac, ya + frac * (yb - ya))
+                    # the bordered Jacobian of the last solve on this secant starts Newton (Broyden)
+                    rc = sv[0](frac, ya + frac * (yb - ya), sv[1])
                     best.evaluations += 1
                     if not rc.success:
                         cache[key] = None
                     else:
+                        sv[1] = rc.jac
                         om = float(rc.x[-1] * oscale)
                         cache[key] = (om, point_columns(hb, rc.x[:-1], om, fr.p, fine_points))
                 got = cache[key]
@@ -336,6 +396,13 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
                     best.value, best.omega, best.rpm = float(pc[name]), om, om * RPM
                 return -pc[name]
 
-            minimize_scalar(value, bounds=(0.0, 1.0), method="bounded", options={"xatol": xtol})
+            # probes along the step (shared by every column through the cache): none above the
+            # largest row, the step's maximum is that row; else the search brackets the best probe
+            vals = [-value(f) for f in _PROBES]
+            k = int(np.argmax(vals))
+            if not vals[k] > v[i]:
+                continue
+            lo, hi = _PROBES[max(k - 1, 0)], _PROBES[min(k + 1, len(_PROBES) - 1)]
+            minimize_scalar(value, bounds=(lo, hi), method="bounded", options={"xatol": xtol})
         out[name] = best
     return out

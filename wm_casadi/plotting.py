@@ -37,10 +37,18 @@ def _segments(x, y, stable):
 
 
 def _curve(ax, x, y, stable=None, **kw):
+    """One line per stability style: the runs of a style joined by NaN breaks (a friction branch
+    has hundreds of runs; an artist each made the plots cost more than the computation)."""
     label = kw.pop("label", None)
     color = kw.pop("color", None)
-    first = True
+    runs = {}
     for xs, ys, st in _segments(x, y, stable):
+        runs.setdefault(st, []).append((xs, ys))
+    first = True
+    for st in sorted(runs, key=lambda k: (k != 1, k)):
+        parts = runs[st]
+        xs = np.concatenate([np.append(np.asarray(a, float), np.nan) for a, _ in parts])[:-1]
+        ys = np.concatenate([np.append(np.asarray(b, float), np.nan) for _, b in parts])[:-1]
         (ln,) = ax.plot(xs, ys, STABILITY_STYLE.get(st, "-"), color=color, label=label if first else None, **kw)
         color = ln.get_color()
         first = False

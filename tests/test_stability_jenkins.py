@@ -182,3 +182,73 @@ def test_run_locates_the_whole_parametric_zone_of_the_viscous_gravity_drum():
     assert res.summary["solver"]["branch_points"] == len(t["rpm"]) > res.summary["solver"]["continuation_points"]
     assert res.summary["solver"]["collocation_points"] == 64
     assert int(np.sum(t["inserted"])) == res.summary["stability"]["inserted_points"] > 0
+
+
+def test_batched_monodromy_equals_the_single_point_one():
+    """JenkinsMonodromy.analyse_many (what branch_stability uses: every CasADi evaluation, root
+    search, step exponential and eigenproblem shared by all points) gives each point's result
+    of analyse: multipliers, switches, steps and label."""
+    cfg = load_config(CONFIGS / "2d_friction.toml")
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    fr = frequency_response(hb, cfg.continuation)
+    # stuck, slipping near both resonances, stuck again
+    idx = [int(np.argmin(np.abs(fr.omega - om))) for om in (3.0, 11.3, 12.0, 16.9, 17.5, 27.0)]
+    xs, oms = [fr.x[i] for i in idx], [float(fr.omega[i]) for i in idx]
+    jm = JenkinsMonodromy(hb)
+    many = jm.analyse_many(xs, oms)
+    assert {m.label for m in many} >= {"stable", "neutral"} and any(m.switches for m in many)
+    for x, om, m in zip(xs, oms, many):
+        one = jm.analyse(x, om)
+        assert one.label == m.label and one.steps == m.steps
+        assert [(w.element, w.kind) for w in one.switches] == [(w.element, w.kind) for w in m.switches]
+        assert np.allclose([w.tau for w in one.switches], [w.tau for w in m.switches], rtol=0, atol=1e-12)
+        # (multipliers of equal modulus, e.g. on the unit circle, may come in another order)
+        assert np.max(np.abs(np.sort_complex(one.multipliers) - np.sort_complex(m.multipliers))) < 1e-10
+        assert abs(one.growth - m.growth) < 1e-10
+
+
+def test_location_agrees_with_plain_bisection():
+    """The location of label changes (regula falsi where the crossing modulus is smooth, batched
+    over changes) finds the changes that plain bisection on the secant finds, to within the
+    bracket width: on the main job's branch, same changes (unstable counts on either side) and
+    speeds within 2 * 2**-8 of a continuation step."""
+    import wm_casadi.stability as stm
+
+    cfg = load_config(CONFIGS / "2d_friction.toml")
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    fr = frequency_response(hb, cfg.continuation)
+    an = make_analyser(hb)
+    got = branch_stability(fr, hill=an)
+
+    def bisection(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
+        lo, hi, lo_pt, hi_pt = 0.0, 1.0, a, b
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            yl, yh = y_of(lo_pt), y_of(hi_pt)
+            rc = solve(mid, yl + (mid - lo) / (hi - lo) * (yh - yl))
+            if not rc.success:
+                break
+            m = yield unanalysed(rc)
+            if (stm.label_of(m.res), m.res.n_unstable) == la:
+                lo, lo_pt = mid, m
+            else:
+                hi, hi_pt = mid, m
+        return lo_pt, hi_pt
+
+    orig = stm._locate
+    try:
+        stm._locate = bisection
+        ref = branch_stability(fr, hill=an)
+    finally:
+        stm._locate = orig
+    a = [b for b in got.bifurcations if b.detected_by == "stability"]
+    r = [b for b in ref.bifurcations if b.detected_by == "stability"]
+    assert len(a) == len(r) > 10
+    step = np.max(np.abs(np.diff(fr.omega)))
+    for x, y in zip(sorted(a, key=lambda b: b.omega), sorted(r, key=lambda b: b.omega)):
+        assert (x.n_unstable_before, x.n_unstable_after) == (y.n_unstable_before, y.n_unstable_after)
+        assert abs(x.omega - y.omega) <= 2 * 2.0 ** -8 * step, (x.omega, y.omega)
+    assert np.array_equal(got.stable, ref.stable)
+    assert len(got.refined_stable) == len(ref.refined_stable)

@@ -75,10 +75,13 @@ Bifurcations
 ------------
 Along a branch the number of exponents with ``Re(lambda) T > tol`` changes where
 a multiplier leaves or enters the unit circle. Each change between consecutive
-points (and of the label, e.g. stable to neutral) is located by bisection on the secant between them: the solution at
+points (and of the label, e.g. stable to neutral) is located on the secant between them: the solution at
 fraction ``s`` solves ``R(X, Omega) = 0`` with ``d . (y - y_a) = s |d|^2`` (bordered
 Newton, ``d = y_b - y_a`` in the continuation's scaled unknowns), the test is the
-unstable count. It is classified by the crossing multiplier: a real one at +1 is a
+label and unstable count; the bracket shrinks to ``2**-locate_iters`` of the step, by
+regula falsi on the crossing multiplier's modulus where that varies smoothly and by
+bisection elsewhere (:func:`_locate`). The points of a branch, its scan and every round
+of the location are analysed in batches (``analyse_many``). It is classified by the crossing multiplier: a real one at +1 is a
 ``fold`` (limit point, or a branch point), a real one at -1 ``period-doubling``, a
 complex pair ``neimark-sacker``. Continuation folds without a stability change are
 listed too (``detected_by = "continuation"``).
@@ -117,9 +120,10 @@ class StabilitySettings:
     zero_tol : float
         Exponents with ``|lambda| * T < zero_tol`` are counted as neutral (> 0).
     locate : bool
-        Locate stability changes along a branch by bisection.
+        Locate stability changes along a branch (bisection, or regula falsi where it pays).
     locate_iters : int or None
-        Bisection steps per change (the secant fraction is known to 2**-iters); None:
+        The located change's bracket is at most 2**-iters of the step in the secant fraction
+        (as after ``iters`` bisection steps); None:
         12 with Hill's method, 8 with the monodromy (a friction branch has many changes,
         and 2**-8 of a step is below 0.02 rpm at the scan spacing).
     scan : float

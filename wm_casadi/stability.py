@@ -771,6 +771,8 @@ class JenkinsMonodromy:
     # the inputs that are the same at every column (not mapped): p
     _REDUCED = {"elem2": (3,), "state": (5,), "march": ()}
     _CHUNK = 1024
+    #: orbits analysed together by :meth:`analyse_many` (larger batches are split)
+    _BATCH = 128
 
     def _buffered(self, name, L):
         """A zero-copy buffered map of Function ``name`` over ``L`` columns (rounded up to a multiple of 16)."""
@@ -1137,6 +1139,11 @@ class JenkinsMonodromy:
         P = len(om)
         if P == 0:
             return []
+        if P > self._BATCH:
+            # bounded memory: the step matrices of a batch take ~P * 100 * n_state^2 doubles
+            xs = list(xs)
+            return [r for k in range(0, P, self._BATCH)
+                    for r in self.analyse_many(xs[k:k + self._BATCH], om[k:k + self._BATCH], p)]
         Xms = np.array([hb.coefficient_matrix(np.asarray(x, float).ravel()) for x in xs])
         n, nh, ns = self.n_dof, self.n_h, self.n_state
         marches, KD, MU = self._march(Xms, om, p)

@@ -80,6 +80,17 @@ class ContinuationSettings:
         costs 5-30 residuals); otherwise full Newton. The tangent at each new
         point is taken from an exact Jacobian (the corrector's own when its last
         step was a Newton step).
+    retrace : int
+        Rollbacks allowed after the branch was found retracing itself (0 disables). Two legs
+        of a narrow stick-slip loop can pass a fraction of a step apart and nearly parallel:
+        a long step can then land on the other leg, which is the same branch traversed the
+        other way, and the continuation walks back along what it has already traced (at the
+        thesis friction design with gravity, H = 9, back to omega_min). Each accepted point
+        is compared with the points before it; one that lies on the branch already traced,
+        traversed the other way, is confirmed by a corrector from the old point onto the
+        plane through the new one normal to its tangent (it converges to the new point only
+        if the old curve passes through it); then the points back to where the retrace began
+        are dropped and the continuation resumes there with a quarter of the step.
     backfill : int
         After a restart, follow the new branch backwards for at most this many points;
         if it comes back below the speed where the old one was left, those points are
@@ -105,6 +116,7 @@ class ContinuationSettings:
     stall_points: int = 300
     broyden: bool = True
     backfill: int = 400
+    retrace: int = 20
 
     def __post_init__(self):
         self.validate()
@@ -142,6 +154,7 @@ class ContinuationSettings:
         num("jump", 0.0, lo_open=True)
         num("stall_points", 10, integer=True)
         num("backfill", 0, integer=True)
+        num("retrace", 0, integer=True)
         if not isinstance(self.broyden, bool):
             raise ConfigError(f"continuation.broyden = {self.broyden!r}: must be true or false")
 
@@ -434,6 +447,8 @@ class FrequencyResponse:
     kinks : int
         Corners of the piecewise-smooth branch (stick-slip thresholds) left along
         one-sided null directions.
+    retraces : int
+        Rollbacks after the branch retraced itself (``ContinuationSettings.retrace``).
     gaps : list of Gap
         Restarts past stretches that could not be followed (see ``max_jumps``).
     segment : np.ndarray
@@ -456,6 +471,7 @@ class FrequencyResponse:
     rejected_steps: int = 0
     lm_points: int = 0
     kinks: int = 0
+    retraces: int = 0
     gaps: list = field(default_factory=list)
     segment: np.ndarray | None = None
     settings: ContinuationSettings | None = None
@@ -485,6 +501,7 @@ class FrequencyResponse:
             "rejected_steps": int(self.rejected_steps),
             "levenberg_marquardt_points": int(self.lm_points),
             "kinks": int(self.kinks),
+            "retraces": int(self.retraces),
             "gaps": len(self.gaps),
             "wall_time_s": float(self.wall_time),
         }
@@ -615,7 +632,10 @@ class _Tracer:
         self.pts, self.res, self.its, self.tw, self.seg = [], [], [], [], []
         self.folds: list = []
         self.gaps: list = []
-        self.stats = {"rejected": 0, "lm": 0, "kinks": 0}
+        self.stats = {"rejected": 0, "lm": 0, "kinks": 0, "retraces": 0}
+        self.tan = []  # full unit tangents of the accepted points (retrace check)
+        self.ds_cap, self.cap_left = math.inf, 0
+        self._P, self._P_n = np.zeros((0, hb.n_x + 1)), 0
         self.mean_idx = np.arange(hb.n_dof) if hb.settings.mean else np.zeros(0, int)
         self.w_end = s.omega_max / self.oscale
         self.w_lo = s.omega_min / self.oscale
@@ -635,12 +655,12 @@ class _Tracer:
             newton_iters=np.array(self.its, int), folds=self.folds, success=success, message=message,
             hb=self.hb, p=self.p, tangent_omega=np.array(self.tw), n_evaluations=self.F.n,
             n_residuals=self.F.n_r, wall_time=time.perf_counter() - self.t0, rejected_steps=st["rejected"],
-            lm_points=st["lm"], kinks=st["kinks"], gaps=self.gaps, segment=np.array(self.seg, int),
+            lm_points=st["lm"], kinks=st["kinks"], retraces=st["retraces"], gaps=self.gaps, segment=np.array(self.seg, int),
             settings=self.s)
 
     def accept(self, y, r: NewtonResult, t):
         self.pts.append(np.array(y)); self.res.append(r.residual); self.its.append(r.iterations)
-        self.tw.append(t[-1]); self.seg.append(len(self.gaps))
+        self.tw.append(t[-1]); self.seg.append(len(self.gaps)); self.tan.append(np.array(t))
         self.stats["lm"] += r.lm_steps > 0
         if self.progress:
             self.progress(y[-1] * self.oscale)
@@ -931,6 +951,74 @@ class _Tracer:
         effort = rc.iterations - 0.75 * rc.broyden_steps
         ratio = s.target_iters / max(effort, 1)
         self.ds = float(min(s.step_max, self.ds * min(2.0, max(0.5, ratio))))
+        if self.cap_left > 0:
+            self.cap_left -= 1
+            self.ds = min(self.ds, self.ds_cap)
+
+    # ------------------------------------------------------------- retrace guard
+    def _same_curve(self, i, j):
+        """Old point i and new point j on one curve traversed both ways (see ``retrace``)?"""
+        P, T = self.pts, self.tan
+        yj, tj, yi = P[j], T[j], P[i]
+        if float(T[i] @ tj) > -0.5:
+            return False
+        d = float(np.linalg.norm(yi - yj))
+        h = max(float(np.linalg.norm(P[i] - P[i - 1])) if i > 0 else 0.0,
+                float(np.linalg.norm(P[i + 1] - P[i])))
+        if d > 0.75 * h:
+            return False
+        F = self.F
+
+        def G(z):
+            R, Jx, Jo = F(z)
+            return np.append(R, tj @ (z - yj)), np.vstack([np.hstack([Jx, Jo[:, None]]), tj[None, :]])
+
+        r = newton(G, yi, tol=self.s.tol, max_iters=self.s.max_iters, max_step=max(2.0 * d, 1e-12))
+        return bool(r.success and np.linalg.norm(r.x - yj) <= 1e-3 * d + 1e-7)
+
+    def retrace_check(self) -> bool:
+        """Roll back if the newest point retraces the branch already followed; True if it did."""
+        s, k = self.s, len(self.pts) - 1
+        if self.stats["retraces"] >= s.retrace:
+            return False
+        seg0 = self.gaps[-1].index if self.gaps else 0
+        if k - seg0 < 6:
+            return False
+        # the accepted points as one array (grown by doubling, rows synced up to k)
+        if self._P.shape[0] <= k:
+            self._P = np.vstack([self._P[:self._P_n], np.zeros((max(k + 1, 2 * self._P.shape[0]) - self._P_n,
+                                                                 self.n + 1))])
+        for m in range(self._P_n, k + 1):
+            self._P[m] = self.pts[m]
+        self._P_n = k + 1
+        old = self._P[seg0:k - 3]
+        i = seg0 + int(np.argmin(np.linalg.norm(old - self.pts[k], axis=1)))
+        if not self._same_curve(i, k):
+            return False
+        # walk back over the new points while they lie on the old curve (old index rising)
+        i_star, j = i, k - 1
+        while j - 3 > i_star + 1:
+            cand = self._P[i_star + 1:j - 3]
+            ii = i_star + 1 + int(np.argmin(np.linalg.norm(cand - self.pts[j], axis=1)))
+            if not self._same_curve(ii, j):
+                break
+            i_star, j = ii, j - 1
+        # resume at the old point where the retrace begins, with a quarter of the step there
+        h = min(float(np.linalg.norm(self.pts[i_star + 1] - self.pts[i_star])),
+                float(np.linalg.norm(self.pts[i_star] - self.pts[i_star - 1])) if i_star > seg0 else math.inf)
+        n_drop = k - i_star
+        for lst in (self.pts, self.res, self.its, self.tw, self.seg, self.tan):
+            del lst[i_star + 1:]
+        self._P_n = min(self._P_n, len(self.pts))
+        self.folds = [f for f in self.folds if f.index <= i_star]
+        self.stats["retraces"] += 1
+        self.y, self.t, self.J_last = self.pts[-1], self.tan[-1], None
+        self.ds_cap = max(0.25 * h, 10 * s.step_min)
+        self.ds, self.cap_left = self.ds_cap, 4 * n_drop
+        seg_pts = self.pts[seg0:]
+        iw = int(np.argmax([p[-1] for p in seg_pts]))
+        self.top.update(w=seg_pts[iw][-1], y=seg_pts[iw].copy(), since=0)
+        return True
 
     def record_fold(self, yk, tk, tn):
         """A sign change of dw/ds across the step is a turning point; locate it."""
@@ -979,6 +1067,8 @@ class _Tracer:
             self.y, self.t = yn, tn
             self.J_last = np.array(jac_n[:self.n]) if jac_n is not None else None
             self.accept(yn, rc, tn)
+            if s.retrace and self.retrace_check():
+                continue
             if yn[-1] > top["w"] * (1.0 + 1e-9):
                 top.update(w=yn[-1], y=yn.copy(), since=0)
             else:

@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import ConfigError
-from .jenkins import (jenkins_clip_function, jenkins_located_jacobian, jenkins_located_march_function,
+from .jenkins import (jenkins_clip_function, jenkins_located_jacobian_matrix, jenkins_located_march_function,
                       jenkins_march_function)
 from .model import SymbolicModel
 
@@ -68,7 +68,7 @@ class HBSettings:
         (:func:`wm_casadi.jenkins.jenkins_located_march_function`): continuous and
         piecewise smooth in the unknowns and parameters at a fixed N (uniform
         quadrature only). The chain Jacobian differentiates it from its saturation
-        pattern (:func:`wm_casadi.jenkins.jenkins_located_jacobian`).
+        pattern (:func:`wm_casadi.jenkins.jenkins_located_jacobian_matrix`).
     """
 
     harmonics: int = 1
@@ -473,11 +473,11 @@ class HarmonicBalance:
         P = self._P
         J = np.zeros((nh * n, nh * n))
         for e in range(self.model.n_hyst):
-            Gs, Gm, g_mean = jenkins_located_jacobian(s_v[e], m_v[e], f_v[e], trace[e], float(KD[e]), float(MU[e]))
+            G, g_mean = jenkins_located_jacobian_matrix(s_v[e], m_v[e], f_v[e], trace[e], float(KD[e]), float(MU[e]))
             # d s_k / d X[h n + b] = S_k[b] E0[h, k];  d m_k / d X = Sm_k[b] E0[h, k] + S_k[b] E1[h, k]
             Ws = (E0.T[:, :, None] * S[e].T[:, None, :]).reshape(N, nh * n)
             Wm = (E0.T[:, :, None] * Sm[e].T[:, None, :] + E1.T[:, :, None] * S[e].T[:, None, :]).reshape(N, nh * n)
-            dF = Gs @ Ws + Gm @ Wm + np.outer(g_mean, Ws.mean(axis=0))          # (N, n_x)
+            dF = G @ np.vstack([Ws, Wm]) + np.outer(g_mean, Ws.mean(axis=0))    # (N, n_x)
             T = (P[:, :, None] * D[:, e, :].T[:, None, :]).reshape(N, nh * n)    # [j, h n + a]
             J += T.T @ dF
         return J

@@ -326,6 +326,16 @@ def jenkins_located_jacobian(s, m, f, trace, kd: float, muN: float):
     g_mean : np.ndarray, shape (N,)
         Coefficient of d mean(s) in each row.
     """
+    G, g_mean = jenkins_located_jacobian_matrix(s, m, f, trace, kd, muN)
+    N = len(s)
+    return G[:, :N], G[:, N:], g_mean
+
+
+def jenkins_located_jacobian_matrix(s, m, f, trace, kd: float, muN: float):
+    """:func:`jenkins_located_jacobian` as one sparse (N, 2N) matrix [d f_eff / d s, d f_eff / d m]
+    and the mean coefficients, assembled from one list of entries (one sparse construction per
+    call: at N = 128-256 the scipy overheads of composing the slip-onset correction as sparse
+    products cost more than the arithmetic)."""
     import scipy.sparse as sp
 
     N = len(s)
@@ -363,39 +373,40 @@ def jenkins_located_jacobian(s, m, f, trace, kd: float, muN: float):
     for cc, vv in ((ce, np.where(te, h00[c], 1.0)), (N + ce, np.where(te, h * h10[c], 0.0)),
                    (c, np.where(te, h01[c], 0.0)), (N + c, np.where(te, h * h11[c], 0.0))):
         rows.append(r); cols.append(cc); vals.append(-kd * vv)
-    Df = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(N, 2 * N))
+    rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
     # located slip onsets: interval prev -> j without a turn whose stick predictor passes muN
     pre = f[prev] + kd * (s - s[prev])
     onset = (~turn) & (np.abs(pre) > muN)
     jo = j[onset]
     io = prev[onset]
-    lim = np.where(pre[onset] >= 0, muN, -muN)
-    u = lim - f[io]
-    v = pre[onset] - f[io]
-    v = np.where(np.abs(v) > 1e-300, v, 1e-300)
-    th = u / v
-    inside = (th > 0) & (th < 1)
-    th = np.clip(th, 0.0, 1.0)
-    # the triangle's sample shares alpha = delta (2 - th)/6, beta = delta (1 + th)/6 with
-    # delta = (1 - th) u, th = u / v, u = lim - f_i, v = kd (s_j - s_i) give
-    # d alpha, d beta = a * D f_i + b * kd (e_sj - e_si)
-    a_al = np.where(inside, ((2 - th) * (2 * th - 1) + th * (1 - th)) / 6, 0.0)
-    b_al = np.where(inside, th ** 2 * (3 - 2 * th) / 6, 0.0)
-    a_be = np.where(inside, ((1 + th) * (2 * th - 1) - th * (1 - th)) / 6, 0.0)
-    b_be = np.where(inside, 2 * th ** 3 / 6, 0.0)
     n_o = len(jo)
     if n_o:
-        Dfi = Df[io]
-        A_al = sp.csr_matrix((a_al, (io, np.arange(n_o))), shape=(N, n_o))
-        A_be = sp.csr_matrix((a_be, (jo, np.arange(n_o))), shape=(N, n_o))
-        corr = (A_al + A_be) @ Dfi
-        E = sp.csr_matrix((np.concatenate([kd * np.ones(n_o), -kd * np.ones(n_o)]),
-                           (np.concatenate([np.arange(n_o)] * 2), np.concatenate([jo, io]))), shape=(n_o, 2 * N))
-        B_al = sp.csr_matrix((b_al, (io, np.arange(n_o))), shape=(N, n_o))
-        B_be = sp.csr_matrix((b_be, (jo, np.arange(n_o))), shape=(N, n_o))
-        corr = corr + (B_al + B_be) @ E
+        lim = np.where(pre[onset] >= 0, muN, -muN)
+        u = lim - f[io]
+        v = pre[onset] - f[io]
+        v = np.where(np.abs(v) > 1e-300, v, 1e-300)
+        th = u / v
+        inside = (th > 0) & (th < 1)
+        th = np.clip(th, 0.0, 1.0)
+        # the triangle's sample shares alpha = delta (2 - th)/6, beta = delta (1 + th)/6 with
+        # delta = (1 - th) u, th = u / v, u = lim - f_i, v = kd (s_j - s_i) give
+        # d alpha, d beta = a * D f_i + b * kd (e_sj - e_si)
+        a_al = np.where(inside, ((2 - th) * (2 * th - 1) + th * (1 - th)) / 6, 0.0)
+        b_al = np.where(inside, th ** 2 * (3 - 2 * th) / 6, 0.0)
+        a_be = np.where(inside, ((1 + th) * (2 * th - 1) - th * (1 - th)) / 6, 0.0)
+        b_be = np.where(inside, 2 * th ** 3 / 6, 0.0)
+        # a * D f_i: the entries of row i (the onsets' rows i are distinct) copied to rows i and j
+        of_row = np.full(N, -1)
+        of_row[io] = np.arange(n_o)
+        sel = of_row[rows] >= 0
+        k = of_row[rows[sel]]
+        cs, vs = cols[sel], vals[sel]
+        kk = np.arange(n_o)
+        rows = np.concatenate([rows, io[k], jo[k], io, io, jo, jo])
+        cols = np.concatenate([cols, cs, cs, jo, io, jo, io])
+        vals = np.concatenate([vals, a_al[k] * vs, a_be[k] * vs, kd * b_al[kk], -kd * b_al[kk],
+                               kd * b_be[kk], -kd * b_be[kk]])
         gm_i = g_mean[io]
         g_mean = g_mean + np.bincount(io, a_al * gm_i, N) + np.bincount(jo, a_be * gm_i, N)
-        Df = Df + corr
-    Df = Df.tocsr()
-    return Df[:, :N], Df[:, N:], g_mean
+    G = sp.csr_matrix((vals, (rows, cols)), shape=(N, 2 * N))  # duplicates are summed
+    return G, g_mean

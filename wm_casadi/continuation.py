@@ -73,7 +73,10 @@ class ContinuationSettings:
         First relative speed increment of a jump (doubled up to 6 times).
     stall_points : int
         Accepted points without progress beyond the highest speed reached that
-        count as a stall (>= 10).
+        count as a stall (>= 10) if their mean step is below a quarter of ``step_max``
+        (creeping at a corner; a branch that climbs a tall resonance peak of an
+        undamped stuck suspension at full steps is followed, and one that closes on
+        itself is caught by the ``retrace`` check).
     broyden : bool
         Corrector iterations after the first use Broyden updates of the Jacobian
         and residual-only evaluations while they contract fast (an HB Jacobian
@@ -636,6 +639,7 @@ class _Tracer:
         self.tan = []  # full unit tangents of the accepted points (retrace check)
         self.ds_cap, self.cap_left = math.inf, 0
         self._P, self._P_n = np.zeros((0, hb.n_x + 1)), 0
+        self.closed = None
         self.mean_idx = np.arange(hb.n_dof) if hb.settings.mean else np.zeros(0, int)
         self.w_end = s.omega_max / self.oscale
         self.w_lo = s.omega_min / self.oscale
@@ -759,7 +763,7 @@ class _Tracer:
         t = self.forward_tangent(y)
         self.accept(y, r0, t)
         self.y, self.t = y, t
-        self.top = {"w": y[-1], "y": y.copy(), "since": 0}
+        self.top = {"w": y[-1], "y": y.copy(), "since": 0, "arc": 0.0}
         return y
 
     # ------------------------------------------------------------------- restart
@@ -790,7 +794,7 @@ class _Tracer:
                     self.accept(yy, rr, tt)
                 gap.backfilled = bool(back)
                 self.accept(yn, r, tn)
-                top.update(w=w, y=yn.copy(), since=0)
+                top.update(w=w, y=yn.copy(), since=0, arc=0.0)
                 return yn, tn
         return None
 
@@ -956,17 +960,21 @@ class _Tracer:
             self.ds = min(self.ds, self.ds_cap)
 
     # ------------------------------------------------------------- retrace guard
-    def _same_curve(self, i, j):
-        """Old point i and new point j on one curve traversed both ways (see ``retrace``)?"""
+    def _same_curve(self, i, j, sign=-1.0):
+        """Old point i and new point j on one curve, traversed both ways (``sign`` -1, see
+        ``retrace``) or the same way (+1: the branch closed on itself)?"""
         P, T = self.pts, self.tan
         yj, tj, yi = P[j], T[j], P[i]
-        if float(T[i] @ tj) > -0.5:
+        if sign * float(T[i] @ tj) < 0.5:
             return False
         d = float(np.linalg.norm(yi - yj))
         h = max(float(np.linalg.norm(P[i] - P[i - 1])) if i > 0 else 0.0,
                 float(np.linalg.norm(P[i + 1] - P[i])))
         if d > 0.75 * h:
             return False
+        arc = float(np.sum(np.linalg.norm(np.diff(self._P[i:j + 1], axis=0), axis=1)))
+        if arc < 4.0 * max(d, h):
+            return False  # the points in between: neighbours on one leg, not a return
         F = self.F
 
         def G(z):
@@ -993,6 +1001,10 @@ class _Tracer:
         self._P_n = k + 1
         old = self._P[seg0:k - 3]
         i = seg0 + int(np.argmin(np.linalg.norm(old - self.pts[k], axis=1)))
+        if float(self.tan[i] @ self.tan[k]) > 0:
+            if self._same_curve(i, k, 1.0):
+                self.closed = i  # a closed curve (isola, or a loop reached by a jump): restart
+            return False
         if not self._same_curve(i, k):
             return False
         # walk back over the new points while they lie on the old curve (old index rising)
@@ -1017,7 +1029,7 @@ class _Tracer:
         self.ds, self.cap_left = self.ds_cap, 4 * n_drop
         seg_pts = self.pts[seg0:]
         iw = int(np.argmax([p[-1] for p in seg_pts]))
-        self.top.update(w=seg_pts[iw][-1], y=seg_pts[iw].copy(), since=0)
+        self.top.update(w=seg_pts[iw][-1], y=seg_pts[iw].copy(), since=0, arc=0.0)
         return True
 
     def record_fold(self, yk, tk, tn):
@@ -1041,12 +1053,12 @@ class _Tracer:
                                           f"{self.y[-1] * self.oscale:.4g} rad/s "
                                           f"({self.y[-1] * self.oscale * RPM:.1f} rpm)")
             top = self.top
-            if top["since"] > s.stall_points:
+            if top["since"] > s.stall_points and top["arc"] < 0.25 * top["since"] * s.step_max:
                 om = top["w"] * self.oscale
                 if self.restart(f"stalled: {s.stall_points} points without passing {om:.6g} rad/s"):
                     continue
                 # no solution just beyond the highest speed: that was a genuine fold, keep following
-                top["since"] = 0
+                top["since"], top["arc"] = 0, 0.0
             what, yp = self.predict()
             if what == "done":
                 return self.finish(True, f"reached omega_max = {s.omega_max:g} rad/s"
@@ -1069,10 +1081,18 @@ class _Tracer:
             self.accept(yn, rc, tn)
             if s.retrace and self.retrace_check():
                 continue
+            if self.closed is not None:
+                om = self.pts[self.closed][-1] * self.oscale
+                self.closed = None
+                msg = f"the branch closed on itself (back at its point at {om:.6g} rad/s)"
+                if not self.restart(msg):
+                    return self.finish(False, msg)
+                continue
             if yn[-1] > top["w"] * (1.0 + 1e-9):
-                top.update(w=yn[-1], y=yn.copy(), since=0)
+                top.update(w=yn[-1], y=yn.copy(), since=0, arc=0.0)
             else:
                 top["since"] += 1
+                top["arc"] += float(np.linalg.norm(yn - yk))
             if yn[-1] < self.w_lo and tn[-1] < 0:
                 msg = (f"branch turned back below omega_min = {s.omega_min:g} rad/s after reaching "
                        f"{top['w'] * self.oscale:.6g} rad/s")

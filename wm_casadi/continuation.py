@@ -84,7 +84,8 @@ class ContinuationSettings:
         point is taken from an exact Jacobian (the corrector's own when its last
         step was a Newton step).
     retrace : int
-        Rollbacks allowed after the branch was found retracing itself (0 disables). Two legs
+        Rollbacks allowed after the branch was found retracing itself (0 disables them, and
+        then every stall counts, whatever its steps). Two legs
         of a narrow stick-slip loop can pass a fraction of a step apart and nearly parallel:
         a long step can then land on the other leg, which is the same branch traversed the
         other way, and the continuation walks back along what it has already traced (at the
@@ -987,8 +988,6 @@ class _Tracer:
     def retrace_check(self) -> bool:
         """Roll back if the newest point retraces the branch already followed; True if it did."""
         s, k = self.s, len(self.pts) - 1
-        if self.stats["retraces"] >= s.retrace:
-            return False
         seg0 = self.gaps[-1].index if self.gaps else 0
         if k - seg0 < 6:
             return False
@@ -1005,7 +1004,7 @@ class _Tracer:
             if self._same_curve(i, k, 1.0):
                 self.closed = i  # a closed curve (isola, or a loop reached by a jump): restart
             return False
-        if not self._same_curve(i, k):
+        if self.stats["retraces"] >= s.retrace or not self._same_curve(i, k):
             return False
         # walk back over the new points while they lie on the old curve (old index rising)
         i_star, j = i, k - 1
@@ -1053,7 +1052,7 @@ class _Tracer:
                                           f"{self.y[-1] * self.oscale:.4g} rad/s "
                                           f"({self.y[-1] * self.oscale * RPM:.1f} rpm)")
             top = self.top
-            if top["since"] > s.stall_points and top["arc"] < 0.25 * top["since"] * s.step_max:
+            if top["since"] > s.stall_points and (top["arc"] < 0.25 * top["since"] * s.step_max or not s.retrace):
                 om = top["w"] * self.oscale
                 if self.restart(f"stalled: {s.stall_points} points without passing {om:.6g} rad/s"):
                     continue
@@ -1079,7 +1078,7 @@ class _Tracer:
             self.y, self.t = yn, tn
             self.J_last = np.array(jac_n[:self.n]) if jac_n is not None else None
             self.accept(yn, rc, tn)
-            if s.retrace and self.retrace_check():
+            if self.retrace_check():
                 continue
             if self.closed is not None:
                 om = self.pts[self.closed][-1] * self.oscale

@@ -62,6 +62,7 @@ class DesignResult:
     evaluations: dict
     wall_time: float
     limits: dict
+    formulation: str = ""
 
     def to_dict(self) -> dict:
         v = self.verified
@@ -85,7 +86,8 @@ class DesignResult:
             "solves": [{k: s[k] for k in ("status", "iterations", "time_s", "grid_points", "section_points", "eps",
                                           "t", "evaluations", "tracked", "verified_N", "design") if k in s}
                        for s in self.solves],
-            "formulation": "reduced" if any("tracked" in s for s in self.solves) else "simultaneous",
+            "formulation": self.formulation or ("reduced" if any("tracked" in s for s in self.solves)
+                                                else "simultaneous"),
             "bound_sensitivity_N_per_unit": last.get("bound_sensitivity"),
             "model_evaluations": dict(self.evaluations),
             "wall_time_s": self.wall_time,
@@ -147,7 +149,7 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                 message += (f"; of the {len(cands)} designs verified none met " + ", ".join(bad)
                             + ": the limit may be unattainable within the bounds")
         return DesignResult(success, message, dict(best.design), best, ver0, solves, ev,
-                            time.perf_counter() - t0, limits)
+                            time.perf_counter() - t0, limits, s.formulation)
 
     if not len(ver0.response.omega):
         return result(False, f"no solution at the starting design: {ver0.message}")
@@ -157,6 +159,17 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                       "attempted because no design of this gravity-free nonlinear model can be verified over "
                       "the speed range (use the linearised model, which the thesis's numbers match, or "
                       "gravity = true)")
+    if s.formulation == "search":
+        # no NLP: the bounded Nelder-Mead on the verified (worst-case) objective from the start
+        found, n = polish(problem, ver0, limits, s.polish)
+        cands.extend(found)
+        best = _best(cands, limits)
+        say(f"  search ({n} verified evaluations): {_fmt(best.design)} max F_total {best.max_total_force_N:.6g} N")
+        res = result(bool(best.feasible), f"derivative-free search (bounded Nelder-Mead, {n} verified "
+                     f"evaluations of the worst case over {max(len(problem.cases), 1)} operating condition(s)); "
+                     "no NLP, no multipliers")
+        res.evaluations["polish_verifications"] = n
+        return res
     if s.formulation == "reduced":
         from .reduced import solve_reduced
         red = solve_reduced(problem, design, limits, log=say, start_verification=ver0)

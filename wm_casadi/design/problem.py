@@ -30,7 +30,7 @@ from . import simultaneous
 from .grid import _branch_guess, _outside, _unique
 from .sections import branch_sections
 from .settings import DesignSettings, parse_design
-from .verification import Verification, verify_design
+from .verification import Verification, combine_cases, verify_design
 
 
 class DesignProblem:
@@ -72,8 +72,16 @@ class DesignProblem:
         self.evaluations = 0  # continuation evaluations spent by verify()
 
     # -------------------------------------------------------- parameters
-    def p_of(self, design: dict) -> np.ndarray:
-        return self.model.with_params(**design)
+    @property
+    def cases(self) -> list:
+        """The load cases (``[[design.cases]]``: name and ``[params]`` overrides); empty: one condition."""
+        return self.settings.cases
+
+    def p_of(self, design: dict, case: int | None = None) -> np.ndarray:
+        """Parameter vector of ``design`` (in load case ``case``, an index of :attr:`cases`; None: ``[params]``)."""
+        if case is None:
+            return self.model.with_params(**design)
+        return self.model.with_params(**{**self.cases[case]["params"], **design})
 
     def to_u(self, design: dict) -> np.ndarray:
         v = np.array([design[n] for n in self.free])
@@ -91,9 +99,15 @@ class DesignProblem:
 
         ``max_points`` (optional) lowers the point cap of this continuation (DE members);
         ``hb`` replaces the ``[hb]`` discretisation (the NLP's own, for its grid refinement).
+        With load cases, every case is continued and the worst case is returned, its
+        ``cases`` holding the per-case verifications (:func:`combine_cases`).
         See :func:`~wm_casadi.design.verification.verify_design`.
         """
-        return verify_design(self, design, limits, max_points, hb)
+        if not self.cases:
+            return verify_design(self, design, limits, max_points, hb)
+        vers = [verify_design(self, design, limits, max_points, hb, case=k) for k in range(len(self.cases))]
+        return combine_cases(vers, [c["name"] for c in self.cases], limits if limits is not None
+                             else self.settings.limits)
 
     # ------------------------------------------------------------- grids
     def natural_frequencies(self, design: dict, stuck: bool = True) -> np.ndarray:

@@ -73,8 +73,9 @@ class _Constraints:
         self.pb, self.tr, self.peaks, self.limits, self.F_ref = problem, tracker, peaks, limits, F_ref
         self.log = log
         self.peaks0 = [copy.copy(pk) for pk in peaks]
-        self.p0 = np.asarray(p0, float)
-        self._p_ok = [self.p0.copy() for _ in peaks]
+        # load case (None: no cases) -> parameter vector of the tracking's start design
+        self.p0 = {c: np.asarray(v, float) for c, v in p0.items()}
+        self._p_ok = [self.p0[_case(pk)].copy() for pk in peaks]
         self._u = None
         self._val = None
         self._jac = None
@@ -91,16 +92,18 @@ class _Constraints:
         if self._u is not None and np.array_equal(u, self._u) and (self._jac is not None or not need_jac):
             return self._val, self._jac
         self.calls += 1
-        p = self.pb.p_of(self.pb.from_u(u))
+        design = self.pb.from_u(u)
+        ps = {c: self.pb.p_of(design, c) for c in self.p0}
         vals = np.zeros(len(self.peaks))
         for k, pk in enumerate(self.peaks):
+            p = ps[_case(pk)]
             # from the last accepted design's solution, halving the design step where Newton fails
             # (follow updates the peak only when it succeeds)
             ok = self.tr.follow(pk, self._p_ok[k], p, depth=3)
             if not ok:
                 # from the reference point of the verified branch (the tracking's start design)
                 pk = copy.copy(self.peaks0[k])
-                ok = self.tr.follow(pk, self.p0, p, depth=3)
+                ok = self.tr.follow(pk, self.p0[_case(pk)], p, depth=3)
             if not ok:
                 self.failures += 1
                 vals[k] = np.nan
@@ -114,7 +117,7 @@ class _Constraints:
             span = self.pb.hi - self.pb.lo
             jac = np.zeros((len(self.peaks), len(u)))
             for k, pk in enumerate(self.peaks):
-                g = self.tr.gradient(pk, p)
+                g = self.tr.gradient(pk, ps[_case(pk)])
                 a, _ = self._scale(pk)
                 jac[k] = a * g[self.pb.idx] * span
             if not np.all(np.isfinite(jac)):
@@ -127,6 +130,11 @@ class _Constraints:
             self.log(f"    eval {self.calls}: {self.pb.from_u(u)} -> {np.round(vals, 6).tolist()}"
                      f"{' +jac' if need_jac else ''} ({self.tr.evaluations} HB evaluations so far)")
         return vals, jac
+
+
+def _case(pk):
+    """Index of the load case a tracked peak belongs to (None: the problem has no cases)."""
+    return getattr(pk, "case", None)
 
 
 class _ValueCallback(ca.Callback):
@@ -223,13 +231,22 @@ class ReducedResult:
 
 
 def _track(problem, ver, limits, s: ReducedSettings) -> list:
-    fr, tab = ver.response, ver.table
-    top = float(np.max(tab["F_total"]))
-    pk = peaks_from_branch(fr, tab, "F_total", (1 - s.track_rel) * top, problem.settings.omega_max, max_count=6)
-    for d, lim in limits.items():
-        pk += peaks_from_branch(fr, tab, f"max_{d}", s.track_limit_rel * lim, problem.settings.omega_max,
-                                max_count=6)
-    return pk
+    """The peaks to track: of every load case's verified branch (``pk.case`` its index), or of ``ver``'s."""
+    per_case = list(enumerate(ver.cases)) if ver.cases else [(None, ver)]
+    # one threshold for all cases: a light case's peaks far below the worst case's cannot become the max
+    top = max(float(np.max(v.table["F_total"])) for _, v in per_case)
+    out = []
+    for c, v in per_case:
+        fr, tab = v.response, v.table
+        pk = peaks_from_branch(fr, tab, "F_total", (1 - s.track_rel) * top, problem.settings.omega_max,
+                               max_count=6)
+        for d, lim in limits.items():
+            pk += peaks_from_branch(fr, tab, f"max_{d}", s.track_limit_rel * lim, problem.settings.omega_max,
+                                    max_count=6)
+        for p in pk:
+            p.case = c
+        out += pk
+    return out
 
 
 def solve_reduced(problem, start: dict, limits: dict | None = None, settings: ReducedSettings | None = None,
@@ -280,9 +297,12 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             ver, design = best, dict(best.design)
             radius *= 0.5
         peaks = _track(problem, ver, limits, s)
-        cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace, p0=problem.p_of(design))
+        cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace,
+                            p0={c: problem.p_of(design, c) for c in {_case(pk) for pk in peaks}})
+        names = [c["name"] for c in problem.cases]
         log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
-            f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
+            ("" if _case(pk) is None else f"[{names[_case(pk)]}] ")
+            + f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
         m = len(peaks)
         cb = _ValueCallback(cons, n, m)
         w = ca.MX.sym("w", n + 1)
@@ -319,7 +339,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         for k, pk in enumerate(cons.peaks):
             a, _ = cons._scale(pk)
             unit = "N" if pk.column == "F_total" else "m"
-            tracked.append({"column": pk.column, "omega": pk.omega, "rpm": pk.omega * 30 / np.pi,
+            tracked.append({**({} if _case(pk) is None else {"case": names[_case(pk)]}),
+                            "column": pk.column, "omega": pk.omega, "rpm": pk.omega * 30 / np.pi,
                             "value": pk.value, "range_end": pk.end, "active": bool(gval[k] > -1e-4),
                             # d(max F_total)/d(limit): IPOPT's multiplier in N per unit of the limit
                             # epigraph rows: the peak's weight in the max (the weights sum to 1);
@@ -330,8 +351,9 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                        "time_s": time.perf_counter() - t_solve, "grid_points": 0, "section_points": 0,
                        "eps": None, "t": obj, "evaluations": tracker.evaluations - ev_solve,
                        "verified_N": ver.max_total_force_N, "feasible": bool(ver.feasible), "design": dict(design),
-                       "tracked": tracked, "active": [f"{t['column']} at {t['rpm']:.1f} rpm" for t in tracked
-                                                       if t["active"]],
+                       "tracked": tracked,
+                       "active": [(f"[{t['case']}] " if "case" in t else "") + f"{t['column']} at {t['rpm']:.1f} rpm"
+                                  for t in tracked if t["active"]],
                        # d(optimal max F_total)/d(bound) of each free parameter, N per parameter unit
                        "bound_sensitivity": {nm: float(-v * F_ref / sp) for nm, v, sp in
                                              zip(problem.free, np.asarray(sol["lam_x"]).ravel()[:n],

@@ -7,8 +7,12 @@ from dataclasses import asdict, dataclass, field
 from ..config import RunConfig
 from ..errors import ConfigError
 
-#: parameters that may be design variables (MODEL.md section 7)
+#: the usual design variables (MODEL.md section 7); any numeric parameter that enters the model's
+#: equations may be free (:func:`designable`)
 DESIGNABLE = ("k", "c", "kd", "muN", "theta_k", "theta_c", "kg1", "kg2", "kg3")
+
+#: parameters a load case (``[[design.cases]]``) typically sets: the laundry mass and its position
+CASE_PARAMS = ("m2", "e", "e1", "e_d")
 
 
 @dataclass
@@ -120,6 +124,12 @@ class DesignSettings:
     pareto_dofs : list of str
         DOFs whose limit the Pareto sweep replaces by the swept clearance (default: the
         DOFs with the largest limit).
+    cases : list of dict
+        Load cases (``[[design.cases]]``): each ``{"name": str, "params": {name: value}}``
+        overrides ``[params]`` entries (typically m2, e, and e1 in 3D) for one operating
+        condition. The objective is then the worst verified max F_total over all cases,
+        subject to every case's displacement limits; each case is verified by its own full
+        continuation. Empty: the one operating condition of ``[params]``.
     """
 
     free: dict
@@ -161,6 +171,7 @@ class DesignSettings:
     baseline_popsize: int = 6
     baseline_max_points: int = 0
     pareto_dofs: list = field(default_factory=list)
+    cases: list = field(default_factory=list)
 
     def to_dict(self):
         return asdict(self)
@@ -178,7 +189,7 @@ _SCALARS = {
     "baseline_max_points": int,
 }
 _TABLES = ("free", "limits", "start", "thesis")
-_LISTS = ("smoothing", "pareto_dofs")
+_LISTS = ("smoothing", "pareto_dofs", "cases")
 
 
 def _num(key, v, integer=False):
@@ -220,11 +231,12 @@ def parse_design(config: RunConfig) -> DesignSettings:
                 raise ConfigError(f"design.{key}: must be a {'table' if key in _TABLES else 'list'}")
     free = {}
     specs = definition.params
+    allowed_free = designable(definition, model)
     for name, b in doc.get("free", {}).items():
-        if name not in specs or name not in DESIGNABLE:
-            cand = [n for n in DESIGNABLE if n in specs]
-            raise ConfigError(f"design.free.{name}: not a design parameter of model kind "
-                              f"{config.kind!r}; allowed: {', '.join(cand)}")
+        if name not in allowed_free:
+            raise ConfigError(f"design.free.{name}: " + _why_not_free(config, definition, model, name)
+                              + f"; allowed for model kind {config.kind!r} with these options: "
+                              + ", ".join(allowed_free))
         if not isinstance(b, list) or len(b) != 2:
             raise ConfigError(f"design.free.{name} = {b!r}: must be [lower, upper]")
         lo = specs[name].check(_num(f"free.{name}", b[0]), "design.free")
@@ -232,8 +244,13 @@ def parse_design(config: RunConfig) -> DesignSettings:
         if lo > hi:
             raise ConfigError(f"design.free.{name} = [{lo:g}, {hi:g}]: infeasible bounds, lower > upper")
         free[name] = (lo, hi)
+    if "Lr" in free and "Lg" in specs and "Lg" not in config.params:
+        raise ConfigError("design.free.Lr: the gasket point Lg defaults to Lr only when the model is built; "
+                          "with Lr free give params.Lg explicitly (or make Lg free too)")
     if not free:
         raise ConfigError("design.free: no free parameter; give e.g. c = [10.0, 1000.0]")
+    cases = _parse_cases(doc.get("cases", []), config, definition, free)
+    _check_box(config, free, cases)
     limits = {}
     for d, v in doc.get("limits", {}).items():
         if d not in model.dofs:
@@ -270,7 +287,7 @@ def parse_design(config: RunConfig) -> DesignSettings:
             raise ConfigError(f"design.pareto_dofs: {d!r} has no limit in design.limits")
         pareto_dofs.append(d)
     s = DesignSettings(free=free, limits=limits, start=start, thesis=thesis, smoothing=smoothing,
-                       pareto_dofs=pareto_dofs, **out)
+                       pareto_dofs=pareto_dofs, cases=cases, **out)
     _check_settings(s, model)
     return s
 
@@ -298,8 +315,16 @@ def _check_settings(s: DesignSettings, model) -> None:
         raise ConfigError(f"design.fold_margin = {s.fold_margin:g}: must be in [0, 0.5)")
     if not 0 <= s.resonance_width < 0.5:
         raise ConfigError(f"design.resonance_width = {s.resonance_width:g}: must be in [0, 0.5)")
-    if s.formulation not in ("reduced", "simultaneous"):
-        raise ConfigError(f"design.formulation = {s.formulation!r}: must be 'reduced' or 'simultaneous'")
+    if s.formulation not in FORMULATIONS:
+        raise ConfigError(f"design.formulation = {s.formulation!r}: must be one of "
+                          + ", ".join(repr(f) for f in FORMULATIONS))
+    if s.cases and s.formulation == "simultaneous":
+        raise ConfigError("design.cases: load cases need design.formulation = 'reduced' (one peak tracker per "
+                          "case) or 'search' (derivative-free on the verified worst case); the simultaneous NLP "
+                          "has one operating condition")
+    if s.formulation == "search" and s.polish < 1:
+        raise ConfigError("design.polish = 0: design.formulation = 'search' is the bounded Nelder-Mead on the "
+                          "verified objective and needs a budget of verified evaluations (design.polish >= 1)")
     if not 0 < s.converged_tol < 0.1:
         raise ConfigError(f"design.converged_tol = {s.converged_tol:g}: must be in (0, 0.1)")
     if s.converged_max_harmonics < 1 or s.converged_max_points < 8:
@@ -311,3 +336,99 @@ def _check_settings(s: DesignSettings, model) -> None:
         raise ConfigError(f"design.hessian = {s.hessian!r}: must be 'exact' or 'limited-memory'")
     if not model.n_force:
         raise ConfigError(f"model {model.name!r} has no cabinet force: nothing to optimise")
+
+
+#: ``design.formulation``: the reduced-space NLP, the simultaneous NLP, or the derivative-free
+#: bounded Nelder-Mead on the verified objective alone (``polish`` verified evaluations)
+FORMULATIONS = ("reduced", "simultaneous", "search")
+
+
+def _used_params(model) -> set:
+    """Names of the parameters that enter the model's equations (residual, cabinet force, Jenkins inputs)."""
+    import casadi as ca
+
+    expr = ca.vertcat(model.residual, model.cabinet_force, model.s_h, model.kd, model.muN)
+    return {n for i, n in enumerate(model.param_names) if ca.depends_on(expr, model.p[i])}
+
+
+def designable(definition, model) -> list:
+    """Parameters of a model (definition, SymbolicModel) that may be free: every one that enters its equations."""
+    used = _used_params(model)
+    return [n for n in definition.params if n in used]
+
+
+def _why_not_free(config: RunConfig, definition, model, name: str) -> str:
+    if name not in definition.params:
+        return f"unknown parameter of model kind {config.kind!r}"
+    ignored = model.info.get("ignored_params", [])
+    if name in ignored:
+        opts = config.options
+        if name == "c":
+            return (f"ignored with model.damper = {opts.get('damper')!r} (a viscous c needs damper = 'viscous' "
+                    "or 'both')")
+        if name in ("kd", "muN"):
+            return (f"ignored with model.damper = {opts.get('damper')!r} (the Jenkins kd, muN need damper = "
+                    "'jenkins' or 'both')")
+        if name == "g":
+            return "ignored with model.gravity = false"
+    return f"does not enter the equations of model kind {config.kind!r} with options {dict(config.options)}"
+
+
+def _parse_cases(raw, config: RunConfig, definition, free: dict) -> list:
+    """``[[design.cases]]``: a list of tables, each an optional ``name`` and ``[params]`` overrides."""
+    if not isinstance(raw, list):
+        raise ConfigError("design.cases: must be a list of tables ([[design.cases]] name = ..., m2 = ...)")
+    specs = definition.params
+    out, names = [], set()
+    for i, c in enumerate(raw):
+        where = f"design.cases[{i}]"
+        if not isinstance(c, dict):
+            raise ConfigError(f"{where} = {c!r}: must be a table of [params] overrides, e.g. {{name = \"heavy\", "
+                              "m2 = 9.0}")
+        name = c.get("name", f"case{i + 1}")
+        if not isinstance(name, str) or not name or "/" in name:
+            raise ConfigError(f"{where}.name = {name!r}: must be a non-empty string without '/'")
+        if name in names:
+            raise ConfigError(f"{where}.name = {name!r}: used by an earlier case")
+        names.add(name)
+        params = {}
+        for key, v in c.items():
+            if key == "name":
+                continue
+            if key not in specs:
+                raise ConfigError(f"{where}.{key}: unknown parameter of model kind {config.kind!r}; a case "
+                                  f"overrides [params] entries, typically {', '.join(n for n in CASE_PARAMS if n in specs)}")
+            if key in free:
+                raise ConfigError(f"{where}.{key}: is a free design parameter (design.free.{key}); a load case "
+                                  "may only set parameters that the design does not choose")
+            params[key] = specs[key].check(v, where)
+        if not params:
+            raise ConfigError(f"{where}: sets no parameter; give e.g. m2 = 9.0")
+        out.append({"name": name, "params": params})
+    if raw and not out:
+        raise ConfigError("design.cases: empty list; omit it for the single operating condition of [params]")
+    return out
+
+
+def _check_box(config: RunConfig, free: dict, cases: list) -> None:
+    """Every corner of the design box (each load case) must be a valid model (e.g. a spring that can
+    carry its gravity preload at the smallest k and the flattest angle)."""
+    import itertools
+
+    from ..models import model_class
+
+    cls = model_class(config.kind)
+    names = list(free)
+    if len(names) <= 10:
+        corners = list(itertools.product(*[sorted(set(free[n])) for n in names]))
+    else:
+        corners = [tuple(free[n][0] for n in names), tuple(free[n][1] for n in names)]
+    for case in cases or [{"name": None, "params": {}}]:
+        for corner in corners:
+            vals = dict(zip(names, corner))
+            try:
+                cls({**config.params, **case["params"], **vals}, config.options)
+            except ConfigError as exc:
+                where = f"load case {case['name']!r}, " if case["name"] else ""
+                raise ConfigError(f"design.free: {where}corner " + ", ".join(f"{n} = {v:g}" for n, v in vals.items())
+                                  + f" of the design box is not a valid model: {exc}") from None

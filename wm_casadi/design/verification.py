@@ -54,6 +54,12 @@ class Verification:
     refined_peaks : list of RefinedPeak
         Maxima of F_total and of the limited displacements searched between
         continuation points (``refine_peaks``); the maxima above include them.
+    case : str or None
+        The load case verified (None: the single operating condition of ``[params]``).
+    cases : list of Verification
+        With load cases, the verification of every case (this one is then their worst case:
+        max F_total and displacements over the cases, feasible only if every case is, the
+        branch and table of the case with the largest F_total).
     """
 
     design: dict
@@ -70,13 +76,30 @@ class Verification:
     response: object = None
     table: dict = None
     refined_peaks: list = field(default_factory=list)
+    case: str | None = None
+    cases: list = field(default_factory=list)
+
+    @property
+    def worst_case(self) -> str | None:
+        """Name of the load case whose max F_total is the objective (None without cases)."""
+        return self.case
 
     def violation(self, limits) -> float:
         """Largest relative excess of a displacement over its limit (0 if none)."""
         return max([0.0] + [self.max_displacement[d] / v - 1.0 for d, v in limits.items()])
 
     def summary(self, limits) -> dict:
+        out = self._summary(limits)
+        if self.cases:
+            out["worst_case"] = self.case
+            out["cases"] = [c._summary(limits) for c in self.cases]
+        elif self.case is not None:
+            out["case"] = self.case
+        return out
+
+    def _summary(self, limits) -> dict:
         return {
+            **({"case": self.case} if self.case is not None else {}),
             "design": dict(self.design), "max_total_force_N": self.max_total_force_N,
             "max_total_force_rpm": self.max_total_force_rpm, "max_peak_force_N": self.max_peak_force_N,
             "max_displacement": {d: {"value": self.max_displacement[d], "limit": limits.get(d),
@@ -87,11 +110,12 @@ class Verification:
 
 
 def verify_design(problem: DesignProblem, design: dict, limits: dict | None = None, max_points: int | None = None,
-                  hb: HarmonicBalance | None = None) -> Verification:
+                  hb: HarmonicBalance | None = None, case: int | None = None) -> Verification:
     """Full continuation of ``design`` with the exact model; verified maxima and feasibility.
 
     ``max_points`` (optional) lowers the point cap of this continuation (DE members);
-    ``hb`` replaces the ``[hb]`` discretisation (the NLP's own, for its grid refinement).
+    ``hb`` replaces the ``[hb]`` discretisation (the NLP's own, for its grid refinement);
+    ``case`` is the index of a load case of the problem (None: ``[params]`` as given).
     """
     limits = problem.settings.limits if limits is None else limits
     t0 = time.perf_counter()
@@ -99,7 +123,7 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
     if max_points:
         cont = copy.copy(cont)
         cont.max_points = max(2, min(int(max_points), cont.max_points))
-    fr = frequency_response(hb or problem.hb, cont, p=problem.p_of(design))
+    fr = frequency_response(hb or problem.hb, cont, p=problem.p_of(design, case))
     problem.evaluations += fr.n_evaluations
     tab = response_table(fr, problem.fine)
     m = problem.model
@@ -142,7 +166,31 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
     feasible = complete and all(maxd[d] <= v * (1 + tol) for d, v in limits.items())
     return Verification(dict(design), fmax, frpm, fpk, maxd, maxm, feasible, complete,
                         "; ".join(msgs), fr.n_evaluations + ev_refine,
-                        time.perf_counter() - t0, fr, tab, refined)
+                        time.perf_counter() - t0, fr, tab, refined,
+                        case=None if case is None else problem.cases[case]["name"])
+
+
+def combine_cases(vers: list, names: list, limits: dict) -> Verification:
+    """The worst case of per-load-case verifications ``vers`` (named ``names``) of one design.
+
+    max F_total and every displacement maximum are the largest over the cases; the design is
+    complete / feasible only if every case is; the branch, table and refined peaks are those of
+    the case with the largest F_total (``case`` names it), ``cases`` keeps them all.
+    """
+    def force(v):
+        return v.max_total_force_N if math.isfinite(v.max_total_force_N) else math.inf
+
+    # an incomplete case (no number beyond the speed reached) is the worst
+    worst = max(vers, key=lambda v: (not v.complete, force(v)))
+    dofs = list(worst.max_displacement)
+    maxd = {d: max(v.max_displacement[d] for v in vers) for d in dofs}
+    maxm = {d: max(v.max_mean[d] for v in vers) for d in dofs}
+    msgs = [f"{n}: {v.message}" for n, v in zip(names, vers)]
+    return Verification(dict(worst.design), worst.max_total_force_N, worst.max_total_force_rpm,
+                        max(v.max_peak_force_N for v in vers), maxd, maxm, all(v.feasible for v in vers),
+                        all(v.complete for v in vers), "; ".join(msgs), sum(v.evaluations for v in vers),
+                        sum(v.wall_time for v in vers), worst.response, worst.table, worst.refined_peaks,
+                        case=worst.case, cases=list(vers))
 
 
 def _best(cands, limits):

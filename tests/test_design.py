@@ -94,7 +94,8 @@ def test_design_validation_messages(tmp_path):
     base = load_design_config(LIN)
     cases = [
         ({"free": {"c": [500.0, 100.0]}}, "lower > upper"),
-        ({"free": {"m1": [1.0, 2.0]}}, "design.free.m1"),
+        # any parameter that enters the equations may be free (issue 14); J1 does not in this model
+        ({"free": {"J1": [1.0, 2.0]}}, "design.free.J1: does not enter the equations"),
         ({"limits": {"z": 0.1}}, "design.limits.z"),
         ({"limits": {"x": -1.0}}, "design.limits.x"),
         ({"start": {"c": 5000.0}}, "design.start.c"),

@@ -334,8 +334,25 @@ def cmd_optimize(args) -> int:
     print(f"optimize: {d} -> {out}")
     print(f"  verified max F_total = {doc['max_total_force_N']:.6g} N at {doc['max_total_force_rpm']:.1f} rpm; "
           + (f"IPOPT {doc['ipopt']['status']} ({doc['ipopt']['iterations']} it); " if doc["ipopt"]["solves"]
+             else f"derivative-free search ({doc['model_evaluations'].get('polish_verifications', 0)} verified "
+                  "evaluations, no NLP); " if doc.get("formulation") == "search"
              else "IPOPT not run (NLP skipped); ")
           + f"{doc['model_evaluations']['total']} model evaluations, {doc['wall_time_s']:.1f} s")
+    for c in doc.get("cases", []):
+        o = c["optimum"] or {}
+        disp = ", ".join(f"max |{d}| {v['value'] * 1e3:.1f}/{v['limit'] * 1e3:.0f} mm"
+                         for d, v in o.get("max_displacement", {}).items() if v.get("limit"))
+        print(f"  load case {c['name']} ({', '.join(f'{k} = {v:g}' for k, v in c['params'].items())}): "
+              f"{o.get('max_total_force_N', float('nan')):.6g} N at {o.get('max_total_force_rpm', float('nan')):.1f} rpm"
+              + (f", {disp}" if disp else "") + (" <- worst case" if c["worst_case"] else "")
+              + (f"; active: {', '.join(c['active_constraints'])}" if c.get("active_constraints") else ""))
+    sens = (doc.get("sensitivities") or {})
+    act = [f"{n} {b['at']} bound {b['N_per_unit']:+.4g} N per unit" for n, b in
+           (sens.get("bounds_N_per_unit") or {}).items() if b["at"] != "interior" and b["N_per_unit"] is not None]
+    act += [f"limit {d} {v['N_per_unit']:+.4g} {v['unit']}" for d, v in (sens.get("limits_N_per_unit") or {}).items()
+            if abs(v["N_per_unit"]) > 1e-6]
+    if act:
+        print("  sensitivities of the optimum: " + "; ".join(act))
     if "thesis_design" in doc:
         th = doc["thesis_design"]
         print(f"  thesis design in the same model: {th['max_total_force_N']:.6g} N"

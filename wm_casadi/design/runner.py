@@ -10,7 +10,7 @@ from .evolution import baseline
 from .front import pareto
 from .optimization import DesignResult, optimize
 from .problem import DesignProblem
-from .report import plot_design, plot_pareto
+from .report import designer_summary, plot_cases, plot_design, plot_pareto
 from .starts import multistart
 from .verification import converged_verification
 
@@ -84,6 +84,7 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
     if not res.verified.complete and prob.mechanism:
         doc["warning"] = ("NOT VERIFIED over the whole speed range: the gravity-free nonlinear model is a "
                           "mechanism whose branch cannot be continued; numbers cover the speeds reached only")
+    doc.update(designer_summary(prob, res))
     doc["model"] = {"kind": config.kind, **prob.definition.opts}
     doc["hb"] = asdict(config.hb)
     doc["settings"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.to_dict().items()}
@@ -93,6 +94,10 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
     if plots:
         curves = [("optimum", res.verified), ("start", res.start)] + ([("thesis", thesis)] if thesis else [])
         plot_design(out / "design.png", curves, s.limits, prob.model.dofs,
-                    f"{Path(config.source).name}: verified responses (optimum vs start vs thesis design)")
+                    f"{Path(config.source).name}: verified responses (optimum vs start vs thesis design)"
+                    + (f", worst case {res.verified.case}" if prob.cases else ""))
+        if prob.cases and res.verified.cases and res.start.cases:
+            doc["plots"] = [Path(p).name for p in plot_cases(out, res.verified, res.start, s.limits,
+                                                            prob.model.dofs, Path(config.source).name)]
     write_json(out / "design.json", doc)
     return doc

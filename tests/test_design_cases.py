@@ -1,0 +1,158 @@
+"""Issue 14: larger design spaces (any parameter free), both dampers, load cases, a designer's report.
+
+Independent reference: the closed-form linear viscous response of tests/test_design.py. With the
+cases m2 e x {0.5, 1, 1.5} (e scaled, so the mass M_t is the same in every case and the response is
+exactly proportional to the unbalance) the worst case is the heaviest one at every design, so the
+worst-case optimum is the heaviest case's own optimum: there the clearance is active (1.5 x the
+nominal optimum's 47.6 mm breaks 60 mm), and the optimum is the damping c_L whose heavy-case
+resonance amplitude equals the clearance.
+"""
+import copy
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from wm_casadi.cli import main
+from wm_casadi.config import from_dict
+from wm_casadi.design import DesignProblem, load_design_config, optimize, parse_design
+from wm_casadi.errors import ConfigError
+from test_design import _closed_form_max, _closed_form_max_x
+
+ROOT = Path(__file__).resolve().parents[1]
+LIN = ROOT / "configs" / "opt_2d_linear_viscous.toml"
+CASES = "".join(f'\n[[design.cases]]\nname = "{n}"\ne = {e}\n'
+                for n, e in (("light", 0.05), ("nominal", 0.1), ("heavy", 0.15)))
+
+
+def _c_limit(L, m2e):
+    """The damping whose resonance amplitude max|x| (= max|y| at 45 deg) equals the clearance L."""
+    return brentq(lambda c: _closed_form_max_x(c, m2e=m2e) - L, 146.0, 1000.0, xtol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def load_case_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cases")
+    cfg = tmp / "lin_loads.toml"
+    cfg.write_text(LIN.read_text() + CASES)
+    out = tmp / "out"
+    rc = main(["optimize", str(cfg), "--out", str(out)])
+    return rc, out, json.loads((out / "design.json").read_text())
+
+
+def test_worst_case_optimum_equals_heaviest_case_optimum(load_case_run):
+    rc, _, doc = load_case_run
+    assert rc == 0 and doc["success"], doc["message"]
+    c_L = _c_limit(0.06, 0.9)
+    F_ref = _closed_form_max(c_L, m2e=0.9)
+    assert doc["design"]["k"] == pytest.approx(6000.0, rel=1e-6)
+    assert doc["design"]["c"] == pytest.approx(c_L, rel=2e-3)
+    assert doc["max_total_force_N"] == pytest.approx(F_ref, rel=2e-3)
+    # the same as optimising the heavy case alone (single operating condition)
+    heavy = optimize(DesignProblem(load_design_config(LIN, ["params.e=0.15"])))
+    assert heavy.success
+    assert doc["max_total_force_N"] == pytest.approx(heavy.verified.max_total_force_N, rel=2e-3)
+    assert doc["design"]["c"] == pytest.approx(heavy.design["c"], rel=2e-3)
+    # which case and which constraints are active
+    assert doc["active"]["objective_case"] == "heavy"
+    assert sorted(doc["active"]["limits_at_bound"]) == ["x", "y"]
+    assert doc["active"]["bounds"] == ["k at its lower bound"]
+    assert any("[heavy] max_x" in c for c in doc["active"]["constraints"])
+
+
+def test_limit_multipliers_are_the_closed_form_sensitivity(load_case_run):
+    """d(optimal worst-case F_total)/d(clearance), both clearances moved together (x and y are
+    symmetric at 45 deg, so only their sum is determined), against central differences of the
+    closed-form optimum F(c_L(L))."""
+    _, _, doc = load_case_run
+    h = 1e-4
+    fd = (_closed_form_max(_c_limit(0.06 + h, 0.9), m2e=0.9) - _closed_form_max(_c_limit(0.06 - h, 0.9), m2e=0.9)) / (2 * h)
+    lim = doc["sensitivities"]["limits_N_per_unit"]
+    total = lim["x"]["N_per_unit"] + lim["y"]["N_per_unit"]
+    assert lim["x"]["unit"] == "N/m"
+    assert fd < 0 and total == pytest.approx(fd, rel=1e-2)
+    # raising k's lower bound costs force: the closed-form slope at fixed c_L ... and the optimum re-chosen
+    kb = doc["sensitivities"]["bounds_N_per_unit"]["k"]
+    assert kb["at"] == "lower" and kb["N_per_unit"] > 0
+
+
+def test_design_json_has_every_case_verified_and_plotted(load_case_run):
+    _, out, doc = load_case_run
+    names = [c["name"] for c in doc["cases"]]
+    assert names == ["light", "nominal", "heavy"]
+    F = {}
+    for c in doc["cases"]:
+        for which in ("start", "optimum"):
+            v = c[which]
+            assert v["case"] == c["name"] and v["branch_complete"] and v["continuation_evaluations"] > 0
+        F[c["name"]] = c["optimum"]["max_total_force_N"]
+        assert (out / f"design_{c['name']}.png").stat().st_size > 0
+    assert (out / "design_cases.png").exists()
+    # response proportional to the unbalance: 1 : 2 : 3
+    assert F["light"] * 3 == pytest.approx(F["heavy"], rel=1e-6)
+    assert F["nominal"] * 1.5 == pytest.approx(F["heavy"], rel=1e-6)
+    assert [c["worst_case"] for c in doc["cases"]] == [False, False, True]
+    assert doc["cases"][2]["objective_weight"] == pytest.approx(1.0, abs=1e-3)
+    # the converged verification and the start also judge the worst case
+    assert doc["start"]["worst_case"] == "heavy" and len(doc["start"]["cases"]) == 3
+
+
+def _parse(base, **patch):
+    doc = copy.deepcopy(base.raw)
+    for k, v in patch.items():
+        if k in ("model", "params"):
+            doc[k].update(v)
+        else:
+            doc["design"][k] = v
+    return parse_design(from_dict(doc))
+
+
+def test_free_angles_and_both_dampers_validation():
+    base = load_design_config(ROOT / "configs" / "opt_2d_friction_gravity.toml")
+    # angles free: within the model's (0, 90) deg
+    s = _parse(base, free={"k": [6000.0, 20000.0], "theta_k": [20.0, 70.0], "theta_c": [20.0, 70.0]})
+    assert s.free["theta_k"] == (20.0, 70.0)
+    with pytest.raises(ConfigError, match=r"design.free.theta_c = 90: must be in \(0, 90\) deg"):
+        _parse(base, free={"theta_c": [20.0, 90.0]})
+    # a viscous c is ignored by the Jenkins damper: named, and the option that would use it
+    with pytest.raises(ConfigError, match=r"design.free.c: ignored with model.damper = 'jenkins'.*'both'"):
+        _parse(base, free={"c": [0.0, 300.0]})
+    both = _parse(base, model={"damper": "both"}, params={"c": 50.0},
+                  free={"k": [6000.0, 20000.0], "c": [0.0, 300.0], "kd": [1000.0, 200000.0], "muN": [10.0, 300.0],
+                        "theta_k": [30.0, 60.0], "theta_c": [30.0, 60.0]})
+    assert set(both.free) == {"k", "c", "kd", "muN", "theta_k", "theta_c"} and both.free["c"][0] == 0.0
+    with pytest.raises(ConfigError, match=r"design.free.c = \[-1, 300\]|design.free.c = -1: must be in \[0, inf\)"):
+        _parse(base, model={"damper": "both"}, free={"c": [-1.0, 300.0]})
+    # a parameter that does not enter the equations, and one that is not a parameter
+    with pytest.raises(ConfigError, match="design.free.g: ignored with model.gravity = false"):
+        parse_design(load_design_config(LIN, ["design.free.g=[9.0, 10.0]"]))
+    with pytest.raises(ConfigError, match="design.free.J1: does not enter the equations"):
+        parse_design(load_design_config(LIN, ["design.free.J1=[1.0, 2.0]"]))
+    with pytest.raises(ConfigError, match="design.free.zeta: unknown parameter.*allowed.*theta_k"):
+        _parse(base, free={"zeta": [1.0, 2.0]})
+    # a box corner that is not a valid model: the spring cannot carry its preload at the flattest angle
+    with pytest.raises(ConfigError, match=r"design.free: corner .*theta_k = 1 .*not a valid model: params.k"):
+        _parse(base, free={"k": [6000.0, 20000.0], "theta_k": [1.0, 60.0]})
+
+
+def test_load_case_validation():
+    base = load_design_config(LIN)
+    ok = _parse(base, cases=[{"name": "light", "m2": 3.0}, {"e": 0.15}])
+    assert ok.cases == [{"name": "light", "params": {"m2": 3.0}}, {"name": "case2", "params": {"e": 0.15}}]
+    bad = [
+        ([{"name": "a", "c": 100.0}], r"design.cases\[0\].c: is a free design parameter"),
+        ([{"name": "a", "m2": -1.0}], r"design.cases\[0\].m2 = -1: must be in \(0, inf\) kg"),
+        ([{"name": "a", "zz": 1.0}], r"design.cases\[0\].zz: unknown parameter"),
+        ([{"name": "a"}], r"design.cases\[0\]: sets no parameter"),
+        ([{"name": "a", "e": 0.1}, {"name": "a", "e": 0.2}], r"design.cases\[1\].name = 'a': used by an earlier case"),
+        ({"name": "a"}, "design.cases: must be a list"),
+    ]
+    for cases, msg in bad:
+        with pytest.raises(ConfigError, match=msg):
+            _parse(base, cases=cases)
+    with pytest.raises(ConfigError, match="load cases need design.formulation = 'reduced'"):
+        _parse(base, cases=[{"e": 0.1}], formulation="simultaneous")
+    with pytest.raises(ConfigError, match="design.polish = 0: design.formulation = 'search'"):
+        _parse(base, formulation="search")

@@ -56,7 +56,8 @@ def bench(path: str, de_maxiter: int, target_rel: float, kkt_step: float = 0.0) 
                   "rpm": r.verified.max_total_force_rpm, "feasible": r.verified.feasible, "success": r.success,
                   "message": r.message, "wall_time_s": t_ip, "model_evaluations": r.evaluations["total"],
                   "nlp_evaluations": r.evaluations["nlp"], "iterations": sum(s["iterations"] for s in r.solves),
-                  "solves": len(r.solves)},
+                  "solves": len(r.solves), "formulation": r.formulation,
+                  "cases": [c["name"] for c in prob.cases]},
         "thesis": None if th is None else {"design": th.design, "max_total_force_N": th.max_total_force_N,
                                             "rpm": th.max_total_force_rpm, "feasible": th.feasible},
         "kkt": kkt_row,
@@ -74,7 +75,11 @@ def table(rows) -> str:
         name = Path(r["config"]).stem
         f = lambda d: ", ".join(f"{k} {v:.5g}" for k, v in d.items())  # noqa: E731
         i, d = r["ipopt"], r["de"]
-        lines.append(f"| {name} | IPOPT | {f(i['design'])} | {i['max_total_force_N']:.2f} | {i['feasible']} | "
+        method = {"reduced": "IPOPT (reduced)", "simultaneous": "IPOPT (simultaneous)",
+                  "search": "Nelder-Mead (search)"}.get(i.get("formulation"), "IPOPT")
+        if i.get("cases"):
+            name += f" ({len(i['cases'])} load cases: worst case)"
+        lines.append(f"| {name} | {method} | {f(i['design'])} | {i['max_total_force_N']:.2f} | {i['feasible']} | "
                      f"{i['wall_time_s']:.1f} | {i['model_evaluations']} |")
         lines.append(f"| | DE | {f(d['design'])} | {d['max_total_force_N']:.2f} | {d['feasible']} | "
                      f"{d['wall_time_s']:.1f} | {d['model_evaluations']} |")

@@ -23,8 +23,7 @@ from test_design import _closed_form_max, _closed_form_max_x
 
 ROOT = Path(__file__).resolve().parents[1]
 LIN = ROOT / "configs" / "opt_2d_linear_viscous.toml"
-CASES = "".join(f'\n[[design.cases]]\nname = "{n}"\ne = {e}\n'
-                for n, e in (("light", 0.05), ("nominal", 0.1), ("heavy", 0.15)))
+LOADS = ROOT / "configs" / "opt_2d_linear_viscous_loads.toml"
 
 
 def _c_limit(L, m2e):
@@ -34,11 +33,12 @@ def _c_limit(L, m2e):
 
 @pytest.fixture(scope="module")
 def load_case_run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("cases")
-    cfg = tmp / "lin_loads.toml"
-    cfg.write_text(LIN.read_text() + CASES)
-    out = tmp / "out"
-    rc = main(["optimize", str(cfg), "--out", str(out)])
+    # the shipped config: nominal [params] (m2 = 6, e = 0.1) and e x {0.5, 1, 1.5}
+    s = parse_design(load_design_config(LOADS))
+    assert load_design_config(LOADS).params["m2"] == 6.0 and load_design_config(LOADS).params["e"] == 0.1
+    assert s.cases == [{"name": n, "params": {"e": e}} for n, e in (("light", 0.05), ("nominal", 0.1), ("heavy", 0.15))]
+    out = tmp_path_factory.mktemp("cases") / "out"
+    rc = main(["optimize", str(LOADS), "--out", str(out)])
     return rc, out, json.loads((out / "design.json").read_text())
 
 

@@ -156,3 +156,19 @@ def test_load_case_validation():
         _parse(base, cases=[{"e": 0.1}], formulation="simultaneous")
     with pytest.raises(ConfigError, match="design.polish = 0: design.formulation = 'search'"):
         _parse(base, formulation="search")
+
+
+def test_search_formulation_on_the_worst_case():
+    """design.formulation = "search": the bounded Nelder-Mead on the verified worst-case objective
+    alone (no NLP, no multipliers); every candidate verified in all three cases."""
+    prob = DesignProblem(load_design_config(LOADS, ["design.formulation='search'", "design.polish=16",
+                                                    "design.free.k=[6000.0, 6000.0]"]))
+    r = optimize(prob)
+    assert r.formulation == "search" and not r.solves
+    assert r.evaluations["polish_verifications"] <= 17
+    assert r.verified.feasible and len(r.verified.cases) == 3 and r.verified.case == "heavy"
+    F_ref = _closed_form_max(_c_limit(0.06, 0.9), m2e=0.9)
+    assert F_ref * (1 - 1e-3) <= r.verified.max_total_force_N <= F_ref * 1.03
+    assert r.verified.max_total_force_N < r.start.max_total_force_N
+    d = r.to_dict()
+    assert d["formulation"] == "search" and d["ipopt"]["solves"] == 0

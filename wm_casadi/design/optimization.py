@@ -161,7 +161,7 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                       "gravity = true)")
     if s.formulation == "search":
         # no NLP: the bounded Nelder-Mead on the verified (worst-case) objective from the start
-        found, n = polish(problem, ver0, limits, s.polish)
+        found, n = polish(problem, ver0, limits, s.polish, log=say)
         cands.extend(found)
         best = _best(cands, limits)
         say(f"  search ({n} verified evaluations): {_fmt(best.design)} max F_total {best.max_total_force_N:.6g} N")

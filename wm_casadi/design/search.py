@@ -15,11 +15,13 @@ from .problem import DesignProblem
 from .verification import Verification, _penalised
 
 
-def polish(problem: DesignProblem, start: Verification, limits: dict, budget: int) -> tuple:
+def polish(problem: DesignProblem, start: Verification, limits: dict, budget: int, log=None) -> tuple:
     """Bounded Nelder-Mead on the verified objective from ``start`` (at most ``budget`` verifications).
 
     The objective is the verified max F_total plus the baseline's penalty
     F_start (10 v + 100 incomplete), v the largest relative displacement excess.
+
+    ``log`` (optional) is called with one line per verified design.
 
     Returns
     -------
@@ -34,6 +36,10 @@ def polish(problem: DesignProblem, start: Verification, limits: dict, budget: in
     def obj(u):
         ver = problem.verify(problem.from_u(u), limits)
         found.append(ver)
+        if log:
+            log(f"    search {len(found)}: " + ", ".join(f"{k} = {v:.6g}" for k, v in ver.design.items())
+                + f": max F_total {ver.max_total_force_N:.6g} N" + ("" if ver.case is None else f" ({ver.case})")
+                + ("" if ver.feasible else " INFEASIBLE"))
         return _penalised(ver, limits, F0)
 
     u0 = problem.to_u(start.design)

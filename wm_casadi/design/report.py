@@ -31,6 +31,7 @@ def plot_design(path, curves, limits, dofs, title=""):
     axes[-1].set_xlabel("speed, rpm")
     axes[-1].set_ylabel("F_total, N")
     axes[-1].legend(fontsize=7)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     fig.suptitle(title, fontsize=9)
     p = save_figure(fig, path)
     plt.close(fig)

@@ -172,3 +172,24 @@ def test_search_formulation_on_the_worst_case():
     assert r.verified.max_total_force_N < r.start.max_total_force_N
     d = r.to_dict()
     assert d["formulation"] == "search" and d["ipopt"]["solves"] == 0
+
+
+def test_six_parameter_box_contains_the_three_parameter_problem():
+    """opt_2d_both_gravity (k, c, kd, muN, theta_k, theta_c; damper = "both") contains the friction
+    problem of opt_2d_friction_gravity (c = 0, 45 deg angles) at the same H and N: its start is that
+    problem's optimum, which verifies to the same number in both models, so the six-parameter
+    optimum (the best verified design, start included) cannot be worse."""
+    six = DesignProblem(load_design_config(ROOT / "configs" / "opt_2d_both_gravity.toml"))
+    three = DesignProblem(load_design_config(ROOT / "configs" / "opt_2d_friction_gravity.toml"))
+    s = six.settings
+    assert set(s.free) == {"k", "c", "kd", "muN", "theta_k", "theta_c"}
+    assert s.free["c"][0] == 0.0 and all(s.free[a][0] < 45.0 < s.free[a][1] for a in ("theta_k", "theta_c"))
+    for n, (lo, hi) in three.settings.free.items():
+        assert s.free[n][0] <= lo and hi <= s.free[n][1]
+    assert six.hb.settings == three.hb.settings
+    start = s.start
+    assert start["c"] == 0.0 and start["theta_k"] == start["theta_c"] == 45.0
+    a = six.verify(start)
+    b = three.verify({n: start[n] for n in three.free})
+    assert a.complete and b.complete
+    assert a.max_total_force_N == pytest.approx(b.max_total_force_N, rel=1e-9)

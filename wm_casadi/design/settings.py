@@ -25,7 +25,9 @@ class DesignSettings:
         ``"reduced"`` (default): IPOPT over the design variables only, every peak of the
         verified branch tracked by Newton with implicit-function gradients
         (:mod:`wm_casadi.design.reduced`); ``"simultaneous"``: all HB coefficients on a
-        speed grid in one NLP (:mod:`wm_casadi.design.simultaneous`).
+        speed grid in one NLP (:mod:`wm_casadi.design.simultaneous`); ``"search"``: no NLP,
+        the bounded Nelder-Mead on the verified objective alone (``polish`` verified designs;
+        no multipliers), for models whose peaks the reduced NLP cannot yet track.
     converged_check : bool
         After the optimum, verify it again with H raised by 2 and N doubled until max
         F_total moves by less than ``converged_tol``; both numbers go into design.json.

@@ -110,10 +110,12 @@ class _Constraints:
                  p0=None, fr_ref=None):
         self.pb, self.tr, self.peaks, self.limits, self.F_ref = problem, tracker, peaks, limits, F_ref
         self.log = log
-        self.fr_ref = fr_ref
+        # load case (None: no cases) -> verified reference branch, and parameter vector of the
+        # tracking's start design
+        self.fr_ref = fr_ref if isinstance(fr_ref, dict) or fr_ref is None else {None: fr_ref}
         self.reseeds = 0
-        self.p0 = np.asarray(p0, float)
-        self._p_ok = [self.p0.copy() for _ in peaks]
+        self.p0 = {c: np.asarray(v, float) for c, v in (p0.items() if isinstance(p0, dict) else [(None, p0)])}
+        self._p_ok = [self.p0[_case(pk)].copy() for pk in peaks]
         self._u = None
         self._val = None
         self._jac = None
@@ -130,24 +132,27 @@ class _Constraints:
         same = self._u is not None and np.array_equal(u, self._u)
         if same and (self._jac is not None or not need_jac):
             return self._val, self._jac
-        p = self.pb.p_of(self.pb.from_u(u))
+        design = self.pb.from_u(u)
+        ps = {c: self.pb.p_of(design, c) for c in self.p0}
         if same:
             # the peaks are already located at u: only the gradients are missing (re-tracking
             # would cost as much again and could land on a neighbouring maximum of a zigzag)
-            self._jac = self._jacobian(p, len(u))
+            self._jac = self._jacobian(ps, len(u))
             return self._val, self._jac
         self.calls += 1
         vals = np.zeros(len(self.peaks))
         for k, pk in enumerate(self.peaks):
+            p = ps[_case(pk)]
             # from the last design where it was located, by a walk in the design (follow updates
             # the peak only when it succeeds)
             ok = self.tr.follow(pk, self._p_ok[k], p)
             if not ok and self.fr_ref is not None:
                 # the branch around it traced again at this design
-                new = reseed(self.pb, self.tr, pk, self.fr_ref, p)
+                new = reseed(self.pb, self.tr, pk, self.fr_ref[_case(pk)], p)
                 self.reseeds += 1
                 ok = new is not None
                 if ok:
+                    new.case = _case(pk)
                     pk = new
                     if self.log:
                         self.log(f"    {pk.column} peak re-found by a continuation over its speed window: "
@@ -162,20 +167,23 @@ class _Constraints:
             vals[k] = pk.value * a + b
         self._u, self._val, self._jac = u.copy(), vals, None
         if need_jac:
-            self._jac = self._jacobian(p, len(u))
+            self._jac = self._jacobian(ps, len(u))
         if self.log:
             self.log(f"    eval {self.calls}: {self.pb.from_u(u)} -> {np.round(vals, 6).tolist()}"
                      f"{' +jac' if need_jac else ''} ({self.tr.evaluations} HB evaluations so far)")
         return vals, self._jac
 
-    def _jacobian(self, p, n):
-        """d (scaled peak values) / d u at the peaks located last (None if one was not located)."""
+    def _jacobian(self, ps, n):
+        """d (scaled peak values) / d u at the peaks located last (None if one was not located).
+
+        ``ps``: load case (None without cases) -> parameter vector at u.
+        """
         if not np.all(np.isfinite(self._val)):
             return None
         span = self.pb.hi - self.pb.lo
         jac = np.zeros((len(self.peaks), n))
         for k, pk in enumerate(self.peaks):
-            g = self.tr.gradient(pk, p)
+            g = self.tr.gradient(pk, ps[_case(pk)])
             a, _ = self._scale(pk)
             jac[k] = a * g[self.pb.idx] * span
         if not np.all(np.isfinite(jac)):
@@ -184,6 +192,11 @@ class _Constraints:
             raise FloatingPointError("non-finite implicit-function gradient of the tracked peak(s) "
                                      + ", ".join(bad) + f" at {self.pb.p_of(self.pb.from_u(self._u))}")
         return jac
+
+
+def _case(pk):
+    """Index of the load case a tracked peak belongs to (None: the problem has no cases)."""
+    return getattr(pk, "case", None)
 
 
 class _ValueCallback(ca.Callback):
@@ -280,13 +293,21 @@ class ReducedResult:
 
 
 def _track(problem, ver, limits, force_rel: float, limit_rel: dict) -> list:
-    fr, tab = ver.response, ver.table
-    top = float(np.max(tab["F_total"]))
-    pk = peaks_from_branch(fr, tab, "F_total", (1 - force_rel) * top, problem.settings.omega_max, max_count=6)
-    for d, lim in limits.items():
-        pk += peaks_from_branch(fr, tab, f"max_{d}", limit_rel[d] * lim, problem.settings.omega_max,
-                                max_count=6)
-    return pk
+    """The peaks to track: of every load case's verified branch (``pk.case`` its index), or of ``ver``'s."""
+    per_case = list(enumerate(ver.cases)) if ver.cases else [(None, ver)]
+    # one threshold for all cases: a light case's peaks far below the worst case's cannot become the max
+    top = max(float(np.max(v.table["F_total"])) for _, v in per_case)
+    out = []
+    for c, v in per_case:
+        fr, tab = v.response, v.table
+        pk = peaks_from_branch(fr, tab, "F_total", (1 - force_rel) * top, problem.settings.omega_max, max_count=6)
+        for d, lim in limits.items():
+            pk += peaks_from_branch(fr, tab, f"max_{d}", limit_rel[d] * lim, problem.settings.omega_max,
+                                    max_count=6)
+        for q in pk:
+            q.case = c
+        out += pk
+    return out
 
 
 def solve_reduced(problem, start: dict, limits: dict | None = None, settings: ReducedSettings | None = None,
@@ -342,10 +363,14 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             ver, design = best, dict(best.design)
             radius *= 0.5
         peaks = _track(problem, ver, limits, force_rel, limit_rel)
-        cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace, p0=problem.p_of(design),
-                            fr_ref=ver.response)
+        cases = {_case(pk) for pk in peaks}
+        cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace,
+                            p0={c: problem.p_of(design, c) for c in cases},
+                            fr_ref={c: (ver.response if c is None else ver.cases[c].response) for c in cases})
+        names = [c["name"] for c in problem.cases]
         log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
-            f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
+            ("" if _case(pk) is None else f"[{names[_case(pk)]}] ")
+            + f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
         m = len(peaks)
         cb = _ValueCallback(cons, n, m)
         w = ca.MX.sym("w", n + 1)
@@ -382,7 +407,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         for k, pk in enumerate(cons.peaks):
             a, _ = cons._scale(pk)
             unit = "N" if pk.column == "F_total" else "m"
-            tracked.append({"column": pk.column, "omega": pk.omega, "rpm": pk.omega * 30 / np.pi,
+            tracked.append({**({} if _case(pk) is None else {"case": names[_case(pk)]}),
+                            "column": pk.column, "omega": pk.omega, "rpm": pk.omega * 30 / np.pi,
                             "value": pk.value, "range_end": pk.end, "active": bool(gval[k] > -1e-4),
                             # d(max F_total)/d(limit): IPOPT's multiplier in N per unit of the limit
                             # epigraph rows: the peak's weight in the max (the weights sum to 1);
@@ -393,8 +419,9 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                        "time_s": time.perf_counter() - t_solve, "grid_points": 0, "section_points": 0,
                        "eps": None, "t": obj, "evaluations": tracker.evaluations - ev_solve,
                        "verified_N": ver.max_total_force_N, "feasible": bool(ver.feasible), "design": dict(design),
-                       "tracked": tracked, "active": [f"{t['column']} at {t['rpm']:.1f} rpm" for t in tracked
-                                                       if t["active"]],
+                       "tracked": tracked,
+                       "active": [(f"[{t['case']}] " if "case" in t else "") + f"{t['column']} at {t['rpm']:.1f} rpm"
+                                  for t in tracked if t["active"]],
                        # d(optimal max F_total)/d(bound) of each free parameter, N per parameter unit
                        "bound_sensitivity": {nm: float(-v * F_ref / sp) for nm, v, sp in
                                              zip(problem.free, np.asarray(sol["lam_x"]).ravel()[:n],

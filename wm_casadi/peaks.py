@@ -313,6 +313,9 @@ class PeakTracker:
                 else:
                     a, ya, ga = b, yb, gb
                     step *= 2
+            if bracket is None and abs(best[1]) < 0.9 * h:
+                # the climb stopped inside the interval (Newton failed on the way): not a maximum
+                return False
             if bracket is not None:
                 a, ga, ya, b, gb, yb = bracket
                 side = 0

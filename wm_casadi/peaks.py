@@ -183,6 +183,8 @@ class TrackedPeak:
         Last value and its speed (rad/s).
     y : np.ndarray
         Last solution (branch coordinates).
+    case : int or None
+        Index of the load case whose branch it is on (None: the problem has no cases).
     """
 
     column: str
@@ -193,6 +195,7 @@ class TrackedPeak:
     value: float = float("nan")
     omega: float = float("nan")
     y: np.ndarray | None = None
+    case: int | None = None
 
 
 class PeakTracker:

@@ -89,33 +89,32 @@ def reseed(problem, tracker: PeakTracker, pk: TrackedPeak, fr_ref, p, width: flo
     tracker.evaluations += fr.n_evaluations
     if len(fr) < 3:
         return None
-    tab = response_table(fr, problem.fine)
     if pk.end:
         if abs(fr.omega[-1] - cs.omega_max) > 1e-9 * cs.omega_max:
             return None
         y = np.append(fr.x[-1], fr.omega[-1] / OMEGA_SCALE)
         new = TrackedPeak(pk.column, y, None, 0.0, end=True)
     else:
-        found = peaks_from_branch(fr, tab, pk.column, 0.0, max_count=12)
+        found = peaks_from_branch(fr, response_table(fr, problem.fine), pk.column, 0.0, max_count=12)
         if not found:
             return None
         new = max(found, key=lambda q: q.value)
+    new.case = pk.case
     return new if tracker.locate(new, p) else None
 
 
 class _Constraints:
     """Values and Jacobian of the tracked peaks as functions of u, cached per u."""
 
-    def __init__(self, problem, tracker: PeakTracker, peaks: list, limits: dict, F_ref: float, log=None,
-                 p0=None, fr_ref=None):
+    def __init__(self, problem, tracker: PeakTracker, peaks: list, limits: dict, F_ref: float, log,
+                 p0: dict, fr_ref: dict):
         self.pb, self.tr, self.peaks, self.limits, self.F_ref = problem, tracker, peaks, limits, F_ref
         self.log = log
-        # load case (None: no cases) -> verified reference branch, and parameter vector of the
-        # tracking's start design
-        self.fr_ref = fr_ref if isinstance(fr_ref, dict) or fr_ref is None else {None: fr_ref}
-        self.reseeds = 0
-        self.p0 = {c: np.asarray(v, float) for c, v in (p0.items() if isinstance(p0, dict) else [(None, p0)])}
-        self._p_ok = [self.p0[_case(pk)].copy() for pk in peaks]
+        # load case (None: no cases) -> parameter vector of the tracking's start design, and its
+        # verified branch
+        self.p0 = {c: np.asarray(v, float) for c, v in p0.items()}
+        self.fr_ref = fr_ref
+        self._p_ok = [self.p0[pk.case].copy() for pk in peaks]
         self._u = None
         self._val = None
         self._jac = None
@@ -142,17 +141,15 @@ class _Constraints:
         self.calls += 1
         vals = np.zeros(len(self.peaks))
         for k, pk in enumerate(self.peaks):
-            p = ps[_case(pk)]
+            p = ps[pk.case]
             # from the last design where it was located, by a walk in the design (follow updates
             # the peak only when it succeeds)
             ok = self.tr.follow(pk, self._p_ok[k], p)
-            if not ok and self.fr_ref is not None:
+            if not ok:
                 # the branch around it traced again at this design
-                new = reseed(self.pb, self.tr, pk, self.fr_ref[_case(pk)], p)
-                self.reseeds += 1
+                new = reseed(self.pb, self.tr, pk, self.fr_ref[pk.case], p)
                 ok = new is not None
                 if ok:
-                    new.case = _case(pk)
                     pk = new
                     if self.log:
                         self.log(f"    {pk.column} peak re-found by a continuation over its speed window: "
@@ -183,7 +180,7 @@ class _Constraints:
         span = self.pb.hi - self.pb.lo
         jac = np.zeros((len(self.peaks), n))
         for k, pk in enumerate(self.peaks):
-            g = self.tr.gradient(pk, ps[_case(pk)])
+            g = self.tr.gradient(pk, ps[pk.case])
             a, _ = self._scale(pk)
             jac[k] = a * g[self.pb.idx] * span
         if not np.all(np.isfinite(jac)):
@@ -192,11 +189,6 @@ class _Constraints:
             raise FloatingPointError("non-finite implicit-function gradient of the tracked peak(s) "
                                      + ", ".join(bad) + f" at {self.pb.p_of(self.pb.from_u(self._u))}")
         return jac
-
-
-def _case(pk):
-    """Index of the load case a tracked peak belongs to (None: the problem has no cases)."""
-    return getattr(pk, "case", None)
 
 
 class _ValueCallback(ca.Callback):
@@ -363,13 +355,13 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             ver, design = best, dict(best.design)
             radius *= 0.5
         peaks = _track(problem, ver, limits, force_rel, limit_rel)
-        cases = {_case(pk) for pk in peaks}
+        cases = {pk.case for pk in peaks}
         cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace,
                             p0={c: problem.p_of(design, c) for c in cases},
                             fr_ref={c: (ver.response if c is None else ver.cases[c].response) for c in cases})
         names = [c["name"] for c in problem.cases]
         log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
-            ("" if _case(pk) is None else f"[{names[_case(pk)]}] ")
+            ("" if pk.case is None else f"[{names[pk.case]}] ")
             + f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
         m = len(peaks)
         cb = _ValueCallback(cons, n, m)
@@ -407,7 +399,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         for k, pk in enumerate(cons.peaks):
             a, _ = cons._scale(pk)
             unit = "N" if pk.column == "F_total" else "m"
-            tracked.append({**({} if _case(pk) is None else {"case": names[_case(pk)]}),
+            tracked.append({**({} if pk.case is None else {"case": names[pk.case]}),
                             "column": pk.column, "omega": pk.omega, "rpm": pk.omega * 30 / np.pi,
                             "value": pk.value, "range_end": pk.end, "active": bool(gval[k] > -1e-4),
                             # d(max F_total)/d(limit): IPOPT's multiplier in N per unit of the limit

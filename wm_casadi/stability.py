@@ -759,15 +759,6 @@ class JenkinsMonodromy:
         hb.__dict__["_monodromy_fn"] = cache
         return cache
 
-    def _map(self, name, n):
-        key = (name, n)
-        maps = self._fn["maps"]
-        if key not in maps:
-            maps[key] = self._fn[name].map(n)
-            if len(maps) > 64:
-                maps.pop(next(iter(maps)))
-        return maps[key]
-
     # the inputs that are the same at every column (not mapped): p
     _REDUCED = {"elem2": (3,), "state": (5,), "march": ()}
     _CHUNK = 1024

@@ -593,3 +593,34 @@ class Buffered:
             a[:] = np.ravel(v)
         self.trigger()
         return self.views
+
+
+class MappedBuffered(Buffered):
+    """A CasADi Function mapped over ``L`` columns, evaluated into preallocated numpy arrays.
+
+    ``reduce``: inputs that are the same at every column (passed once). Mapped inputs are
+    given as ``(rows, l)`` arrays with ``l <= L`` columns (the rest is padded with the last
+    one); the outputs are ``(rows, cols * L)`` views, reused by the next call.
+    """
+
+    def __init__(self, f: ca.Function, L: int, reduce=()):
+        fm = f.map(f"{f.name()}_{L}", "serial", L, list(reduce), [])
+        for i in range(fm.n_out()):
+            assert fm.nnz_out(i) == fm.numel_out(i), "outputs must be dense"
+        super().__init__(fm, [fm.nnz_in(i) for i in range(fm.n_in())], [fm.size_out(i) for i in range(fm.n_out())])
+        self.L = L
+        self.reduce = set(reduce)
+        self.views_in = [a.reshape((f.size1_in(i), -1), order="F") if i not in self.reduce else a
+                         for i, a in enumerate(self.args)]
+
+    def __call__(self, *args):
+        for i, (a, v) in enumerate(zip(self.views_in, args)):
+            if i in self.reduce:
+                a[:] = np.ravel(v)
+            else:
+                v = np.asarray(v, float)
+                l = v.shape[1]
+                a[:, :l] = v
+                a[:, l:] = v[:, -1:]
+        self.trigger()
+        return self.views

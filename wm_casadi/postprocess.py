@@ -93,7 +93,7 @@ def _sample_points(hb, fine_points: int, xs, omegas, p):
     ``hb.sampler`` mapped over chunks of ``_CHUNK`` points (or one) and evaluated into reused
     numpy buffers: no map is built per branch length and no CasADi matrix is converted.
     """
-    from .hb import Buffered
+    from .hb import MappedBuffered
 
     m = hb.model
     xs = np.atleast_2d(np.asarray(xs, float))
@@ -105,23 +105,15 @@ def _sample_points(hb, fine_points: int, xs, omegas, p):
     if key not in cache:
         f = hb.sampler(M)
         sel = [f.name_out().index(k) for k in ("q", "F", "F_eff")]
-        g = ca_function_outputs(f, sel)
-        if size > 1:
-            g = g.map(f"{g.name()}_{size}", "serial", size, [2], [])     # p: the same for every point
-        cache[key] = Buffered(g, [hb.n_x * size, size, hb.n_p],
-                              [(m.n_dof, M * size), (m.n_force, M * size), (m.n_force, M * size)])
+        cache[key] = MappedBuffered(ca_function_outputs(f, sel), size, [2])  # p: the same for every point
     buf = cache[key]
     q = np.empty((m.n_dof, n, M))
     F = np.empty((m.n_force, n, M))
     Fe = np.empty((m.n_force, n, M))
     for c0 in range(0, n, size):
         c1 = min(n, c0 + size)
-        xc = np.empty((size, hb.n_x))
-        oc = np.empty(size)
-        xc[:c1 - c0], oc[:c1 - c0] = xs[c0:c1], om[c0:c1]
-        xc[c1 - c0:], oc[c1 - c0:] = xs[c1 - 1], om[c1 - 1]          # padding
-        vq, vF, vFe = buf(xc, oc, p)
         k = c1 - c0
+        vq, vF, vFe = buf(xs[c0:c1].T, om[None, c0:c1], p)
         q[:, c0:c1] = vq.reshape(m.n_dof, size, M)[:, :k]
         F[:, c0:c1] = vF.reshape(m.n_force, size, M)[:, :k]
         Fe[:, c0:c1] = vFe.reshape(m.n_force, size, M)[:, :k]

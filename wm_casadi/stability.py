@@ -99,7 +99,7 @@ import scipy.optimize
 
 from .continuation import RPM, FrequencyResponse, newton
 from .errors import ConfigError
-from .hb import Buffered, HarmonicBalance, basis
+from .hb import Buffered, HarmonicBalance, MappedBuffered, basis
 from .jenkins import jenkins_march_function
 
 __all__ = ["StabilitySettings", "HillResult", "Bifurcation", "BranchStability", "HillStability",
@@ -614,44 +614,6 @@ class FloquetResult:
     message: str = ""
 
 
-class _MapBuffer:
-    """A CasADi Function mapped over ``L`` phases, evaluated into preallocated numpy arrays.
-
-    ``reduce``: inputs that are the same at every phase (passed once). Mapped inputs are
-    given as ``(rows, l)`` arrays with ``l <= L`` phases (the rest is padded with the last
-    one); the outputs are ``(rows, cols * L)`` views, reused by the next call.
-    """
-
-    def __init__(self, f: ca.Function, L: int, reduce=()):
-        fm = f.map(f"{f.name()}_{L}", "serial", L, list(reduce), [])
-        self.L = L
-        self.buf, self.trigger = fm.buffer()
-        self.args = [np.zeros(fm.nnz_in(i)) for i in range(fm.n_in())]
-        self.views_in = [a.reshape((f.size1_in(i), -1), order="F") if i not in reduce else a
-                         for i, a in enumerate(self.args)]
-        self.outs = [np.zeros(fm.nnz_out(i)) for i in range(fm.n_out())]
-        for i in range(fm.n_out()):
-            assert fm.nnz_out(i) == fm.numel_out(i), "outputs must be dense"
-        self.views = [o.reshape(fm.size_out(i), order="F") for i, o in enumerate(self.outs)]
-        for i, a in enumerate(self.args):
-            self.buf.set_arg(i, memoryview(a))
-        for i, o in enumerate(self.outs):
-            self.buf.set_res(i, memoryview(o))
-        self.reduce = set(reduce)
-
-    def __call__(self, *args):
-        for i, (a, v) in enumerate(zip(self.views_in, args)):
-            if i in self.reduce:
-                a[:] = np.ravel(v)
-            else:
-                v = np.asarray(v, float)
-                l = v.shape[1]
-                a[:, :l] = v
-                a[:, l:] = v[:, -1:]
-        self.trigger()
-        return self.views
-
-
 def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
     """exp of a stack of small matrices (..., m, m) by scaling and squaring of a Taylor series.
 
@@ -771,7 +733,7 @@ class JenkinsMonodromy:
         key = ("buffer", name, Lb)
         maps = self._fn["maps"]
         if key not in maps:
-            maps[key] = _MapBuffer(self._fn[name], Lb, self._REDUCED[name])
+            maps[key] = MappedBuffered(self._fn[name], Lb, self._REDUCED[name])
         return maps[key]
 
     def _call(self, name, *args):

@@ -124,3 +124,33 @@ def test_sampled_transitions_break_the_envelope_gradient():
         errs[jenkins] = abs(g[prob.free.index("muN")] - fd) / abs(fd)
     assert errs["located"] < 1e-5
     assert errs["sampled"] > 1e-3
+
+
+def test_a_located_peak_of_a_folded_friction_response_is_found_again_from_itself():
+    """On the folded stick/slip zigzag of the 2D gravity start design (14.8-15.3 rad/s) the
+    section cut at the branch point lies far back along the curved branch: from the located
+    maximum Newton fails a step further along it. The search re-cuts the section there and
+    finds the same maximum (before, the second search failed, and IPOPT's first trial point
+    lost the peak)."""
+    prob = DesignProblem(load_design_config(CFG / "opt_2d_friction_gravity.toml",
+                                            ["hb.points=128", "hb.jenkins='located'"]))
+    design = dict(prob.settings.start)
+    ver = prob.verify(design)
+    found = peaks_from_branch(ver.response, ver.table, "F_total", 0.55 * ver.max_total_force_N,
+                              prob.settings.omega_max, max_count=6)
+    pk = min((q for q in found if not q.end), key=lambda q: abs(q.omega - 15.18))
+    assert abs(pk.omega - 15.18) < 0.05
+    tr = PeakTracker(prob.hb, prob.fine)
+    p = prob.p_of(design)
+    assert tr.locate(pk, p)
+    first = pk.value
+    again = copy.deepcopy(pk)
+    assert tr.locate(again, p)
+    walked = copy.deepcopy(pk)
+    # a walk to the same design, with the continuity check on: the same maximum again
+    assert tr.follow(walked, p, p, jump_rel=0.02)
+    assert again.value >= first - 1e-9 * first
+    assert walked.value == pytest.approx(again.value, rel=1e-8)
+    assert again.omega == pytest.approx(walked.omega, rel=1e-8)
+    # not a neighbouring maximum of the zigzag: a local maximum along the branch, i.e. slope ~ 0
+    assert abs(again.omega - pk.omega) < 0.1

@@ -283,6 +283,7 @@ class PeakTracker:
             return True
         y_guess = pk.y if pk.y is not None else pk.y0
         tol = self.xtol * max(1.0, float(np.linalg.norm(pk.y0)))
+        recut = False
         for _ in range(recentre):
             h = pk.half_width
             s0 = float(np.clip(pk.t0 @ (y_guess - pk.y0), -h, h))
@@ -317,8 +318,17 @@ class PeakTracker:
                     a, ya, ga = b, yb, gb
                     step *= 2
             if bracket is None and abs(best[1]) < 0.9 * h:
-                # the climb stopped inside the interval (Newton failed on the way): not a maximum
-                return False
+                # the climb stopped inside the interval (Newton failed on the way): the section,
+                # cut far back along a curved branch, may miss it near this point; cut it here
+                # once and climb again, else this is not a maximum
+                if recut:
+                    return False
+                recut = True
+                y = best[2]
+                pk.t0 = self.tangent(y, p, pk.t0)
+                pk.y0 = y.copy()
+                y_guess = y
+                continue
             if bracket is not None:
                 a, ga, ya, b, gb, yb = bracket
                 side = 0
@@ -359,7 +369,8 @@ class PeakTracker:
         pk.y, pk.value, pk.omega = y, v, y[-1] * OMEGA_SCALE
         return True
 
-    def follow(self, pk: TrackedPeak, p_from, p_to, min_fraction: float = 1.0 / 64) -> bool:
+    def follow(self, pk: TrackedPeak, p_from, p_to, min_fraction: float = 1.0 / 64,
+               jump_rel: float | None = None) -> bool:
         """Locate ``pk`` at ``p_to`` from its solution at ``p_from`` by a walk in the design.
 
         A homotopy in the parameters with step control: a long step (an IPOPT trial point)
@@ -367,22 +378,37 @@ class PeakTracker:
         a failed step is cut to a quarter and a successful one doubled, each solve starting
         from the last peak found, its section re-cut there. ``pk`` is updated only when
         ``p_to`` is reached; the walk gives up below ``min_fraction`` of the whole step.
+
+        With ``jump_rel`` a step is also failed when the located value departs from its
+        first-order prediction (value + gradient . dp) by more than ``jump_rel`` of the
+        value plus half the predicted change: on a folded stick/slip response the search
+        on the re-cut section can land on a neighbouring tongue of the branch, a different
+        maximum whose value jumps, and a value that jumps is no longer a smooth function
+        of the design for the NLP.
         """
         p_from, p_to = np.asarray(p_from, float), np.asarray(p_to, float)
         cur = copy.copy(pk)
+        p_cur = p_from
+        g = self.gradient(cur, p_from) if jump_rel is not None and cur.y is not None else None
         t, h = 0.0, 1.0
         while t < 1.0:
             h = min(h, 1.0 - t)
             trial = copy.copy(cur)
             pt = p_to if t + h >= 1.0 else p_from + (t + h) * (p_to - p_from)
-            if self.locate(trial, pt):
+            ok = self.locate(trial, pt)
+            if ok and g is not None:
+                change = float(g @ (pt - p_cur))
+                ok = abs(trial.value - (cur.value + change)) <= jump_rel * abs(cur.value) + 0.5 * abs(change)
+            if ok:
                 t += h
                 h *= 2.0
-                if t < 1.0 and not trial.end:
-                    # the next step starts from this peak: cut the branch there
+                if not trial.end:
+                    # the next step (or the next call) starts from this peak: cut the branch there
                     trial.t0 = self.tangent(trial.y, pt, trial.t0)
                     trial.y0 = trial.y.copy()
-                cur = trial
+                cur, p_cur = trial, pt
+                if g is not None and t < 1.0:
+                    g = self.gradient(cur, pt)
             else:
                 h *= 0.25
                 if h < min_fraction:

@@ -56,11 +56,29 @@ class ReducedSettings:
         IPOPT tolerance (objective in units of F_ref).
     verify_tol : float
         Accepted relative gap between the verified maximum and the NLP's objective.
+    jump_rel : float or None
+        A tracked peak whose located value departs from its first-order prediction by more
+        than this fraction of its value (plus half the predicted change) is taken as lost,
+        not followed (-): on folded stick/slip responses the search can land on another
+        tongue of the branch, and a value that jumps between IPOPT's trial points breaks its
+        line search. A lost peak stands in by its first-order model from where it was last
+        located for the rest of the solve (as in a trust-region SLP step); a higher peak nearby
+        is found by the verification after the solve. None: no check.
     trust_radius : float
         Each IPOPT solve keeps the design within this fraction of the box around its start
-        (a trust region, doubled after a solve that ends on it, halved after one whose
-        verification disagrees): L-BFGS's first steps can cross the whole box, where every
+        (a trust region, doubled after a confirmed solve that ends on it until a verification
+        has disagreed, halved after each one whose verification disagrees): L-BFGS's first
+        steps can cross the whole box, where every
         peak would have to be followed from far away.
+    min_radius : float
+        When the trust region has shrunk below this fraction of the box with the best design
+        confirmed by its verification, the optimum is taken to sit where the verified max
+        jumps (a response that changes shape there), and the run ends with that design.
+    backtrack : int
+        After a solve whose design verifies worse than the best one, up to this many halvings
+        of its step are verified (a line search on the verified objective), and the first
+        that is better is kept: the step's direction is usually right up to the place where
+        the max jumps.
     """
 
     track_rel: float = 0.15
@@ -69,7 +87,10 @@ class ReducedSettings:
     max_iter: int = 60
     tol: float = 1e-7
     verify_tol: float = 1e-3
+    jump_rel: float | None = 0.02
     trust_radius: float = 0.2
+    min_radius: float = 1.0 / 512
+    backtrack: int = 3
 
 
 def reseed(problem, tracker: PeakTracker, pk: TrackedPeak, fr_ref, p, width: float = 0.06):
@@ -107,7 +128,11 @@ class _Constraints:
     """Values and Jacobian of the tracked peaks as functions of u, cached per u."""
 
     def __init__(self, problem, tracker: PeakTracker, peaks: list, limits: dict, F_ref: float, log,
-                 p0: dict, fr_ref: dict):
+                 p0: dict, fr_ref: dict, jump_rel: float | None = None):
+        self.jump_rel = jump_rel
+        self._extrapolated = {}
+        self._gone = {}  # peak index -> d value / d p where it was lost (this solve)
+        self._alias = {}  # peak index -> the index of the peak it merged with
         self.pb, self.tr, self.peaks, self.limits, self.F_ref = problem, tracker, peaks, limits, F_ref
         self.log = log
         # load case (None: no cases) -> parameter vector of the tracking's start design, and its
@@ -140,28 +165,69 @@ class _Constraints:
             return self._val, self._jac
         self.calls += 1
         vals = np.zeros(len(self.peaks))
+        lost = {}
         for k, pk in enumerate(self.peaks):
             p = ps[pk.case]
+            if k in self._gone:
+                # lost earlier in this solve: not sought again at every trial point (a
+                # continuation over its window each time), extrapolated while far from active
+                lost[k] = self._gone[k]
+                continue
+            if k in self._alias:
+                continue
             # from the last design where it was located, by a walk in the design (follow updates
             # the peak only when it succeeds)
-            ok = self.tr.follow(pk, self._p_ok[k], p)
+            ok = self.tr.follow(pk, self._p_ok[k], p, jump_rel=self.jump_rel)
             if not ok:
                 # the branch around it traced again at this design
                 new = reseed(self.pb, self.tr, pk, self.fr_ref[pk.case], p)
                 ok = new is not None
+                g_ok = None
+                if ok and self.jump_rel is not None:
+                    g_ok = self.tr.gradient(pk, self._p_ok[k])
+                    change = float(g_ok @ (p - self._p_ok[k]))
+                    # only a maximum whose value continues this one's: a higher one elsewhere in the
+                    # window, or at the same speed after the response has changed shape (a stick/slip
+                    # tongue that has snapped out), is a jump of the max, not a smooth function
+                    ok = abs(new.value - (pk.value + change)) <= self.jump_rel * abs(pk.value) + 0.5 * abs(change)
+                    if not ok and self.log:
+                        self.log(f"    {pk.column} peak near {pk.omega:.5g} rad/s lost: the continuation over its "
+                                 f"speed window finds {new.value:.6g} at {new.omega:.5g} rad/s, predicted "
+                                 f"{pk.value + change:.6g}")
                 if ok:
                     pk = new
                     if self.log:
                         self.log(f"    {pk.column} peak re-found by a continuation over its speed window: "
                                  f"{pk.value:.6g} at {pk.omega:.5g} rad/s")
-            if not ok:
-                self.failures += 1
-                vals[k] = np.nan
-                continue
+                else:
+                    lost[k] = self._gone[k] = g_ok if g_ok is not None else self.tr.gradient(pk, self._p_ok[k])
+                    continue
             self._p_ok[k] = p.copy()
             self.peaks[k] = pk
             a, b = self._scale(pk)
             vals[k] = pk.value * a + b
+            for j, q in enumerate(self.peaks[:k]):
+                # two peaks that the search has brought onto the same maximum stay one: following
+                # both costs twice and adds a duplicate constraint
+                if (j not in self._alias and j not in lost and q.column == pk.column and q.case == pk.case
+                        and q.end == pk.end and abs(q.omega - pk.omega) <= 1e-7 * abs(pk.omega)
+                        and abs(q.value - pk.value) <= 1e-9 * abs(pk.value)):
+                    self._alias[k] = j
+                    break
+        # a peak that cannot be followed (a small maximum of a stick/slip zigzag that merges
+        # with its neighbours) is replaced by its first-order model from where it was last
+        # located, as in a trust-region SLP step: IPOPT is neither held by it nor blind to it,
+        # and the verification after the solve judges the design on the exact branch
+        self._extrapolated = {}
+        for k, g in lost.items():
+            pk = self.peaks[k]
+            a, b = self._scale(pk)
+            vals[k] = (pk.value + float(g @ (ps[pk.case] - self._p_ok[k]))) * a + b
+            self._extrapolated[k] = g
+            if not np.isfinite(vals[k]):
+                self.failures += 1
+        for k, j in self._alias.items():
+            vals[k] = vals[j]
         self._u, self._val, self._jac = u.copy(), vals, None
         if need_jac:
             self._jac = self._jacobian(ps, len(u))
@@ -180,9 +246,13 @@ class _Constraints:
         span = self.pb.hi - self.pb.lo
         jac = np.zeros((len(self.peaks), n))
         for k, pk in enumerate(self.peaks):
-            g = self.tr.gradient(pk, ps[pk.case])
+            if k in self._alias:
+                continue
+            g = self._extrapolated[k] if k in self._extrapolated else self.tr.gradient(pk, ps[pk.case])
             a, _ = self._scale(pk)
             jac[k] = a * g[self.pb.idx] * span
+        for k, j in self._alias.items():
+            jac[k] = jac[j]
         if not np.all(np.isfinite(jac)):
             self.failures += 1
             bad = [self.peaks[k].column for k in range(len(self.peaks)) if not np.all(np.isfinite(jac[k]))]
@@ -344,6 +414,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     success = False
     best = ver if ver.feasible else None
     radius = s.trust_radius
+    shrunk = False
+    best_solve = None  # (NLP objective, IPOPT status, agrees with its verification) of the best design
     # displacement peaks tracked per DOF: above track_limit_rel of the limit, all but the
     # smallest once a solve's design has broken that limit
     limit_rel = {d: s.track_limit_rel for d in limits}
@@ -351,14 +423,14 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     force_rel = s.track_rel
     for outer in range(s.max_outer):
         if best is not None and ver is not best:
-            # a solve that ended on a design whose verification disagrees restarts from the best verified one
+            # a solve that ended on a worse verified design restarts from the best verified one
             ver, design = best, dict(best.design)
-            radius *= 0.5
         peaks = _track(problem, ver, limits, force_rel, limit_rel)
         cases = {pk.case for pk in peaks}
         cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace,
                             p0={c: problem.p_of(design, c) for c in cases},
-                            fr_ref={c: (ver.response if c is None else ver.cases[c].response) for c in cases})
+                            fr_ref={c: (ver.response if c is None else ver.cases[c].response) for c in cases},
+                            jump_rel=s.jump_rel)
         names = [c["name"] for c in problem.cases]
         log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
             ("" if pk.case is None else f"[{names[pk.case]}] ")
@@ -426,14 +498,38 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 limit_rel[d] = min(limit_rel[d], 0.1)
         if ver.complete and gap > s.verify_tol:
             force_rel = min(0.98, 2 * force_rel + 0.2)
+        prev_best = best
         improved = ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N)
         if improved:
             best = ver
+            best_solve = (obj, status, status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+                          and ver.complete and abs(gap) <= s.verify_tol)
         ok_status = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
         uo = wopt[:n]
         on_trust = bool(np.any(((uo - lo_u < 1e-6) & (lo_u > 0)) | ((hi_u - uo < 1e-6) & (hi_u < 1))))
-        if on_trust:
+        agrees = ver.complete and abs(gap) <= s.verify_tol
+        if not agrees:
+            # the NLP's model of the max was wrong over this region (a peak it did not see, or one
+            # that jumped): the next solve looks closer, from the best verified design
+            radius *= 0.5
+            shrunk = True
+        elif on_trust and improved and not shrunk:
+            # a trust region grows only after steps that the verification confirms, and not again
+            # once it has had to shrink: the max then jumps somewhere near (a response that
+            # changes shape), and growing would cross that place again
             radius = min(1.0, 2 * radius)
+        if ver.complete and not improved and prev_best is not None and s.backtrack > 0:
+            # the step as a whole is worse on the verified branch: the part of it that is still
+            # better (short of the place where the max jumps) is kept, judged by verifications
+            u_b = problem.to_u(prev_best.design)
+            for j in range(1, s.backtrack + 1):
+                d_a = problem.from_u(u_b + 0.5 ** j * (wopt[:n] - u_b))
+                v_a = problem.verify(d_a, limits)
+                if v_a.complete and v_a.feasible and v_a.max_total_force_N < prev_best.max_total_force_N * (1 - 1e-6):
+                    best, best_solve = v_a, (float("nan"), status, None)
+                    log(f"reduced NLP solve {outer + 1}: {0.5 ** j:g} of its step verifies at "
+                        f"{v_a.max_total_force_N:.4f} N (best so far)")
+                    break
         if status in ("Invalid_Number_Detected", "Restoration_Failed", "Error_In_Step_Computation") and \
                 int(st.get("iter_count", 0)) == 0:
             msg = (f"IPOPT {status} at its first iteration (peak tracking failed at the start design: "
@@ -452,6 +548,27 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         msg = (f"IPOPT {status}; verified {ver.max_total_force_N:.4f} N against the NLP objective {obj:.4f} N"
                + ("" if ver.feasible else "; verified design breaks a limit")
                + ("; the last solve ended on its trust region" if on_trust else ""))
+        if shrunk and radius < s.min_radius and best_solve is not None and best_solve[2] is None:
+            # a design kept from part of a step: its NLP value, from the peaks of its own verification
+            cons_b = _Constraints(problem, tracker, _track(problem, best, limits, force_rel, limit_rel), limits, F_ref,
+                                  trace, p0={c: problem.p_of(best.design, c) for c in cases},
+                                  fr_ref={c: (best.response if c is None else best.cases[c].response) for c in cases},
+                                  jump_rel=s.jump_rel)
+            v_b, _ = cons_b.evaluate(problem.to_u(best.design), False)
+            isF_b = np.array([pk.column == "F_total" for pk in cons_b.peaks])
+            obj_b = float(np.nanmax(v_b[isF_b])) * F_ref if isF_b.any() else float("nan")
+            best_solve = (obj_b, best_solve[1], abs(obj_b - best.max_total_force_N) <= s.verify_tol * obj_b)
+        if shrunk and radius < s.min_radius and best_solve is not None and best_solve[2]:
+            # the best verified design sits where the max jumps (the response changes shape: a
+            # stick/slip tongue snaps in or out): every solve past it disagrees with its
+            # verification, every solve short of it is confirmed; that place is the optimum
+            ver, design = best, dict(best.design)
+            obj, status = best_solve[0], best_solve[1]
+            success = True
+            msg = (f"IPOPT {status}; the verified maximum equals the NLP objective, and the optimum sits where the "
+                   f"verified max jumps (steps past it disagree with their verification; trust region shrunk to "
+                   f"{radius:.1e} of the box)")
+            break
     return ReducedResult(design, obj, ver, success, msg, status, iters,
                          problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves)
 

@@ -68,8 +68,7 @@ class ReducedSettings:
         Each IPOPT solve keeps the design within this fraction of the box around its start
         (a trust region, doubled after a confirmed solve that ends on it until a verification
         has disagreed, halved after each one whose verification disagrees): L-BFGS's first
-        steps can cross the whole box, where every
-        peak would have to be followed from far away.
+        steps can cross the whole box, where every peak would have to be followed from far away.
     min_radius : float
         When the trust region has shrunk below this fraction of the box with the best design
         confirmed by its verification, the optimum is taken to sit where the verified max

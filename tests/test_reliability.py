@@ -24,8 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 DUFFING = ROOT / "configs" / "duffing.toml"
 OPT = ROOT / "configs" / "opt_2d_linear_viscous.toml"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1", "MPLBACKEND": "Agg"}
-# a run that takes several seconds (the H = 25 build) without using much memory
-SLOW = ["--set", "hb.harmonics=25", "--set", "hb.points=0", "--no-plots", "--no-progress"]
+# a run that takes several seconds (~10 s: continuation and Hill stability at H = 35) without
+# using much memory (0.2 GB); the tests below signal or kill it 0.5-4 s in and need it unfinished
+# (H = 25 took 12 s while the Hill matrices were one expanded AD graph, now under 5 s)
+SLOW = ["--set", "hb.harmonics=35", "--set", "hb.points=0", "--no-plots", "--no-progress"]
 
 
 def cli(*args, **kw):

@@ -137,3 +137,52 @@ def test_hill_result_fields_and_growth():
     assert r.growth == pytest.approx(-0.025 * T, rel=1e-9)
     np.testing.assert_allclose(r.multipliers, np.exp(r.exponents * T))
     assert r.n_neutral == 0
+
+
+def _hill_matrices_by_whole_graph_ad(hb, x, omega, p):
+    """Reference: (Delta0, Delta1, Delta2) by AD of the whole HB residual with the extra inputs
+    Y, Z (qd += Y E0, qdd += 2 Omega Y E1 + Z E0) at Y = Z = 0, sampled Jenkins march (the
+    construction the chain-rule assembly replaced; MX, not expanded: a reference only)."""
+    import casadi as ca
+    from wm_casadi.hb import basis
+    from wm_casadi.jenkins import jenkins_march_function
+    m, N = hb.model, hb.N
+    X, Y, Z = (ca.MX.sym(s, hb.n_x) for s in "XYZ")
+    om, ps = ca.MX.sym("om"), ca.MX.sym("p", hb.n_p)
+    E0, E1, E2 = (ca.DM(E) for E in basis(hb.H, hb.tau))
+    Xm, Ym, Zm = (hb.coefficient_matrix(v) for v in (X, Y, Z))
+    Q = ca.mtimes(Xm, E0)
+    Qd = om * ca.mtimes(Xm, E1) + ca.mtimes(Ym, E0)
+    Qdd = om ** 2 * ca.mtimes(Xm, E2) + 2 * om * ca.mtimes(Ym, E1) + ca.mtimes(Zm, E0)
+    if m.n_hyst:
+        S, KD, MU = hb._hyst.map(N)(Q, ps)
+        march = jenkins_march_function(N)
+        FH = ca.vertcat(*[ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0])) for i in range(m.n_hyst)])
+    else:
+        FH = ca.DM.zeros(0, N)
+    Rs, _ = hb._sample.map(N)(Q, Qd, Qdd, ca.DM(hb.tau).T, om, ps, FH)
+    R = ca.vec(ca.mtimes(Rs, ca.DM(hb.projection()))) / ca.DM(hb.r_scale)
+    f = ca.Function("ref", [X, om, ps, Y, Z], [ca.jacobian(R, v) for v in (X, Y, Z)])
+    z = np.zeros(hb.n_x)
+    return [np.asarray(ca.densify(d)) for d in f(x, omega, p, z, z)]
+
+
+@pytest.mark.parametrize("kind, opts, hbs", [
+    ("oscillator", {}, dict(harmonics=5, points=32)),                       # Duffing, AD Jacobian mode
+    ("2d", {"damper": "viscous", "gravity": True}, dict(harmonics=2, points=16)),   # dr/dqd depends on q
+    ("2d", {"damper": "jenkins", "gravity": True}, dict(harmonics=3, points=32)),
+    ("2d", {"damper": "jenkins", "gravity": True}, dict(harmonics=3, points=32, jenkins="located")),
+])
+def test_hill_matrices_equal_whole_graph_ad(kind, opts, hbs):
+    # the chain-rule assembly (per-sample Jacobians, the HB Jacobian as Delta0) gives the
+    # matrices of the AD of the whole graph, at an arbitrary (non-solution) point
+    _, model = build_model(kind, DUFFING if kind == "oscillator" else {}, opts)
+    hb = HarmonicBalance(model, HBSettings(**hbs))
+    x = np.random.default_rng(3).normal(size=hb.n_x) * 0.5
+    p = model.param_values
+    got = hill_matrices(hb, x, 7.3, p)
+    ref = _hill_matrices_by_whole_graph_ad(hb, x, 7.3, p)
+    for g, r in zip(got, ref):
+        assert g.shape == r.shape
+        np.testing.assert_allclose(g, r, rtol=0, atol=1e-12 * np.abs(r).max())
+    assert np.abs(ref[1]).max() > 0 and np.abs(ref[2]).max() > 0

@@ -23,10 +23,12 @@ quadratic eigenvalue problem
 
 with ``Delta0 = dR/dX`` (the HB Jacobian at fixed Omega), ``Delta1`` the projection
 of ``dr/dqd`` on ``v`` plus ``2 Omega dr/dqdd`` on ``v'`` (the coupling through the
-d/dtau operator) and ``Delta2`` the projection of ``dr/dqdd`` (minus the mass). All
-three come from CasADi AD of one graph: the HB residual with two extra inputs
-Y, Z entering as ``qd += Y E0``, ``qdd += 2 Omega Y E1 + Z E0``, differentiated at
-Y = Z = 0 (``Delta1 = dR/dY``, ``Delta2 = dR/dZ``). The scaling of X (``x_scale``)
+d/dtau operator) and ``Delta2`` the projection of ``dr/dqdd`` (minus the mass): with
+extra inputs Y, Z entering as ``qd += Y E0``, ``qdd += 2 Omega Y E1 + Z E0``,
+``Delta1 = dR/dY`` and ``Delta2 = dR/dZ`` at Y = Z = 0. ``Delta0`` is the HB Jacobian;
+``Delta1`` and ``Delta2`` are assembled by the chain rule from the per-sample AD
+Jacobians ``dr/dqd``, ``dr/dqdd`` on the collocation grid (:class:`_HillMatrices`: no
+whole-residual AD graph is built or expanded). The scaling of X (``x_scale``)
 and R (``r_scale``) is a diagonal two-sided scaling of the pencil and leaves the
 eigenvalues unchanged. The companion linearisation of size ``2 n_x`` is solved with
 LAPACK (``Delta2`` is the projected mass, invertible; a generalised problem is used
@@ -361,44 +363,96 @@ class BranchStability:
 
 
 # ------------------------------------------------------------------------------ matrices
-def _hill_function(hb: HarmonicBalance) -> ca.Function:
-    """CasADi Function (X, Omega, p) -> (Delta0, Delta1, Delta2), built once per hb."""
+class _HillMatrices:
+    """(X, Omega, p) -> (Delta0, Delta1, Delta2) as numpy arrays (scaled), built once per hb.
+
+    ``Delta0`` is the HB Jacobian ``dR/dX`` at fixed Omega: :meth:`HarmonicBalance.jacobian`
+    (built for the continuation anyway), except for Jenkins elements with located
+    transitions, whose HB Jacobian is that of the located march: there Hill's method keeps
+    the AFT Jacobian of the sampled march (module docstring), a CasADi Function of its own.
+    ``Delta1`` and ``Delta2`` come by the chain rule from the per-sample Jacobians
+    ``B = dr/dq'`` and ``C = dr/dq''`` on the collocation grid (the Jenkins forces enter
+    neither):
+
+        Delta1[h a, k b] = sum_j P[j, h] (B_j E0[k, j] + 2 Omega C_j E1[k, j])[a, b]
+        Delta2[h a, k b] = sum_j P[j, h] C_j[a, b] E0[k, j]
+
+    (``P`` the projection, ``E`` the basis rows in the layout of X), then scaled like X
+    and R. This used to be one AD graph of the whole residual in (X, Y, Z) expanded to
+    SX: at H = 25 / N = 204 (Duffing) the expansion alone was one uninterruptible
+    CasADi call of 3 s, so a Ctrl-C waited for it, and each evaluation cost 25 ms.
+    Here no CasADi call is longer than a small per-sample function's.
+    """
+
+    def __init__(self, hb: HarmonicBalance):
+        m = hb.model
+        n, N = hb.n_dof, hb.N
+        self.hb = hb
+        x, om, p = hb._sym
+        tau = np.asarray(hb.tau, float)
+        E0, E1, E2 = basis(hb.H, tau)
+        Xm = hb.coefficient_matrix(x)
+        Q, Qp, Qpp = (ca.mtimes(Xm, ca.DM(E)) for E in (E0, E1, E2))
+        BC = [ca.jacobian(m.residual, m.qd), ca.jacobian(m.residual, m.qdd)]
+        local = ca.Function("hill_local", m.sample_inputs(), [ca.densify(v) for v in BC], {"cse": True})
+        reads_fh = bool(m.n_hyst) and any(ca.depends_on(v, m.fh) for v in BC)
+        # the element forces as the residual sees them, only if dr/dq', dr/dq'' read them
+        fh = hb._sig_mx["f_h_eff"] if reads_fh else ca.DM.zeros(m.n_hyst, N)
+        B, C = local.map(N)(Q, om * Qp, om ** 2 * Qpp, ca.DM(tau).T, om, p, fh)
+        f = ca.Function("hill_local_grid", [x, om, p], [B, C])
+        if hb.graph == "sx" and not reads_fh:
+            f = f.expand()   # a map of a small SX function: quick to expand
+        self._buf = Buffered(f, [hb.n_x, 1, hb.n_p], [(n, n * N), (n, n * N)])
+        rows = slice(0, None) if hb.settings.mean else slice(1, None)
+        P = hb.projection()                                   # (N, n_harm)
+        # Z[j, h nh + k] = P[j, h] E[k, j]: the j-sum as one BLAS product per matrix
+        self._Z0, self._Z1 = ((P[:, :, None] * E[rows].T[:, None, :]).reshape(N, -1) for E in (E0, E1))
+        self._scale = (1.0 / hb.r_scale)[:, None] * hb.x_scale[None, :]
+        self._d0 = None
+        if m.n_hyst and hb.settings.jenkins == "located":
+            wkey = None if hb.settings.quadrature == "uniform" else tuple(float(v) for v in hb.weights)
+            march = jenkins_march_function(N, wkey)
+            sig = hb.signals(x, om, p, tau, march=march)
+            R = ca.vec(ca.mtimes(sig["r"], ca.DM(hb.projection()))) / ca.DM(hb.r_scale)
+            f0 = ca.Function("hill_delta0", [x, om, p], [ca.densify(ca.jacobian(R, x))])
+            # expanding the whole residual's Jacobian is one long CasADi call (seconds at
+            # large N n_x, during which a Ctrl-C waits): only for small graphs
+            if hb.graph == "sx" and N * hb.n_x <= 4096:
+                f0 = f0.expand()
+            self._d0 = Buffered(f0, [hb.n_x, 1, hb.n_p], [(hb.n_x, hb.n_x)])
+
+    def _assemble(self, M: np.ndarray) -> np.ndarray:
+        """(n n, nh nh) local-pair-by-harmonic-pair matrix -> scaled (n_x, n_x) in the layout of X."""
+        hb = self.hb
+        n, nh = hb.n_dof, hb.n_harm
+        return M.reshape(n, n, nh, nh).transpose(2, 0, 3, 1).reshape(nh * n, nh * n) * self._scale
+
+    def __call__(self, x, omega: float, p):
+        """(Delta0, Delta1, Delta2), new arrays, at scaled ``x``, speed ``omega`` (rad/s), parameters ``p``."""
+        hb = self.hb
+        n, N = hb.n_dof, hb.N
+        x = np.asarray(x, float)
+        omega = float(omega)
+        p = np.asarray(p, float)
+        if self._d0 is None:
+            D0 = np.array(hb.jacobian(x, omega, p)[1])   # copy: the buffer is reused
+        else:
+            D0 = np.array(self._d0(x, omega, p)[0])
+        B, C = self._buf(x, omega, p)
+        # local pairs (a, b) as rows, samples j as columns: B_j[a, b] = B[a, b + n j]
+        B = B.reshape(n, N, n).transpose(0, 2, 1).reshape(n * n, N)
+        C = C.reshape(n, N, n).transpose(0, 2, 1).reshape(n * n, N)
+        D1 = self._assemble(B @ self._Z0 + (2.0 * omega) * (C @ self._Z1))
+        D2 = self._assemble(C @ self._Z0)
+        return D0, D1, D2
+
+
+def _hill_function(hb: HarmonicBalance) -> _HillMatrices:
+    """The :class:`_HillMatrices` of ``hb``, built once and cached on it."""
     cache = hb.__dict__.get("_hill_fn")
-    if cache is not None:
-        return cache
-    m = hb.model
-    n_x, N = hb.n_x, hb.N
-    x = ca.MX.sym("X", n_x)
-    y = ca.MX.sym("Y", n_x)
-    z = ca.MX.sym("Z", n_x)
-    om = ca.MX.sym("Omega")
-    p = ca.MX.sym("p", hb.n_p)
-    tau = np.asarray(hb.tau, float)
-    E0, E1, E2 = (ca.DM(E) for E in basis(hb.H, tau))
-    Xm, Ym, Zm = hb.coefficient_matrix(x), hb.coefficient_matrix(y), hb.coefficient_matrix(z)
-    Q = ca.mtimes(Xm, E0)
-    Qd = om * ca.mtimes(Xm, E1) + ca.mtimes(Ym, E0)
-    Qdd = om ** 2 * ca.mtimes(Xm, E2) + 2 * om * ca.mtimes(Ym, E1) + ca.mtimes(Zm, E0)
-    if m.n_hyst:
-        S, KD, MU = hb._hyst.map(N)(Q, p)
-        wkey = None if hb.settings.quadrature == "uniform" else tuple(float(v) for v in hb.weights)
-        march = jenkins_march_function(N, wkey)
-        FH = ca.vertcat(*[ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0]))
-                          for i in range(m.n_hyst)])
-    else:
-        FH = ca.DM.zeros(0, N)
-    Rs, _ = hb._sample.map(N)(Q, Qd, Qdd, ca.DM(tau).T, om, p, FH)
-    R = ca.vec(ca.mtimes(Rs, ca.DM(hb._projection()))) / ca.DM(hb.r_scale)
-    J = [ca.densify(ca.jacobian(R, v)) for v in (x, y, z)]
-    f_full = ca.Function("hill_full", [x, om, p, y, z], J)
-    zero = ca.DM.zeros(n_x)
-    outs = f_full(x, om, p, zero, zero)
-    f = ca.Function("hill_matrices", [x, om, p], outs, ["X", "Omega", "p"],
-                    ["Delta0", "Delta1", "Delta2"])
-    if hb.graph == "sx":
-        f = f.expand()
-    hb.__dict__["_hill_fn"] = f
-    return f
+    if cache is None:
+        cache = hb.__dict__["_hill_fn"] = _HillMatrices(hb)
+    return cache
 
 
 def hill_matrices(hb: HarmonicBalance, x, omega: float, p=None):
@@ -415,8 +469,7 @@ def hill_matrices(hb: HarmonicBalance, x, omega: float, p=None):
         Parameters (``hb.model.param_values``).
     """
     p = hb.model.param_values if p is None else p
-    f = _hill_function(hb)
-    return tuple(np.asarray(v) for v in f(np.asarray(x, float), float(omega), np.asarray(p, float)))
+    return _hill_function(hb)(x, omega, p)
 
 
 def _centroids(hb: HarmonicBalance, V: np.ndarray) -> np.ndarray:
@@ -518,7 +571,7 @@ class HillStability:
         """Floquet exponents and stability of the HB solution ``x`` at speed ``omega`` (rad/s)."""
         hb, s = self.hb, self.settings
         p = hb.model.param_values if p is None else p
-        D0, D1, D2 = (np.asarray(v) for v in self.f(np.asarray(x, float), float(omega), np.asarray(p, float)))
+        D0, D1, D2 = self.f(x, omega, p)
         T = 2.0 * math.pi / omega
         lam, cen, ev = floquet_exponents(hb, D0, D1, D2, omega, s)
         mu = np.exp(lam * T)

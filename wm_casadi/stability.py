@@ -649,6 +649,12 @@ class FloquetResult:
         Integration steps over the period.
     success : bool
     message : str
+    slip_margin : np.ndarray, shape (n_h,), optional
+        Per element, ``kd (max s - min s) / (2 muN) - 1`` over the collocation samples of the
+        elongation (dimensionless): a stuck element's force range against the slip band,
+        > 0 where the sampled return map slips. Continuous in the speed where the element
+        starts or stops slipping (the multipliers jump there: a never-slipping element has
+        one at exactly 1), so it places the location of such a change (:func:`_indicator`).
     """
 
     omega: float
@@ -665,6 +671,7 @@ class FloquetResult:
     steps: int
     success: bool = True
     message: str = ""
+    slip_margin: np.ndarray | None = None
 
 
 def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
@@ -676,13 +683,25 @@ def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
     """
     nrm = float(np.max(np.sum(np.abs(A), axis=-2))) if A.size else 0.0
     sq = max(0, int(math.ceil(math.log2(nrm / 0.25)))) if nrm > 0.25 else 0
+    m = A.shape[-1]
     B = A / (2.0 ** sq)
-    eye = np.broadcast_to(np.eye(A.shape[-1]), A.shape)
-    E = eye + B / degree
+    # Horner's scheme E <- I + B E / k in place (the identity added on the diagonal only): the
+    # same arithmetic as with full identity matrices, without a new array per operation
+    E = B / degree
+    tmp = np.empty_like(E)
+
+    def add_eye(X):
+        X.reshape(-1, m * m)[:, ::m + 1] += 1.0
+
+    add_eye(E)
     for k in range(degree - 1, 0, -1):
-        E = eye + (B @ E) / k
+        np.matmul(B, E, out=tmp)
+        np.divide(tmp, k, out=tmp)
+        add_eye(tmp)
+        E, tmp = tmp, E
     for _ in range(sq):
-        E = E @ E
+        np.matmul(E, E, out=tmp)
+        E, tmp = tmp, E
     return E
 
 
@@ -906,11 +925,12 @@ class JenkinsMonodromy:
 
         Returns
         -------
-        (marches, kd, muN)
+        (marches, kd, muN, margin)
             ``marches[j] = (pieces, switches, never)`` for orbit j: ``pieces[i]`` a list of
             ``(tau_start, tau_end, mode, f_ref, s_ref)`` covering [0, 2 pi) (mode 0 stuck with
             ``f = f_ref + kd (s - s_ref)``, +-1 slipping), ``switches`` the :class:`Switch`es in
-            phase order, ``never`` the elements that never slip.
+            phase order, ``never`` the elements that never slip; ``margin`` (n_h, P) the
+            :attr:`FloquetResult.slip_margin` of every element on every orbit.
         """
         nh = self.n_h
         P = len(om)
@@ -999,7 +1019,9 @@ class JenkinsMonodromy:
                 pieces.append(segs)
             switches.sort(key=lambda w: w.tau)
             out.append((pieces, switches, never))
-        return out, KD, MU
+        with np.errstate(divide="ignore", invalid="ignore"):
+            margin = KD[:, None] * (S.max(axis=2) - S.min(axis=2)) / (2.0 * MU[:, None]) - 1.0
+        return out, KD, MU, margin
 
     def _walk(self, i, j_pt, s, sd, slip, f, kd, mu, t3, grid, ext, ev1):
         """The play operator of element ``i`` along orbit ``j_pt``, walked over two periods of samples.
@@ -1112,20 +1134,29 @@ class JenkinsMonodromy:
         n, nh, L = self.n_dof, self.n_h, len(tau)
         q, qd, qdd = self._orbit(Xms, om, tau, pt)
         outs = self._call("state", q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref)
+        # each output (rows, cols L): column l's matrix is the l-th block of cols columns
         Mm, Aq, Av, Df, Gq, Gv = (o.reshape(o.shape[0], L, -1).transpose(1, 0, 2) for o in outs)
-        rhs = np.concatenate([Aq, Av, Df], axis=2)
         if np.all(Mm == Mm[:1]):
-            # a constant mass matrix (the drums): one factorisation for every phase
-            rhs = np.linalg.solve(Mm[0], rhs.transpose(1, 0, 2).reshape(n, -1)).reshape(n, L, -1).transpose(1, 0, 2)
+            # a constant mass matrix (the drums): one factorisation for every phase, all
+            # right-hand sides in their output layout (no stacking per phase)
+            w = (n, n, nh)
+            X = np.linalg.solve(Mm[0], np.concatenate([outs[1], outs[2], outs[3]], axis=1))
+            parts = np.split(X, np.cumsum([c * L for c in w])[:-1], axis=1)
+            rhs = [v.reshape(n, L, c).transpose(1, 0, 2) for v, c in zip(parts, w)]
         else:
-            rhs = np.linalg.solve(Mm, rhs)
+            X = np.linalg.solve(Mm, np.concatenate([Aq, Av, Df], axis=2))
+            rhs = [X[:, :, :n], X[:, :, n:2 * n], X[:, :, 2 * n:]]
+        # the phase-domain matrix d z / d tau = (d z / d t) / Omega, block by block
+        w = om[pt][:, None, None]
         A = np.zeros((L, self.n_state, self.n_state))
-        A[:, :n, n:2 * n] = np.eye(n)
-        A[:, n:2 * n, :] = rhs
+        A[:, :n, n:2 * n] = np.eye(n)[None] / w
+        A[:, n:2 * n, :n] = rhs[0] / w
+        A[:, n:2 * n, n:2 * n] = rhs[1] / w
+        A[:, n:2 * n, 2 * n:] = rhs[2] / w
         stuck = (modes == 0).T[:, :, None]                      # (L, nh, 1)
-        A[:, 2 * n:, :n] = KD[None, :, None] * Gq * stuck
-        A[:, 2 * n:, n:2 * n] = KD[None, :, None] * Gv * stuck
-        return A / om[pt][:, None, None]
+        A[:, 2 * n:, :n] = KD[None, :, None] * Gq * stuck / w
+        A[:, 2 * n:, n:2 * n] = KD[None, :, None] * Gv * stuck / w
+        return A
 
     def analyse(self, x, omega: float, p=None) -> FloquetResult:
         """Monodromy matrix and Floquet multipliers of the HB solution ``x`` at ``omega`` (rad/s)."""
@@ -1152,94 +1183,88 @@ class JenkinsMonodromy:
                     for r in self.analyse_many(xs[k:k + self._BATCH], om[k:k + self._BATCH], p)]
         Xms = np.array([hb.coefficient_matrix(np.asarray(x, float).ravel()) for x in xs])
         n, nh, ns = self.n_dof, self.n_h, self.n_state
-        marches, KD, MU = self._march(Xms, om, p)
+        marches, KD, MU, margin = self._march(Xms, om, p)
         # step size from the stiffest (all-stuck) state matrix, at 16 phases of each orbit
         t16 = 2.0 * math.pi * (np.arange(16) + 0.5) / 16
         pt16 = np.repeat(np.arange(P), 16)
         z16 = np.zeros((nh, 16 * P))
         A16 = self._state_matrices(Xms, om, p, pt16, np.tile(t16, P), z16, z16, z16, KD)
         rho = np.max(np.abs(np.linalg.eigvals(A16)).reshape(P, -1), axis=1)
-        plans = []
-        nodes, node_pt, node_md, node_fr, node_sr = [], [], [], [], []
+        # ---- the step plan of every orbit, vectorised over orbits and pieces
+        # breakpoints: every switch; on each piece between them the element modes are constant
+        two_pi = 2.0 * math.pi
+        h_max = st.step / np.maximum(rho, 1e-12)
+        pa, pb, porb = [], [], []
+        resets = []                          # (orbit, phase, element) of every slip onset
         for j in range(P):
-            pieces, switches, never = marches[j]
-            h_max = st.step / max(float(rho[j]), 1e-12)
-            # breakpoints: every switch; on each piece between them the modes are constant
-            cuts = np.unique(np.concatenate([[0.0, 2.0 * math.pi], [w.tau for w in switches]]))
-            resets = {}
-            for w in switches:
-                if w.kind != "stick":
-                    resets.setdefault(w.tau, []).append(w.element)
-            lo, hi, seq_reset = [], [], []
-            count = 0
-            for a, b in zip(cuts[:-1], cuts[1:]):
-                if b - a <= 1e-15:
-                    continue
-                k = max(1, int(math.ceil((b - a) / h_max)))
-                e = np.linspace(a, b, k + 1)
-                lo.append(e[:-1])
-                hi.append(e[1:])
-                count += k
-                if b in resets:
-                    seq_reset.append((count, resets[b]))
-            lo, hi = np.concatenate(lo), np.concatenate(hi)
-            K = len(lo)
-            h = hi - lo
-            mid = 0.5 * (lo + hi)
-            c = h / (2.0 * math.sqrt(3.0))
-            # element modes at the step midpoints (constant over a step)
-            modes = np.zeros((nh, K))
-            fref = np.zeros((nh, K))
-            sref = np.zeros((nh, K))
-            for i, segs in enumerate(pieces):
-                for (a, b, md, fr, sr) in segs:
-                    sel = (mid >= a) & (mid < b)
-                    modes[i, sel], fref[i, sel], sref[i, sel] = md, fr, sr
-            nodes += [mid - c, mid + c]
-            node_pt.append(np.full(2 * K, j))
-            node_md.append(np.tile(modes, 2))
-            node_fr.append(np.tile(fref, 2))
-            node_sr.append(np.tile(sref, 2))
-            plans.append((K, h, seq_reset))
-        A = self._state_matrices(Xms, om, p, np.concatenate(node_pt), np.concatenate(nodes),
-                                 np.concatenate(node_md, axis=1), np.concatenate(node_fr, axis=1),
-                                 np.concatenate(node_sr, axis=1), KD)
-        Oms, ds = [], []
-        off = 0
-        for K, h, _ in plans:
-            A1, A2 = A[off:off + K], A[off + K:off + 2 * K]
-            off += 2 * K
-            # diagonal balancing (a similarity: the multipliers do not change) keeps the
-            # Taylor series of every step well scaled although q, qd and f differ in units
-            _, (d, _) = scipy.linalg.matrix_balance(0.5 * (np.mean(np.abs(A1), axis=0) + np.mean(np.abs(A2), axis=0)),
-                                                    permute=False, separate=True)
-            B1 = A1 * (1.0 / d)[None, :, None] * d[None, None, :]
-            B2 = A2 * (1.0 / d)[None, :, None] * d[None, None, :]
-            hh = h[:, None, None]
-            Oms.append(0.5 * hh * (B1 + B2) + (math.sqrt(3.0) / 12.0) * hh ** 2 * (B2 @ B1 - B1 @ B2))
-            ds.append(d)
-        E_all = _expm_taylor(np.concatenate(Oms, axis=0))
+            sw = marches[j][1]
+            cuts = np.unique(np.concatenate([[0.0, two_pi], [w.tau for w in sw]]))
+            pa.append(cuts[:-1])
+            pb.append(cuts[1:])
+            porb.append(np.full(len(cuts) - 1, j))
+            resets += [(j, w.tau, w.element) for w in sw if w.kind != "stick"]
+        pa, pb, porb = np.concatenate(pa), np.concatenate(pb), np.concatenate(porb)
+        keep = pb - pa > 1e-15
+        pa, pb, porb = pa[keep], pb[keep], porb[keep]
+        k = np.maximum(1, np.ceil((pb - pa) / h_max[porb])).astype(int)
+        # each piece in k equal steps, as np.linspace(a, b, k + 1): a + i (b - a) / k, the last end b
+        piece = np.repeat(np.arange(len(k)), k)
+        first = np.cumsum(k) - k
+        i = (np.arange(int(k.sum())) - first[piece]).astype(float)
+        dt = ((pb - pa) / k)[piece]
+        lo = i * dt + pa[piece]
+        hi = np.where(i == (k - 1)[piece], pb[piece], (i + 1.0) * dt + pa[piece])
+        orb = porb[piece]                                                   # orbit of every step
+        K = np.bincount(orb, minlength=P)
+        off = np.cumsum(K) - K
+        h = hi - lo
+        mid = 0.5 * (lo + hi)
+        c = h / (2.0 * math.sqrt(3.0))
+        # element modes at the step midpoints (constant over a step); the pieces of an element
+        # are contiguous and ordered, [a_0 = 0, a_1), [a_1, a_2), ... up to 2 pi
+        S_all = len(mid)
+        modes, fref, sref = np.zeros((nh, S_all)), np.zeros((nh, S_all)), np.zeros((nh, S_all))
+        for j in range(P):
+            sl = slice(off[j], off[j] + K[j])
+            for e, segs in enumerate(marches[j][0]):
+                seg = np.array(segs, float)                                 # (m, 5): a, b, mode, f_ref, s_ref
+                q = np.searchsorted(seg[:, 0], mid[sl], side="right") - 1
+                modes[e, sl], fref[e, sl], sref[e, sl] = seg[q, 2], seg[q, 3], seg[q, 4]
+        # a slip onset resets the element's force perturbation after the step that ends there
+        last = {(int(j), float(b)): int(t) for j, b, t in zip(porb, pb, first + k - 1)}
+        rs = [(last[(j, t)], e) for j, t, e in resets if (j, t) in last]
+        # the two Gauss nodes of every step: all first nodes, then all second ones
+        A = self._state_matrices(Xms, om, p, np.concatenate([orb, orb]), np.concatenate([mid - c, mid + c]),
+                                 np.tile(modes, 2), np.tile(fref, 2), np.tile(sref, 2), KD)
+        A1, A2 = A[:S_all], A[S_all:]
+        # diagonal balancing per orbit (a similarity: the multipliers do not change) keeps the
+        # Taylor series of every step well scaled although q, qd and f differ in units
+        mean = 0.5 * (np.add.reduceat(np.abs(A1), off, axis=0) / K[:, None, None]
+                      + np.add.reduceat(np.abs(A2), off, axis=0) / K[:, None, None])
+        ds = np.array([scipy.linalg.matrix_balance(mean[j], permute=False, separate=True)[1][0] for j in range(P)])
+        D = ds[orb]
+        # d holds powers of 2: A (1/d_i) d_j is exact in either order, one factor matrix serves both
+        scale = (1.0 / D)[:, :, None] * D[:, None, :]
+        B1 = A1 * scale
+        B2 = A2 * scale
+        hh = h[:, None, None]
+        E_all = _expm_taylor(0.5 * hh * (B1 + B2) + (math.sqrt(3.0) / 12.0) * hh ** 2 * (B2 @ B1 - B1 @ B2))
+        for t, e in rs:
+            E_all[t, 2 * n + e, :] = 0.0
         Phis = []
-        off = 0
-        for j, (K, h, seq_reset) in enumerate(plans):
-            E = E_all[off:off + K]
-            off += K
-            # slip onsets reset the element's force perturbation (zero its row after the step);
-            # an element slipping at tau = 0 has none to start with
-            for end, elems in seq_reset:
-                for i in elems:
-                    E[end - 1, 2 * n + i, :] = 0.0
-            Phi = _ordered_product(E)
-            for i, segs in enumerate(marches[j][0]):
+        for j in range(P):
+            Phi = _ordered_product(E_all[off[j]:off[j] + K[j]])
+            # an element slipping at tau = 0 has no force perturbation to start with
+            for e, segs in enumerate(marches[j][0]):
                 if segs[0][2] != 0:
-                    Phi[:, 2 * n + i] = 0.0
+                    Phi[:, 2 * n + e] = 0.0
             d = ds[j]
             Phis.append(Phi * d[:, None] / d[None, :])
         mus = np.linalg.eigvals(np.array(Phis))
-        return [self._result(float(om[j]), Phis[j], marches[j][1], marches[j][2], plans[j][0], mus[j])
+        return [self._result(float(om[j]), Phis[j], marches[j][1], marches[j][2], int(K[j]), mus[j], margin[:, j])
                 for j in range(P)]
 
-    def _result(self, omega, Phi, switches, never, steps, mu=None) -> FloquetResult:
+    def _result(self, omega, Phi, switches, never, steps, mu=None, margin=None) -> FloquetResult:
         st = self.settings
         mu = np.linalg.eigvals(Phi) if mu is None else mu
         mu = mu[np.argsort(-np.abs(mu), kind="stable")]
@@ -1256,7 +1281,8 @@ class JenkinsMonodromy:
         return FloquetResult(omega=omega, multipliers=mu, exponents=lam, label=label,
                              stable=label != "unstable", growth=growth, n_unstable=n_un, n_neutral=n_neu,
                              matrix=Phi, switches=switches, never_slipping=never, steps=int(steps),
-                             success=ok, message="" if ok else "monodromy matrix not finite")
+                             success=ok, message="" if ok else "monodromy matrix not finite",
+                             slip_margin=None if margin is None else np.array(margin, float))
 
     __call__ = analyse
 
@@ -1290,8 +1316,11 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
 
     ``solve(frac, guess, jac0=None)``: with ``jac0`` (the bordered Jacobian at a nearby
     solution on the same secant, ``result.jac`` of an earlier solve) Newton starts with
-    Broyden steps, which need only residuals; it falls back to exact Jacobians where they
-    do not contract (:func:`~wm_casadi.continuation.newton`).
+    Broyden steps, which need only residuals; without, it evaluates the exact Jacobian at
+    ``guess`` and continues with Broyden steps from there (an HB Jacobian costs ~4
+    residuals here: the first solve of a secant took 3 Jacobians with plain Newton, 1 and
+    2-3 residuals so). Either falls back to exact Jacobians where Broyden steps do not
+    contract (:func:`~wm_casadi.continuation.newton`).
     """
     d = yb - ya
     dd = float(d @ d)
@@ -1307,20 +1336,76 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
         def G_r(y):
             return np.append(hb.residual_fast(y[:-1], y[-1] * oscale, p), d @ (y - ya) - target)
 
-        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd),
-                      fun_r=G_r if jac0 is not None else None, jac0=jac0)
+        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd), fun_r=G_r, jac0=jac0)
 
     return solve
 
 
-def _indicator(res, la, lb, neutral: bool, threshold: float):
+def _pd_collision(res, tol: float) -> float:
+    """``max -(Re(mu + 1/mu)/2 + 1)`` over the multipliers with ``|mu| >= 1 - tol`` (dimensionless).
+
+    For a multiplier pair on the unit circle, ``mu = exp(+-i theta)``, it is
+    ``-(1 + cos theta) < 0`` (0 at -1); for a real pair ``-r, -1/r`` off it,
+    ``(r + 1/r)/2 - 1 > 0``. Where a pair of an undamped (symplectic) perturbation
+    system collides at -1 and leaves the circle (a period doubling of a stuck, undamped
+    suspension), it is smooth and, to first order, linear in the speed on both sides,
+    whereas ``log |mu|`` is exactly 0 on one side and grows like a square root on the other.
+    """
+    mu = np.asarray(res.multipliers)
+    if not len(mu) or not np.all(np.isfinite(mu)):
+        return math.nan
+    mu = mu[np.abs(mu) >= 1.0 - tol]
+    if not len(mu):
+        return math.nan
+    return float(np.max(-(mu.real + (1.0 / mu).real) / 2.0 - 1.0))
+
+
+def _indicator_mode(ra, rb, la, lb, neutral: bool, tol: float) -> str:
+    """Which :func:`_indicator` places the trials of a location between the results ``ra`` (label
+    pair ``la``) and ``rb`` (``lb``): the one that changes sign between the two ends.
+
+    ``"margin"``: stable <-> neutral where an element starts or stops slipping (its
+    :attr:`FloquetResult.slip_margin` changes sign; the neutral end has a multiplier at
+    exactly 1, so the multipliers give no trend). ``"collision"``: neutral <-> unstable
+    through -1 (:func:`_pd_collision`). ``"modulus"`` otherwise (the crossing
+    multiplier's modulus).
+    """
+    if not neutral:
+        return "modulus"
+    labels = {la[0], lb[0]}
+    if la[1] == lb[1] and labels == {"neutral", "stable"}:
+        ma, mb = getattr(ra, "slip_margin", None), getattr(rb, "slip_margin", None)
+        if ma is not None and mb is not None and len(ma) and np.all(np.isfinite(ma)) and np.all(np.isfinite(mb)):
+            g_a, g_b = float(np.min(ma)), float(np.min(mb))
+            if (g_a < 0 < g_b) if la[0] == "neutral" else (g_b < 0 < g_a):
+                return "margin"
+    elif la[1] != lb[1] and "neutral" in labels:
+        thr = math.cosh(math.log1p(tol)) - 1.0
+        g_a, g_b = _pd_collision(ra, tol) - thr, _pd_collision(rb, tol) - thr
+        if (g_a < 0 < g_b) if lb[1] > la[1] else (g_b < 0 < g_a):
+            return "collision"
+    return "modulus"
+
+
+def _indicator(res, la, lb, neutral: bool, threshold: float, mode: str = "modulus", tol: float = 0.0):
     """A number that changes sign where the label pair (label, n_unstable) goes from ``la`` to ``lb``.
 
-    A change of the unstable count from ``na`` to ``nb``: the log of the ``max(na, nb)``-th
-    largest |multiplier| minus the instability threshold; stable <-> neutral (no unstable
-    multiplier on either side): log max |mu| - log(1 - neutral_tol). Only used to place the
-    next trial of the location (the bracket itself is kept by the labels).
+    ``mode`` (:func:`_indicator_mode`): ``"modulus"``: a change of the unstable count from
+    ``na`` to ``nb``: the log of the ``max(na, nb)``-th largest |multiplier| minus the
+    instability threshold; stable <-> neutral (no unstable multiplier on either side):
+    log max |mu| - log(1 - neutral_tol). ``"margin"``: the smallest slip margin of the
+    elements (``tol`` unused); ``"collision"``: :func:`_pd_collision` minus its value at
+    ``|mu| = 1 + tol``. Only used to place the next trial of the location (the bracket
+    itself is kept by the labels).
     """
+    if mode == "margin":
+        m = getattr(res, "slip_margin", None)
+        if m is None or not len(m) or not np.all(np.isfinite(m)):
+            return math.nan
+        return float(np.min(m)) * (1.0 if lb[0] == "stable" else -1.0)
+    if mode == "collision":
+        g = _pd_collision(res, tol) - (math.cosh(math.log1p(tol)) - 1.0)
+        return g * (1.0 if lb[1] > la[1] else -1.0)
     mu = np.abs(np.asarray(res.multipliers))
     if not len(mu) or not np.all(np.isfinite(mu)):
         return math.nan
@@ -1386,11 +1471,13 @@ def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
     """Bracket of a label change between the points ``a`` (label ``la``) and ``b`` on the secant.
 
     The bracket in the secant fraction ends no wider than ``2**-iters`` (as after ``iters``
-    bisections), its ends labelled ``la`` and not ``la``, as with plain bisection. Where the
-    crossing multiplier's modulus varies smoothly (:func:`_indicator`), a regula falsi trial
-    lands next to the change and a second one, just across, closes the bracket: 2-4 HB
-    solves instead of ``iters``. Bisection wherever that is not so (a structural switch, e.g.
-    an element that starts to slip, moves a multiplier off exactly 1) or did not halve the bracket.
+    bisections), its ends labelled ``la`` and not ``la``, as with plain bisection. Where an
+    indicator of the change varies smoothly (:func:`_indicator`, chosen by
+    :func:`_indicator_mode`: the crossing multiplier's modulus, an element's slip margin,
+    or the collision of a pair at -1), regula falsi (Illinois variant) trials converge on
+    the change and, once the estimate has settled next to the last one, a trial just across
+    closes the bracket: 2-5 HB solves instead of ``iters``. Bisection wherever the indicator
+    is not defined (no trend at either end) or two trials did not halve the bracket.
 
     A generator: it yields each trial point (a ``_Pt`` without ``res``) and is sent it back
     analysed, so that the brackets of many changes can share one batched analysis; it
@@ -1399,24 +1486,30 @@ def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
     width = 2.0 ** -iters
     lo, hi = 0.0, 1.0
     lo_pt, hi_pt = a, b
-    g_lo, g_hi = _indicator(a.res, la, lb, mono, threshold), _indicator(b.res, la, lb, mono, threshold)
+    tol = math.expm1(threshold) if mono else 0.0      # neutral_tol
+    mode = _indicator_mode(a.res, b.res, la, lb, mono, tol)
+
+    def indicator(res):
+        return _indicator(res, la, lb, mono, threshold, mode, tol)
+
+    g_lo, g_hi = indicator(a.res), indicator(b.res)
     jac = None
     n_try = 0
     interp_ok = True
-    cross = None                  # after a regula falsi trial: (its fraction, the side it landed on)
+    last = None                   # (fraction, side) of the last interpolated trial
     widths = [hi - lo]
     while hi - lo > width * (1.0 + 1e-9) and n_try < 2 * iters + 2:
         w = hi - lo
         t, kind = 0.5 * (lo + hi), "bisect"
+        # bisect when two trials did not halve the bracket: at most ~2 iters trials in all
         halving = len(widths) < 3 or widths[-1] <= 0.5 * widths[-3]
         if interp_ok and halving and math.isfinite(g_lo) and math.isfinite(g_hi) and g_lo < 0 < g_hi:
-            if cross is not None:
-                t0, side = cross
-                t, kind = t0 + (0.45 if side == "lo" else -0.45) * width, "cross"
-            else:
-                t, kind = lo + w * g_lo / (g_lo - g_hi), "interp"
+            t, kind = lo + w * g_lo / (g_lo - g_hi), "interp"
+            if last is not None and abs(t - last[0]) <= 0.4 * width:
+                # the estimate has settled next to the last trial: a trial 0.45 width beyond
+                # it, across the change, closes the bracket
+                t, kind = last[0] + (0.45 if last[1] == "lo" else -0.45) * width, "cross"
             t = min(max(t, lo + 0.4 * width), hi - 0.4 * width)
-        cross = None
         yl, yh = y_of(lo_pt), y_of(hi_pt)
         rc = solve(t, yl + (t - lo) / (hi - lo) * (yh - yl), jac)
         n_try += 1
@@ -1427,16 +1520,18 @@ def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
             continue
         jac = rc.jac
         m_pt = yield unanalysed(rc)
-        g = _indicator(m_pt.res, la, lb, mono, threshold)
+        g = indicator(m_pt.res)
         on_lo = (label_of(m_pt.res), m_pt.res.n_unstable) == la
-        if kind == "interp" and math.isfinite(g) and abs(g) > 0.5 * min(-g_lo, g_hi):
-            interp_ok = False     # the indicator is not close to linear here: bisect
+        # Illinois: an end kept twice in a row has its value halved, so that regula falsi
+        # does not creep up on the change from one side (superlinear instead of linear)
+        same = kind != "bisect" and last is not None and last[1] == ("lo" if on_lo else "hi")
         if on_lo:
             lo, lo_pt, g_lo = t, m_pt, (g if math.isfinite(g) and g < 0 else math.nan)
+            g_hi *= 0.5 if same else 1.0
         else:
             hi, hi_pt, g_hi = t, m_pt, (g if math.isfinite(g) and g > 0 else math.nan)
-        if kind == "interp":
-            cross = (t, "lo" if on_lo else "hi")
+            g_lo *= 0.5 if same else 1.0
+        last = (t, "lo" if on_lo else "hi") if kind != "bisect" else None
         widths.append(hi - lo)
     return lo_pt, hi_pt
 

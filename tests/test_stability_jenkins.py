@@ -252,3 +252,51 @@ def test_location_agrees_with_plain_bisection():
         assert abs(x.omega - y.omega) <= 2 * 2.0 ** -8 * step, (x.omega, y.omega)
     assert np.array_equal(got.stable, ref.stable)
     assert len(got.refined_stable) == len(ref.refined_stable)
+
+
+def test_scan_skip_above_parametric_resonance_keeps_the_hidden_zones():
+    """The scan leaves out steps between fully stuck, neutral orbits whose frozen frequencies are
+    below 0.45 Omega at both ends (no parametric resonance of the undamped stuck suspension is
+    possible there). On the main job this finds exactly what scanning every long step finds:
+    the same label changes, among them the two parametric zones of the stuck suspension
+    (period doublings at ~241-259 and ~291-313 rpm; the upper one inside a continuation step
+    with neutral ends: found by the scan only), at speeds within their brackets, with fewer
+    scanned points."""
+    import wm_casadi.stability as stm
+
+    cfg = load_config(CONFIGS / "2d_friction.toml")
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    fr = frequency_response(hb, cfg.continuation)
+    an = make_analyser(hb)
+    got = branch_stability(fr, hill=an)
+    orig = stm.PARAMETRIC_FREE
+    try:
+        stm.PARAMETRIC_FREE = 0.0          # every long step scanned
+        ref = branch_stability(fr, hill=an)
+    finally:
+        stm.PARAMETRIC_FREE = orig
+    assert got.scanned < ref.scanned - 30
+    a = [b for b in got.bifurcations if b.detected_by == "stability"]
+    r = [b for b in ref.bifurcations if b.detected_by == "stability"]
+    assert [(b.kind, b.n_unstable_before, b.n_unstable_after) for b in a] == \
+        [(b.kind, b.n_unstable_before, b.n_unstable_after) for b in r]
+    for x, y in zip(a, r):
+        lo, hi = sorted((got.response.omega[x.index - 1], got.response.omega[x.index]))
+        lo2, hi2 = sorted((ref.response.omega[y.index - 1], ref.response.omega[y.index]))
+        assert abs(x.omega - y.omega) <= (hi - lo) + (hi2 - lo2) + 1e-12, (x.omega, y.omega)
+    pd = [b for b in a if b.kind == "period-doubling" and 240.0 < b.rpm < 315.0]
+    assert [(b.n_unstable_before, b.n_unstable_after) for b in pd] == [(0, 1), (1, 0), (0, 1), (1, 0)]
+    # the upper zone lies between two neutral continuation points: only the scan can see it
+    b0, b1 = pd[2:]
+    k = int(np.searchsorted(fr.omega[300:], b0.omega)) + 300
+    assert fr.omega[k - 1] < b0.omega < b1.omega < fr.omega[k]
+    assert got.stable[k - 1] == got.stable[k] == 2
+    np.testing.assert_array_equal(got.stable, ref.stable)
+    # the rule itself: both ends neutral, every element stuck, frequency below 0.45
+    idx = {"hi": len(fr) - 1, "slip": int(np.argmin(np.abs(fr.omega - 12.0))), "low": 0}
+    res = dict(zip(idx, an.analyse_many([fr.x[i] for i in idx.values()], [fr.omega[i] for i in idx.values()], fr.p)))
+    assert res["hi"].frequency < 0.45 and res["low"].frequency > 10.0
+    assert stm._no_parametric_resonance(res["hi"], res["hi"])
+    assert not stm._no_parametric_resonance(res["hi"], res["low"])     # stuck, but resonances possible
+    assert not stm._no_parametric_resonance(res["hi"], res["slip"])    # a slipping (damped) end

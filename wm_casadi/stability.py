@@ -655,6 +655,12 @@ class FloquetResult:
         > 0 where the sampled return map slips. Continuous in the speed where the element
         starts or stops slipping (the multipliers jump there: a never-slipping element has
         one at exactly 1), so it places the location of such a change (:func:`_indicator`).
+    frequency : float
+        The largest ``|eigenvalue|`` of the phase-domain state matrix with every element
+        stuck, over 16 phases (dimensionless: rad per rad of phase, i.e. the stiffest
+        frozen-coefficient frequency of the stuck suspension over Omega); sets the
+        integration step, and tells where a stuck suspension has no parametric resonance
+        (:func:`_no_parametric_resonance`). NaN if not computed.
     """
 
     omega: float
@@ -672,6 +678,7 @@ class FloquetResult:
     success: bool = True
     message: str = ""
     slip_margin: np.ndarray | None = None
+    frequency: float = math.nan
 
 
 def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
@@ -1261,10 +1268,10 @@ class JenkinsMonodromy:
             d = ds[j]
             Phis.append(Phi * d[:, None] / d[None, :])
         mus = np.linalg.eigvals(np.array(Phis))
-        return [self._result(float(om[j]), Phis[j], marches[j][1], marches[j][2], int(K[j]), mus[j], margin[:, j])
-                for j in range(P)]
+        return [self._result(float(om[j]), Phis[j], marches[j][1], marches[j][2], int(K[j]), mus[j], margin[:, j],
+                             float(rho[j])) for j in range(P)]
 
-    def _result(self, omega, Phi, switches, never, steps, mu=None, margin=None) -> FloquetResult:
+    def _result(self, omega, Phi, switches, never, steps, mu=None, margin=None, rho=math.nan) -> FloquetResult:
         st = self.settings
         mu = np.linalg.eigvals(Phi) if mu is None else mu
         mu = mu[np.argsort(-np.abs(mu), kind="stable")]
@@ -1282,7 +1289,7 @@ class JenkinsMonodromy:
                              stable=label != "unstable", growth=growth, n_unstable=n_un, n_neutral=n_neu,
                              matrix=Phi, switches=switches, never_slipping=never, steps=int(steps),
                              success=ok, message="" if ok else "monodromy matrix not finite",
-                             slip_margin=None if margin is None else np.array(margin, float))
+                             slip_margin=None if margin is None else np.array(margin, float), frequency=rho)
 
     __call__ = analyse
 
@@ -1536,6 +1543,35 @@ def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
     return lo_pt, hi_pt
 
 
+#: a stuck suspension whose frozen-coefficient frequencies stay below this fraction of the
+#: speed at both ends of a step has no parametric resonance in it (:func:`_no_parametric_resonance`)
+PARAMETRIC_FREE = 0.45
+
+
+def _no_parametric_resonance(ra, rb) -> bool:
+    """True where no stability change can hide between two neutral, fully stuck orbits.
+
+    With every element stuck over the period at both ends, the perturbation system is the
+    undamped suspension with periodic coefficients; its multipliers stay on the unit
+    circle (the label stays neutral) unless a parametric resonance puts a pair at -1, +1
+    or two pairs together, which needs instantaneous frequencies of at least half the
+    speed: by the Lyapunov-Krein criterion an undamped system with every frozen frequency
+    below Omega / 2 at every phase is stable. Below ``PARAMETRIC_FREE`` (0.45, a margin
+    for the 16 sampled phases and for the frequencies inside the step, which fall with the
+    speed here: stiffness ~ constant, frequency / Omega ~ 1 / Omega) at both ends, the scan
+    of the step cannot find anything. On the main job: every step above 37 rad/s (the
+    last parametric zone of the stuck suspension, a period doubling of its stiffest mode,
+    ends at 32.7 rad/s, where that frequency is 0.51 Omega).
+    """
+    for r in (ra, rb):
+        nev = getattr(r, "never_slipping", None)
+        f = getattr(r, "frequency", math.nan)
+        if (label_of(r) != "neutral" or nev is None or not len(nev) or not np.all(nev)
+                or not (f < PARAMETRIC_FREE)):
+            return False
+    return True
+
+
 @dataclass
 class _Pt:
     """One point of the refined branch: a continuation point (origin >= 0) or an inserted one."""
@@ -1556,7 +1592,9 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     1. every continuation point is analysed (:func:`make_analyser`);
     2. steps longer than ``settings.scan`` times the speed are sampled at that spacing
        (HB solutions on the secant), so that a stability zone inside one long step
-       (e.g. a parametric instability of a stuck friction suspension) is seen;
+       (e.g. a parametric instability of a stuck friction suspension) is seen; except
+       steps between two fully stuck, neutral orbits above the range of parametric
+       resonance (:func:`_no_parametric_resonance`);
     3. every change of the label or of the number of multipliers outside the unit
        circle between neighbours is located by bisection on the secant and classified (:func:`_classify`); both bracket ends are inserted into the branch.
 
@@ -1609,7 +1647,7 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
         out, new = [pts[0]], []
         for a, b in zip(pts[:-1], pts[1:]):
             lim = s.scan * max(abs(a.omega), abs(b.omega))
-            if a.segment == b.segment and abs(b.omega - a.omega) > lim:
+            if a.segment == b.segment and abs(b.omega - a.omega) > lim and not _no_parametric_resonance(a.res, b.res):
                 m = int(math.ceil(abs(b.omega - a.omega) / lim))
                 ya, yb = y_of(a), y_of(b)
                 solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)

@@ -1144,10 +1144,11 @@ class JenkinsMonodromy:
         # each output (rows, cols L): column l's matrix is the l-th block of cols columns
         Mm, Aq, Av, Df, Gq, Gv = (o.reshape(o.shape[0], L, -1).transpose(1, 0, 2) for o in outs)
         if np.all(Mm == Mm[:1]):
-            # a constant mass matrix (the drums): one factorisation for every phase, all
-            # right-hand sides in their output layout (no stacking per phase)
+            # a constant mass matrix (the drums): its inverse once, applied to all right-hand
+            # sides in their output layout by one matrix product (np.linalg.solve on the
+            # 3 x 8L block cost 4x more: it copies it twice; the results agree to round-off)
             w = (n, n, nh)
-            X = np.linalg.solve(Mm[0], np.concatenate([outs[1], outs[2], outs[3]], axis=1))
+            X = np.linalg.inv(Mm[0]) @ np.concatenate([outs[1], outs[2], outs[3]], axis=1)
             parts = np.split(X, np.cumsum([c * L for c in w])[:-1], axis=1)
             rhs = [v.reshape(n, L, c).transpose(1, 0, 2) for v, c in zip(parts, w)]
         else:
@@ -1255,7 +1256,15 @@ class JenkinsMonodromy:
         B1 = A1 * scale
         B2 = A2 * scale
         hh = h[:, None, None]
-        E_all = _expm_taylor(0.5 * hh * (B1 + B2) + (math.sqrt(3.0) / 12.0) * hh ** 2 * (B2 @ B1 - B1 @ B2))
+        # fourth-order Magnus: (h/2)(B1 + B2) + (sqrt(3)/12) h^2 [B2, B1], in place (the same
+        # arithmetic as the expression, without its temporaries)
+        C = B2 @ B1
+        C -= B1 @ B2
+        C *= (math.sqrt(3.0) / 12.0) * hh ** 2
+        B1 += B2
+        B1 *= 0.5 * hh
+        B1 += C
+        E_all = _expm_taylor(B1)
         for t, e in rs:
             E_all[t, 2 * n + e, :] = 0.0
         Phis = []

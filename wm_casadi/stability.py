@@ -1408,8 +1408,9 @@ def _indicator(res, la, lb, neutral: bool, threshold: float, mode: str = "modulu
 
     ``mode`` (:func:`_indicator_mode`): ``"modulus"``: a change of the unstable count from
     ``na`` to ``nb``: the log of the ``max(na, nb)``-th largest |multiplier| minus the
-    instability threshold; stable <-> neutral (no unstable multiplier on either side):
-    log max |mu| - log(1 - neutral_tol). ``"margin"``: the smallest slip margin of the
+    instability threshold (from a stable ``la`` with the monodromy: log max |mu| -
+    log(1 - neutral_tol), where the label first changes); stable <-> neutral (no unstable
+    multiplier on either side): log max |mu| - log(1 - neutral_tol). ``"margin"``: the smallest slip margin of the
     elements (``tol`` unused); ``"collision"``: :func:`_pd_collision` minus its value at
     ``|mu| = 1 + tol``. Only used to place the next trial of the location (the bracket
     itself is kept by the labels).
@@ -1427,16 +1428,20 @@ def _indicator(res, la, lb, neutral: bool, threshold: float, mode: str = "modulu
         return math.nan
     mu = np.sort(mu)[::-1]
     na, nb = la[1], lb[1]
-    if na != nb:
+    if na != nb and neutral and la[0] == "stable":
+        # the bracket keeps the stable side and ends where the label is no longer stable: the
+        # largest multiplier reaching 1 - neutral_tol (the neutral band lies before the unstable)
+        v, sign, thr = mu[0], 1.0, math.log1p(-threshold)
+    elif na != nb:
         k = min(max(na, nb), len(mu)) - 1
-        v, sign = mu[k], (1.0 if nb > na else -1.0)
+        v, sign, thr = mu[k], (1.0 if nb > na else -1.0), threshold
     elif neutral:
-        v, sign = mu[0], (1.0 if lb[0] == "neutral" else -1.0)
+        v, sign, thr = mu[0], (1.0 if lb[0] == "neutral" else -1.0), math.log1p(-threshold)
     else:
         return math.nan
     if not v > 0 or (neutral and abs(v - 1.0) < 1e-9):
         return math.nan           # a structural multiplier 1 (a stuck element's free offset): no trend
-    return float(np.log(v) - (threshold if na != nb else math.log1p(-threshold))) * sign
+    return float(np.log(v) - thr) * sign
 
 
 def _classify(lo, hi):
@@ -1509,6 +1514,7 @@ def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
         return _indicator(res, la, lb, mono, threshold, mode, tol)
 
     g_lo, g_hi = indicator(a.res), indicator(b.res)
+    raw = [g_lo, g_hi]            # the indicator at the bracket ends (without Illinois' halving)
     jac = None
     n_try = 0
     interp_ok = True
@@ -1538,6 +1544,16 @@ def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
         m_pt = yield unanalysed(rc)
         g = indicator(m_pt.res)
         on_lo = (label_of(m_pt.res), m_pt.res.n_unstable) == la
+        # a trial placed by the indicator whose value is as far from 0 as the end it replaces:
+        # the indicator jumps at the change (e.g. the multipliers jump where a slip interval
+        # appears) and says nothing about where it is: bisect from here on
+        g_end = raw[0] if on_lo else raw[1]
+        if kind != "bisect" and math.isfinite(g) and math.isfinite(g_end) and abs(g) > 0.9 * abs(g_end):
+            interp_ok = False
+        if on_lo:
+            raw[0] = g
+        else:
+            raw[1] = g
         # Illinois: an end kept twice in a row has its value halved, so that regula falsi
         # does not creep up on the change from one side (superlinear instead of linear)
         same = kind != "bisect" and last is not None and last[1] == ("lo" if on_lo else "hi")

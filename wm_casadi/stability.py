@@ -130,7 +130,9 @@ class StabilitySettings:
         and 2**-8 of a step is below 0.02 rpm at the scan spacing).
     scan : float
         Branch steps longer than ``scan`` times the speed are sampled at that relative
-        spacing before stability changes are located (0 = off).
+        spacing before stability changes are located (0 = off); not those between two
+        fully stuck, neutral orbits above the range of parametric resonance
+        (:func:`_no_parametric_resonance`).
     method : str
         ``"auto"`` (default: the Jenkins monodromy for models with Jenkins elements,
         Hill's method otherwise), ``"hill"`` or ``"monodromy"``.

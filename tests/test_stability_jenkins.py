@@ -300,3 +300,45 @@ def test_scan_skip_above_parametric_resonance_keeps_the_hidden_zones():
     assert stm._no_parametric_resonance(res["hi"], res["hi"])
     assert not stm._no_parametric_resonance(res["hi"], res["low"])     # stuck, but resonances possible
     assert not stm._no_parametric_resonance(res["hi"], res["slip"])    # a slipping (damped) end
+
+
+def test_location_indicators_change_sign_where_the_label_does():
+    """The indicators that place the location's trials (stability._indicator_mode / _indicator):
+    the pair collision at -1 is -(1 + cos theta) on the unit circle and (r + 1/r)/2 - 1 off it, and
+    is chosen for neutral <-> unstable only when it changes sign between the ends; the slip margin
+    for stable <-> neutral only when a damper is stuck at the neutral end and slips at the other."""
+    import types
+
+    import wm_casadi.stability as stm
+
+    def res(mu, label, n_un, margin=None):
+        return types.SimpleNamespace(multipliers=np.asarray(mu, complex), label=label, n_unstable=n_un,
+                                     slip_margin=None if margin is None else np.asarray(margin, float))
+
+    th = 2.9
+    circ = res([np.exp(1j * th), np.exp(-1j * th), 1.0, 0.3], "neutral", 0)
+    assert stm._pd_collision(circ, 1e-4) == pytest.approx(-(1 + math.cos(th)), abs=1e-14)
+    off = res([-1.05, -1 / 1.05, 1.0, 0.3], "unstable", 1)
+    assert stm._pd_collision(off, 1e-4) == pytest.approx((1.05 + 1 / 1.05) / 2 - 1, abs=1e-14)
+    la, lb = ("neutral", 0), ("unstable", 1)
+    assert stm._indicator_mode(circ, off, la, lb, True, 1e-4) == "collision"
+    g = [stm._indicator(r, la, lb, True, math.log1p(1e-4), "collision", 1e-4) for r in (circ, off)]
+    assert g[0] < 0 < g[1]
+    # a fold-type crossing (+1) gives no sign change of the collision: the modulus is used
+    fold = res([1.05, 1 / 1.05, 1.0, 0.3], "unstable", 1)
+    assert stm._indicator_mode(circ, fold, la, lb, True, 1e-4) == "modulus"
+    # slip margin: stuck (< 0) at the neutral end, slipping (> 0) at the stable end
+    stuck = res([1.0, 0.9, 0.5], "neutral", 0, [-0.2, 0.1])
+    slip = res([0.95, 0.9, 0.5], "stable", 0, [0.05, 0.1])
+    assert stm._indicator_mode(stuck, slip, ("neutral", 0), ("stable", 0), True, 1e-4) == "margin"
+    assert stm._indicator(stuck, ("neutral", 0), ("stable", 0), True, 1e-4, "margin") == pytest.approx(-0.2)
+    assert stm._indicator(slip, ("neutral", 0), ("stable", 0), True, 1e-4, "margin") == pytest.approx(0.05)
+    assert stm._indicator_mode(slip, stuck, ("stable", 0), ("neutral", 0), True, 1e-4) == "margin"
+    # neutral without a stuck damper (a multiplier reaching the circle from inside): modulus
+    near = res([0.99995, 0.9, 0.5], "neutral", 0, [0.01, 0.1])
+    assert stm._indicator_mode(near, slip, ("neutral", 0), ("stable", 0), True, 1e-4) == "modulus"
+    # from a stable side the modulus aims at 1 - neutral_tol, where the label first changes
+    un2 = res([1.01, 1.01, 0.5], "unstable", 2)
+    at = res([1 - 1e-4, 1 - 1e-4, 0.5], "neutral", 0)
+    assert abs(stm._indicator(at, ("stable", 0), ("unstable", 2), True, math.log1p(1e-4))) < 1e-8
+    assert stm._indicator(un2, ("stable", 0), ("unstable", 2), True, math.log1p(1e-4)) > 0

@@ -252,3 +252,93 @@ def test_location_agrees_with_plain_bisection():
         assert abs(x.omega - y.omega) <= 2 * 2.0 ** -8 * step, (x.omega, y.omega)
     assert np.array_equal(got.stable, ref.stable)
     assert len(got.refined_stable) == len(ref.refined_stable)
+
+
+def test_scan_skip_above_parametric_resonance_keeps_the_hidden_zones():
+    """The scan leaves out steps between fully stuck, neutral orbits whose frozen frequencies are
+    below 0.45 Omega at both ends (no parametric resonance of the undamped stuck suspension is
+    possible there). On the main job this finds exactly what scanning every long step finds:
+    the same label changes, among them the two parametric zones of the stuck suspension
+    (period doublings at ~241-259 and ~291-313 rpm; the upper one inside a continuation step
+    with neutral ends: found by the scan only), at speeds within their brackets, with fewer
+    scanned points."""
+    import wm_casadi.stability as stm
+
+    cfg = load_config(CONFIGS / "2d_friction.toml")
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    fr = frequency_response(hb, cfg.continuation)
+    an = make_analyser(hb)
+    got = branch_stability(fr, hill=an)
+    orig = stm.PARAMETRIC_FREE
+    try:
+        stm.PARAMETRIC_FREE = 0.0          # every long step scanned
+        ref = branch_stability(fr, hill=an)
+    finally:
+        stm.PARAMETRIC_FREE = orig
+    assert got.scanned < ref.scanned - 30
+    a = [b for b in got.bifurcations if b.detected_by == "stability"]
+    r = [b for b in ref.bifurcations if b.detected_by == "stability"]
+    assert [(b.kind, b.n_unstable_before, b.n_unstable_after) for b in a] == \
+        [(b.kind, b.n_unstable_before, b.n_unstable_after) for b in r]
+    for x, y in zip(a, r):
+        lo, hi = sorted((got.response.omega[x.index - 1], got.response.omega[x.index]))
+        lo2, hi2 = sorted((ref.response.omega[y.index - 1], ref.response.omega[y.index]))
+        assert abs(x.omega - y.omega) <= (hi - lo) + (hi2 - lo2) + 1e-12, (x.omega, y.omega)
+    pd = [b for b in a if b.kind == "period-doubling" and 240.0 < b.rpm < 315.0]
+    assert [(b.n_unstable_before, b.n_unstable_after) for b in pd] == [(0, 1), (1, 0), (0, 1), (1, 0)]
+    # the upper zone lies between two neutral continuation points: only the scan can see it
+    b0, b1 = pd[2:]
+    k = int(np.searchsorted(fr.omega[300:], b0.omega)) + 300
+    assert fr.omega[k - 1] < b0.omega < b1.omega < fr.omega[k]
+    assert got.stable[k - 1] == got.stable[k] == 2
+    np.testing.assert_array_equal(got.stable, ref.stable)
+    # the rule itself: both ends neutral, every element stuck, frequency below 0.45
+    idx = {"hi": len(fr) - 1, "slip": int(np.argmin(np.abs(fr.omega - 12.0))), "low": 0}
+    res = dict(zip(idx, an.analyse_many([fr.x[i] for i in idx.values()], [fr.omega[i] for i in idx.values()], fr.p)))
+    assert res["hi"].frequency < 0.45 and res["low"].frequency > 10.0
+    assert stm._no_parametric_resonance(res["hi"], res["hi"])
+    assert not stm._no_parametric_resonance(res["hi"], res["low"])     # stuck, but resonances possible
+    assert not stm._no_parametric_resonance(res["hi"], res["slip"])    # a slipping (damped) end
+
+
+def test_location_indicators_change_sign_where_the_label_does():
+    """The indicators that place the location's trials (stability._indicator_mode / _indicator):
+    the pair collision at -1 is -(1 + cos theta) on the unit circle and (r + 1/r)/2 - 1 off it, and
+    is chosen for neutral <-> unstable only when it changes sign between the ends; the slip margin
+    for stable <-> neutral only when a damper is stuck at the neutral end and slips at the other."""
+    import types
+
+    import wm_casadi.stability as stm
+
+    def res(mu, label, n_un, margin=None):
+        return types.SimpleNamespace(multipliers=np.asarray(mu, complex), label=label, n_unstable=n_un,
+                                     slip_margin=None if margin is None else np.asarray(margin, float))
+
+    th = 2.9
+    circ = res([np.exp(1j * th), np.exp(-1j * th), 1.0, 0.3], "neutral", 0)
+    assert stm._pd_collision(circ, 1e-4) == pytest.approx(-(1 + math.cos(th)), abs=1e-14)
+    off = res([-1.05, -1 / 1.05, 1.0, 0.3], "unstable", 1)
+    assert stm._pd_collision(off, 1e-4) == pytest.approx((1.05 + 1 / 1.05) / 2 - 1, abs=1e-14)
+    la, lb = ("neutral", 0), ("unstable", 1)
+    assert stm._indicator_mode(circ, off, la, lb, True, 1e-4) == "collision"
+    g = [stm._indicator(r, la, lb, True, math.log1p(1e-4), "collision", 1e-4) for r in (circ, off)]
+    assert g[0] < 0 < g[1]
+    # a fold-type crossing (+1) gives no sign change of the collision: the modulus is used
+    fold = res([1.05, 1 / 1.05, 1.0, 0.3], "unstable", 1)
+    assert stm._indicator_mode(circ, fold, la, lb, True, 1e-4) == "modulus"
+    # slip margin: stuck (< 0) at the neutral end, slipping (> 0) at the stable end
+    stuck = res([1.0, 0.9, 0.5], "neutral", 0, [-0.2, 0.1])
+    slip = res([0.95, 0.9, 0.5], "stable", 0, [0.05, 0.1])
+    assert stm._indicator_mode(stuck, slip, ("neutral", 0), ("stable", 0), True, 1e-4) == "margin"
+    assert stm._indicator(stuck, ("neutral", 0), ("stable", 0), True, 1e-4, "margin") == pytest.approx(-0.2)
+    assert stm._indicator(slip, ("neutral", 0), ("stable", 0), True, 1e-4, "margin") == pytest.approx(0.05)
+    assert stm._indicator_mode(slip, stuck, ("stable", 0), ("neutral", 0), True, 1e-4) == "margin"
+    # neutral without a stuck damper (a multiplier reaching the circle from inside): modulus
+    near = res([0.99995, 0.9, 0.5], "neutral", 0, [0.01, 0.1])
+    assert stm._indicator_mode(near, slip, ("neutral", 0), ("stable", 0), True, 1e-4) == "modulus"
+    # from a stable side the modulus aims at 1 - neutral_tol, where the label first changes
+    un2 = res([1.01, 1.01, 0.5], "unstable", 2)
+    at = res([1 - 1e-4, 1 - 1e-4, 0.5], "neutral", 0)
+    assert abs(stm._indicator(at, ("stable", 0), ("unstable", 2), True, math.log1p(1e-4))) < 1e-8
+    assert stm._indicator(un2, ("stable", 0), ("unstable", 2), True, math.log1p(1e-4)) > 0

@@ -23,10 +23,12 @@ quadratic eigenvalue problem
 
 with ``Delta0 = dR/dX`` (the HB Jacobian at fixed Omega), ``Delta1`` the projection
 of ``dr/dqd`` on ``v`` plus ``2 Omega dr/dqdd`` on ``v'`` (the coupling through the
-d/dtau operator) and ``Delta2`` the projection of ``dr/dqdd`` (minus the mass). All
-three come from CasADi AD of one graph: the HB residual with two extra inputs
-Y, Z entering as ``qd += Y E0``, ``qdd += 2 Omega Y E1 + Z E0``, differentiated at
-Y = Z = 0 (``Delta1 = dR/dY``, ``Delta2 = dR/dZ``). The scaling of X (``x_scale``)
+d/dtau operator) and ``Delta2`` the projection of ``dr/dqdd`` (minus the mass): with
+extra inputs Y, Z entering as ``qd += Y E0``, ``qdd += 2 Omega Y E1 + Z E0``,
+``Delta1 = dR/dY`` and ``Delta2 = dR/dZ`` at Y = Z = 0. ``Delta0`` is the HB Jacobian;
+``Delta1`` and ``Delta2`` are assembled by the chain rule from the per-sample AD
+Jacobians ``dr/dqd``, ``dr/dqdd`` on the collocation grid (:class:`_HillMatrices`: no
+whole-residual AD graph is built or expanded). The scaling of X (``x_scale``)
 and R (``r_scale``) is a diagonal two-sided scaling of the pencil and leaves the
 eigenvalues unchanged. The companion linearisation of size ``2 n_x`` is solved with
 LAPACK (``Delta2`` is the projected mass, invertible; a generalised problem is used
@@ -128,7 +130,9 @@ class StabilitySettings:
         and 2**-8 of a step is below 0.02 rpm at the scan spacing).
     scan : float
         Branch steps longer than ``scan`` times the speed are sampled at that relative
-        spacing before stability changes are located (0 = off).
+        spacing before stability changes are located (0 = off); not those between two
+        fully stuck, neutral orbits above the range of parametric resonance
+        (:func:`_no_parametric_resonance`).
     method : str
         ``"auto"`` (default: the Jenkins monodromy for models with Jenkins elements,
         Hill's method otherwise), ``"hill"`` or ``"monodromy"``.
@@ -361,44 +365,96 @@ class BranchStability:
 
 
 # ------------------------------------------------------------------------------ matrices
-def _hill_function(hb: HarmonicBalance) -> ca.Function:
-    """CasADi Function (X, Omega, p) -> (Delta0, Delta1, Delta2), built once per hb."""
+class _HillMatrices:
+    """(X, Omega, p) -> (Delta0, Delta1, Delta2) as numpy arrays (scaled), built once per hb.
+
+    ``Delta0`` is the HB Jacobian ``dR/dX`` at fixed Omega: :meth:`HarmonicBalance.jacobian`
+    (built for the continuation anyway), except for Jenkins elements with located
+    transitions, whose HB Jacobian is that of the located march: there Hill's method keeps
+    the AFT Jacobian of the sampled march (module docstring), a CasADi Function of its own.
+    ``Delta1`` and ``Delta2`` come by the chain rule from the per-sample Jacobians
+    ``B = dr/dq'`` and ``C = dr/dq''`` on the collocation grid (the Jenkins forces enter
+    neither):
+
+        Delta1[h a, k b] = sum_j P[j, h] (B_j E0[k, j] + 2 Omega C_j E1[k, j])[a, b]
+        Delta2[h a, k b] = sum_j P[j, h] C_j[a, b] E0[k, j]
+
+    (``P`` the projection, ``E`` the basis rows in the layout of X), then scaled like X
+    and R. This used to be one AD graph of the whole residual in (X, Y, Z) expanded to
+    SX: at H = 25 / N = 204 (Duffing) the expansion alone was one uninterruptible
+    CasADi call of 3 s, so a Ctrl-C waited for it, and each evaluation cost 25 ms.
+    Here no CasADi call is longer than a small per-sample function's.
+    """
+
+    def __init__(self, hb: HarmonicBalance):
+        m = hb.model
+        n, N = hb.n_dof, hb.N
+        self.hb = hb
+        x, om, p = hb._sym
+        tau = np.asarray(hb.tau, float)
+        E0, E1, E2 = basis(hb.H, tau)
+        Xm = hb.coefficient_matrix(x)
+        Q, Qp, Qpp = (ca.mtimes(Xm, ca.DM(E)) for E in (E0, E1, E2))
+        BC = [ca.jacobian(m.residual, m.qd), ca.jacobian(m.residual, m.qdd)]
+        local = ca.Function("hill_local", m.sample_inputs(), [ca.densify(v) for v in BC], {"cse": True})
+        reads_fh = bool(m.n_hyst) and any(ca.depends_on(v, m.fh) for v in BC)
+        # the element forces as the residual sees them, only if dr/dq', dr/dq'' read them
+        fh = hb._sig_mx["f_h_eff"] if reads_fh else ca.DM.zeros(m.n_hyst, N)
+        B, C = local.map(N)(Q, om * Qp, om ** 2 * Qpp, ca.DM(tau).T, om, p, fh)
+        f = ca.Function("hill_local_grid", [x, om, p], [B, C])
+        if hb.graph == "sx" and not reads_fh:
+            f = f.expand()   # a map of a small SX function: quick to expand
+        self._buf = Buffered(f, [hb.n_x, 1, hb.n_p], [(n, n * N), (n, n * N)])
+        rows = slice(0, None) if hb.settings.mean else slice(1, None)
+        P = hb.projection()                                   # (N, n_harm)
+        # Z[j, h nh + k] = P[j, h] E[k, j]: the j-sum as one BLAS product per matrix
+        self._Z0, self._Z1 = ((P[:, :, None] * E[rows].T[:, None, :]).reshape(N, -1) for E in (E0, E1))
+        self._scale = (1.0 / hb.r_scale)[:, None] * hb.x_scale[None, :]
+        self._d0 = None
+        if m.n_hyst and hb.settings.jenkins == "located":
+            wkey = None if hb.settings.quadrature == "uniform" else tuple(float(v) for v in hb.weights)
+            march = jenkins_march_function(N, wkey)
+            sig = hb.signals(x, om, p, tau, march=march)
+            R = ca.vec(ca.mtimes(sig["r"], ca.DM(hb.projection()))) / ca.DM(hb.r_scale)
+            f0 = ca.Function("hill_delta0", [x, om, p], [ca.densify(ca.jacobian(R, x))])
+            # expanding the whole residual's Jacobian is one long CasADi call (seconds at
+            # large N n_x, during which a Ctrl-C waits): only for small graphs
+            if hb.graph == "sx" and N * hb.n_x <= 4096:
+                f0 = f0.expand()
+            self._d0 = Buffered(f0, [hb.n_x, 1, hb.n_p], [(hb.n_x, hb.n_x)])
+
+    def _assemble(self, M: np.ndarray) -> np.ndarray:
+        """(n n, nh nh) local-pair-by-harmonic-pair matrix -> scaled (n_x, n_x) in the layout of X."""
+        hb = self.hb
+        n, nh = hb.n_dof, hb.n_harm
+        return M.reshape(n, n, nh, nh).transpose(2, 0, 3, 1).reshape(nh * n, nh * n) * self._scale
+
+    def __call__(self, x, omega: float, p):
+        """(Delta0, Delta1, Delta2), new arrays, at scaled ``x``, speed ``omega`` (rad/s), parameters ``p``."""
+        hb = self.hb
+        n, N = hb.n_dof, hb.N
+        x = np.asarray(x, float)
+        omega = float(omega)
+        p = np.asarray(p, float)
+        if self._d0 is None:
+            D0 = np.array(hb.jacobian(x, omega, p)[1])   # copy: the buffer is reused
+        else:
+            D0 = np.array(self._d0(x, omega, p)[0])
+        B, C = self._buf(x, omega, p)
+        # local pairs (a, b) as rows, samples j as columns: B_j[a, b] = B[a, b + n j]
+        B = B.reshape(n, N, n).transpose(0, 2, 1).reshape(n * n, N)
+        C = C.reshape(n, N, n).transpose(0, 2, 1).reshape(n * n, N)
+        D1 = self._assemble(B @ self._Z0 + (2.0 * omega) * (C @ self._Z1))
+        D2 = self._assemble(C @ self._Z0)
+        return D0, D1, D2
+
+
+def _hill_function(hb: HarmonicBalance) -> _HillMatrices:
+    """The :class:`_HillMatrices` of ``hb``, built once and cached on it."""
     cache = hb.__dict__.get("_hill_fn")
-    if cache is not None:
-        return cache
-    m = hb.model
-    n_x, N = hb.n_x, hb.N
-    x = ca.MX.sym("X", n_x)
-    y = ca.MX.sym("Y", n_x)
-    z = ca.MX.sym("Z", n_x)
-    om = ca.MX.sym("Omega")
-    p = ca.MX.sym("p", hb.n_p)
-    tau = np.asarray(hb.tau, float)
-    E0, E1, E2 = (ca.DM(E) for E in basis(hb.H, tau))
-    Xm, Ym, Zm = hb.coefficient_matrix(x), hb.coefficient_matrix(y), hb.coefficient_matrix(z)
-    Q = ca.mtimes(Xm, E0)
-    Qd = om * ca.mtimes(Xm, E1) + ca.mtimes(Ym, E0)
-    Qdd = om ** 2 * ca.mtimes(Xm, E2) + 2 * om * ca.mtimes(Ym, E1) + ca.mtimes(Zm, E0)
-    if m.n_hyst:
-        S, KD, MU = hb._hyst.map(N)(Q, p)
-        wkey = None if hb.settings.quadrature == "uniform" else tuple(float(v) for v in hb.weights)
-        march = jenkins_march_function(N, wkey)
-        FH = ca.vertcat(*[ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0]))
-                          for i in range(m.n_hyst)])
-    else:
-        FH = ca.DM.zeros(0, N)
-    Rs, _ = hb._sample.map(N)(Q, Qd, Qdd, ca.DM(tau).T, om, p, FH)
-    R = ca.vec(ca.mtimes(Rs, ca.DM(hb._projection()))) / ca.DM(hb.r_scale)
-    J = [ca.densify(ca.jacobian(R, v)) for v in (x, y, z)]
-    f_full = ca.Function("hill_full", [x, om, p, y, z], J)
-    zero = ca.DM.zeros(n_x)
-    outs = f_full(x, om, p, zero, zero)
-    f = ca.Function("hill_matrices", [x, om, p], outs, ["X", "Omega", "p"],
-                    ["Delta0", "Delta1", "Delta2"])
-    if hb.graph == "sx":
-        f = f.expand()
-    hb.__dict__["_hill_fn"] = f
-    return f
+    if cache is None:
+        cache = hb.__dict__["_hill_fn"] = _HillMatrices(hb)
+    return cache
 
 
 def hill_matrices(hb: HarmonicBalance, x, omega: float, p=None):
@@ -415,8 +471,7 @@ def hill_matrices(hb: HarmonicBalance, x, omega: float, p=None):
         Parameters (``hb.model.param_values``).
     """
     p = hb.model.param_values if p is None else p
-    f = _hill_function(hb)
-    return tuple(np.asarray(v) for v in f(np.asarray(x, float), float(omega), np.asarray(p, float)))
+    return _hill_function(hb)(x, omega, p)
 
 
 def _centroids(hb: HarmonicBalance, V: np.ndarray) -> np.ndarray:
@@ -518,7 +573,7 @@ class HillStability:
         """Floquet exponents and stability of the HB solution ``x`` at speed ``omega`` (rad/s)."""
         hb, s = self.hb, self.settings
         p = hb.model.param_values if p is None else p
-        D0, D1, D2 = (np.asarray(v) for v in self.f(np.asarray(x, float), float(omega), np.asarray(p, float)))
+        D0, D1, D2 = self.f(x, omega, p)
         T = 2.0 * math.pi / omega
         lam, cen, ev = floquet_exponents(hb, D0, D1, D2, omega, s)
         mu = np.exp(lam * T)
@@ -596,6 +651,18 @@ class FloquetResult:
         Integration steps over the period.
     success : bool
     message : str
+    slip_margin : np.ndarray, shape (n_h,), optional
+        Per element, ``kd (max s - min s) / (2 muN) - 1`` over the collocation samples of the
+        elongation (dimensionless): a stuck element's force range against the slip band,
+        > 0 where the sampled return map slips. Continuous in the speed where the element
+        starts or stops slipping (the multipliers jump there: a never-slipping element has
+        one at exactly 1), so it places the location of such a change (:func:`_indicator`).
+    frequency : float
+        The largest ``|eigenvalue|`` of the phase-domain state matrix with every element
+        stuck, over 16 phases (dimensionless: rad per rad of phase, i.e. the stiffest
+        frozen-coefficient frequency of the stuck suspension over Omega); sets the
+        integration step, and tells where a stuck suspension has no parametric resonance
+        (:func:`_no_parametric_resonance`). NaN if not computed.
     """
 
     omega: float
@@ -612,6 +679,8 @@ class FloquetResult:
     steps: int
     success: bool = True
     message: str = ""
+    slip_margin: np.ndarray | None = None
+    frequency: float = math.nan
 
 
 def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
@@ -623,13 +692,25 @@ def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
     """
     nrm = float(np.max(np.sum(np.abs(A), axis=-2))) if A.size else 0.0
     sq = max(0, int(math.ceil(math.log2(nrm / 0.25)))) if nrm > 0.25 else 0
+    m = A.shape[-1]
     B = A / (2.0 ** sq)
-    eye = np.broadcast_to(np.eye(A.shape[-1]), A.shape)
-    E = eye + B / degree
+    # Horner's scheme E <- I + B E / k in place (the identity added on the diagonal only): the
+    # same arithmetic as with full identity matrices, without a new array per operation
+    E = B / degree
+    tmp = np.empty_like(E)
+
+    def add_eye(X):
+        X.reshape(-1, m * m)[:, ::m + 1] += 1.0
+
+    add_eye(E)
     for k in range(degree - 1, 0, -1):
-        E = eye + (B @ E) / k
+        np.matmul(B, E, out=tmp)
+        np.divide(tmp, k, out=tmp)
+        add_eye(tmp)
+        E, tmp = tmp, E
     for _ in range(sq):
-        E = E @ E
+        np.matmul(E, E, out=tmp)
+        E, tmp = tmp, E
     return E
 
 
@@ -853,11 +934,12 @@ class JenkinsMonodromy:
 
         Returns
         -------
-        (marches, kd, muN)
+        (marches, kd, muN, margin)
             ``marches[j] = (pieces, switches, never)`` for orbit j: ``pieces[i]`` a list of
             ``(tau_start, tau_end, mode, f_ref, s_ref)`` covering [0, 2 pi) (mode 0 stuck with
             ``f = f_ref + kd (s - s_ref)``, +-1 slipping), ``switches`` the :class:`Switch`es in
-            phase order, ``never`` the elements that never slip.
+            phase order, ``never`` the elements that never slip; ``margin`` (n_h, P) the
+            :attr:`FloquetResult.slip_margin` of every element on every orbit.
         """
         nh = self.n_h
         P = len(om)
@@ -946,7 +1028,9 @@ class JenkinsMonodromy:
                 pieces.append(segs)
             switches.sort(key=lambda w: w.tau)
             out.append((pieces, switches, never))
-        return out, KD, MU
+        with np.errstate(divide="ignore", invalid="ignore"):
+            margin = KD[:, None] * (S.max(axis=2) - S.min(axis=2)) / (2.0 * MU[:, None]) - 1.0
+        return out, KD, MU, margin
 
     def _walk(self, i, j_pt, s, sd, slip, f, kd, mu, t3, grid, ext, ev1):
         """The play operator of element ``i`` along orbit ``j_pt``, walked over two periods of samples.
@@ -1059,20 +1143,30 @@ class JenkinsMonodromy:
         n, nh, L = self.n_dof, self.n_h, len(tau)
         q, qd, qdd = self._orbit(Xms, om, tau, pt)
         outs = self._call("state", q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref)
+        # each output (rows, cols L): column l's matrix is the l-th block of cols columns
         Mm, Aq, Av, Df, Gq, Gv = (o.reshape(o.shape[0], L, -1).transpose(1, 0, 2) for o in outs)
-        rhs = np.concatenate([Aq, Av, Df], axis=2)
         if np.all(Mm == Mm[:1]):
-            # a constant mass matrix (the drums): one factorisation for every phase
-            rhs = np.linalg.solve(Mm[0], rhs.transpose(1, 0, 2).reshape(n, -1)).reshape(n, L, -1).transpose(1, 0, 2)
+            # a constant mass matrix (the drums): its inverse once, applied to all right-hand
+            # sides in their output layout by one matrix product (np.linalg.solve on the
+            # 3 x 8L block cost 4x more: it copies it twice; the results agree to round-off)
+            w = (n, n, nh)
+            X = np.linalg.inv(Mm[0]) @ np.concatenate([outs[1], outs[2], outs[3]], axis=1)
+            parts = np.split(X, np.cumsum([c * L for c in w])[:-1], axis=1)
+            rhs = [v.reshape(n, L, c).transpose(1, 0, 2) for v, c in zip(parts, w)]
         else:
-            rhs = np.linalg.solve(Mm, rhs)
+            X = np.linalg.solve(Mm, np.concatenate([Aq, Av, Df], axis=2))
+            rhs = [X[:, :, :n], X[:, :, n:2 * n], X[:, :, 2 * n:]]
+        # the phase-domain matrix d z / d tau = (d z / d t) / Omega, block by block
+        w = om[pt][:, None, None]
         A = np.zeros((L, self.n_state, self.n_state))
-        A[:, :n, n:2 * n] = np.eye(n)
-        A[:, n:2 * n, :] = rhs
+        A[:, :n, n:2 * n] = np.eye(n)[None] / w
+        A[:, n:2 * n, :n] = rhs[0] / w
+        A[:, n:2 * n, n:2 * n] = rhs[1] / w
+        A[:, n:2 * n, 2 * n:] = rhs[2] / w
         stuck = (modes == 0).T[:, :, None]                      # (L, nh, 1)
-        A[:, 2 * n:, :n] = KD[None, :, None] * Gq * stuck
-        A[:, 2 * n:, n:2 * n] = KD[None, :, None] * Gv * stuck
-        return A / om[pt][:, None, None]
+        A[:, 2 * n:, :n] = KD[None, :, None] * Gq * stuck / w
+        A[:, 2 * n:, n:2 * n] = KD[None, :, None] * Gv * stuck / w
+        return A
 
     def analyse(self, x, omega: float, p=None) -> FloquetResult:
         """Monodromy matrix and Floquet multipliers of the HB solution ``x`` at ``omega`` (rad/s)."""
@@ -1099,94 +1193,96 @@ class JenkinsMonodromy:
                     for r in self.analyse_many(xs[k:k + self._BATCH], om[k:k + self._BATCH], p)]
         Xms = np.array([hb.coefficient_matrix(np.asarray(x, float).ravel()) for x in xs])
         n, nh, ns = self.n_dof, self.n_h, self.n_state
-        marches, KD, MU = self._march(Xms, om, p)
+        marches, KD, MU, margin = self._march(Xms, om, p)
         # step size from the stiffest (all-stuck) state matrix, at 16 phases of each orbit
         t16 = 2.0 * math.pi * (np.arange(16) + 0.5) / 16
         pt16 = np.repeat(np.arange(P), 16)
         z16 = np.zeros((nh, 16 * P))
         A16 = self._state_matrices(Xms, om, p, pt16, np.tile(t16, P), z16, z16, z16, KD)
         rho = np.max(np.abs(np.linalg.eigvals(A16)).reshape(P, -1), axis=1)
-        plans = []
-        nodes, node_pt, node_md, node_fr, node_sr = [], [], [], [], []
+        # ---- the step plan of every orbit, vectorised over orbits and pieces
+        # breakpoints: every switch; on each piece between them the element modes are constant
+        two_pi = 2.0 * math.pi
+        h_max = st.step / np.maximum(rho, 1e-12)
+        pa, pb, porb = [], [], []
+        resets = []                          # (orbit, phase, element) of every slip onset
         for j in range(P):
-            pieces, switches, never = marches[j]
-            h_max = st.step / max(float(rho[j]), 1e-12)
-            # breakpoints: every switch; on each piece between them the modes are constant
-            cuts = np.unique(np.concatenate([[0.0, 2.0 * math.pi], [w.tau for w in switches]]))
-            resets = {}
-            for w in switches:
-                if w.kind != "stick":
-                    resets.setdefault(w.tau, []).append(w.element)
-            lo, hi, seq_reset = [], [], []
-            count = 0
-            for a, b in zip(cuts[:-1], cuts[1:]):
-                if b - a <= 1e-15:
-                    continue
-                k = max(1, int(math.ceil((b - a) / h_max)))
-                e = np.linspace(a, b, k + 1)
-                lo.append(e[:-1])
-                hi.append(e[1:])
-                count += k
-                if b in resets:
-                    seq_reset.append((count, resets[b]))
-            lo, hi = np.concatenate(lo), np.concatenate(hi)
-            K = len(lo)
-            h = hi - lo
-            mid = 0.5 * (lo + hi)
-            c = h / (2.0 * math.sqrt(3.0))
-            # element modes at the step midpoints (constant over a step)
-            modes = np.zeros((nh, K))
-            fref = np.zeros((nh, K))
-            sref = np.zeros((nh, K))
-            for i, segs in enumerate(pieces):
-                for (a, b, md, fr, sr) in segs:
-                    sel = (mid >= a) & (mid < b)
-                    modes[i, sel], fref[i, sel], sref[i, sel] = md, fr, sr
-            nodes += [mid - c, mid + c]
-            node_pt.append(np.full(2 * K, j))
-            node_md.append(np.tile(modes, 2))
-            node_fr.append(np.tile(fref, 2))
-            node_sr.append(np.tile(sref, 2))
-            plans.append((K, h, seq_reset))
-        A = self._state_matrices(Xms, om, p, np.concatenate(node_pt), np.concatenate(nodes),
-                                 np.concatenate(node_md, axis=1), np.concatenate(node_fr, axis=1),
-                                 np.concatenate(node_sr, axis=1), KD)
-        Oms, ds = [], []
-        off = 0
-        for K, h, _ in plans:
-            A1, A2 = A[off:off + K], A[off + K:off + 2 * K]
-            off += 2 * K
-            # diagonal balancing (a similarity: the multipliers do not change) keeps the
-            # Taylor series of every step well scaled although q, qd and f differ in units
-            _, (d, _) = scipy.linalg.matrix_balance(0.5 * (np.mean(np.abs(A1), axis=0) + np.mean(np.abs(A2), axis=0)),
-                                                    permute=False, separate=True)
-            B1 = A1 * (1.0 / d)[None, :, None] * d[None, None, :]
-            B2 = A2 * (1.0 / d)[None, :, None] * d[None, None, :]
-            hh = h[:, None, None]
-            Oms.append(0.5 * hh * (B1 + B2) + (math.sqrt(3.0) / 12.0) * hh ** 2 * (B2 @ B1 - B1 @ B2))
-            ds.append(d)
-        E_all = _expm_taylor(np.concatenate(Oms, axis=0))
+            sw = marches[j][1]
+            cuts = np.unique(np.concatenate([[0.0, two_pi], [w.tau for w in sw]]))
+            pa.append(cuts[:-1])
+            pb.append(cuts[1:])
+            porb.append(np.full(len(cuts) - 1, j))
+            resets += [(j, w.tau, w.element) for w in sw if w.kind != "stick"]
+        pa, pb, porb = np.concatenate(pa), np.concatenate(pb), np.concatenate(porb)
+        keep = pb - pa > 1e-15
+        pa, pb, porb = pa[keep], pb[keep], porb[keep]
+        k = np.maximum(1, np.ceil((pb - pa) / h_max[porb])).astype(int)
+        # each piece in k equal steps, as np.linspace(a, b, k + 1): a + i (b - a) / k, the last end b
+        piece = np.repeat(np.arange(len(k)), k)
+        first = np.cumsum(k) - k
+        i = (np.arange(int(k.sum())) - first[piece]).astype(float)
+        dt = ((pb - pa) / k)[piece]
+        lo = i * dt + pa[piece]
+        hi = np.where(i == (k - 1)[piece], pb[piece], (i + 1.0) * dt + pa[piece])
+        orb = porb[piece]                                                   # orbit of every step
+        K = np.bincount(orb, minlength=P)
+        off = np.cumsum(K) - K
+        h = hi - lo
+        mid = 0.5 * (lo + hi)
+        c = h / (2.0 * math.sqrt(3.0))
+        # element modes at the step midpoints (constant over a step); the pieces of an element
+        # are contiguous and ordered, [a_0 = 0, a_1), [a_1, a_2), ... up to 2 pi
+        S_all = len(mid)
+        modes, fref, sref = np.zeros((nh, S_all)), np.zeros((nh, S_all)), np.zeros((nh, S_all))
+        for j in range(P):
+            sl = slice(off[j], off[j] + K[j])
+            for e, segs in enumerate(marches[j][0]):
+                seg = np.array(segs, float)                                 # (m, 5): a, b, mode, f_ref, s_ref
+                q = np.searchsorted(seg[:, 0], mid[sl], side="right") - 1
+                modes[e, sl], fref[e, sl], sref[e, sl] = seg[q, 2], seg[q, 3], seg[q, 4]
+        # a slip onset resets the element's force perturbation after the step that ends there
+        last = {(int(j), float(b)): int(t) for j, b, t in zip(porb, pb, first + k - 1)}
+        rs = [(last[(j, t)], e) for j, t, e in resets if (j, t) in last]
+        # the two Gauss nodes of every step: all first nodes, then all second ones
+        A = self._state_matrices(Xms, om, p, np.concatenate([orb, orb]), np.concatenate([mid - c, mid + c]),
+                                 np.tile(modes, 2), np.tile(fref, 2), np.tile(sref, 2), KD)
+        A1, A2 = A[:S_all], A[S_all:]
+        # diagonal balancing per orbit (a similarity: the multipliers do not change) keeps the
+        # Taylor series of every step well scaled although q, qd and f differ in units
+        mean = 0.5 * (np.add.reduceat(np.abs(A1), off, axis=0) / K[:, None, None]
+                      + np.add.reduceat(np.abs(A2), off, axis=0) / K[:, None, None])
+        ds = np.array([scipy.linalg.matrix_balance(mean[j], permute=False, separate=True)[1][0] for j in range(P)])
+        D = ds[orb]
+        # d holds powers of 2: A (1/d_i) d_j is exact in either order, one factor matrix serves both
+        scale = (1.0 / D)[:, :, None] * D[:, None, :]
+        B1 = A1 * scale
+        B2 = A2 * scale
+        hh = h[:, None, None]
+        # fourth-order Magnus: (h/2)(B1 + B2) + (sqrt(3)/12) h^2 [B2, B1], in place (the same
+        # arithmetic as the expression, without its temporaries)
+        C = B2 @ B1
+        C -= B1 @ B2
+        C *= (math.sqrt(3.0) / 12.0) * hh ** 2
+        B1 += B2
+        B1 *= 0.5 * hh
+        B1 += C
+        E_all = _expm_taylor(B1)
+        for t, e in rs:
+            E_all[t, 2 * n + e, :] = 0.0
         Phis = []
-        off = 0
-        for j, (K, h, seq_reset) in enumerate(plans):
-            E = E_all[off:off + K]
-            off += K
-            # slip onsets reset the element's force perturbation (zero its row after the step);
-            # an element slipping at tau = 0 has none to start with
-            for end, elems in seq_reset:
-                for i in elems:
-                    E[end - 1, 2 * n + i, :] = 0.0
-            Phi = _ordered_product(E)
-            for i, segs in enumerate(marches[j][0]):
+        for j in range(P):
+            Phi = _ordered_product(E_all[off[j]:off[j] + K[j]])
+            # an element slipping at tau = 0 has no force perturbation to start with
+            for e, segs in enumerate(marches[j][0]):
                 if segs[0][2] != 0:
-                    Phi[:, 2 * n + i] = 0.0
+                    Phi[:, 2 * n + e] = 0.0
             d = ds[j]
             Phis.append(Phi * d[:, None] / d[None, :])
         mus = np.linalg.eigvals(np.array(Phis))
-        return [self._result(float(om[j]), Phis[j], marches[j][1], marches[j][2], plans[j][0], mus[j])
-                for j in range(P)]
+        return [self._result(float(om[j]), Phis[j], marches[j][1], marches[j][2], int(K[j]), mus[j], margin[:, j],
+                             float(rho[j])) for j in range(P)]
 
-    def _result(self, omega, Phi, switches, never, steps, mu=None) -> FloquetResult:
+    def _result(self, omega, Phi, switches, never, steps, mu=None, margin=None, rho=math.nan) -> FloquetResult:
         st = self.settings
         mu = np.linalg.eigvals(Phi) if mu is None else mu
         mu = mu[np.argsort(-np.abs(mu), kind="stable")]
@@ -1203,7 +1299,8 @@ class JenkinsMonodromy:
         return FloquetResult(omega=omega, multipliers=mu, exponents=lam, label=label,
                              stable=label != "unstable", growth=growth, n_unstable=n_un, n_neutral=n_neu,
                              matrix=Phi, switches=switches, never_slipping=never, steps=int(steps),
-                             success=ok, message="" if ok else "monodromy matrix not finite")
+                             success=ok, message="" if ok else "monodromy matrix not finite",
+                             slip_margin=None if margin is None else np.array(margin, float), frequency=rho)
 
     __call__ = analyse
 
@@ -1237,8 +1334,11 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
 
     ``solve(frac, guess, jac0=None)``: with ``jac0`` (the bordered Jacobian at a nearby
     solution on the same secant, ``result.jac`` of an earlier solve) Newton starts with
-    Broyden steps, which need only residuals; it falls back to exact Jacobians where they
-    do not contract (:func:`~wm_casadi.continuation.newton`).
+    Broyden steps, which need only residuals; without, it evaluates the exact Jacobian at
+    ``guess`` and continues with Broyden steps from there (an HB Jacobian costs ~4
+    residuals here: the first solve of a secant took 3 Jacobians with plain Newton, 1 and
+    2-3 residuals so). Either falls back to exact Jacobians where Broyden steps do not
+    contract (:func:`~wm_casadi.continuation.newton`).
     """
     d = yb - ya
     dd = float(d @ d)
@@ -1254,35 +1354,96 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
         def G_r(y):
             return np.append(hb.residual_fast(y[:-1], y[-1] * oscale, p), d @ (y - ya) - target)
 
-        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd),
-                      fun_r=G_r if jac0 is not None else None, jac0=jac0)
+        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd), fun_r=G_r, jac0=jac0)
 
     return solve
 
 
-def _indicator(res, la, lb, neutral: bool, threshold: float):
+def _pd_collision(res, tol: float) -> float:
+    """``max -(Re(mu + 1/mu)/2 + 1)`` over the multipliers with ``|mu| >= 1 - tol`` (dimensionless).
+
+    For a multiplier pair on the unit circle, ``mu = exp(+-i theta)``, it is
+    ``-(1 + cos theta) < 0`` (0 at -1); for a real pair ``-r, -1/r`` off it,
+    ``(r + 1/r)/2 - 1 > 0``. Where a pair of an undamped (symplectic) perturbation
+    system collides at -1 and leaves the circle (a period doubling of a stuck, undamped
+    suspension), it is smooth and, to first order, linear in the speed on both sides,
+    whereas ``log |mu|`` is exactly 0 on one side and grows like a square root on the other.
+    """
+    mu = np.asarray(res.multipliers)
+    if not len(mu) or not np.all(np.isfinite(mu)):
+        return math.nan
+    mu = mu[np.abs(mu) >= 1.0 - tol]
+    if not len(mu):
+        return math.nan
+    return float(np.max(-(mu.real + (1.0 / mu).real) / 2.0 - 1.0))
+
+
+def _indicator_mode(ra, rb, la, lb, neutral: bool, tol: float) -> str:
+    """Which :func:`_indicator` places the trials of a location between the results ``ra`` (label
+    pair ``la``) and ``rb`` (``lb``): the one that changes sign between the two ends.
+
+    ``"margin"``: stable <-> neutral where an element starts or stops slipping (its
+    :attr:`FloquetResult.slip_margin` changes sign; the neutral end has a multiplier at
+    exactly 1, so the multipliers give no trend). ``"collision"``: neutral <-> unstable
+    through -1 (:func:`_pd_collision`). ``"modulus"`` otherwise (the crossing
+    multiplier's modulus).
+    """
+    if not neutral:
+        return "modulus"
+    labels = {la[0], lb[0]}
+    if la[1] == lb[1] and labels == {"neutral", "stable"}:
+        ma, mb = getattr(ra, "slip_margin", None), getattr(rb, "slip_margin", None)
+        if ma is not None and mb is not None and len(ma) and np.all(np.isfinite(ma)) and np.all(np.isfinite(mb)):
+            g_a, g_b = float(np.min(ma)), float(np.min(mb))
+            if (g_a < 0 < g_b) if la[0] == "neutral" else (g_b < 0 < g_a):
+                return "margin"
+    elif la[1] != lb[1] and "neutral" in labels:
+        thr = math.cosh(math.log1p(tol)) - 1.0
+        g_a, g_b = _pd_collision(ra, tol) - thr, _pd_collision(rb, tol) - thr
+        if (g_a < 0 < g_b) if lb[1] > la[1] else (g_b < 0 < g_a):
+            return "collision"
+    return "modulus"
+
+
+def _indicator(res, la, lb, neutral: bool, threshold: float, mode: str = "modulus", tol: float = 0.0):
     """A number that changes sign where the label pair (label, n_unstable) goes from ``la`` to ``lb``.
 
-    A change of the unstable count from ``na`` to ``nb``: the log of the ``max(na, nb)``-th
-    largest |multiplier| minus the instability threshold; stable <-> neutral (no unstable
-    multiplier on either side): log max |mu| - log(1 - neutral_tol). Only used to place the
-    next trial of the location (the bracket itself is kept by the labels).
+    ``mode`` (:func:`_indicator_mode`): ``"modulus"``: a change of the unstable count from
+    ``na`` to ``nb``: the log of the ``max(na, nb)``-th largest |multiplier| minus the
+    instability threshold (from a stable ``la`` with the monodromy: log max |mu| -
+    log(1 - neutral_tol), where the label first changes); stable <-> neutral (no unstable
+    multiplier on either side): log max |mu| - log(1 - neutral_tol). ``"margin"``: the smallest slip margin of the
+    elements (``tol`` unused); ``"collision"``: :func:`_pd_collision` minus its value at
+    ``|mu| = 1 + tol``. Only used to place the next trial of the location (the bracket
+    itself is kept by the labels).
     """
+    if mode == "margin":
+        m = getattr(res, "slip_margin", None)
+        if m is None or not len(m) or not np.all(np.isfinite(m)):
+            return math.nan
+        return float(np.min(m)) * (1.0 if lb[0] == "stable" else -1.0)
+    if mode == "collision":
+        g = _pd_collision(res, tol) - (math.cosh(math.log1p(tol)) - 1.0)
+        return g * (1.0 if lb[1] > la[1] else -1.0)
     mu = np.abs(np.asarray(res.multipliers))
     if not len(mu) or not np.all(np.isfinite(mu)):
         return math.nan
     mu = np.sort(mu)[::-1]
     na, nb = la[1], lb[1]
-    if na != nb:
+    if na != nb and neutral and la[0] == "stable":
+        # the bracket keeps the stable side and ends where the label is no longer stable: the
+        # largest multiplier reaching 1 - neutral_tol (the neutral band lies before the unstable)
+        v, sign, thr = mu[0], 1.0, math.log1p(-threshold)
+    elif na != nb:
         k = min(max(na, nb), len(mu)) - 1
-        v, sign = mu[k], (1.0 if nb > na else -1.0)
+        v, sign, thr = mu[k], (1.0 if nb > na else -1.0), threshold
     elif neutral:
-        v, sign = mu[0], (1.0 if lb[0] == "neutral" else -1.0)
+        v, sign, thr = mu[0], (1.0 if lb[0] == "neutral" else -1.0), math.log1p(-threshold)
     else:
         return math.nan
     if not v > 0 or (neutral and abs(v - 1.0) < 1e-9):
         return math.nan           # a structural multiplier 1 (a stuck element's free offset): no trend
-    return float(np.log(v) - (threshold if na != nb else math.log1p(-threshold))) * sign
+    return float(np.log(v) - thr) * sign
 
 
 def _classify(lo, hi):
@@ -1333,11 +1494,13 @@ def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
     """Bracket of a label change between the points ``a`` (label ``la``) and ``b`` on the secant.
 
     The bracket in the secant fraction ends no wider than ``2**-iters`` (as after ``iters``
-    bisections), its ends labelled ``la`` and not ``la``, as with plain bisection. Where the
-    crossing multiplier's modulus varies smoothly (:func:`_indicator`), a regula falsi trial
-    lands next to the change and a second one, just across, closes the bracket: 2-4 HB
-    solves instead of ``iters``. Bisection wherever that is not so (a structural switch, e.g.
-    an element that starts to slip, moves a multiplier off exactly 1) or did not halve the bracket.
+    bisections), its ends labelled ``la`` and not ``la``, as with plain bisection. Where an
+    indicator of the change varies smoothly (:func:`_indicator`, chosen by
+    :func:`_indicator_mode`: the crossing multiplier's modulus, an element's slip margin,
+    or the collision of a pair at -1), regula falsi (Illinois variant) trials converge on
+    the change and, once the estimate has settled next to the last one, a trial just across
+    closes the bracket: 2-5 HB solves instead of ``iters``. Bisection wherever the indicator
+    is not defined (no trend at either end) or two trials did not halve the bracket.
 
     A generator: it yields each trial point (a ``_Pt`` without ``res``) and is sent it back
     analysed, so that the brackets of many changes can share one batched analysis; it
@@ -1346,24 +1509,31 @@ def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
     width = 2.0 ** -iters
     lo, hi = 0.0, 1.0
     lo_pt, hi_pt = a, b
-    g_lo, g_hi = _indicator(a.res, la, lb, mono, threshold), _indicator(b.res, la, lb, mono, threshold)
+    tol = math.expm1(threshold) if mono else 0.0      # neutral_tol
+    mode = _indicator_mode(a.res, b.res, la, lb, mono, tol)
+
+    def indicator(res):
+        return _indicator(res, la, lb, mono, threshold, mode, tol)
+
+    g_lo, g_hi = indicator(a.res), indicator(b.res)
+    raw = [g_lo, g_hi]            # the indicator at the bracket ends (without Illinois' halving)
     jac = None
     n_try = 0
     interp_ok = True
-    cross = None                  # after a regula falsi trial: (its fraction, the side it landed on)
+    last = None                   # (fraction, side) of the last interpolated trial
     widths = [hi - lo]
     while hi - lo > width * (1.0 + 1e-9) and n_try < 2 * iters + 2:
         w = hi - lo
         t, kind = 0.5 * (lo + hi), "bisect"
+        # bisect when two trials did not halve the bracket: at most ~2 iters trials in all
         halving = len(widths) < 3 or widths[-1] <= 0.5 * widths[-3]
         if interp_ok and halving and math.isfinite(g_lo) and math.isfinite(g_hi) and g_lo < 0 < g_hi:
-            if cross is not None:
-                t0, side = cross
-                t, kind = t0 + (0.45 if side == "lo" else -0.45) * width, "cross"
-            else:
-                t, kind = lo + w * g_lo / (g_lo - g_hi), "interp"
+            t, kind = lo + w * g_lo / (g_lo - g_hi), "interp"
+            if last is not None and abs(t - last[0]) <= 0.4 * width:
+                # the estimate has settled next to the last trial: a trial 0.45 width beyond
+                # it, across the change, closes the bracket
+                t, kind = last[0] + (0.45 if last[1] == "lo" else -0.45) * width, "cross"
             t = min(max(t, lo + 0.4 * width), hi - 0.4 * width)
-        cross = None
         yl, yh = y_of(lo_pt), y_of(hi_pt)
         rc = solve(t, yl + (t - lo) / (hi - lo) * (yh - yl), jac)
         n_try += 1
@@ -1374,18 +1544,59 @@ def _locate(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
             continue
         jac = rc.jac
         m_pt = yield unanalysed(rc)
-        g = _indicator(m_pt.res, la, lb, mono, threshold)
+        g = indicator(m_pt.res)
         on_lo = (label_of(m_pt.res), m_pt.res.n_unstable) == la
-        if kind == "interp" and math.isfinite(g) and abs(g) > 0.5 * min(-g_lo, g_hi):
-            interp_ok = False     # the indicator is not close to linear here: bisect
+        # a trial placed by the indicator whose value is as far from 0 as the end it replaces:
+        # the indicator jumps at the change (e.g. the multipliers jump where a slip interval
+        # appears) and says nothing about where it is: bisect from here on
+        g_end = raw[0] if on_lo else raw[1]
+        if kind != "bisect" and math.isfinite(g) and math.isfinite(g_end) and abs(g) > 0.9 * abs(g_end):
+            interp_ok = False
+        if on_lo:
+            raw[0] = g
+        else:
+            raw[1] = g
+        # Illinois: an end kept twice in a row has its value halved, so that regula falsi
+        # does not creep up on the change from one side (superlinear instead of linear)
+        same = kind != "bisect" and last is not None and last[1] == ("lo" if on_lo else "hi")
         if on_lo:
             lo, lo_pt, g_lo = t, m_pt, (g if math.isfinite(g) and g < 0 else math.nan)
+            g_hi *= 0.5 if same else 1.0
         else:
             hi, hi_pt, g_hi = t, m_pt, (g if math.isfinite(g) and g > 0 else math.nan)
-        if kind == "interp":
-            cross = (t, "lo" if on_lo else "hi")
+            g_lo *= 0.5 if same else 1.0
+        last = (t, "lo" if on_lo else "hi") if kind != "bisect" else None
         widths.append(hi - lo)
     return lo_pt, hi_pt
+
+
+#: a stuck suspension whose frozen-coefficient frequencies stay below this fraction of the
+#: speed at both ends of a step has no parametric resonance in it (:func:`_no_parametric_resonance`)
+PARAMETRIC_FREE = 0.45
+
+
+def _no_parametric_resonance(ra, rb) -> bool:
+    """True where no stability change can hide between two neutral, fully stuck orbits.
+
+    With every element stuck over the period at both ends, the perturbation system is the
+    undamped suspension with periodic coefficients; its multipliers stay on the unit
+    circle (the label stays neutral) unless a parametric resonance puts a pair at -1, +1
+    or two pairs together, which needs instantaneous frequencies of at least half the
+    speed: by the Lyapunov-Krein criterion an undamped system with every frozen frequency
+    below Omega / 2 at every phase is stable. Below ``PARAMETRIC_FREE`` (0.45, a margin
+    for the 16 sampled phases and for the frequencies inside the step, which fall with the
+    speed here: stiffness ~ constant, frequency / Omega ~ 1 / Omega) at both ends, the scan
+    of the step cannot find anything. On the main job: every step above 37 rad/s (the
+    last parametric zone of the stuck suspension, a period doubling of its stiffest mode,
+    ends at 32.7 rad/s, where that frequency is 0.51 Omega).
+    """
+    for r in (ra, rb):
+        nev = getattr(r, "never_slipping", None)
+        f = getattr(r, "frequency", math.nan)
+        if (label_of(r) != "neutral" or nev is None or not len(nev) or not np.all(nev)
+                or not (f < PARAMETRIC_FREE)):
+            return False
+    return True
 
 
 @dataclass
@@ -1408,7 +1619,9 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     1. every continuation point is analysed (:func:`make_analyser`);
     2. steps longer than ``settings.scan`` times the speed are sampled at that spacing
        (HB solutions on the secant), so that a stability zone inside one long step
-       (e.g. a parametric instability of a stuck friction suspension) is seen;
+       (e.g. a parametric instability of a stuck friction suspension) is seen; except
+       steps between two fully stuck, neutral orbits above the range of parametric
+       resonance (:func:`_no_parametric_resonance`);
     3. every change of the label or of the number of multipliers outside the unit
        circle between neighbours is located by bisection on the secant and classified (:func:`_classify`); both bracket ends are inserted into the branch.
 
@@ -1461,7 +1674,7 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
         out, new = [pts[0]], []
         for a, b in zip(pts[:-1], pts[1:]):
             lim = s.scan * max(abs(a.omega), abs(b.omega))
-            if a.segment == b.segment and abs(b.omega - a.omega) > lim:
+            if a.segment == b.segment and abs(b.omega - a.omega) > lim and not _no_parametric_resonance(a.res, b.res):
                 m = int(math.ceil(abs(b.omega - a.omega) / lim))
                 ya, yb = y_of(a), y_of(b)
                 solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)

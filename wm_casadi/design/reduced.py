@@ -70,9 +70,9 @@ class ReducedSettings:
         has disagreed, halved after each one whose verification disagrees): L-BFGS's first
         steps can cross the whole box, where every peak would have to be followed from far away.
     min_radius : float
-        When the trust region has shrunk below this fraction of the box with the best design
-        confirmed by its verification, the optimum is taken to sit where the verified max
-        jumps (a response that changes shape there), and the run ends with that design.
+        When every solve disagrees with its verification down to a trust region of this
+        fraction of the box, the best design sits at a jump of the verified max (a response
+        that changes shape there); the run stops with it, not as a success.
     backtrack : int
         After a solve whose design verifies worse than the best one, up to this many halvings
         of its step are verified (a line search on the verified objective), and the first
@@ -414,7 +414,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     best = ver if ver.feasible else None
     radius = s.trust_radius
     shrunk = False
-    best_solve = None  # (NLP objective, IPOPT status, agrees with its verification) of the best design
+    best_solve = None  # (NLP objective (nan: kept from part of a step), IPOPT status) of the best design
     # displacement peaks tracked per DOF: above track_limit_rel of the limit, all but the
     # smallest once a solve's design has broken that limit
     limit_rel = {d: s.track_limit_rel for d in limits}
@@ -501,8 +501,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         improved = ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N)
         if improved:
             best = ver
-            best_solve = (obj, status, status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
-                          and ver.complete and abs(gap) <= s.verify_tol)
+            best_solve = (obj, status)
         ok_status = status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
         uo = wopt[:n]
         on_trust = bool(np.any(((uo - lo_u < 1e-6) & (lo_u > 0)) | ((hi_u - uo < 1e-6) & (hi_u < 1))))
@@ -525,7 +524,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 d_a = problem.from_u(u_b + 0.5 ** j * (wopt[:n] - u_b))
                 v_a = problem.verify(d_a, limits)
                 if v_a.complete and v_a.feasible and v_a.max_total_force_N < prev_best.max_total_force_N * (1 - 1e-6):
-                    best, best_solve = v_a, (float("nan"), status, None)
+                    best, best_solve = v_a, (float("nan"), status)
                     log(f"reduced NLP solve {outer + 1}: {0.5 ** j:g} of its step verifies at "
                         f"{v_a.max_total_force_N:.4f} N (best so far)")
                     break
@@ -547,26 +546,17 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         msg = (f"IPOPT {status}; verified {ver.max_total_force_N:.4f} N against the NLP objective {obj:.4f} N"
                + ("" if ver.feasible else "; verified design breaks a limit")
                + ("; the last solve ended on its trust region" if on_trust else ""))
-        if shrunk and radius < s.min_radius and best_solve is not None and best_solve[2] is None:
-            # a design kept from part of a step: its NLP value, from the peaks of its own verification
-            cons_b = _Constraints(problem, tracker, _track(problem, best, limits, force_rel, limit_rel), limits, F_ref,
-                                  trace, p0={c: problem.p_of(best.design, c) for c in cases},
-                                  fr_ref={c: (best.response if c is None else best.cases[c].response) for c in cases},
-                                  jump_rel=s.jump_rel)
-            v_b, _ = cons_b.evaluate(problem.to_u(best.design), False)
-            isF_b = np.array([pk.column == "F_total" for pk in cons_b.peaks])
-            obj_b = float(np.nanmax(v_b[isF_b])) * F_ref if isF_b.any() else float("nan")
-            best_solve = (obj_b, best_solve[1], abs(obj_b - best.max_total_force_N) <= s.verify_tol * obj_b)
-        if shrunk and radius < s.min_radius and best_solve is not None and best_solve[2]:
-            # the best verified design sits where the max jumps (the response changes shape: a
-            # stick/slip tongue snaps in or out): every solve past it disagrees with its
-            # verification, every solve short of it is confirmed; that place is the optimum
+        if shrunk and radius < s.min_radius and best_solve is not None:
+            # every solve from the best verified design crosses a place where the verified max
+            # jumps (the response changes shape: a stick/slip tongue snaps out), however small
+            # the region: the NLP's peaks cannot see that place, so its solution is not a
+            # verified optimum; the best design is kept and the run says so (not success: a
+            # better design may lie along that place)
             ver, design = best, dict(best.design)
             obj, status = best_solve[0], best_solve[1]
-            success = True
-            msg = (f"IPOPT {status}; the verified maximum equals the NLP objective, and the optimum sits where the "
-                   f"verified max jumps (steps past it disagree with their verification; trust region shrunk to "
-                   f"{radius:.1e} of the box)")
+            msg = (f"stopped: every IPOPT step from the best verified design crosses a jump of the verified max "
+                   f"(its verification disagrees with the NLP; trust region shrunk to {radius:.1e} of the box); "
+                   f"best verified design kept")
             break
     return ReducedResult(design, obj, ver, success, msg, status, iters,
                          problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves)

@@ -193,3 +193,25 @@ def test_six_parameter_box_contains_the_three_parameter_problem():
     b = three.verify({n: start[n] for n in three.free})
     assert a.complete and b.complete
     assert a.max_total_force_N == pytest.approx(b.max_total_force_N, rel=1e-9)
+
+
+def test_kkt_multipliers_of_a_design_found_without_nlp(load_case_run):
+    """The multipliers fitted to the KKT conditions at a verified optimum (what the search
+    formulation reports) against the closed-form sensitivity to the clearance and IPOPT's own
+    bound multiplier at the same design."""
+    from wm_casadi.design.search import kkt_multipliers
+
+    _, _, doc = load_case_run
+    prob = DesignProblem(load_design_config(LOADS))
+    ver = prob.verify(doc["design"])
+    kkt = kkt_multipliers(prob, ver, prob.settings.limits)
+    assert kkt["kkt_residual"] < 1e-3
+    h = 1e-4
+    fd = (_closed_form_max(_c_limit(0.06 + h, 0.9), m2e=0.9) - _closed_form_max(_c_limit(0.06 - h, 0.9), m2e=0.9)) / (2 * h)
+    lim = [t for t in kkt["tracked"] if t["column"] in ("max_x", "max_y")]
+    assert {t["case"] for t in kkt["tracked"]} == {"heavy"}
+    assert sum(t["multiplier"] for t in lim) == pytest.approx(fd, rel=1e-2)
+    assert sum(t["multiplier"] for t in kkt["tracked"] if t["column"] == "F_total") == pytest.approx(1.0, rel=1e-9)
+    ipopt_k = doc["sensitivities"]["bounds_N_per_unit"]["k"]["N_per_unit"]
+    assert kkt["bound_sensitivity"]["k"] == pytest.approx(ipopt_k, rel=2e-2)
+    assert kkt["bound_sensitivity"]["c"] == 0.0

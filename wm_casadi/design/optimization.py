@@ -20,7 +20,7 @@ import numpy as np
 from ..continuation import RPM
 from .grid import _interp_columns, _outside, _unique
 from .problem import DesignProblem
-from .search import polish
+from .search import kkt_multipliers, polish
 from .sections import _fold_note, _fold_stops, _section_stops
 from .verification import Verification, _best
 
@@ -51,6 +51,11 @@ class DesignResult:
         Seconds.
     limits : dict
         Displacement limits used.
+    formulation : str
+        ``reduced``, ``simultaneous`` or ``search``.
+    kkt : dict or None
+        Without an NLP (``search``): the multipliers fitted to the KKT conditions at the
+        optimum (:func:`~wm_casadi.design.search.kkt_multipliers`).
     """
 
     success: bool
@@ -63,10 +68,11 @@ class DesignResult:
     wall_time: float
     limits: dict
     formulation: str = ""
+    kkt: dict | None = None
 
     def to_dict(self) -> dict:
         v = self.verified
-        last = self.solves[-1] if self.solves else {}
+        last = self.solves[-1] if self.solves else (self.kkt or {})
         return {
             "success": self.success, "message": self.message, "design": dict(self.design),
             "max_total_force_N": v.max_total_force_N, "max_total_force_rpm": v.max_total_force_rpm,
@@ -169,6 +175,11 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
                      f"evaluations of the worst case over {max(len(problem.cases), 1)} operating condition(s)); "
                      "no NLP, no multipliers")
         res.evaluations["polish_verifications"] = n
+        if best.complete:
+            # no NLP, so no multipliers from one: fitted to the KKT conditions at the optimum
+            res.kkt = kkt_multipliers(problem, best, limits)
+            res.message = res.message.replace("no NLP, no multipliers", "no NLP; multipliers fitted to the KKT "
+                                              f"conditions there (residual {res.kkt['kkt_residual']:.1e})")
         return res
     if s.formulation == "reduced":
         from .reduced import solve_reduced

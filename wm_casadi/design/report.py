@@ -116,7 +116,7 @@ def designer_summary(problem, res) -> dict:
     """
     limits = res.limits
     opt, st = res.verified, res.start
-    last = res.solves[-1] if res.solves else {}
+    last = res.solves[-1] if res.solves else (res.kkt or {})
     tracked = last.get("tracked") or []
 
     def at_limit(v):
@@ -160,8 +160,12 @@ def designer_summary(problem, res) -> dict:
         lim_total = {d: sum(t["multiplier"] for t in tracked if t["column"] == f"max_{d}") for d in limits}
         out["sensitivities"] = {
             "meaning": ("first-order change of the optimal (worst-case) verified max F_total per unit increase "
-                        "of a bound or a limit, from IPOPT's multipliers at the last solve of the reduced NLP; "
-                        "a bound or limit that is not active has ~0"),
+                        "of a bound or a limit, "
+                        + ("from IPOPT's multipliers at the last solve of the reduced NLP" if res.solves else
+                           "from multipliers fitted by non-negative least squares to the KKT conditions at the "
+                           "search's optimum (envelope gradients of its active peaks; relative stationarity "
+                           f"residual {last.get('kkt_residual', float('nan')):.1e})")
+                        + "; a bound or limit that is not active has ~0"),
             "bounds_N_per_unit": bounds,
             "limits_N_per_unit": {d: {"limit": limits[d], "N_per_unit": lim_total[d],
                                       "unit": "N/rad" if problem.model.dof_units[problem.model.dofs.index(d)] == "rad"

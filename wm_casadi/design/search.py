@@ -76,3 +76,80 @@ def perturbations(problem: DesignProblem, design: dict, steps=(0.01, 0.03), limi
                 if 0.0 <= u[i] <= 1.0:
                     out.append(problem.verify(problem.from_u(u), limits))
     return out
+
+
+def kkt_multipliers(problem: DesignProblem, ver: Verification, limits: dict, active_tol: float = 2e-3) -> dict:
+    """Multipliers of a verified design found without an NLP, from the KKT conditions there.
+
+    The active peaks of the verified branch (F_total within ``active_tol`` of the worst case's
+    max, displacements within it of their limit) are located between the continuation's points
+    and their gradients taken by the envelope theorem and one adjoint solve
+    (:class:`~wm_casadi.peaks.PeakTracker`); the weights w of the F_total peaks (sum 1), the
+    limit multipliers and the active bounds' multipliers are then fitted by non-negative least
+    squares to stationarity, sum_k w_k dF_k/dp + sum_j lam_j dD_j/dp - mu_lo + mu_hi = 0.
+
+    Returns
+    -------
+    dict
+        ``tracked`` (one entry per active peak: column, case, omega, rpm, value, active, multiplier
+        and its unit, as the reduced NLP reports them), ``bound_sensitivity`` (free parameter ->
+        d(optimal max F_total)/d(its active bound), N per unit; 0 where no bound is active),
+        ``active`` (labels) and ``kkt_residual`` (norm of the fitted stationarity over that of the
+        objective's gradient; large where the design is not a KKT point, e.g. a search stopped
+        short of it).
+    """
+    from scipy.optimize import nnls
+
+    from ..peaks import PeakTracker
+    from .reduced import _track
+
+    tr = PeakTracker(problem.hb, problem.fine)
+    peaks = _track(problem, ver, limits, 0.02, {d: 0.98 for d in limits})
+    names = [c["name"] for c in problem.cases]
+    located = []
+    for pk in peaks:
+        p = problem.p_of(ver.design, pk.case)
+        if tr.locate(pk, p):
+            located.append((pk, p))
+    top = max((pk.value for pk, _ in located if pk.column == "F_total"), default=float("nan"))
+    act = [(pk, p) for pk, p in located
+           if (pk.column == "F_total" and pk.value >= top * (1 - active_tol))
+           or (pk.column != "F_total" and pk.value >= limits[pk.column[4:]] * (1 - active_tol))]
+    u = problem.to_u(ver.design)
+    n = len(u)
+    lo_act = [i for i in range(n) if u[i] <= 1e-6]
+    hi_act = [i for i in range(n) if u[i] >= 1 - 1e-6]
+    grads = [tr.gradient(pk, p)[problem.idx] for pk, p in act]
+    isF = [pk.column == "F_total" for pk, _ in act]
+    if not any(isF):
+        return {"tracked": [], "bound_sensitivity": {nm: 0.0 for nm in problem.free}, "active": [],
+                "kkt_residual": float("nan")}
+    # in the box coordinates u (each parameter over its bounds: gradients of comparable size);
+    # columns: w_k (F peaks), lam_j (displacement peaks), mu_lo, mu_hi; rows: stationarity in u,
+    # then sum w = 1, weighted so that the fit keeps it
+    span = np.where(problem.hi > problem.lo, problem.hi - problem.lo, 1.0)
+    G = [g * span for g in grads]
+    cols = np.array(G + [-np.eye(n)[i] for i in lo_act] + [np.eye(n)[i] for i in hi_act]).T
+    gF = max(float(np.max(np.abs(np.array([g for g, f in zip(G, isF) if f])))), 1e-300)
+    wrow = np.array([1.0 if f else 0.0 for f in isF] + [0.0] * (len(lo_act) + len(hi_act)))
+    z, _ = nnls(np.vstack([cols / gF, 1e3 * wrow]), np.append(np.zeros(n), 1e3))
+    g_obj = sum(z[k] * G[k] for k in range(len(act)) if isF[k])
+    resid = float(np.linalg.norm(cols @ z) / max(np.linalg.norm(g_obj), 1e-300))
+    z_b = z[len(act):] / np.array([span[i] for i in lo_act + hi_act]) if lo_act + hi_act else z[len(act):]
+    tracked = []
+    for k, (pk, _) in enumerate(act):
+        unit = "N" if pk.column == "F_total" else (
+            "rad" if problem.model.dof_units[problem.model.dofs.index(pk.column[4:])] == "rad" else "m")
+        tracked.append({**({} if pk.case is None else {"case": names[pk.case]}),
+                        "column": pk.column, "omega": pk.omega, "rpm": pk.omega * 30 / np.pi, "value": pk.value,
+                        "range_end": pk.end, "active": True,
+                        # F_total rows: the peak's weight in the max; limit rows: d(opt)/d(limit)
+                        "multiplier": float(z[k]) if pk.column == "F_total" else -float(z[k]),
+                        "multiplier_unit": "-" if pk.column == "F_total" else f"N/{unit}"})
+    sens = {nm: 0.0 for nm in problem.free}
+    for j, i in enumerate(lo_act + hi_act):
+        # raising an active lower bound raises the optimum, raising an upper one lowers it
+        sens[problem.free[i]] = float(z_b[j]) if j < len(lo_act) else -float(z_b[j])
+    return {"tracked": tracked, "bound_sensitivity": sens, "kkt_residual": resid,
+            "active": [(f"[{t['case']}] " if "case" in t else "") + f"{t['column']} at {t['rpm']:.1f} rpm"
+                       for t in tracked]}

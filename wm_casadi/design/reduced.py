@@ -212,6 +212,7 @@ class _Constraints:
                         and q.end == pk.end and abs(q.omega - pk.omega) <= 1e-7 * abs(pk.omega)
                         and abs(q.value - pk.value) <= 1e-9 * abs(pk.value)):
                     self._alias[k] = j
+                    self.peaks[k] = q  # one object: what is reported for it is the merged peak
                     break
         # a peak that cannot be followed (a small maximum of a stick/slip zigzag that merges
         # with its neighbours) is replaced by its first-order model from where it was last

@@ -187,6 +187,7 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
         for sol in red.solves:
             cands.append(sol.pop("verification"))
             solves.append(sol)
+        cands.extend(red.backtracked)
         nlp_evals = sum(sol["evaluations"] for sol in red.solves)
         return result(red.success, "reduced-space NLP: " + red.message)
     F_ref = ver0.max_total_force_N if math.isfinite(ver0.max_total_force_N) and ver0.max_total_force_N > 0 else 1.0

@@ -324,9 +324,11 @@ class ReducedResult:
     Attributes
     ----------
     design : dict
-        Free parameter -> value at the last IPOPT solution.
+        Free parameter -> value at the last IPOPT solution, or the best verified design when the
+        run ends without success on a solve that did not improve.
     objective_N : float
-        NLP objective there (the largest tracked F_total peak), N.
+        NLP objective there (the largest tracked F_total peak), N; nan for a design kept from
+        part of a step.
     verification : object
         Full-continuation verification of ``design``.
     success : bool
@@ -340,6 +342,8 @@ class ReducedResult:
         HB residual-and-Jacobian evaluations (peak tracking) plus the verifications'.
     solves : list of dict
         Per IPOPT solve: status, iterations, objective, verified maximum, tracked peaks.
+    backtracked : list of Verification
+        Designs kept from part of a step (the verified line search after a worse solve).
     """
 
     design: dict
@@ -352,6 +356,7 @@ class ReducedResult:
     evaluations: int
     wall_time: float
     solves: list = field(default_factory=list)
+    backtracked: list = field(default_factory=list)
 
 
 def _track(problem, ver, limits, force_rel: float, limit_rel: dict) -> list:
@@ -416,6 +421,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     radius = s.trust_radius
     shrunk = False
     best_solve = None  # (NLP objective (nan: kept from part of a step), IPOPT status) of the best design
+    backtracked = []  # verifications of the parts of steps kept by backtracking
     # displacement peaks tracked per DOF: above track_limit_rel of the limit, all but the
     # smallest once a solve's design has broken that limit
     limit_rel = {d: s.track_limit_rel for d in limits}
@@ -517,6 +523,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             # once it has had to shrink: the max then jumps somewhere near (a response that
             # changes shape), and growing would cross that place again
             radius = min(1.0, 2 * radius)
+        kept_part = False
         if ver.complete and not improved and prev_best is not None and s.backtrack > 0:
             # the step as a whole is worse on the verified branch: the part of it that is still
             # better (short of the place where the max jumps) is kept, judged by verifications
@@ -526,6 +533,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 v_a = problem.verify(d_a, limits)
                 if v_a.complete and v_a.feasible and v_a.max_total_force_N < prev_best.max_total_force_N * (1 - 1e-6):
                     best, best_solve = v_a, (float("nan"), status)
+                    kept_part = True
+                    backtracked.append(v_a)
                     log(f"reduced NLP solve {outer + 1}: {0.5 ** j:g} of its step verifies at "
                         f"{v_a.max_total_force_N:.4f} N (best so far)")
                     break
@@ -534,7 +543,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             msg = (f"IPOPT {status} at its first iteration (peak tracking failed at the start design: "
                    f"{cons.failures} failed evaluations); best verified design kept")
             break
-        if status == "Infeasible_Problem_Detected" or (not ok_status and not improved):
+        if status == "Infeasible_Problem_Detected" or (not ok_status and not improved and not kept_part):
             # another solve from the same point would end the same way
             msg = (f"IPOPT {status}" + (": no design within the bounds meets the limits" if status ==
                                         "Infeasible_Problem_Detected" else " without a better verified design")
@@ -559,6 +568,11 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                    f"(its verification disagrees with the NLP; trust region shrunk to {radius:.1e} of the box); "
                    f"best verified design kept")
             break
+    if not success and best is not None and best is not ver and (
+            not (ver.complete and ver.feasible) or best.max_total_force_N < ver.max_total_force_N):
+        # the run ended on a solve that did not improve: what it returns is the best verified design
+        ver, design, obj = best, dict(best.design), best_solve[0] if best_solve is not None else float("nan")
     return ReducedResult(design, obj, ver, success, msg, status, iters,
-                         problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves)
+                         problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves,
+                         backtracked)
 

@@ -182,7 +182,7 @@ class _Constraints:
                 new = reseed(self.pb, self.tr, pk, self.fr_ref[pk.case], p)
                 ok = new is not None
                 g_ok = None
-                if ok and self.jump_rel is not None:
+                if ok and self.jump_rel is not None and pk.y is not None:
                     g_ok = self.tr.gradient(pk, self._p_ok[k])
                     change = float(g_ok @ (p - self._p_ok[k]))
                     # only a maximum whose value continues this one's: a higher one elsewhere in the
@@ -198,6 +198,11 @@ class _Constraints:
                     if self.log:
                         self.log(f"    {pk.column} peak re-found by a continuation over its speed window: "
                                  f"{pk.value:.6g} at {pk.omega:.5g} rad/s")
+                elif pk.y is None:
+                    # never located (lost at the first design): no model of it to stand in
+                    self.failures += 1
+                    vals[k] = np.nan
+                    continue
                 else:
                     lost[k] = self._gone[k] = g_ok if g_ok is not None else self.tr.gradient(pk, self._p_ok[k])
                     continue
@@ -438,6 +443,21 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                             fr_ref={c: (ver.response if c is None else ver.cases[c].response) for c in cases},
                             jump_rel=s.jump_rel)
         names = [c["name"] for c in problem.cases]
+        u0 = problem.to_u(design)
+        v0, _ = cons.evaluate(u0, False)
+        if not np.all(np.isfinite(v0)) and np.any(np.isfinite(v0)):
+            # a maximum of the table that the search cannot locate at the start design (a corner
+            # of a zigzag between two points): it cannot be followed either; the verification
+            # after the solve still judges the design with it
+            keep = [k for k in range(len(peaks)) if np.isfinite(v0[k])]
+            log(f"reduced NLP solve {outer + 1}: not located at the start design, not tracked: " + ", ".join(
+                f"{peaks[k].column} {peaks[k].omega:.4g} rad/s" for k in range(len(peaks)) if k not in keep))
+            peaks = [peaks[k] for k in keep]
+            cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace,
+                                p0={c: problem.p_of(design, c) for c in cases},
+                                fr_ref={c: (ver.response if c is None else ver.cases[c].response) for c in cases},
+                                jump_rel=s.jump_rel)
+            v0, _ = cons.evaluate(u0, False)
         log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
             ("" if pk.case is None else f"[{names[pk.case]}] ")
             + f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
@@ -455,8 +475,6 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         solver = ca.nlpsol("reduced_design", "ipopt", nlp, opts)
         t_solve = time.perf_counter()
         ev_solve = tracker.evaluations
-        u0 = problem.to_u(design)
-        v0, _ = cons.evaluate(u0, False)
         t_init = float(np.nanmax(np.where(isF, v0, -np.inf))) if isF.any() else 1.0
         lo_u, hi_u = np.maximum(0.0, u0 - radius), np.minimum(1.0, u0 + radius)
         sol = solver(x0=np.append(u0, t_init), lbx=np.append(lo_u, -np.inf),

@@ -154,3 +154,30 @@ def test_a_located_peak_of_a_folded_friction_response_is_found_again_from_itself
     assert again.omega == pytest.approx(walked.omega, rel=1e-8)
     # not a neighbouring maximum of the zigzag: a local maximum along the branch, i.e. slope ~ 0
     assert abs(again.omega - pk.omega) < 0.1
+
+
+def test_ipopt_alone_on_the_2d_gravity_problem_at_h1_reaches_the_scanned_optimum():
+    """opt_2d_friction_gravity at H = 1, N = 32 (located): the verified max is continuous in the
+    design there (at H = 3 a stick/slip tongue detaches and the max jumps, BENCHMARKS.md), and the
+    reduced NLP alone must end at the optimum that an independent bounded Brent scan of the
+    verified objective over muN finds (k and kd at their bounds, where the NLP puts them): a V
+    whose two sides are the tongue peak at 16.3 rad/s and the broad peak at 18.4 rad/s."""
+    sets = ["hb.harmonics=1", "hb.points=32", "hb.jenkins='located'", "output.fine_points=256"]
+    prob = DesignProblem(load_design_config(CFG / "opt_2d_friction_gravity.toml", sets))
+    res = solve_reduced(prob, dict(prob.settings.start))
+    assert res.success, res.message
+    assert res.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert res.objective_N == pytest.approx(res.verification.max_total_force_N, rel=1e-3)
+    assert res.design["k"] == pytest.approx(6000.0, rel=1e-6)
+    assert res.design["kd"] == pytest.approx(200000.0, rel=1e-6)
+    # both sides of the V are active: the NLP ends on a kink of the max, not on a smooth minimum
+    active = [t for t in res.solves[-1]["tracked"] if t["active"] and t["column"] == "F_total"]
+    assert len({round(t["omega"], 1) for t in active}) >= 2
+
+    def verified(mu):
+        return prob.verify({"k": 6000.0, "muN": mu, "kd": 200000.0}).max_total_force_N
+
+    ref = minimize_scalar(verified, bounds=(122.0, 133.0), method="bounded", options={"xatol": 0.01})
+    assert res.verification.max_total_force_N <= ref.fun * (1 + 5e-3)
+    assert res.verification.max_total_force_N >= ref.fun * (1 - 1e-3)
+    assert res.design["muN"] == pytest.approx(ref.x, abs=0.3)

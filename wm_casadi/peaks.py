@@ -198,6 +198,12 @@ class TrackedPeak:
     case: int | None = None
 
 
+def value_continues(old: float, new: float, change: float, jump_rel: float) -> bool:
+    """Whether a peak's new value continues its old one: within ``jump_rel`` of the old value
+    plus half the first-order predicted ``change`` of the prediction old + change (N or m)."""
+    return abs(new - (old + change)) <= jump_rel * abs(old) + 0.5 * abs(change)
+
+
 class PeakTracker:
     """Evaluate tracked peaks at a parameter vector, with envelope-theorem gradients.
 
@@ -397,8 +403,7 @@ class PeakTracker:
             pt = p_to if t + h >= 1.0 else p_from + (t + h) * (p_to - p_from)
             ok = self.locate(trial, pt)
             if ok and g is not None:
-                change = float(g @ (pt - p_cur))
-                ok = abs(trial.value - (cur.value + change)) <= jump_rel * abs(cur.value) + 0.5 * abs(change)
+                ok = value_continues(cur.value, trial.value, float(g @ (pt - p_cur)), jump_rel)
             if ok:
                 t += h
                 h *= 2.0

@@ -28,7 +28,7 @@ import numpy as np
 
 from .. import interrupt
 from ..continuation import frequency_response
-from ..peaks import OMEGA_SCALE, PeakTracker, TrackedPeak, peaks_from_branch
+from ..peaks import OMEGA_SCALE, PeakTracker, TrackedPeak, peaks_from_branch, value_continues
 from ..postprocess import response_table
 from .grid import _branch_guess
 
@@ -129,8 +129,7 @@ class _Constraints:
     def __init__(self, problem, tracker: PeakTracker, peaks: list, limits: dict, F_ref: float, log,
                  p0: dict, fr_ref: dict, jump_rel: float | None = None):
         self.jump_rel = jump_rel
-        self._extrapolated = {}
-        self._gone = {}  # peak index -> d value / d p where it was lost (this solve)
+        self._gone = {}  # peak index -> d value / d p where it was lost (this solve): its linear model
         self._alias = {}  # peak index -> the index of the peak it merged with
         self.pb, self.tr, self.peaks, self.limits, self.F_ref = problem, tracker, peaks, limits, F_ref
         self.log = log
@@ -144,6 +143,17 @@ class _Constraints:
         self._jac = None
         self.failures = 0
         self.calls = 0
+
+    def keep(self, idx: list):
+        """Track only the peaks ``idx`` (indices into ``peaks``), keeping what is located."""
+        new = {k: i for i, k in enumerate(idx)}
+        self.peaks = [self.peaks[k] for k in idx]
+        self._p_ok = [self._p_ok[k] for k in idx]
+        self._gone = {new[k]: g for k, g in self._gone.items() if k in new}
+        self._alias = {new[k]: new[j] for k, j in self._alias.items() if k in new and j in new}
+        if self._val is not None:
+            self._val = self._val[idx]
+            self._jac = None if self._jac is None else self._jac[idx]
 
     def _scale(self, pk):
         if pk.column == "F_total":
@@ -164,15 +174,11 @@ class _Constraints:
             return self._val, self._jac
         self.calls += 1
         vals = np.zeros(len(self.peaks))
-        lost = {}
         for k, pk in enumerate(self.peaks):
             p = ps[pk.case]
-            if k in self._gone:
-                # lost earlier in this solve: not sought again at every trial point (a
-                # continuation over its window each time), extrapolated while far from active
-                lost[k] = self._gone[k]
-                continue
-            if k in self._alias:
+            if k in self._gone or k in self._alias:
+                # lost earlier in this solve (not sought again at every trial point: a continuation
+                # over its window each time; its linear model stands in below), or merged
                 continue
             # from the last design where it was located, by a walk in the design (follow updates
             # the peak only when it succeeds)
@@ -188,7 +194,7 @@ class _Constraints:
                     # only a maximum whose value continues this one's: a higher one elsewhere in the
                     # window, or at the same speed after the response has changed shape (a stick/slip
                     # tongue that has snapped out), is a jump of the max, not a smooth function
-                    ok = abs(new.value - (pk.value + change)) <= self.jump_rel * abs(pk.value) + 0.5 * abs(change)
+                    ok = value_continues(pk.value, new.value, change, self.jump_rel)
                     if not ok and self.log:
                         self.log(f"    {pk.column} peak near {pk.omega:.5g} rad/s lost: the continuation over its "
                                  f"speed window finds {new.value:.6g} at {new.omega:.5g} rad/s, predicted "
@@ -204,7 +210,7 @@ class _Constraints:
                     vals[k] = np.nan
                     continue
                 else:
-                    lost[k] = self._gone[k] = g_ok if g_ok is not None else self.tr.gradient(pk, self._p_ok[k])
+                    self._gone[k] = g_ok if g_ok is not None else self.tr.gradient(pk, self._p_ok[k])
                     continue
             self._p_ok[k] = p.copy()
             self.peaks[k] = pk
@@ -213,7 +219,7 @@ class _Constraints:
             for j, q in enumerate(self.peaks[:k]):
                 # two peaks that the search has brought onto the same maximum stay one: following
                 # both costs twice and adds a duplicate constraint
-                if (j not in self._alias and j not in lost and q.column == pk.column and q.case == pk.case
+                if (j not in self._alias and j not in self._gone and q.column == pk.column and q.case == pk.case
                         and q.end == pk.end and abs(q.omega - pk.omega) <= 1e-7 * abs(pk.omega)
                         and abs(q.value - pk.value) <= 1e-9 * abs(pk.value)):
                     self._alias[k] = j
@@ -223,12 +229,10 @@ class _Constraints:
         # with its neighbours) is replaced by its first-order model from where it was last
         # located, as in a trust-region SLP step: IPOPT is neither held by it nor blind to it,
         # and the verification after the solve judges the design on the exact branch
-        self._extrapolated = {}
-        for k, g in lost.items():
+        for k, g in self._gone.items():
             pk = self.peaks[k]
             a, b = self._scale(pk)
             vals[k] = (pk.value + float(g @ (ps[pk.case] - self._p_ok[k]))) * a + b
-            self._extrapolated[k] = g
             if not np.isfinite(vals[k]):
                 self.failures += 1
         for k, j in self._alias.items():
@@ -253,7 +257,7 @@ class _Constraints:
         for k, pk in enumerate(self.peaks):
             if k in self._alias:
                 continue
-            g = self._extrapolated[k] if k in self._extrapolated else self.tr.gradient(pk, ps[pk.case])
+            g = self._gone[k] if k in self._gone else self.tr.gradient(pk, ps[pk.case])
             a, _ = self._scale(pk)
             jac[k] = a * g[self.pb.idx] * span
         for k, j in self._alias.items():
@@ -452,12 +456,9 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             keep = [k for k in range(len(peaks)) if np.isfinite(v0[k])]
             log(f"reduced NLP solve {outer + 1}: not located at the start design, not tracked: " + ", ".join(
                 f"{peaks[k].column} {peaks[k].omega:.4g} rad/s" for k in range(len(peaks)) if k not in keep))
-            peaks = [peaks[k] for k in keep]
-            cons = _Constraints(problem, tracker, peaks, limits, F_ref, trace,
-                                p0={c: problem.p_of(design, c) for c in cases},
-                                fr_ref={c: (ver.response if c is None else ver.cases[c].response) for c in cases},
-                                jump_rel=s.jump_rel)
-            v0, _ = cons.evaluate(u0, False)
+            cons.keep(keep)
+            peaks = cons.peaks
+            v0 = v0[keep]
         log(f"reduced NLP solve {outer + 1}: tracking " + ", ".join(
             ("" if pk.case is None else f"[{names[pk.case]}] ")
             + f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
@@ -541,7 +542,6 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             # once it has had to shrink: the max then jumps somewhere near (a response that
             # changes shape), and growing would cross that place again
             radius = min(1.0, 2 * radius)
-        kept_part = False
         if ver.complete and not improved and prev_best is not None and s.backtrack > 0:
             # the step as a whole is worse on the verified branch: the part of it that is still
             # better (short of the place where the max jumps) is kept, judged by verifications
@@ -551,7 +551,6 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 v_a = problem.verify(d_a, limits)
                 if v_a.complete and v_a.feasible and v_a.max_total_force_N < prev_best.max_total_force_N * (1 - 1e-6):
                     best, best_solve = v_a, (float("nan"), status)
-                    kept_part = True
                     backtracked.append(v_a)
                     log(f"reduced NLP solve {outer + 1}: {0.5 ** j:g} of its step verifies at "
                         f"{v_a.max_total_force_N:.4f} N (best so far)")
@@ -561,13 +560,13 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             msg = (f"IPOPT {status} at its first iteration (peak tracking failed at the start design: "
                    f"{cons.failures} failed evaluations); best verified design kept")
             break
-        if status == "Infeasible_Problem_Detected" or (not ok_status and not improved and not kept_part):
+        if status == "Infeasible_Problem_Detected" or (not ok_status and best is prev_best):
             # another solve from the same point would end the same way
             msg = (f"IPOPT {status}" + (": no design within the bounds meets the limits" if status ==
                                         "Infeasible_Problem_Detected" else " without a better verified design")
                    + "; best verified design kept")
             break
-        if ver.complete and ver.feasible and abs(gap) <= s.verify_tol and ok_status and not on_trust:
+        if agrees and ver.feasible and ok_status and not on_trust:
             success = True
             msg = f"IPOPT {status}; the verified maximum equals the NLP objective to {abs(gap):.1e}"
             break

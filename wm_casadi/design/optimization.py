@@ -171,15 +171,14 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
         cands.extend(found)
         best = _best(cands, limits)
         say(f"  search ({n} verified evaluations): {_fmt(best.design)} max F_total {best.max_total_force_N:.6g} N")
+        # no NLP, so no multipliers from one: fitted to the KKT conditions at the optimum
+        kkt = kkt_multipliers(problem, best, limits) if best.complete else None
         res = result(bool(best.feasible), f"derivative-free search (bounded Nelder-Mead, {n} verified "
                      f"evaluations of the worst case over {max(len(problem.cases), 1)} operating condition(s)); "
-                     "no NLP, no multipliers")
+                     + ("no NLP, no multipliers" if kkt is None else
+                        f"no NLP; multipliers fitted to the KKT conditions there (residual {kkt['kkt_residual']:.1e})"))
         res.evaluations["polish_verifications"] = n
-        if best.complete:
-            # no NLP, so no multipliers from one: fitted to the KKT conditions at the optimum
-            res.kkt = kkt_multipliers(problem, best, limits)
-            res.message = res.message.replace("no NLP, no multipliers", "no NLP; multipliers fitted to the KKT "
-                                              f"conditions there (residual {res.kkt['kkt_residual']:.1e})")
+        res.kkt = kkt
         return res
     if s.formulation == "reduced":
         from .reduced import solve_reduced

@@ -18,6 +18,23 @@ from wm_casadi.verify import VerifySettings, _state_scale, periodic_orbit
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
+@pytest.fixture(scope="module")
+def main_job():
+    """The README's main job (configs/2d_friction.toml): its model, HB discretisation and branch."""
+    cfg = load_config(CONFIGS / "2d_friction.toml")
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    return model, hb, frequency_response(hb, cfg.continuation)
+
+
+@pytest.fixture(scope="module")
+def main_job_stability(main_job):
+    """The main job's branch stability as ``run`` computes it: the analyser and its result."""
+    _, hb, fr = main_job
+    an = make_analyser(hb)
+    return an, branch_stability(fr, hill=an)
+
+
 def _shoot(hb, integ, x, om, iters=2):
     """Time-domain monodromy (finite differences of event-located integrations) at an HB state."""
     st = initial_state_from_hb(hb, x, om)
@@ -40,7 +57,7 @@ def _time_switches(integ, state, om):
     return sorted((e.element, e.kind) for e in r.events)
 
 
-def test_main_job_labels_and_multipliers_match_shooting():
+def test_main_job_labels_and_multipliers_match_shooting(main_job):
     """configs/2d_friction.toml (the README's main job): at 24 points spread over its branch the
     monodromy's label equals the shooting's wherever the shooting's max|mu| is outside 1 +- 1e-3,
     and max|mu| agrees to 1e-3, on the orbit re-solved at H = 15 (the HB truncation at H = 3
@@ -49,10 +66,7 @@ def test_main_job_labels_and_multipliers_match_shooting():
     Where the HB orbit and the time-domain orbit through its state do not have the same
     stick/slip transitions (a nearly grazing slip that one has and the other has not), they
     are different orbits with different multipliers: such points are counted, not compared."""
-    cfg = load_config(CONFIGS / "2d_friction.toml")
-    _, model = cfg.build()
-    hb3 = HarmonicBalance(model, cfg.hb)
-    fr = frequency_response(hb3, cfg.continuation)
+    model, hb3, fr = main_job
     assert fr.success and len(fr) > 400
     hb = HarmonicBalance(model, HBSettings(harmonics=15, points=1024))
     jm3, jm = JenkinsMonodromy(hb3), JenkinsMonodromy(hb)
@@ -184,14 +198,11 @@ def test_run_locates_the_whole_parametric_zone_of_the_viscous_gravity_drum():
     assert int(np.sum(t["inserted"])) == res.summary["stability"]["inserted_points"] > 0
 
 
-def test_batched_monodromy_equals_the_single_point_one():
+def test_batched_monodromy_equals_the_single_point_one(main_job):
     """JenkinsMonodromy.analyse_many (what branch_stability uses: every CasADi evaluation, root
     search, step exponential and eigenproblem shared by all points) gives each point's result
     of analyse: multipliers, switches, steps and label."""
-    cfg = load_config(CONFIGS / "2d_friction.toml")
-    _, model = cfg.build()
-    hb = HarmonicBalance(model, cfg.hb)
-    fr = frequency_response(hb, cfg.continuation)
+    _, hb, fr = main_job
     # stuck, slipping near both resonances, stuck again
     idx = [int(np.argmin(np.abs(fr.omega - om))) for om in (3.0, 11.3, 12.0, 16.9, 17.5, 27.0)]
     xs, oms = [fr.x[i] for i in idx], [float(fr.omega[i]) for i in idx]
@@ -208,19 +219,15 @@ def test_batched_monodromy_equals_the_single_point_one():
         assert abs(one.growth - m.growth) < 1e-10
 
 
-def test_location_agrees_with_plain_bisection():
+def test_location_agrees_with_plain_bisection(main_job, main_job_stability):
     """The location of label changes (regula falsi where the crossing modulus is smooth, batched
     over changes) finds the changes that plain bisection on the secant finds, to within the
     bracket width: on the main job's branch, same changes (unstable counts on either side) and
     speeds within 2 * 2**-8 of a continuation step."""
     import wm_casadi.stability as stm
 
-    cfg = load_config(CONFIGS / "2d_friction.toml")
-    _, model = cfg.build()
-    hb = HarmonicBalance(model, cfg.hb)
-    fr = frequency_response(hb, cfg.continuation)
-    an = make_analyser(hb)
-    got = branch_stability(fr, hill=an)
+    _, _, fr = main_job
+    an, got = main_job_stability
 
     def bisection(a, b, la, lb, solve, y_of, unanalysed, iters, mono, threshold):
         lo, hi, lo_pt, hi_pt = 0.0, 1.0, a, b
@@ -254,7 +261,7 @@ def test_location_agrees_with_plain_bisection():
     assert len(got.refined_stable) == len(ref.refined_stable)
 
 
-def test_scan_skip_above_parametric_resonance_keeps_the_hidden_zones():
+def test_scan_skip_above_parametric_resonance_keeps_the_hidden_zones(main_job, main_job_stability):
     """The scan leaves out steps between fully stuck, neutral orbits whose frozen frequencies are
     below 0.45 Omega at both ends (no parametric resonance of the undamped stuck suspension is
     possible there). On the main job this finds exactly what scanning every long step finds:
@@ -264,12 +271,8 @@ def test_scan_skip_above_parametric_resonance_keeps_the_hidden_zones():
     scanned points."""
     import wm_casadi.stability as stm
 
-    cfg = load_config(CONFIGS / "2d_friction.toml")
-    _, model = cfg.build()
-    hb = HarmonicBalance(model, cfg.hb)
-    fr = frequency_response(hb, cfg.continuation)
-    an = make_analyser(hb)
-    got = branch_stability(fr, hill=an)
+    _, _, fr = main_job
+    an, got = main_job_stability
     orig = stm.PARAMETRIC_FREE
     try:
         stm.PARAMETRIC_FREE = 0.0          # every long step scanned

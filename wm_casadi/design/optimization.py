@@ -90,7 +90,7 @@ class DesignResult:
                       "iterations": sum(s["iterations"] for s in self.solves),
                       "time_s": sum(s["time_s"] for s in self.solves), "solves": len(self.solves)},
             "solves": [{k: s[k] for k in ("status", "iterations", "time_s", "grid_points", "section_points", "eps",
-                                          "t", "evaluations", "tracked", "verified_N", "design") if k in s}
+                                          "t", "evaluations", "tracked", "edges", "verified_N", "design") if k in s}
                        for s in self.solves],
             "formulation": self.formulation or ("reduced" if any("tracked" in s for s in self.solves)
                                                 else "simultaneous"),

@@ -30,6 +30,7 @@ from .. import interrupt
 from ..continuation import frequency_response
 from ..peaks import OMEGA_SCALE, PeakTracker, TrackedPeak, peaks_from_branch, value_continues
 from ..postprocess import response_table
+from .edges import locate_edge
 from .grid import _branch_guess
 
 
@@ -78,6 +79,17 @@ class ReducedSettings:
         of its step are verified (a line search on the verified objective), and the first
         that is better is kept: the step's direction is usually right up to the place where
         the max jumps.
+    edges : bool
+        After a solve whose design verifies worse than the best one (and within the limits), look
+        for a jump of the verified max between the two (:func:`wm_casadi.design.edges.locate_edge`); a jump up is
+        kept as a linear cut of the design space in every later solve (IPOPT then stays on the
+        side it came from and slides along the edge), a jump down gives a better design. Backtracking
+        is used where no jump is found.
+    edge_tol : float
+        Width to which a jump is bracketed, fraction of the box (each halving: one verification).
+    edge_offset : float
+        Sideways shift of the segments along which the jump is found again for the edge's
+        tangent plane, fraction of the box.
     """
 
     track_rel: float = 0.15
@@ -90,6 +102,9 @@ class ReducedSettings:
     trust_radius: float = 0.2
     min_radius: float = 1.0 / 512
     backtrack: int = 3
+    edges: bool = True
+    edge_tol: float = 2.5e-4
+    edge_offset: float = 0.02
 
 
 def reseed(problem, tracker: PeakTracker, pk: TrackedPeak, fr_ref, p, width: float = 0.06):
@@ -352,7 +367,10 @@ class ReducedResult:
     solves : list of dict
         Per IPOPT solve: status, iterations, objective, verified maximum, tracked peaks.
     backtracked : list of Verification
-        Designs kept from part of a step (the verified line search after a worse solve).
+        Designs kept from part of a step (the verified line search after a worse solve) or from
+        locating a jump of the verified max.
+    edges : list of JumpEdge
+        Jumps of the verified max located between designs and kept as cuts of the design space.
     """
 
     design: dict
@@ -366,6 +384,7 @@ class ReducedResult:
     wall_time: float
     solves: list = field(default_factory=list)
     backtracked: list = field(default_factory=list)
+    edges: list = field(default_factory=list)
 
 
 def _track(problem, ver, limits, force_rel: float, limit_rel: dict) -> list:
@@ -431,6 +450,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     shrunk = False
     best_solve = None  # (NLP objective (nan: kept from part of a step), IPOPT status) of the best design
     backtracked = []  # verifications of the parts of steps kept by backtracking
+    edges = []  # located jumps of the verified max, kept as linear cuts of u
+    all_edges = []
     # displacement peaks tracked per DOF: above track_limit_rel of the limit, all but the
     # smallest once a solve's design has broken that limit
     limit_rel = {d: s.track_limit_rel for d in limits}
@@ -463,11 +484,19 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             ("" if pk.case is None else f"[{names[pk.case]}] ")
             + f"{pk.column} {'end' if pk.end else f'{pk.omega:.4g} rad/s'} ({pk.value:.4g})" for pk in peaks))
         m = len(peaks)
+        # a cut that a verified design on its kept side violates was placed wrongly (a curved edge
+        # seen from far): it would exclude designs that are known to be fine
+        dropped = [e for e in edges if e.margin(u0) < -s.edge_tol]
+        edges = [e for e in edges if e not in dropped]
+        if dropped:
+            log(f"reduced NLP solve {outer + 1}: {len(dropped)} jump cut(s) dropped (the start design is beyond them)")
         cb = _ValueCallback(cons, n, m)
         w = ca.MX.sym("w", n + 1)
         g = cb(w[:n])
         isF = np.array([pk.column == "F_total" for pk in peaks])
-        gexpr = ca.vertcat(*[g[k] - w[n] if isF[k] else g[k] for k in range(m)])
+        # each cut in units of its bracket width, so that IPOPT's constraint tolerance is far below it
+        gexpr = ca.vertcat(*[g[k] - w[n] if isF[k] else g[k] for k in range(m)],
+                           *[-ca.dot(ca.DM(e.normal), w[:n] - ca.DM(e.u)) / s.edge_tol for e in edges])
         nlp = {"x": w, "f": w[n], "g": gexpr}
         opts = {"ipopt.hessian_approximation": "limited-memory", "ipopt.max_iter": s.max_iter,
                 "ipopt.tol": s.tol, "ipopt.acceptable_tol": 1e-5, "ipopt.acceptable_iter": 5,
@@ -510,11 +539,20 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                        "verified_N": ver.max_total_force_N, "feasible": bool(ver.feasible), "design": dict(design),
                        "tracked": tracked,
                        "active": [(f"[{t['case']}] " if "case" in t else "") + f"{t['column']} at {t['rpm']:.1f} rpm"
-                                  for t in tracked if t["active"]],
+                                  for t in tracked if t["active"]]
+                       + [f"jump edge of the verified max ({e.kept_N:.1f} N at {e.kept_rpm:.1f} rpm on this side, "
+                          f"{e.crossed_N:.1f} N at {e.crossed_rpm:.1f} rpm across)"
+                          for j, e in enumerate(edges) if gval[m + j] > -1e-2],
                        # d(optimal max F_total)/d(bound) of each free parameter, N per parameter unit
                        "bound_sensitivity": {nm: float(-v * F_ref / sp) for nm, v, sp in
                                              zip(problem.free, np.asarray(sol["lam_x"]).ravel()[:n],
                                                  np.where(problem.hi > problem.lo, problem.hi - problem.lo, 1.0))},
+                       "edges": [{"kept_N": e.kept_N, "crossed_N": e.crossed_N, "kept_rpm": e.kept_rpm,
+                                  "crossed_rpm": e.crossed_rpm, "design": problem.from_u(e.u),
+                                  "active": bool(gval[m + j] > -1e-2),
+                                  # d(optimal max F_total)/d(shift of the cut into the kept side), N per box
+                                  "multiplier_N_per_box": float(lam[m + j]) * F_ref / s.edge_tol}
+                                 for j, e in enumerate(edges)],
                        "verification": ver})
         log(f"reduced NLP solve {outer + 1}: {status}, {st.get('iter_count', 0)} iterations, objective "
             f"{obj:.4f} N, verified {ver.max_total_force_N:.4f} N ({gap:+.2e}), feasible {ver.feasible}")
@@ -532,7 +570,30 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         uo = wopt[:n]
         on_trust = bool(np.any(((uo - lo_u < 1e-6) & (lo_u > 0)) | ((hi_u - uo < 1e-6) & (hi_u < 1))))
         agrees = ver.complete and abs(gap) <= s.verify_tol
-        if not agrees:
+        edge = None
+        if s.edges and ver.complete and ver.feasible and not improved and prev_best is not None:
+            # a jump of the verified max between the best design and this one: located, and kept as a
+            # cut if it is a jump up (the region beyond it is not what the NLP's peaks model). Not for
+            # a design that breaks a limit: its displacement peaks are the NLP's constraints already,
+            # and a response that runs away there (a max of thousands of N) has no edge worth
+            # locating: the trust region and backtracking handle it
+            edge, better = locate_edge(problem, limits, problem.to_u(prev_best.design), prev_best,
+                                       wopt[:n], ver, tol=s.edge_tol,
+                                       jump_rel=s.jump_rel if s.jump_rel is not None else 0.02,
+                                       offset=s.edge_offset, log=log)
+            if edge is not None:
+                # an edge found again near one already kept replaces it: its tangent plane is the one
+                # measured nearer to where IPOPT now steps (and it may have found more of its points)
+                edges = [e for e in edges if np.max(np.abs(e.u - edge.u)) > s.edge_offset] + [edge]
+                all_edges.append(edge)
+            if better is not None and better.max_total_force_N < prev_best.max_total_force_N * (1 - 1e-6):
+                best, best_solve = better, (float("nan"), status)
+                backtracked.append(better)
+                log(f"reduced NLP solve {outer + 1}: a design at the jump of the verified max verifies at "
+                    f"{better.max_total_force_N:.4f} N (best so far)")
+        if not agrees and edge is None:
+            # (a located jump explains the disagreement: the cut keeps the next solve off it, and
+            # the trust region stays)
             # the NLP's model of the max was wrong over this region (a peak it did not see, or one
             # that jumped): the next solve looks closer, from the best verified design
             radius *= 0.5
@@ -542,7 +603,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             # once it has had to shrink: the max then jumps somewhere near (a response that
             # changes shape), and growing would cross that place again
             radius = min(1.0, 2 * radius)
-        if ver.complete and not improved and prev_best is not None and s.backtrack > 0:
+        if ver.complete and not improved and prev_best is not None and s.backtrack > 0 and edge is None \
+                and best is prev_best:
             # the step as a whole is worse on the verified branch: the part of it that is still
             # better (short of the place where the max jumps) is kept, judged by verifications
             u_b = problem.to_u(prev_best.design)
@@ -560,7 +622,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             msg = (f"IPOPT {status} at its first iteration (peak tracking failed at the start design: "
                    f"{cons.failures} failed evaluations); best verified design kept")
             break
-        if status == "Infeasible_Problem_Detected" or (not ok_status and best is prev_best):
+        if status == "Infeasible_Problem_Detected" or (not ok_status and best is prev_best and edge is None):
             # another solve from the same point would end the same way
             msg = (f"IPOPT {status}" + (": no design within the bounds meets the limits" if status ==
                                         "Infeasible_Problem_Detected" else " without a better verified design")
@@ -591,5 +653,5 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         ver, design, obj = best, dict(best.design), best_solve[0] if best_solve is not None else float("nan")
     return ReducedResult(design, obj, ver, success, msg, status, iters,
                          problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves,
-                         backtracked)
+                         backtracked, all_edges)
 

@@ -1,0 +1,127 @@
+"""Locating a jump of the verified max between designs, and its cut (wm_casadi.design.edges)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wm_casadi.design import DesignProblem, load_design_config
+from wm_casadi.design.edges import locate_edge, locate_jump
+
+
+class _V:
+    def __init__(self, F, rpm):
+        self.max_total_force_N, self.max_total_force_rpm = F, rpm
+        self.complete, self.feasible = True, True
+
+
+class _Problem:
+    """A verified max that jumps across a plane: on the plane's far side a tongue peak is the max."""
+
+    free = ["a", "b", "c"]
+
+    def __init__(self, normal, point, jump=80.0):
+        self.n = np.asarray(normal, float) / np.linalg.norm(normal)
+        self.c = np.asarray(point, float)
+        self.jump = jump
+        self.calls = 0
+
+    def from_u(self, u):
+        return dict(zip(self.free, np.asarray(u, float)))
+
+    def verify(self, design, limits=None):
+        self.calls += 1
+        u = np.array([design[k] for k in self.free])
+        smooth = 300.0 + 20.0 * u[0] + 10.0 * u[1] ** 2 - 5.0 * u[2]
+        if self.n @ (u - self.c) >= 0:
+            return _V(smooth, 180.0)  # broad peak
+        return _V(smooth + self.jump, 156.0)  # the tongue, attached
+
+
+def _plane_distance(pb, u):
+    return abs(pb.n @ (np.asarray(u) - pb.c))
+
+
+def test_a_planar_jump_is_located_with_its_normal():
+    pb = _Problem([0.6, 0.8, 0.3], [0.5, 0.5, 0.5])
+    u_a, u_b = np.array([0.7, 0.7, 0.55]), np.array([0.35, 0.3, 0.45])
+    v_a, v_b = pb.verify(pb.from_u(u_a)), pb.verify(pb.from_u(u_b))
+    edge, better = locate_edge(pb, {}, u_a, v_a, u_b, v_b, tol=1e-5, offset=0.05)
+    assert edge is not None
+    # the kept-side end lies on the plane to the bracket width and on the kept side
+    assert _plane_distance(pb, edge.u) <= 1e-5
+    assert edge.margin(u_a) > 0 and edge.margin(u_b) < 0
+    # three edge points span the plane: its normal, pointing into the kept side
+    assert len(edge.points) == 3
+    assert np.allclose(edge.normal, pb.n, atol=1e-3)
+    assert edge.crossed_N > edge.kept_N + 70
+    # the kept end is nearer the edge than the start, and the smooth max falls that way
+    assert better is edge.verification and better.max_total_force_N < v_a.max_total_force_N
+
+
+def test_a_shift_that_leaves_the_box_is_taken_the_other_way():
+    # the edge point at a = 0 (a lower bound): the sideways search must shift inward
+    pb = _Problem([0.0, 1.0, 0.2], [0.0, 0.5, 0.5])
+    u_a, u_b = np.array([0.0, 0.8, 0.5]), np.array([0.0, 0.2, 0.5])
+    edge, _ = locate_edge(pb, {}, u_a, pb.verify(pb.from_u(u_a)), u_b, pb.verify(pb.from_u(u_b)), tol=1e-5,
+                          offset=0.05)
+    assert edge is not None and len(edge.points) == 3
+    assert all(p.min() >= 0.0 and p.max() <= 1.0 for p in edge.points)
+    assert np.allclose(edge.normal, pb.n, atol=1e-3)
+
+
+def test_a_jump_down_gives_the_better_design_and_no_cut():
+    pb = _Problem([1.0, 0.0, 0.0], [0.5, 0.5, 0.5], jump=-80.0)
+    # starting on the tongue side (here lower... no: jump < 0 makes the far side the lower one)
+    u_a, u_b = np.array([0.8, 0.5, 0.5]), np.array([0.2, 0.5, 0.5])
+    v_a = pb.verify(pb.from_u(u_a))
+    edge, better = locate_edge(pb, {}, u_a, v_a, u_b, pb.verify(pb.from_u(u_b)), tol=1e-4)
+    assert edge is None
+    assert better is not None and better.max_total_force_N < v_a.max_total_force_N - 70
+
+
+def test_a_continuous_max_is_no_jump():
+    pb = _Problem([1.0, 0.0, 0.0], [0.5, 0.5, 0.5], jump=0.0)
+    u_a, u_b = np.array([0.5001, 0.5, 0.5]), np.array([0.4999, 0.5, 0.5])
+    found, count = locate_jump(pb, {}, u_a, pb.verify(pb.from_u(u_a)), u_b, pb.verify(pb.from_u(u_b)),
+                               tol=1e-6, jump_rel=0.02)
+    assert found is None and count > 0
+
+
+@pytest.mark.parametrize("tol", [1e-3, 1e-5])
+def test_the_bracket_costs_one_verification_per_halving(tol):
+    pb = _Problem([1.0, 0.0, 0.0], [0.5, 0.5, 0.5])
+    u_a, u_b = np.array([0.9, 0.5, 0.5]), np.array([0.1, 0.5, 0.5])
+    found, count = locate_jump(pb, {}, u_a, pb.verify(pb.from_u(u_a)), u_b, pb.verify(pb.from_u(u_b)),
+                               tol=tol, jump_rel=0.02)
+    assert found is not None
+    assert count == int(np.ceil(np.log2(0.8 / tol)))
+    assert np.max(np.abs(found[2] - found[0])) <= tol
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_the_detaching_tongue_of_the_2d_gravity_drum_is_bracketed_between_the_scanned_designs():
+    """opt_2d_friction_gravity at H = 3, N = 128 (located), k 6000, kd 200 000: the verified max is
+    407.7 N at muN 123 (a stick/slip tongue at 16.36 rad/s) and 375.0 N at muN 124 (the broad peak
+    at 18.7 rad/s: the tongue has detached). The bracket must lie between them, its crossed side on
+    the tongue, and its kept side on the broad peak's smooth curve through the verified values at
+    muN 124 and 126 (independent full continuations)."""
+    prob = DesignProblem(load_design_config(ROOT / "configs" / "opt_2d_friction_gravity.toml",
+                                            ["hb.points=128", "hb.jenkins='located'"]))
+
+    def at(mu):
+        d = {"k": 6000.0, "muN": mu, "kd": 200000.0}
+        return prob.to_u(d), prob.verify(d)
+
+    (u124, v124), (u123, v123), (_, v126) = at(124.0), at(123.0), at(126.0)
+    assert v123.max_total_force_N > 400 and v124.max_total_force_N < 380
+    found, _ = locate_jump(prob, {}, u124, v124, u123, v123, tol=2.5e-4, jump_rel=0.02)
+    assert found is not None
+    ua, va, ub, vb = found
+    mu_a, mu_b = prob.from_u(ua)["muN"], prob.from_u(ub)["muN"]
+    assert 123.0 < mu_b < mu_a < 124.0 and mu_a - mu_b <= 2.5e-4 * (300.0 - 10.0) * 1.0001
+    assert vb.max_total_force_N > 400 and abs(vb.max_total_force_rpm - v123.max_total_force_rpm) < 2.0
+    slope = (v126.max_total_force_N - v124.max_total_force_N) / 2.0
+    assert va.max_total_force_N == pytest.approx(v124.max_total_force_N + slope * (mu_a - 124.0), abs=0.5)

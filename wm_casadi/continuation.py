@@ -453,6 +453,9 @@ class FrequencyResponse:
         one-sided null directions.
     retraces : int
         Rollbacks after the branch retraced itself (``ContinuationSettings.retrace``).
+    reoriented : int
+        Tangents reversed just past a corner that turns the branch by more than 90
+        degrees (see ``_Tracer.reorient``).
     gaps : list of Gap
         Restarts past stretches that could not be followed (see ``max_jumps``).
     segment : np.ndarray
@@ -476,6 +479,7 @@ class FrequencyResponse:
     lm_points: int = 0
     kinks: int = 0
     retraces: int = 0
+    reoriented: int = 0
     gaps: list = field(default_factory=list)
     segment: np.ndarray | None = None
     settings: ContinuationSettings | None = None
@@ -506,6 +510,7 @@ class FrequencyResponse:
             "levenberg_marquardt_points": int(self.lm_points),
             "kinks": int(self.kinks),
             "retraces": int(self.retraces),
+            "reoriented": int(self.reoriented),
             "gaps": len(self.gaps),
             "wall_time_s": float(self.wall_time),
         }
@@ -636,7 +641,7 @@ class _Tracer:
         self.pts, self.res, self.its, self.tw, self.seg = [], [], [], [], []
         self.folds: list = []
         self.gaps: list = []
-        self.stats = {"rejected": 0, "lm": 0, "kinks": 0, "retraces": 0}
+        self.stats = {"rejected": 0, "lm": 0, "kinks": 0, "retraces": 0, "reoriented": 0}
         self.tan = []  # full unit tangents of the accepted points (retrace check)
         self.ds_cap, self.cap_left = math.inf, 0
         self._P, self._P_n = np.zeros((0, hb.n_x + 1)), 0
@@ -660,7 +665,7 @@ class _Tracer:
             newton_iters=np.array(self.its, int), folds=self.folds, success=success, message=message,
             hb=self.hb, p=self.p, tangent_omega=np.array(self.tw), n_evaluations=self.F.n,
             n_residuals=self.F.n_r, wall_time=time.perf_counter() - self.t0, rejected_steps=st["rejected"],
-            lm_points=st["lm"], kinks=st["kinks"], retraces=st["retraces"], gaps=self.gaps, segment=np.array(self.seg, int),
+            lm_points=st["lm"], kinks=st["kinks"], retraces=st["retraces"], reoriented=st["reoriented"], gaps=self.gaps, segment=np.array(self.seg, int),
             settings=self.s)
 
     def accept(self, y, r: NewtonResult, t):
@@ -863,11 +868,13 @@ class _Tracer:
         return "point", yp
 
     # ----------------------------------------------------------------- corrector
-    def correct(self, yp):
+    def correct(self, yp, reorient=True):
         """Corrector from the prediction ``yp``.
 
         Returns (ok, rc, yn, tn, jac_n): success, the Newton result, the new point, its
-        tangent and the exact extended Jacobian there (None if not available).
+        tangent and the exact extended Jacobian there (None if not available). With
+        ``reorient``, a failure at a small step from a point whose tangent is found
+        reversed (:meth:`reorient`) is retried once along the reversed tangent.
         """
         s, F, yk, tk, ds = self.s, self.F, self.y, self.t, self.ds
 
@@ -918,6 +925,10 @@ class _Tracer:
             ok = bool(np.all(np.isfinite(tn)) and (float(tn @ tk) >= self.cos_max or ds <= 100 * s.step_min))
             if ok:
                 break
+        if not ok and ds <= 1e3 * s.step_min and reorient and self.reorient():
+            # the branch goes on the other way from this point (past a corner that turns it
+            # by more than 90 degrees): predict along the corrected tangent
+            return self.correct(yk + ds * self.t, reorient=False)
         if not ok and ds <= 1e3 * s.step_min:
             # still failing at a tiny step: the point sits on a corner of the piecewise-smooth
             # residual (a Jenkins element exactly at its slip threshold). Leave along the
@@ -930,6 +941,57 @@ class _Tracer:
                 ok = True
                 self.stats["kinks"] += 1
         return ok, rc, yn, tn, jac_n
+
+    def orientation(self, y, t, jac=None) -> float:
+        """Sign of det [dR/dy; t] at ``y`` (+1 or -1; 0 if singular), ``jac`` the n x (n+1)
+        Jacobian there (evaluated if None).
+
+        Along a branch of a continuous, piecewise-smooth residual it does not change when
+        the tangent is oriented the way the branch is traversed, also across a corner
+        (a facet between smooth pieces, where the one-sided Jacobians differ by c n^T:
+        the cofactor vector u of either, which is parallel to its null vector and gives
+        det [J; t] = t . u, has the same component u . n = det [J; n] on both sides, so
+        the branch crosses the facet the same way on both). On a smooth branch it changes
+        sign at a branch point, where the secant orientation is the right one.
+        """
+        if jac is None:
+            R, Jx, Jo = self.F(y)
+            jac = np.hstack([Jx, Jo[:, None]])
+        return float(np.linalg.slogdet(np.vstack([jac[:self.n], t[None, :]]))[0])
+
+    def reorient(self) -> bool:
+        """Reverse the tangent of the newest point if it points back into the corner the
+        branch has just turned; True if it did.
+
+        The tangent is oriented along the secant from the previous point. Just past a
+        corner that turns the branch by more than 90 degrees (measured: an exact-geometry
+        2D drum with located Jenkins transitions, H = 5, at 14.387 rad/s, a turn of
+        122 degrees within 1e-6 of arc), that secant still runs mostly along the incoming
+        leg and gives the new leg's tangent backwards: every prediction then points past
+        the corner, off the branch, and the corrector stalls at a nonzero minimum of the
+        residual (measured: 1.4e-9 against tol = 1e-9) whatever the step. The determinant
+        orientation (:meth:`orientation`) decides there; it is trusted only where the
+        tangent line itself turned by more than ``max_angle`` within one step (a corner,
+        not a smooth stretch, where it would reverse at a branch point).
+        """
+        pts, k = self.pts, len(self.pts) - 1
+        if k < 1 or self.seg[k] != self.seg[k - 1] or not np.array_equal(pts[k], self.y):
+            return False
+        t_prev, t = self.tan[k - 1], self.t
+        if abs(float(t_prev @ t)) >= self.cos_max:
+            return False
+        jac = None if self.J_last is None else self.J_last
+        if self.orientation(pts[k], t, jac) * self.orientation(pts[k - 1], t_prev) >= 0:
+            return False
+        self.t = -t
+        self.tan[k] = np.array(self.t)
+        self.tw[k] = float(self.t[-1])
+        # the fold recorded on the reversed tangent is undone, and one is recorded if the
+        # branch does reverse its speed at the corner
+        self.folds = [f for f in self.folds if f.index != k]
+        self.record_fold(pts[k - 1], t_prev, self.t, index=k, h=float(np.linalg.norm(pts[k] - pts[k - 1])))
+        self.stats["reoriented"] += 1
+        return True
 
     # -------------------------------------------------------------- step control
     def reject(self, rc):
@@ -1031,15 +1093,21 @@ class _Tracer:
         self.top.update(w=seg_pts[iw][-1], y=seg_pts[iw].copy(), since=0, arc=0.0)
         return True
 
-    def record_fold(self, yk, tk, tn):
-        """A sign change of dw/ds across the step is a turning point; locate it."""
+    def record_fold(self, yk, tk, tn, index=None, h=None):
+        """A sign change of dw/ds across the step is a turning point; locate it.
+
+        ``index`` is that of the point past it (default: the next one to be accepted),
+        ``h`` the arc length of the step (default: the current step ``ds``).
+        """
         if np.sign(tn[-1]) != np.sign(tk[-1]) and tk[-1] != 0:
             # dw/ds taken linear across the step locates the turning point
             a, b = tk[-1], tn[-1]
-            sig = self.ds * a / (a - b)
-            w_f = yk[-1] + a * sig + 0.5 * (b - a) / self.ds * sig * sig
+            h = self.ds if h is None else h
+            sig = h * a / (a - b)
+            w_f = yk[-1] + a * sig + 0.5 * (b - a) / h * sig * sig
             om_f = float(w_f * self.oscale)
-            self.folds.append(Fold(len(self.pts), om_f, om_f * RPM, "turn back" if a > 0 else "turn forward"))
+            self.folds.append(Fold(len(self.pts) if index is None else index, om_f, om_f * RPM,
+                                   "turn back" if a > 0 else "turn forward"))
 
     # ------------------------------------------------------------------ main loop
     def run(self, x0) -> FrequencyResponse:
@@ -1074,7 +1142,8 @@ class _Tracer:
                 if done is not None:
                     return done
                 continue
-            self.record_fold(yk, tk, tn)
+            # self.t, not tk: the corrector may have reversed the tangent at yk (reorient)
+            self.record_fold(yk, self.t, tn)
             self.y, self.t = yn, tn
             self.J_last = np.array(jac_n[:self.n]) if jac_n is not None else None
             self.accept(yn, rc, tn)

@@ -557,52 +557,23 @@ def null_direction(F, y):
 _null_direction = null_direction
 
 
-def _oriented_null(F, y, sigma):
-    """Unit null direction of the Jacobian of ``F`` at ``y`` with sign det [dR/dy; d] = ``sigma``."""
-    R, Jx, Jo = F(y)
-    J = np.hstack([Jx, Jo[:, None]])
-    d = np.linalg.svd(J)[2][-1]
-    return d if np.linalg.slogdet(np.vstack([J, d[None, :]]))[0] * sigma > 0 else -d
-
-
-def _kink_step(F, yk, tk, y_prev, ds, s, sigma=None):
+def _kink_step(F, yk, tk, y_prev, ds, s):
     """Try to leave a corner of the branch along one-sided null directions.
-
-    Parameters
-    ----------
-    F : Counter
-        Scaled HB equations.
-    yk, tk : np.ndarray
-        The point at the corner and its unit tangent (scaled units).
-    y_prev : np.ndarray or None
-        The point before ``yk``.
-    ds : float
-        Step along the direction tried (scaled arc length).
-    s : ContinuationSettings
-    sigma : float, optional
-        Orientation sign det [dR/dy; tk] at ``yk``. Given, the one-sided null directions
-        that the first pass skips as the way back (turned by more than 120 degrees from the
-        way we came) are tried as well, each signed by that orientation, which a branch
-        keeps across a corner (``_Tracer.orientation``): the way back along the incoming
-        piece has the opposite sign, a sharp turn onto the next piece the same.
 
     Returns (NewtonResult, y_new, t_new) or None.
     """
     cands = [_null_direction(F, yk), _null_direction(F, yk + ds * tk), tk]
     back = None if y_prev is None else (yk - y_prev) / max(np.linalg.norm(yk - y_prev), 1e-300)
-
-    def leave(d):
-        def G(z):
-            R, Jx, Jo = F(z)
-            return np.append(R, d @ (z - yk) - ds), np.vstack([np.hstack([Jx, Jo[:, None]]), d[None, :]])
-
-        return newton(G, yk + ds * d, tol=s.tol, max_iters=s.max_iters, max_step=2.0 * ds)
-
     for d0 in cands:
         for d in (d0, -d0):
             if back is not None and float(d @ back) < -0.5:
                 continue  # that is the way we came
-            rc = leave(d)
+
+            def G(z, d=d):
+                R, Jx, Jo = F(z)
+                return np.append(R, d @ (z - yk) - ds), np.vstack([np.hstack([Jx, Jo[:, None]]), d[None, :]])
+
+            rc = newton(G, yk + ds * d, tol=s.tol, max_iters=s.max_iters, max_step=2.0 * ds)
             if not rc.success:
                 continue
             sec = rc.x - yk
@@ -612,15 +583,6 @@ def _kink_step(F, yk, tk, y_prev, ds, s, sigma=None):
             if float(tn @ sec) < 0:
                 tn = -tn
             return rc, rc.x, tn
-    if sigma is None or back is None or not sigma:
-        return None
-    for z in (yk, yk + ds * tk):
-        d = _oriented_null(F, z, sigma)
-        if float(d @ back) >= -0.5:
-            continue  # tried above
-        rc = leave(d)
-        if rc.success:
-            return rc, rc.x, _oriented_null(F, rc.x, sigma)
     return None
 
 
@@ -972,8 +934,7 @@ class _Tracer:
             # residual (a Jenkins element exactly at its slip threshold). Leave along the
             # null directions of the one-sided Jacobians there.
             pts = self.pts
-            rec = _kink_step(F, yk, tk, pts[-2] if len(pts) > 1 else None, max(ds, 10 * s.step_min), s,
-                             sigma=self.orientation(yk, tk, self.J_last))
+            rec = _kink_step(F, yk, tk, pts[-2] if len(pts) > 1 else None, max(ds, 10 * s.step_min), s)
             if rec is not None:
                 rc, yn, tn = rec
                 jac_n = None  # one-sided at a corner: let the next corrector start afresh

@@ -454,8 +454,8 @@ class FrequencyResponse:
     retraces : int
         Rollbacks after the branch retraced itself (``ContinuationSettings.retrace``).
     reoriented : int
-        Tangents reversed just past a corner that turns the branch by more than 90
-        degrees (see ``_Tracer.reorient``).
+        Points past a corner whose tangent the determinant orientation reversed against
+        the secant (the branch turns there by more than 90 degrees; ``_Tracer.orientation``).
     gaps : list of Gap
         Restarts past stretches that could not be followed (see ``max_jumps``).
     segment : np.ndarray
@@ -868,13 +868,11 @@ class _Tracer:
         return "point", yp
 
     # ----------------------------------------------------------------- corrector
-    def correct(self, yp, reorient=True):
+    def correct(self, yp):
         """Corrector from the prediction ``yp``.
 
         Returns (ok, rc, yn, tn, jac_n): success, the Newton result, the new point, its
-        tangent and the exact extended Jacobian there (None if not available). With
-        ``reorient``, a failure at a small step from a point whose tangent is found
-        reversed (:meth:`reorient`) is retried once along the reversed tangent.
+        tangent and the exact extended Jacobian there (None if not available).
         """
         s, F, yk, tk, ds = self.s, self.F, self.y, self.t, self.ds
 
@@ -920,15 +918,20 @@ class _Tracer:
                 _, Jx_n, Jo_n = F(yn)
                 jac_n = np.hstack([Jx_n, Jo_n[:, None]])
             tn = self.tangent(yn, sec / max(np.linalg.norm(sec), 1e-300), jac_n)
+            flipped = abs(float(tn @ tk)) < self.cos_max and self.orientation(yn, tn, jac_n) * \
+                self.orientation(yk, tk, J_last) < 0
+            if flipped:
+                # the tangent line turned by more than max_angle within the step: a corner, where
+                # the secant (mostly along the incoming piece when yn is just past the corner)
+                # orients the new piece's tangent backwards if the branch turns by more than
+                # 90 degrees; the determinant orientation carries across the corner
+                tn = -tn
             # a non-smooth force (stick-slip onset) puts genuine kinks in the branch:
             # once the step is tiny a sharp turn is a kink, not a jump to another branch
             ok = bool(np.all(np.isfinite(tn)) and (float(tn @ tk) >= self.cos_max or ds <= 100 * s.step_min))
             if ok:
+                self.stats["reoriented"] += flipped
                 break
-        if not ok and ds <= 1e3 * s.step_min and reorient and self.reorient():
-            # the branch goes on the other way from this point (past a corner that turns it
-            # by more than 90 degrees): predict along the corrected tangent
-            return self.correct(yk + ds * self.t, reorient=False)
         if not ok and ds <= 1e3 * s.step_min:
             # still failing at a tiny step: the point sits on a corner of the piecewise-smooth
             # residual (a Jenkins element exactly at its slip threshold). Leave along the
@@ -952,46 +955,17 @@ class _Tracer:
         the cofactor vector u of either, which is parallel to its null vector and gives
         det [J; t] = t . u, has the same component u . n = det [J; n] on both sides, so
         the branch crosses the facet the same way on both). On a smooth branch it changes
-        sign at a branch point, where the secant orientation is the right one.
+        sign at a branch point, where the secant orientation is the right one; it is used
+        only where the tangent line turns by more than ``max_angle`` within one step (a
+        corner: measured at an exact-geometry 2D drum with located Jenkins transitions,
+        H = 5, 14.387 rad/s, a turn of 122 degrees within 1e-6 of arc, where the secant
+        orientation sent every later prediction off the branch and the corrector stalled
+        at a nonzero minimum of the residual, 1.4e-9 against tol = 1e-9, at every step).
         """
         if jac is None:
             R, Jx, Jo = self.F(y)
             jac = np.hstack([Jx, Jo[:, None]])
         return float(np.linalg.slogdet(np.vstack([jac[:self.n], t[None, :]]))[0])
-
-    def reorient(self) -> bool:
-        """Reverse the tangent of the newest point if it points back into the corner the
-        branch has just turned; True if it did.
-
-        The tangent is oriented along the secant from the previous point. Just past a
-        corner that turns the branch by more than 90 degrees (measured: an exact-geometry
-        2D drum with located Jenkins transitions, H = 5, at 14.387 rad/s, a turn of
-        122 degrees within 1e-6 of arc), that secant still runs mostly along the incoming
-        leg and gives the new leg's tangent backwards: every prediction then points past
-        the corner, off the branch, and the corrector stalls at a nonzero minimum of the
-        residual (measured: 1.4e-9 against tol = 1e-9) whatever the step. The determinant
-        orientation (:meth:`orientation`) decides there; it is trusted only where the
-        tangent line itself turned by more than ``max_angle`` within one step (a corner,
-        not a smooth stretch, where it would reverse at a branch point).
-        """
-        pts, k = self.pts, len(self.pts) - 1
-        if k < 1 or self.seg[k] != self.seg[k - 1] or not np.array_equal(pts[k], self.y):
-            return False
-        t_prev, t = self.tan[k - 1], self.t
-        if abs(float(t_prev @ t)) >= self.cos_max:
-            return False
-        jac = None if self.J_last is None else self.J_last
-        if self.orientation(pts[k], t, jac) * self.orientation(pts[k - 1], t_prev) >= 0:
-            return False
-        self.t = -t
-        self.tan[k] = np.array(self.t)
-        self.tw[k] = float(self.t[-1])
-        # the fold recorded on the reversed tangent is undone, and one is recorded if the
-        # branch does reverse its speed at the corner
-        self.folds = [f for f in self.folds if f.index != k]
-        self.record_fold(pts[k - 1], t_prev, self.t, index=k, h=float(np.linalg.norm(pts[k] - pts[k - 1])))
-        self.stats["reoriented"] += 1
-        return True
 
     # -------------------------------------------------------------- step control
     def reject(self, rc):
@@ -1093,21 +1067,15 @@ class _Tracer:
         self.top.update(w=seg_pts[iw][-1], y=seg_pts[iw].copy(), since=0, arc=0.0)
         return True
 
-    def record_fold(self, yk, tk, tn, index=None, h=None):
-        """A sign change of dw/ds across the step is a turning point; locate it.
-
-        ``index`` is that of the point past it (default: the next one to be accepted),
-        ``h`` the arc length of the step (default: the current step ``ds``).
-        """
+    def record_fold(self, yk, tk, tn):
+        """A sign change of dw/ds across the step is a turning point; locate it."""
         if np.sign(tn[-1]) != np.sign(tk[-1]) and tk[-1] != 0:
             # dw/ds taken linear across the step locates the turning point
             a, b = tk[-1], tn[-1]
-            h = self.ds if h is None else h
-            sig = h * a / (a - b)
-            w_f = yk[-1] + a * sig + 0.5 * (b - a) / h * sig * sig
+            sig = self.ds * a / (a - b)
+            w_f = yk[-1] + a * sig + 0.5 * (b - a) / self.ds * sig * sig
             om_f = float(w_f * self.oscale)
-            self.folds.append(Fold(len(self.pts) if index is None else index, om_f, om_f * RPM,
-                                   "turn back" if a > 0 else "turn forward"))
+            self.folds.append(Fold(len(self.pts), om_f, om_f * RPM, "turn back" if a > 0 else "turn forward"))
 
     # ------------------------------------------------------------------ main loop
     def run(self, x0) -> FrequencyResponse:
@@ -1142,8 +1110,7 @@ class _Tracer:
                 if done is not None:
                     return done
                 continue
-            # self.t, not tk: the corrector may have reversed the tangent at yk (reorient)
-            self.record_fold(yk, self.t, tn)
+            self.record_fold(yk, tk, tn)
             self.y, self.t = yn, tn
             self.J_last = np.array(jac_n[:self.n]) if jac_n is not None else None
             self.accept(yn, rc, tn)

@@ -119,3 +119,73 @@ def test_restart_is_backfilled_so_the_speed_range_is_covered():
     assert not off.gaps[0].backfilled
     assert off.omega[off.segment == 1][0] == pytest.approx(g.omega_to)
     assert len(fr) > len(off)
+
+
+def corner_hb(slope):
+    """A one-unknown stand-in for :class:`HarmonicBalance` whose branch is x = 1 - |w - w_c| / slope
+    (w = Omega / 3 rad/s, w_c = 2/3): a corner at 2 rad/s that turns the branch (in the scaled
+    (x, w) plane the continuation steps in with ``omega_scale = 3``) by 180 - 2 atan(slope)
+    degrees, 127 for slope 0.5. Continuous and piecewise linear, like a Jenkins residual at a
+    stick/slip switch."""
+    from types import SimpleNamespace
+
+    wc = 2.0 / 3.0
+
+    def residual(x, omega, p):
+        return np.array([x[0] - 1.0 + abs(omega / 3.0 - wc) / slope])
+
+    def jacobian(x, omega, p):
+        side = 1.0 if omega / 3.0 >= wc else -1.0
+        return residual(x, omega, p), np.array([[1.0]]), np.array([side / (3.0 * slope)])
+
+    return SimpleNamespace(model=SimpleNamespace(param_values=np.zeros(0)), n_x=1, n_dof=1,
+                           settings=SimpleNamespace(mean=False), zero=lambda: np.zeros(1),
+                           jacobian=jacobian, residual_fast=residual)
+
+
+def test_tangent_just_past_a_sharp_corner_points_away_from_it():
+    """A step that lands on the next piece just past a corner turning the branch by more than
+    90 degrees: the secant from the last point runs mostly along the incoming piece, and the
+    tangent oriented by it points back into the corner, off the branch (every later prediction
+    then fails). The determinant orientation carries across the corner."""
+    from wm_casadi.continuation import _Tracer
+
+    hb = corner_hb(0.5)
+    tr = _Tracer(hb, ContinuationSettings(omega_min=0.5, omega_max=3.5, omega_scale=3.0), None, None)
+    corner = np.array([1.0, 2.0 / 3.0])
+    t_in, t_out = np.array([2.0, 1.0]) / np.sqrt(5.0), np.array([-2.0, 1.0]) / np.sqrt(5.0)
+    a, ds = 1e-5, 0.9e-5  # the plane t_in . (y - yk) = ds cuts the outgoing piece 1.7e-6 past the corner
+    tr.y, tr.t, tr.ds = corner - a * t_in, t_in, ds
+    b = (a - ds) / -float(t_in @ t_out)
+    ok, rc, yn, tn, _ = tr.correct(corner + b * t_out)
+    assert ok and np.allclose(yn, corner + b * t_out, atol=1e-12)
+    assert float(tn @ t_out) > 0.999 and tn[-1] > 0
+    # and the branch goes on from there
+    tr.y, tr.t = yn, tn
+    ok, rc, y2, t2, _ = tr.correct(yn + ds * tn)
+    assert ok and float((y2 - yn) @ t_out) > 0
+
+
+def test_branch_point_of_a_smooth_branch_is_passed_straight():
+    """R = x (w - w_c): the branch x = 0 crosses the branch w = w_c at a branch point, where
+    det [dR/dy; t] changes sign along x = 0. The tangent line does not turn there, so the
+    determinant orientation (used only at corners) must not reverse the continuation."""
+    from types import SimpleNamespace
+
+    wc = 0.7  # between two steps (on one, det = 0 there and the sign test is not put)
+
+    def residual(x, omega, p):
+        return np.array([x[0] * (omega / 3.0 - wc)])
+
+    def jacobian(x, omega, p):
+        return residual(x, omega, p), np.array([[omega / 3.0 - wc]]), np.array([x[0] / 3.0])
+
+    hb = SimpleNamespace(model=SimpleNamespace(param_values=np.zeros(0)), n_x=1, n_dof=1,
+                         settings=SimpleNamespace(mean=False), zero=lambda: np.zeros(1),
+                         jacobian=jacobian, residual_fast=residual)
+    fr = frequency_response(hb, ContinuationSettings(omega_min=0.5, omega_max=3.5, omega_scale=3.0))
+    assert fr.success and not fr.gaps and not fr.folds and fr.reoriented == 0
+    assert np.all(np.diff(fr.omega) > 0) and np.all(fr.x == 0.0)
+    # a straight line is followed without a rejected step (a tangent reversed at the branch
+    # point is rejected by max_angle, halved down and left by a kink step)
+    assert fr.rejected_steps == 0 and fr.kinks == 0

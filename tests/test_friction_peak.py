@@ -77,3 +77,25 @@ def test_peak_converges_in_H():
     assert where[15] == pytest.approx(where[9], abs=0.05), where
     # H = 3 is not converged here (one harmonic too few at the stick/slip peak) but close
     assert 400.0 < peaks[9] < 430.0 and peaks[9] < peaks[3] < 1.15 * peaks[9], peaks
+
+
+def test_branch_passes_a_corner_that_turns_it_by_more_than_90_degrees():
+    """muN = 122 N, kd = 2e5 N/m, H = 5 / N = 128 with located transitions: at 14.387 rad/s,
+    inside the loops of the stick/slip peak, a switch turns the branch by 122 degrees within
+    1e-6 of (scaled) arc. The continuation crept up to the corner in halving steps; the kink
+    step there skipped the one-sided direction onward as the way back, and a point that then
+    landed just past the corner had its tangent oriented backwards by the secant. Every
+    prediction from it left the branch; the corrector stalled at a nonzero residual minimum
+    ("Levenberg-Marquardt too slow", residual 1.5e-9 to 1.7e-9 against tol = 1e-9) down to step_min,
+    and on this range the branch ended there (the full range restarted at 17.2 rad/s, a gap).
+    The range holds the loops (14.36-15.29 rad/s), with the speed scale of the full run."""
+    cfg = load_config(CONFIG, ["params.muN=122", "params.kd=200000", "params.k=6000", "hb.harmonics=5",
+                               "hb.points=128", "hb.jenkins=located", "continuation.omega_min=14.0",
+                               "continuation.omega_max=15.5", "continuation.omega_scale=149"])
+    _, model = cfg.build()
+    fr = frequency_response(HarmonicBalance(model, cfg.hb), cfg.continuation)
+    c = cfg.continuation
+    assert fr.success, fr.message
+    assert not fr.gaps, [(g.omega_from, g.omega_to, g.reason) for g in fr.gaps]
+    assert fr.omega[0] == pytest.approx(c.omega_min) and fr.omega[-1] == pytest.approx(c.omega_max)
+    assert np.all(fr.residual <= c.tol)

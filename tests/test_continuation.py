@@ -172,7 +172,7 @@ def test_branch_point_of_a_smooth_branch_is_passed_straight():
     determinant orientation (used only at corners) must not reverse the continuation."""
     from types import SimpleNamespace
 
-    wc = 0.7  # between two steps (on one, det = 0 there and the sign test is not put)
+    wc = 0.7  # w = 0.7 (2.1 rad/s) falls between two steps: on a step det = 0 and there is no sign to test
 
     def residual(x, omega, p):
         return np.array([x[0] * (omega / 3.0 - wc)])

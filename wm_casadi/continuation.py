@@ -665,8 +665,8 @@ class _Tracer:
             newton_iters=np.array(self.its, int), folds=self.folds, success=success, message=message,
             hb=self.hb, p=self.p, tangent_omega=np.array(self.tw), n_evaluations=self.F.n,
             n_residuals=self.F.n_r, wall_time=time.perf_counter() - self.t0, rejected_steps=st["rejected"],
-            lm_points=st["lm"], kinks=st["kinks"], retraces=st["retraces"], reoriented=st["reoriented"], gaps=self.gaps, segment=np.array(self.seg, int),
-            settings=self.s)
+            lm_points=st["lm"], kinks=st["kinks"], retraces=st["retraces"], reoriented=st["reoriented"],
+            gaps=self.gaps, segment=np.array(self.seg, int), settings=self.s)
 
     def accept(self, y, r: NewtonResult, t):
         self.pts.append(np.array(y)); self.res.append(r.residual); self.its.append(r.iterations)

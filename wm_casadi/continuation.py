@@ -453,6 +453,9 @@ class FrequencyResponse:
         one-sided null directions.
     retraces : int
         Rollbacks after the branch retraced itself (``ContinuationSettings.retrace``).
+    reoriented : int
+        Points past a corner whose tangent the determinant orientation reversed against
+        the secant (the branch turns there by more than 90 degrees; ``_Tracer.orientation``).
     gaps : list of Gap
         Restarts past stretches that could not be followed (see ``max_jumps``).
     segment : np.ndarray
@@ -476,6 +479,7 @@ class FrequencyResponse:
     lm_points: int = 0
     kinks: int = 0
     retraces: int = 0
+    reoriented: int = 0
     gaps: list = field(default_factory=list)
     segment: np.ndarray | None = None
     settings: ContinuationSettings | None = None
@@ -506,6 +510,7 @@ class FrequencyResponse:
             "levenberg_marquardt_points": int(self.lm_points),
             "kinks": int(self.kinks),
             "retraces": int(self.retraces),
+            "reoriented": int(self.reoriented),
             "gaps": len(self.gaps),
             "wall_time_s": float(self.wall_time),
         }
@@ -636,7 +641,7 @@ class _Tracer:
         self.pts, self.res, self.its, self.tw, self.seg = [], [], [], [], []
         self.folds: list = []
         self.gaps: list = []
-        self.stats = {"rejected": 0, "lm": 0, "kinks": 0, "retraces": 0}
+        self.stats = {"rejected": 0, "lm": 0, "kinks": 0, "retraces": 0, "reoriented": 0}
         self.tan = []  # full unit tangents of the accepted points (retrace check)
         self.ds_cap, self.cap_left = math.inf, 0
         self._P, self._P_n = np.zeros((0, hb.n_x + 1)), 0
@@ -660,8 +665,8 @@ class _Tracer:
             newton_iters=np.array(self.its, int), folds=self.folds, success=success, message=message,
             hb=self.hb, p=self.p, tangent_omega=np.array(self.tw), n_evaluations=self.F.n,
             n_residuals=self.F.n_r, wall_time=time.perf_counter() - self.t0, rejected_steps=st["rejected"],
-            lm_points=st["lm"], kinks=st["kinks"], retraces=st["retraces"], gaps=self.gaps, segment=np.array(self.seg, int),
-            settings=self.s)
+            lm_points=st["lm"], kinks=st["kinks"], retraces=st["retraces"], reoriented=st["reoriented"],
+            gaps=self.gaps, segment=np.array(self.seg, int), settings=self.s)
 
     def accept(self, y, r: NewtonResult, t):
         self.pts.append(np.array(y)); self.res.append(r.residual); self.its.append(r.iterations)
@@ -913,10 +918,19 @@ class _Tracer:
                 _, Jx_n, Jo_n = F(yn)
                 jac_n = np.hstack([Jx_n, Jo_n[:, None]])
             tn = self.tangent(yn, sec / max(np.linalg.norm(sec), 1e-300), jac_n)
+            flipped = abs(float(tn @ tk)) < self.cos_max and self.orientation(yn, tn, jac_n) * \
+                self.orientation(yk, tk, J_last) < 0
+            if flipped:
+                # the tangent line turned by more than max_angle within the step: a corner, where
+                # the secant (mostly along the incoming piece when yn is just past the corner)
+                # orients the new piece's tangent backwards if the branch turns by more than
+                # 90 degrees; the determinant orientation carries across the corner
+                tn = -tn
             # a non-smooth force (stick-slip onset) puts genuine kinks in the branch:
             # once the step is tiny a sharp turn is a kink, not a jump to another branch
             ok = bool(np.all(np.isfinite(tn)) and (float(tn @ tk) >= self.cos_max or ds <= 100 * s.step_min))
             if ok:
+                self.stats["reoriented"] += flipped
                 break
         if not ok and ds <= 1e3 * s.step_min:
             # still failing at a tiny step: the point sits on a corner of the piecewise-smooth
@@ -930,6 +944,28 @@ class _Tracer:
                 ok = True
                 self.stats["kinks"] += 1
         return ok, rc, yn, tn, jac_n
+
+    def orientation(self, y, t, jac=None) -> float:
+        """Sign of det [dR/dy; t] at ``y`` (+1 or -1; 0 if singular), ``jac`` the n x (n+1)
+        Jacobian there (evaluated if None).
+
+        Along a branch of a continuous, piecewise-smooth residual it does not change when
+        the tangent is oriented the way the branch is traversed, also across a corner
+        (a facet between smooth pieces, where the one-sided Jacobians differ by c n^T:
+        the cofactor vector u of either, which is parallel to its null vector and gives
+        det [J; t] = t . u, has the same component u . n = det [J; n] on both sides, so
+        the branch crosses the facet the same way on both). On a smooth branch it changes
+        sign at a branch point, where the secant orientation is the right one; it is used
+        only where the tangent line turns by more than ``max_angle`` within one step (a
+        corner: measured at an exact-geometry 2D drum with located Jenkins transitions,
+        H = 5, 14.387 rad/s, a turn of 122 degrees within 1e-6 of arc, where the secant
+        orientation sent every later prediction off the branch and the corrector stalled
+        at a nonzero minimum of the residual, 1.4e-9 against tol = 1e-9, at every step).
+        """
+        if jac is None:
+            R, Jx, Jo = self.F(y)
+            jac = np.hstack([Jx, Jo[:, None]])
+        return float(np.linalg.slogdet(np.vstack([jac[:self.n], t[None, :]]))[0])
 
     # -------------------------------------------------------------- step control
     def reject(self, rc):

@@ -28,7 +28,8 @@ from wm_casadi.hb import HarmonicBalance
 from wm_casadi.postprocess import response_table
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "opt_2d_friction_gravity.toml"
-THESIS = ["params.muN=116.4", "params.kd=194569"]
+# the transitions on the samples, as in the issue these tests come from (the config locates them)
+THESIS = ["params.muN=116.4", "params.kd=194569", "hb.jenkins='sampled'"]
 PEAK_RANGE = ["continuation.omega_min=13.9", "continuation.omega_max=16.8", "continuation.omega_scale=149"]
 
 CASES = {

@@ -10,6 +10,8 @@
 - :mod:`~wm_casadi.design.reduced`: the reduced-space NLP (the default): IPOPT over the design variables
   only, the verified branch's peaks tracked by Newton with implicit-function gradients
   (:mod:`wm_casadi.peaks`).
+- :mod:`~wm_casadi.design.edges`: jumps of the verified max between designs (a stick/slip tongue that
+  detaches), located by bisection and kept as linear cuts of the reduced NLP (:class:`JumpEdge`).
 - :mod:`~wm_casadi.design.simultaneous`: the simultaneous NLP (HB coefficients at every grid speed,
   IPOPT), with the smoothed Jenkins element.
 - :mod:`~wm_casadi.design.sections`: fold sections, NLP points pinned to the verified branch at folded peaks.

@@ -215,7 +215,8 @@ def _solve(A, b):
 
 def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20,
            max_step: float | None = None, reject_slow: bool = False,
-           fun_r: Callable | None = None, jac0: np.ndarray | None = None) -> NewtonResult:
+           fun_r: Callable | None = None, jac0: np.ndarray | None = None,
+           max_lm: int | None = None) -> NewtonResult:
     """Damped Newton with Levenberg-Marquardt fallback for square systems G(y) = 0.
 
     Parameters
@@ -241,6 +242,10 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
     jac0 : np.ndarray, optional
         Jacobian approximation at ``y0`` (with ``fun_r``): saves the first
         Jacobian evaluation, e.g. the exact Jacobian at the last branch point.
+    max_lm : int, optional
+        Levenberg-Marquardt iterations allowed before giving up (None: no limit but
+        ``max_iters``). For solves whose failure is cheap to handle (a skipped scan point,
+        a bisection instead of a placed trial): there LM creeps for dozens of iterations.
     """
     y = np.array(y0, dtype=float)
 
@@ -330,6 +335,9 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
                 # LM creeps at a corner; in continuation a shorter step is the cheaper cure
                 return NewtonResult(y, False, f"Levenberg-Marquardt too slow (residual {r:.3e})", it - 1, r, lm,
                                     A, n_broyden, exact)
+            if max_lm is not None and lm >= max_lm:
+                return NewtonResult(y, False, f"{lm} Levenberg-Marquardt steps did not converge (residual {r:.3e})",
+                                    it - 1, r, lm, A, n_broyden, exact)
             lm += 1
             AtA, g = A.T @ A, A.T @ G
             I = np.eye(len(y))

@@ -1329,6 +1329,10 @@ def make_analyser(hb: HarmonicBalance, settings: StabilitySettings | None = None
     return JenkinsMonodromy(hb, s) if method == "monodromy" else HillStability(hb, s)
 
 
+#: Levenberg-Marquardt steps a secant solve of :func:`branch_stability` may take (:func:`_secant_solver`)
+SECANT_MAX_LM = 3
+
+
 def _secant_solver(hb, p, oscale, ya, yb, tol):
     """HB solution at fraction ``frac`` of the secant ya -> yb: R = 0 and d.(y - ya) = frac |d|^2.
 
@@ -1338,7 +1342,12 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
     ``guess`` and continues with Broyden steps from there (an HB Jacobian costs ~4
     residuals here: the first solve of a secant took 3 Jacobians with plain Newton, 1 and
     2-3 residuals so). Either falls back to exact Jacobians where Broyden steps do not
-    contract (:func:`~wm_casadi.continuation.newton`).
+    contract (:func:`~wm_casadi.continuation.newton`). A solve gives up after
+    ``SECANT_MAX_LM`` Levenberg-Marquardt steps: a secant point where Newton finds no descent
+    (a super-harmonic resonance the continuation stepped over, where the chord meets the
+    branch at a fold) took 15-25 of them, ~25 ms each solve on the main job, and failed anyway;
+    the successful solves of the main job, 2d_friction_thesis, 2d_linear_friction,
+    chain8_jenkins, jenkins_oscillator and 2d_viscous needed at most one.
     """
     d = yb - ya
     dd = float(d @ d)
@@ -1354,7 +1363,8 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
         def G_r(y):
             return np.append(hb.residual_fast(y[:-1], y[-1] * oscale, p), d @ (y - ya) - target)
 
-        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd), fun_r=G_r, jac0=jac0)
+        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd), fun_r=G_r, jac0=jac0,
+                      max_lm=SECANT_MAX_LM)
 
     return solve
 

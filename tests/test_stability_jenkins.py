@@ -165,6 +165,29 @@ def test_monodromy_is_converged_in_the_step():
     assert np.max(np.abs(np.sort_complex(a.multipliers) - np.sort_complex(b.multipliers))) < 1e-8
 
 
+def test_stuck_orbits_take_longer_steps_at_the_same_accuracy(main_job, monkeypatch):
+    """Orbits with every damper stuck (the main job below 5 rad/s) integrate with steps longer
+    than step / rho where their state matrix varies little over the period
+    (JenkinsMonodromy._stuck_step_factor): several times fewer steps, multipliers within 1e-9 of
+    a fine-step integration; a slipping orbit keeps its steps and its multipliers."""
+    import wm_casadi.stability as stm
+
+    _, hb, fr = main_job
+    idx = [int(np.argmin(np.abs(fr.omega - om))) for om in (1.0, 1.7, 2.6, 4.5, 12.0)]
+    xs, oms = [fr.x[i] for i in idx], [float(fr.omega[i]) for i in idx]
+    got = JenkinsMonodromy(hb).analyse_many(xs, oms, fr.p)
+    monkeypatch.setattr(stm, "STUCK_MAX_FACTOR", 1.0)
+    plain = JenkinsMonodromy(hb).analyse_many(xs, oms, fr.p)
+    fine = JenkinsMonodromy(hb, StabilitySettings(step=0.04)).analyse_many(xs, oms, fr.p)
+    assert all(np.all(g.never_slipping) for g in got[:4]) and not np.all(got[4].never_slipping)
+    assert got[0].steps < plain[0].steps / 5 and all(g.steps < p.steps for g, p in zip(got[:4], plain[:4]))
+    for g, f in zip(got[:4], fine[:4]):
+        assert g.label == f.label
+        assert max(np.min(np.abs(f.multipliers - m)) for m in g.multipliers) < 1e-9
+    # (to round-off: the step exponentials' scaling is shared by the batch)
+    assert got[4].steps == plain[4].steps and np.max(np.abs(got[4].multipliers - plain[4].multipliers)) < 1e-12
+
+
 @pytest.mark.parametrize("bad", [dict(method="shooting"), dict(neutral_tol=0.0), dict(step=-1.0),
                                  dict(scan=-0.1)])
 def test_stability_settings_reject_bad_values(bad):

@@ -143,7 +143,9 @@ class StabilitySettings:
         can tell (> 0).
     step : float
         Monodromy method: Magnus step times the largest |eigenvalue| of the phase-domain
-        state matrix (> 0; 0.2 keeps the multipliers to ~1e-9).
+        state matrix (> 0; 0.2 keeps the multipliers to ~1e-9 on the oscillator, 1e-6 on the
+        main job); longer on orbits with every element stuck whose state matrix varies little
+        (:meth:`JenkinsMonodromy._stuck_step_factor`).
     """
 
     selection: str = "symmetry"
@@ -723,6 +725,12 @@ def _ordered_product(mats: np.ndarray) -> np.ndarray:
     return mats[0]
 
 
+#: an all-stuck orbit whose state matrix varies by less than this (relative) over the period
+#: integrates with longer steps, at most ``STUCK_MAX_FACTOR`` times (:meth:`JenkinsMonodromy._stuck_step_factor`)
+STUCK_DELTA = 0.1
+STUCK_MAX_FACTOR = 8.0
+
+
 class JenkinsMonodromy:
     """Floquet multipliers of HB orbits of models with Jenkins elements (MODEL.md section 8).
 
@@ -749,7 +757,9 @@ class JenkinsMonodromy:
     method (two Gauss nodes per step, steps ending at every switch), each step's
     exponential by a Taylor series after a diagonal balancing of the state. The step
     is ``StabilitySettings.step / rho`` with ``rho`` the largest ``|eigenvalue|`` of the
-    (all-stuck) phase-domain state matrix at 16 phases.
+    (all-stuck) phase-domain state matrix at 16 phases; up to 8 times longer on an orbit
+    whose elements all stick throughout and whose state matrix varies little over the period
+    (:meth:`_stuck_step_factor`).
 
     Parameters
     ----------
@@ -1168,6 +1178,50 @@ class JenkinsMonodromy:
         A[:, 2 * n:, n:2 * n] = KD[None, :, None] * Gv * stuck / w
         return A
 
+    def _stuck_step_factor(self, Xms, om, p, marches, KD, rho):
+        """Per orbit, how many times longer than ``step / rho`` its Magnus steps may be (>= 1).
+
+        Only orbits on which every element sticks over the whole period (one smooth piece, no
+        switch) get a factor above 1: their state matrix is smooth and, at low speed, nearly
+        constant, and the fourth-order Magnus method is exact for a constant one whatever the
+        step. Its error grows with the variation ``delta`` of the state matrix over the period
+        (``max ||A(tau) - mean A|| / rho`` over 16 phases, after a diagonal balancing):
+        measured on the main job's stuck orbits like ``(h rho)^4 delta^2.5-3``. The factor
+        ``sqrt(STUCK_DELTA / delta)``, at most ``STUCK_MAX_FACTOR``, keeps the error below that of
+        an orbit with ``delta = STUCK_DELTA`` at the plain step even if it grew only like
+        ``delta^2``. Against a fine-step integration (step 0.04) the stuck orbits' multipliers
+        moved from within 1e-10 to within 6e-10 on the main job (at 1 rad/s 75 steps instead
+        of 500), from 3e-8 to 8e-8 on 2d_friction_thesis (whose fast stuck orbits, unchanged,
+        are off by up to 2e-3 at the plain step), and stayed within 2e-13 on chain8_jenkins
+        (7688 -> 981 steps).
+
+        Returns
+        -------
+        np.ndarray, shape (P,)
+            The factor per orbit (dimensionless, 1 <= f <= STUCK_MAX_FACTOR).
+        """
+        P = len(om)
+        f = np.ones(P)
+        stuck = [j for j in range(P) if len(marches[j][2]) and np.all(marches[j][2])]
+        if not stuck:
+            return f
+        nh = self.n_h
+        t16 = 2.0 * math.pi * (np.arange(16) + 0.5) / 16
+        # the stuck orbit's own element forces: f = kd (s - s_ref), s_ref its mean elongation
+        sref = np.repeat(np.array([[segs[0][4] for segs in marches[j][0]] for j in stuck]).T, 16, axis=1)
+        z = np.zeros((nh, 16 * len(stuck)))
+        A = self._state_matrices(Xms, om, p, np.repeat(np.asarray(stuck), 16), np.tile(t16, len(stuck)),
+                                 z, z, sref, KD).reshape(len(stuck), 16, self.n_state, self.n_state)
+        for k, j in enumerate(stuck):
+            d = scipy.linalg.matrix_balance(np.mean(np.abs(A[k]), axis=0), permute=False, separate=True)[1][0]
+            dev = (A[k] - np.mean(A[k], axis=0)) * ((1.0 / d)[:, None] * d[None, :])
+            delta = float(np.max(np.sqrt(np.sum(dev ** 2, axis=(1, 2))))) / max(float(rho[j]), 1e-12)
+            if delta > 0:
+                f[j] = min(STUCK_MAX_FACTOR, max(1.0, math.sqrt(STUCK_DELTA / delta)))
+            else:
+                f[j] = STUCK_MAX_FACTOR
+        return f
+
     def analyse(self, x, omega: float, p=None) -> FloquetResult:
         """Monodromy matrix and Floquet multipliers of the HB solution ``x`` at ``omega`` (rad/s)."""
         return self.analyse_many([x], [omega], p)[0]
@@ -1204,6 +1258,7 @@ class JenkinsMonodromy:
         # breakpoints: every switch; on each piece between them the element modes are constant
         two_pi = 2.0 * math.pi
         h_max = st.step / np.maximum(rho, 1e-12)
+        h_max *= self._stuck_step_factor(Xms, om, p, marches, KD, rho)
         pa, pb, porb = [], [], []
         resets = []                          # (orbit, phase, element) of every slip onset
         for j in range(P):

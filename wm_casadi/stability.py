@@ -1724,9 +1724,9 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
         return np.append(pt.x, pt.omega / oscale)
 
     def unanalysed(rc, segment):
-        x = rc.x[:-1].copy()
-        om = float(rc.x[-1] * oscale)
-        return _Pt(x, om, segment, None, -1, float(np.linalg.norm(hb.residual_fast(x, om, fr.p))),
+        # the residual as the continuation records its points: the bordered system's norm
+        # at the solution (the border row is linear, solved to round-off)
+        return _Pt(rc.x[:-1].copy(), float(rc.x[-1] * oscale), segment, None, -1, float(rc.residual),
                    int(rc.iterations))
 
     def analyse_all(new):
@@ -1743,12 +1743,20 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
                 m = int(math.ceil(abs(b.omega - a.omega) / lim))
                 ya, yb = y_of(a), y_of(b)
                 solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)
-                jac = None
+                jac, prev = None, None
                 for k in range(1, m):
                     fk = k / m
+                    guess = ya + fk * (yb - ya)
+                    if prev is not None:
+                        # the branch's bow away from the chord, as a parabola through the last
+                        # scanned point (0 at both ends; orthogonal to the chord, so the guess
+                        # keeps its fraction): a closer start than the chord, one residual less
+                        fc, yc = prev
+                        guess += fk * (fk - 1.0) / (fc * (fc - 1.0)) * (yc - ya - fc * (yb - ya))
                     # the bordered Jacobian of the last scanned point starts the next solve (Broyden)
-                    rc = solve(fk, ya + fk * (yb - ya), jac)
+                    rc = solve(fk, guess, jac)
                     jac = rc.jac if rc.success else None
+                    prev = (fk, rc.x) if rc.success else prev
                     if rc.success:
                         out.append(unanalysed(rc, a.segment))
                         new.append(out[-1])

@@ -188,6 +188,24 @@ def test_stuck_orbits_take_longer_steps_at_the_same_accuracy(main_job, monkeypat
     assert got[4].steps == plain[4].steps and np.max(np.abs(got[4].multipliers - plain[4].multipliers)) < 1e-12
 
 
+def test_step_exponentials_equal_scipy_expm():
+    """stability._expm_taylor (Paterson-Stockmeyer, each matrix scaled by its own norm, in chunks)
+    equals scipy.linalg.expm on a stack mixing norms from 0 to 30 (0 to 7 squarings), more
+    matrices than one chunk."""
+    import scipy.linalg
+
+    import wm_casadi.stability as stm
+
+    rng = np.random.default_rng(3)
+    n = stm._EXPM_CHUNK + 77
+    A = rng.standard_normal((n, 8, 8)) * np.geomspace(1e-3, 4.0, n)[rng.permutation(n), None, None]
+    A[5] = 0.0
+    got = stm._expm_taylor(A)
+    ref = np.array([scipy.linalg.expm(a) for a in A])
+    err = np.max(np.abs(got - ref), axis=(1, 2)) / np.max(np.abs(ref), axis=(1, 2))
+    assert np.max(err) < 1e-13 and np.array_equal(got[5], np.eye(8))
+
+
 @pytest.mark.parametrize("bad", [dict(method="shooting"), dict(neutral_tol=0.0), dict(step=-1.0),
                                  dict(scan=-0.1)])
 def test_stability_settings_reject_bad_values(bad):

@@ -685,35 +685,66 @@ class FloquetResult:
     frequency: float = math.nan
 
 
-def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
-    """exp of a stack of small matrices (..., m, m) by scaling and squaring of a Taylor series.
+#: Taylor coefficients 1/k! of the degree-12 series, the Paterson-Stockmeyer blocks
+#: sum_{i < 4} B^i / (4 j + i)! as rows of weights on (B, B^2, B^3) and on the identity
+_PS_W = np.array([[1.0 / math.factorial(4 * j + i) for i in (1, 2, 3)] for j in range(3)])
+_PS_I = np.array([1.0 / math.factorial(4 * j) for j in range(3)])
+_PS_TOP = 1.0 / math.factorial(12)
+#: matrices per chunk of :func:`_expm_taylor` (its temporaries ~1 MB, in cache)
+_EXPM_CHUNK = 256
+
+
+def _expm_taylor(A: np.ndarray) -> np.ndarray:
+    """exp of a stack of small matrices (S, m, m) by scaling and squaring of a Taylor series.
 
     ``scipy.linalg.expm`` costs ~0.1 ms per 8 x 8 matrix; the steps here have a
-    (balanced) norm well below one, where a degree-12 series after scaling to a norm
-    of 1/4 is exact to round-off, for a dozen batched products.
+    (balanced) norm around one, where the degree-12 series after scaling each matrix to a
+    1-norm of at most 1/4 is exact to round-off (truncation below 3e-18). The series is
+    evaluated by Paterson-Stockmeyer (B^2, B^3, B^4, the three blocks of powers below 4 as
+    one BLAS product, then Horner in B^4: 5 matrix products instead of Horner's 11), each
+    matrix is squared as often as its own norm needs (a count shared by the batch, set by
+    its largest matrix, squared most of them 2-4 times too often), and the stack is done in
+    chunks of ``_EXPM_CHUNK`` matrices, whose temporaries stay in cache. Same values as the
+    plain Horner series to round-off (~1e-15 relative).
     """
-    nrm = float(np.max(np.sum(np.abs(A), axis=-2))) if A.size else 0.0
-    sq = max(0, int(math.ceil(math.log2(nrm / 0.25)))) if nrm > 0.25 else 0
-    m = A.shape[-1]
-    B = A / (2.0 ** sq)
-    # Horner's scheme E <- I + B E / k in place (the identity added on the diagonal only): the
-    # same arithmetic as with full identity matrices, without a new array per operation
-    E = B / degree
-    tmp = np.empty_like(E)
-
-    def add_eye(X):
-        X.reshape(-1, m * m)[:, ::m + 1] += 1.0
-
-    add_eye(E)
-    for k in range(degree - 1, 0, -1):
-        np.matmul(B, E, out=tmp)
-        np.divide(tmp, k, out=tmp)
-        add_eye(tmp)
-        E, tmp = tmp, E
-    for _ in range(sq):
-        np.matmul(E, E, out=tmp)
-        E, tmp = tmp, E
-    return E
+    S, m = A.shape[0], A.shape[-1]
+    out = np.empty_like(A)
+    if not S:
+        return out
+    nrm = np.max(np.sum(np.abs(A), axis=-2), axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sq = np.where(nrm > 0.25, np.ceil(np.log2(nrm / 0.25)), 0.0)
+    sq = np.where(np.isfinite(sq), sq, 0.0).astype(int)
+    L = min(S, _EXPM_CHUNK)
+    P = np.empty((3, L, m, m))
+    B4, tmp = np.empty((L, m, m)), np.empty((L, m, m))
+    for c0 in range(0, S, L):
+        c1 = min(S, c0 + L)
+        n = c1 - c0
+        k = sq[c0:c1]
+        Pn, B4n = P[:, :n], B4[:n]
+        np.multiply(A[c0:c1], np.ldexp(1.0, -k)[:, None, None], out=Pn[0])
+        np.matmul(Pn[0], Pn[0], out=Pn[1])
+        np.matmul(Pn[1], Pn[0], out=Pn[2])
+        np.matmul(Pn[2], Pn[0], out=B4n)
+        C = (_PS_W @ Pn.reshape(3, -1)).reshape(3, n, m, m)
+        for j in range(3):
+            C[j].reshape(n, m * m)[:, ::m + 1] += _PS_I[j]
+        X, Y = C[2], tmp[:n]
+        X += _PS_TOP * B4n
+        for j in (1, 0):
+            np.matmul(B4n, X, out=Y)
+            Y += C[j]
+            X, Y = Y, X
+        for level in range(int(k.max())):
+            sel = k > level
+            if sel.all():
+                np.matmul(X, X, out=Y)
+                X, Y = Y, X
+            else:
+                X[sel] = X[sel] @ X[sel]
+        out[c0:c1] = X
+    return out
 
 
 def _ordered_product(mats: np.ndarray) -> np.ndarray:

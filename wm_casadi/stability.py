@@ -1338,21 +1338,25 @@ class JenkinsMonodromy:
         mean = 0.5 * (np.add.reduceat(np.abs(A1), off, axis=0) / K[:, None, None]
                       + np.add.reduceat(np.abs(A2), off, axis=0) / K[:, None, None])
         ds = np.array([scipy.linalg.matrix_balance(mean[j], permute=False, separate=True)[1][0] for j in range(P)])
-        D = ds[orb]
-        # d holds powers of 2: A (1/d_i) d_j is exact in either order, one factor matrix serves both
-        scale = (1.0 / D)[:, :, None] * D[:, None, :]
-        B1 = A1 * scale
-        B2 = A2 * scale
-        hh = h[:, None, None]
-        # fourth-order Magnus: (h/2)(B1 + B2) + (sqrt(3)/12) h^2 [B2, B1], in place (the same
-        # arithmetic as the expression, without its temporaries)
-        C = B2 @ B1
-        C -= B1 @ B2
-        C *= (math.sqrt(3.0) / 12.0) * hh ** 2
-        B1 += B2
-        B1 *= 0.5 * hh
-        B1 += C
-        E_all = _expm_taylor(B1)
+        # fourth-order Magnus: (h/2)(B1 + B2) + (sqrt(3)/12) h^2 [B2, B1] of the balanced node
+        # matrices, in place and in cache-sized chunks (the same arithmetic as the expression)
+        Om = np.empty_like(A1)
+        for c0 in range(0, S_all, _EXPM_CHUNK):
+            sl = slice(c0, min(S_all, c0 + _EXPM_CHUNK))
+            D = ds[orb[sl]]
+            # d holds powers of 2: A (1/d_i) d_j is exact in either order, one factor matrix serves both
+            scale = (1.0 / D)[:, :, None] * D[:, None, :]
+            B1 = A1[sl] * scale
+            B2 = A2[sl] * scale
+            hh = h[sl, None, None]
+            C = B2 @ B1
+            C -= B1 @ B2
+            C *= (math.sqrt(3.0) / 12.0) * hh ** 2
+            B1 += B2
+            B1 *= 0.5 * hh
+            B1 += C
+            Om[sl] = B1
+        E_all = _expm_taylor(Om)
         for t, e in rs:
             E_all[t, 2 * n + e, :] = 0.0
         Phis = []

@@ -1334,9 +1334,10 @@ class JenkinsMonodromy:
                                  np.tile(modes, 2), np.tile(fref, 2), np.tile(sref, 2), KD)
         A1, A2 = A[:S_all], A[S_all:]
         # diagonal balancing per orbit (a similarity: the multipliers do not change) keeps the
-        # Taylor series of every step well scaled although q, qd and f differ in units
-        mean = 0.5 * (np.add.reduceat(np.abs(A1), off, axis=0) / K[:, None, None]
-                      + np.add.reduceat(np.abs(A2), off, axis=0) / K[:, None, None])
+        # Taylor series of every step well scaled although q, qd and f differ in units; the
+        # first Gauss nodes alone set the scale (the mean over both nodes, twice the cost, gave
+        # the main job's multipliers to 2e-15)
+        mean = np.add.reduceat(np.abs(A1), off, axis=0) / K[:, None, None]
         ds = np.array([scipy.linalg.matrix_balance(mean[j], permute=False, separate=True)[1][0] for j in range(P)])
         # fourth-order Magnus: (h/2)(B1 + B2) + (sqrt(3)/12) h^2 [B2, B1] of the balanced node
         # matrices, in place and in cache-sized chunks (the same arithmetic as the expression)

@@ -837,8 +837,14 @@ class JenkinsMonodromy:
         nh = m.n_hyst
         md, fr, sr = (ca.SX.sym(k, nh) for k in ("mode", "f_ref", "s_ref"))
         fh = ca.if_else(md == 0, fr + m.kd * (m.s_h - sr), md * m.muN)
+        Mq, Aq, Av, Df, Gq, Gv = ca.substitute(lin_out, [m.fh], [fh])
+        # in the layout the state matrix is assembled from: the right-hand sides of the
+        # velocity rows [dr/dq, dr/dqd, dr/df] / Omega (M^-1 applied afterwards) and the force
+        # rows kd [d(ds/dt)/dq, ds/dq] / Omega of the stuck elements (zero while slipping)
+        stuck = ca.if_else(md == 0, 1.0, 0.0)
+        G = ca.mtimes(ca.diag(stuck * m.kd), ca.horzcat(Gq, Gv)) / m.omega
         state = ca.Function("jm_state", [q, qd, qdd, m.tau, m.omega, m.p, md, fr, sr],
-                            ca.substitute(lin_out, [m.fh], [fh]), {"cse": True})
+                            [Mq, ca.densify(ca.horzcat(Aq, Av, Df) / m.omega), ca.densify(G)], {"cse": True})
         cache = {"elem": elem, "elem2": elem2, "lin": lin, "state": state, "maps": {}}
         hb.__dict__["_monodromy_fn"] = cache
         return cache
@@ -897,11 +903,18 @@ class JenkinsMonodromy:
             n = Xms.shape[1]
             return tuple(v.transpose(1, 0, 2).reshape(n, -1) for v in (q, qd, qdd))
         X = Xms[pt]                                                          # (L, n, 2H + 1)
-        Xs, Xc = X[:, :, 1::2], X[:, :, 2::2]
+        # the basis in the coefficients' layout (mean, sin 1, cos 1, sin 2, ...) and its phase
+        # derivatives: one contraction per output instead of one per harmonic family
+        K = X.shape[2]
+        T = np.empty((3, K, len(t)))
+        T[0, 0], T[1:, 0] = 1.0, 0.0
+        T[0, 1::2], T[0, 2::2] = sn, cs
+        T[1, 1::2], T[1, 2::2] = h * cs, -h * sn
+        T[2, 1::2], T[2, 2::2] = -h * h * sn, -h * h * cs
         w = om[pt][None, :]
-        q = X[:, :, 0].T + np.einsum("lnh,hl->nl", Xs, sn) + np.einsum("lnh,hl->nl", Xc, cs)
-        qd = w * (np.einsum("lnh,hl->nl", Xs, h * cs) - np.einsum("lnh,hl->nl", Xc, h * sn))
-        qdd = -w ** 2 * (np.einsum("lnh,hl->nl", Xs, h * h * sn) + np.einsum("lnh,hl->nl", Xc, h * h * cs))
+        q = np.einsum("lnk,kl->nl", X, T[0])
+        qd = w * np.einsum("lnk,kl->nl", X, T[1])
+        qdd = w ** 2 * np.einsum("lnk,kl->nl", X, T[2])
         return q, qd, qdd
 
     def _elements(self, Xms, om, p, tau, pt=None):
@@ -1178,38 +1191,28 @@ class JenkinsMonodromy:
         return ev
 
     # ---- perturbation equations
-    def _state_matrices(self, Xms, om, p, pt, tau, modes, fref, sref, KD):
+    def _state_matrices(self, Xms, om, p, pt, tau, modes, fref, sref):
         """Phase-domain state matrices d z / d tau (L, n_state, n_state) at the columns (orbit ``pt``,
         phase ``tau``), element modes, f_ref and s_ref (n_h, L)."""
         n, nh, L = self.n_dof, self.n_h, len(tau)
         q, qd, qdd = self._orbit(Xms, om, tau, pt)
-        outs = self._call("state", q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref)
+        Mo, Ro, Go = self._call("state", q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref)
         # each output (rows, cols L): column l's matrix is the l-th block of cols columns
-        Mm, Aq, Av, Df, Gq, Gv = (o.reshape(o.shape[0], L, -1).transpose(1, 0, 2) for o in outs)
-        if np.all(Mm == Mm[:1]):
+        Mm = Mo.reshape(n, L, n)
+        A = np.zeros((L, self.n_state, self.n_state))
+        if np.all(Mm == Mm[:, :1]):
             # a constant mass matrix (the drums): its inverse once, applied to all right-hand
             # sides in their output layout by one matrix product (np.linalg.solve on the
             # 3 x 8L block cost 4x more: it copies it twice; the results agree to round-off)
-            w = (n, n, nh)
-            X = np.linalg.inv(Mm[0]) @ np.concatenate([outs[1], outs[2], outs[3]], axis=1)
-            parts = np.split(X, np.cumsum([c * L for c in w])[:-1], axis=1)
-            rhs = [v.reshape(n, L, c).transpose(1, 0, 2) for v, c in zip(parts, w)]
+            A[:, n:2 * n, :] = (np.linalg.inv(Mm[:, 0]) @ Ro).reshape(n, L, -1).transpose(1, 0, 2)
         else:
-            X = np.linalg.solve(Mm, np.concatenate([Aq, Av, Df], axis=2))
-            rhs = [X[:, :, :n], X[:, :, n:2 * n], X[:, :, 2 * n:]]
-        # the phase-domain matrix d z / d tau = (d z / d t) / Omega, block by block
-        w = om[pt][:, None, None]
-        A = np.zeros((L, self.n_state, self.n_state))
-        A[:, :n, n:2 * n] = np.eye(n)[None] / w
-        A[:, n:2 * n, :n] = rhs[0] / w
-        A[:, n:2 * n, n:2 * n] = rhs[1] / w
-        A[:, n:2 * n, 2 * n:] = rhs[2] / w
-        stuck = (modes == 0).T[:, :, None]                      # (L, nh, 1)
-        A[:, 2 * n:, :n] = KD[None, :, None] * Gq * stuck / w
-        A[:, 2 * n:, n:2 * n] = KD[None, :, None] * Gv * stuck / w
+            A[:, n:2 * n, :] = np.linalg.solve(Mm.transpose(1, 0, 2), Ro.reshape(n, L, -1).transpose(1, 0, 2))
+        # the phase-domain matrix d z / d tau = (d z / d t) / Omega
+        A[:, np.arange(n), n + np.arange(n)] = (1.0 / om[pt])[:, None]
+        A[:, 2 * n:, :2 * n] = Go.reshape(nh, L, -1).transpose(1, 0, 2)
         return A
 
-    def _stuck_step_factor(self, Xms, om, p, marches, KD, rho):
+    def _stuck_step_factor(self, Xms, om, p, marches, rho):
         """Per orbit, how many times longer than ``step / rho`` its Magnus steps may be (>= 1).
 
         Only orbits on which every element sticks over the whole period (one smooth piece, no
@@ -1242,7 +1245,7 @@ class JenkinsMonodromy:
         sref = np.repeat(np.array([[segs[0][4] for segs in marches[j][0]] for j in stuck]).T, 16, axis=1)
         z = np.zeros((nh, 16 * len(stuck)))
         A = self._state_matrices(Xms, om, p, np.repeat(np.asarray(stuck), 16), np.tile(t16, len(stuck)),
-                                 z, z, sref, KD).reshape(len(stuck), 16, self.n_state, self.n_state)
+                                 z, z, sref).reshape(len(stuck), 16, self.n_state, self.n_state)
         for k, j in enumerate(stuck):
             d = scipy.linalg.matrix_balance(np.mean(np.abs(A[k]), axis=0), permute=False, separate=True)[1][0]
             dev = (A[k] - np.mean(A[k], axis=0)) * ((1.0 / d)[:, None] * d[None, :])
@@ -1283,13 +1286,13 @@ class JenkinsMonodromy:
         t16 = 2.0 * math.pi * (np.arange(16) + 0.5) / 16
         pt16 = np.repeat(np.arange(P), 16)
         z16 = np.zeros((nh, 16 * P))
-        A16 = self._state_matrices(Xms, om, p, pt16, np.tile(t16, P), z16, z16, z16, KD)
+        A16 = self._state_matrices(Xms, om, p, pt16, np.tile(t16, P), z16, z16, z16)
         rho = np.max(np.abs(np.linalg.eigvals(A16)).reshape(P, -1), axis=1)
         # ---- the step plan of every orbit, vectorised over orbits and pieces
         # breakpoints: every switch; on each piece between them the element modes are constant
         two_pi = 2.0 * math.pi
         h_max = st.step / np.maximum(rho, 1e-12)
-        h_max *= self._stuck_step_factor(Xms, om, p, marches, KD, rho)
+        h_max *= self._stuck_step_factor(Xms, om, p, marches, rho)
         pa, pb, porb = [], [], []
         resets = []                          # (orbit, phase, element) of every slip onset
         for j in range(P):
@@ -1331,7 +1334,7 @@ class JenkinsMonodromy:
         rs = [(last[(j, t)], e) for j, t, e in resets if (j, t) in last]
         # the two Gauss nodes of every step: all first nodes, then all second ones
         A = self._state_matrices(Xms, om, p, np.concatenate([orb, orb]), np.concatenate([mid - c, mid + c]),
-                                 np.tile(modes, 2), np.tile(fref, 2), np.tile(sref, 2), KD)
+                                 np.tile(modes, 2), np.tile(fref, 2), np.tile(sref, 2))
         A1, A2 = A[:S_all], A[S_all:]
         # diagonal balancing per orbit (a similarity: the multipliers do not change) keeps the
         # Taylor series of every step well scaled although q, qd and f differ in units; the

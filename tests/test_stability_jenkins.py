@@ -206,6 +206,23 @@ def test_step_exponentials_equal_scipy_expm():
     assert np.max(err) < 1e-13 and np.array_equal(got[5], np.eye(8))
 
 
+def test_ordered_products_of_runs_equal_the_plain_products():
+    """stability._ordered_products (all orbits' step matrices multiplied level by level at once)
+    gives each run's product M_{K-1} ... M_0, for runs of odd and even lengths, one of length 1."""
+    import wm_casadi.stability as stm
+
+    rng = np.random.default_rng(5)
+    counts = np.array([1, 2, 3, 7, 8, 33, 64, 65])
+    M = np.eye(8) + 0.3 * rng.standard_normal((int(counts.sum()), 8, 8))
+    got = stm._ordered_products(M, counts)
+    off = np.cumsum(counts) - counts
+    for g, o, c in zip(got, off, counts):
+        ref = np.eye(8)
+        for k in range(o, o + c):
+            ref = M[k] @ ref
+        assert np.max(np.abs(g - ref)) < 1e-12 * np.max(np.abs(ref))
+
+
 @pytest.mark.parametrize("bad", [dict(method="shooting"), dict(neutral_tol=0.0), dict(step=-1.0),
                                  dict(scan=-0.1)])
 def test_stability_settings_reject_bad_values(bad):

@@ -747,13 +747,30 @@ def _expm_taylor(A: np.ndarray) -> np.ndarray:
     return out
 
 
-def _ordered_product(mats: np.ndarray) -> np.ndarray:
-    """M_{K-1} ... M_1 M_0 of a stack (K, m, m) by pairwise (log-depth) batched products."""
-    while len(mats) > 1:
-        if len(mats) % 2:
-            mats = np.concatenate([mats, np.eye(mats.shape[-1])[None]], axis=0)
-        mats = mats[1::2] @ mats[0::2]
-    return mats[0]
+def _ordered_products(mats: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """M_{K-1} ... M_1 M_0 of each of the consecutive runs of ``counts`` matrices of a stack (S, m, m).
+
+    Pairwise (log-depth) products, all runs advancing one level together: one batched
+    product per level (a loop over the runs took ~7 per run); an odd run's last matrix is
+    carried up (what its product with an identity padding gives, exactly). Returns
+    (len(counts), m, m).
+    """
+    L = np.asarray(counts, int)
+    if np.any(L < 1):
+        raise ValueError("every run needs at least one matrix")
+    while np.any(L > 1):
+        off = np.cumsum(L) - L
+        pairs = L // 2
+        first = np.repeat(off, pairs) + 2 * (np.arange(int(pairs.sum())) - np.repeat(np.cumsum(pairs) - pairs, pairs))
+        prod = mats[first + 1] @ mats[first]
+        odd = L % 2 == 1
+        nL = pairs + odd
+        noff = np.cumsum(nL) - nL
+        out = np.empty((int(nL.sum()),) + mats.shape[1:])
+        out[np.repeat(noff, pairs) + (np.arange(len(first)) - np.repeat(np.cumsum(pairs) - pairs, pairs))] = prod
+        out[(noff + pairs)[odd]] = mats[(off + L - 1)[odd]]
+        mats, L = out, nL
+    return mats
 
 
 #: an all-stuck orbit whose state matrix varies by less than this (relative) over the period
@@ -1095,6 +1112,8 @@ class JenkinsMonodromy:
         """
         s3 = np.concatenate([s, s, s, s[:1]])
         sd3 = np.concatenate([sd, sd, sd, sd[:1]])
+        # a slip in direction +-1 ends where the rate turns (mode * sd3 < 0): both masks once
+        turns = {1: sd3 < 0, -1: sd3 > 0}
         j0 = int(np.argmax(slip))
         mode = 1 if f[j0] > 0 else -1
         fr = sr = 0.0
@@ -1108,10 +1127,11 @@ class JenkinsMonodromy:
             if mode == 0:
                 bad = np.abs(fr + kd * (s3[k + 1:k_end + 1] - sr)) > mu
             else:
-                bad = mode * sd3[k + 1:k_end + 1] < 0
-            if not bad.any():
+                bad = turns[mode][k + 1:k_end + 1]
+            first = int(np.argmax(bad))
+            if not bad[first]:
                 break
-            k += int(np.argmax(bad))
+            k += first
             same = k == k_last
             if same and mine and mine[-1][2] == len(events) - 1:
                 # the previous (slip) event is in this interval: locate it now
@@ -1364,8 +1384,9 @@ class JenkinsMonodromy:
         for t, e in rs:
             E_all[t, 2 * n + e, :] = 0.0
         Phis = []
+        prods = _ordered_products(E_all, K)
         for j in range(P):
-            Phi = _ordered_product(E_all[off[j]:off[j] + K[j]])
+            Phi = prods[j]
             # an element slipping at tau = 0 has no force perturbation to start with
             for e, segs in enumerate(marches[j][0]):
                 if segs[0][2] != 0:

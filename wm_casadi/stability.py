@@ -873,8 +873,10 @@ class JenkinsMonodromy:
     _BATCH = 128
 
     def _buffered(self, name, L):
-        """A zero-copy buffered map of Function ``name`` over ``L`` columns (rounded up to a multiple of 16)."""
-        Lb = 16 * max(1, -(-int(L) // 16))
+        """A zero-copy buffered map of Function ``name`` over ``L`` columns (rounded up to a multiple of 16,
+        below 16 to a power of 2: the location's small batches evaluated up to 15 padding columns)."""
+        L = max(1, int(L))
+        Lb = 16 * -(-L // 16) if L > 8 else 1 << (L - 1).bit_length()
         key = ("buffer", name, Lb)
         maps = self._fn["maps"]
         if key not in maps:

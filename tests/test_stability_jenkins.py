@@ -206,6 +206,23 @@ def test_step_exponentials_equal_scipy_expm():
     assert np.max(err) < 1e-13 and np.array_equal(got[5], np.eye(8))
 
 
+def test_spectral_radius_equals_the_largest_eigenvalue_modulus():
+    """stability._spectral_radius (eigenproblems only where a power-norm bound allows a larger
+    radius) returns max |eigenvalue| over each row of phases, the same numbers as computing all:
+    non-normal matrices, radii nearly equal over a row, a zero matrix."""
+    import wm_casadi.stability as stm
+
+    rng = np.random.default_rng(7)
+    P, k, m = 40, 16, 8
+    V = rng.standard_normal((P, 1, m, m)) * np.geomspace(1.0, 1e3, m)         # ill-conditioned bases
+    D = rng.standard_normal((P, k, m, m)) * (1.0 + 0.01 * rng.standard_normal((P, k, 1, 1)))
+    A = V @ np.triu(D) @ np.linalg.inv(V)
+    A[3] = 0.0
+    A[4, 5] = 1e3 * np.eye(m)[::-1]
+    ref = np.max(np.abs(np.linalg.eigvals(A)), axis=(1, 2))
+    np.testing.assert_array_equal(stm._spectral_radius(A), ref)
+
+
 def test_ordered_products_of_runs_equal_the_plain_products():
     """stability._ordered_products (all orbits' step matrices multiplied level by level at once)
     gives each run's product M_{K-1} ... M_0, for runs of odd and even lengths, one of length 1."""

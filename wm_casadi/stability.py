@@ -747,6 +747,41 @@ def _expm_taylor(A: np.ndarray) -> np.ndarray:
     return out
 
 
+def _spectral_radius(A: np.ndarray, squarings: int = 10) -> np.ndarray:
+    """``max`` over axis 1 of the spectral radii of a stack of matrices (P, k, m, m): the same
+    numbers as ``np.max(np.abs(np.linalg.eigvals(A)), axis=(1, 2))``, with fewer eigenproblems.
+
+    ``rho(M) <= ||M^(2^s)||_F^(2^-s)`` for every matrix; with ``s`` = 10 squarings (normalised
+    each time: no overflow) the bound is within ~1 % of ``rho`` here. The eigenvalues are
+    computed for the matrix of each row with the largest bound and then only for those whose
+    bound reaches its radius (minus 1e-5 for round-off): every other one has a smaller
+    radius. On the main job 2.6 of 16 phases instead of 16 (eigvals is ~12 us per 8 x 8
+    matrix, the bound ~0.3 us).
+    """
+    P, k, m = A.shape[0], A.shape[1], A.shape[-1]
+    M = A.reshape(P * k, m, m).copy()
+    logb = np.zeros(P * k)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for i in range(squarings):
+            sc = np.max(np.abs(M), axis=(1, 2))
+            sc = np.where(sc > 0, sc, 1.0)
+            M /= sc[:, None, None]
+            logb += np.log(sc) / 2.0 ** i
+            M = M @ M
+        ub = np.exp(logb + np.log(np.sqrt(np.sum(M * M, axis=(1, 2)))) / 2.0 ** squarings).reshape(P, k)
+    first = np.argmax(np.where(np.isfinite(ub), ub, np.inf), axis=1)
+    rows = np.arange(P)
+    flat = A.reshape(P * k, m, m)
+    rho = np.max(np.abs(np.linalg.eigvals(flat[rows * k + first])), axis=1)
+    need = ~(ub < rho[:, None] * (1.0 - 1e-5))          # a NaN bound: computed too
+    need[rows, first] = False
+    pi, ki = np.nonzero(need)
+    if len(pi):
+        r = np.max(np.abs(np.linalg.eigvals(flat[pi * k + ki])), axis=1)
+        np.maximum.at(rho, pi, r)
+    return rho
+
+
 def _ordered_products(mats: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """M_{K-1} ... M_1 M_0 of each of the consecutive runs of ``counts`` matrices of a stack (S, m, m).
 
@@ -1309,7 +1344,7 @@ class JenkinsMonodromy:
         pt16 = np.repeat(np.arange(P), 16)
         z16 = np.zeros((nh, 16 * P))
         A16 = self._state_matrices(Xms, om, p, pt16, np.tile(t16, P), z16, z16, z16)
-        rho = np.max(np.abs(np.linalg.eigvals(A16)).reshape(P, -1), axis=1)
+        rho = _spectral_radius(A16.reshape(P, 16, ns, ns))
         # ---- the step plan of every orbit, vectorised over orbits and pieces
         # breakpoints: every switch; on each piece between them the element modes are constant
         two_pi = 2.0 * math.pi

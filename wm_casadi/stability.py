@@ -752,7 +752,7 @@ def _spectral_radius(A: np.ndarray, squarings: int = 10) -> np.ndarray:
     numbers as ``np.max(np.abs(np.linalg.eigvals(A)), axis=(1, 2))``, with fewer eigenproblems.
 
     ``rho(M) <= ||M^(2^s)||_F^(2^-s)`` for every matrix; with ``s`` = 10 squarings (normalised
-    each time: no overflow) the bound is within ~1 % of ``rho`` here. The eigenvalues are
+    every fourth: no overflow) the bound is within ~1 % of ``rho`` here. The eigenvalues are
     computed for the matrix of each row with the largest bound and then only for those whose
     bound reaches its radius (minus 1e-5 for round-off): every other one has a smaller
     radius. On the main job 2.6 of 16 phases instead of 16 (eigvals is ~12 us per 8 x 8
@@ -763,10 +763,12 @@ def _spectral_radius(A: np.ndarray, squarings: int = 10) -> np.ndarray:
     logb = np.zeros(P * k)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for i in range(squarings):
-            sc = np.max(np.abs(M), axis=(1, 2))
-            sc = np.where(sc > 0, sc, 1.0)
-            M /= sc[:, None, None]
-            logb += np.log(sc) / 2.0 ** i
+            if i % 4 == 0:
+                # entries at most 1 grow to at most m^15 in four squarings (4e13 for m = 8): no overflow
+                sc = np.max(np.abs(M), axis=(1, 2))
+                sc = np.where(sc > 0, sc, 1.0)
+                M /= sc[:, None, None]
+                logb += np.log(sc) / 2.0 ** i
             M = M @ M
         ub = np.exp(logb + np.log(np.sqrt(np.sum(M * M, axis=(1, 2)))) / 2.0 ** squarings).reshape(P, k)
     first = np.argmax(np.where(np.isfinite(ub), ub, np.inf), axis=1)

@@ -231,12 +231,17 @@ def test_ordered_products_of_runs_equal_the_plain_products():
     rng = np.random.default_rng(5)
     counts = np.array([1, 2, 3, 7, 8, 33, 64, 65])
     M = np.eye(8) + 0.3 * rng.standard_normal((int(counts.sum()), 8, 8))
-    got = stm._ordered_products(M, counts)
     off = np.cumsum(counts) - counts
-    for g, o, c in zip(got, off, counts):
+    refs = []
+    for o, c in zip(off, counts):
         ref = np.eye(8)
         for k in range(o, o + c):
             ref = M[k] @ ref
+        refs.append(ref)
+    few = stm._ordered_products(M, counts)                       # run by run
+    many = stm._ordered_products(np.concatenate([M, M]), np.concatenate([counts, counts]))   # all levels at once
+    np.testing.assert_array_equal(many[:len(counts)], few)
+    for g, ref in zip(few, refs):
         assert np.max(np.abs(g - ref)) < 1e-12 * np.max(np.abs(ref))
 
 

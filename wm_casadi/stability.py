@@ -795,6 +795,17 @@ def _ordered_products(mats: np.ndarray, counts: np.ndarray) -> np.ndarray:
     L = np.asarray(counts, int)
     if np.any(L < 1):
         raise ValueError("every run needs at least one matrix")
+    if len(L) <= 8:
+        # a few runs (the location's batches): the index bookkeeping of a joint level costs
+        # more than a level of one run; the same pairs and carries, run by run
+        out = np.empty((len(L),) + mats.shape[1:])
+        for j, (o, c) in enumerate(zip(np.cumsum(L) - L, L)):
+            run = mats[o:o + c]
+            while len(run) > 1:
+                prod = run[1::2] @ run[0:len(run) - 1:2]
+                run = np.concatenate([prod, run[-1:]]) if len(run) % 2 else prod
+            out[j] = run[0]
+        return out
     while np.any(L > 1):
         off = np.cumsum(L) - L
         pairs = L // 2
@@ -1484,7 +1495,7 @@ def make_analyser(hb: HarmonicBalance, settings: StabilitySettings | None = None
 
 
 #: Levenberg-Marquardt steps a secant solve of :func:`branch_stability` may take (:func:`_secant_solver`)
-SECANT_MAX_LM = 3
+SECANT_MAX_LM = 1
 
 
 def _secant_solver(hb, p, oscale, ya, yb, tol):
@@ -1501,7 +1512,8 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
     (a super-harmonic resonance the continuation stepped over, where the chord meets the
     branch at a fold) took 15-25 of them, ~25 ms each solve on the main job, and failed anyway;
     the successful solves of the main job, 2d_friction_thesis, 2d_linear_friction,
-    chain8_jenkins, jenkins_oscillator and 2d_viscous needed at most one.
+    chain8_jenkins, jenkins_oscillator and 2d_viscous needed at most one (none with the
+    scan's parabolic start).
     """
     d = yb - ya
     dd = float(d @ d)

@@ -943,13 +943,13 @@ class JenkinsMonodromy:
             c1 = min(L, c0 + self._CHUNK)
             got = self._buffered(name, c1 - c0)(*[a if i in red else a[:, c0:c1] for i, a in enumerate(args)])
             Lb = got[0].shape[1] // (self._fn[name].size2_out(0))
-            part = [g[:, :(c1 - c0) * (g.shape[1] // Lb)].copy() for g in got]
-            if outs is None and c1 == L:
-                return part
-            outs = [[] for _ in part] if outs is None else outs
-            for o, g in zip(outs, part):
-                o.append(g)
-        return [np.concatenate(o, axis=1) for o in outs]
+            if outs is None:
+                # every chunk written once into the full outputs (the buffers are reused)
+                outs = [np.empty((g.shape[0], L * (g.shape[1] // Lb))) for g in got]
+            for o, g in zip(outs, got):
+                w = g.shape[1] // Lb
+                o[:, c0 * w:c1 * w] = g[:, :(c1 - c0) * w]
+        return outs
 
     # ---- orbit
     def _orbit(self, Xms, om, tau, pt=None):

@@ -1081,6 +1081,13 @@ class JenkinsMonodromy:
         # the zeros of ds/dt in every sample interval where it changes sign, all orbits at once
         SDn, SDDn = np.roll(SD, -1, axis=2), np.roll(SDD, -1, axis=2)
         ie, pe, je = np.nonzero(SD * SDn < 0)
+        # only the elements whose sampled map slips are walked (and need them): at low speed,
+        # where every element sticks, none
+        with np.errstate(invalid="ignore"):
+            walked = (np.any(np.abs(F) >= MU[:, None, None] * (1.0 - 1e-12), axis=2)
+                      & ((KD > 0) & (MU > 0))[:, None])
+        keep = walked[ie, pe]
+        ie, pe, je = ie[keep], pe[keep], je[keep]
         r_t, r_s = self._roots(Xms, om, p, pe, ie, tg[je], tnext[je], 0.0, 1, SD[ie, pe, je], SDn[ie, pe, je],
                                SDD[ie, pe, je] / om[pe], SDDn[ie, pe, je] / om[pe])
         ext = {}

@@ -143,7 +143,7 @@ class StabilitySettings:
         can tell (> 0).
     step : float
         Monodromy method: Magnus step times the largest |eigenvalue| of the phase-domain
-        state matrix (> 0; 0.2 keeps the multipliers to ~1e-9 on the oscillator, 1e-6 on the
+        state matrix (> 0; 0.2 keeps the multipliers to ~1e-9 on the oscillator, ~1e-5 on the
         main job); longer on orbits with every element stuck whose state matrix varies little
         (:meth:`JenkinsMonodromy._stuck_step_factor`).
     """

@@ -165,6 +165,86 @@ def test_monodromy_is_converged_in_the_step():
     assert np.max(np.abs(np.sort_complex(a.multipliers) - np.sort_complex(b.multipliers))) < 1e-8
 
 
+def test_stuck_orbits_take_longer_steps_at_the_same_accuracy(main_job, monkeypatch):
+    """Orbits with every damper stuck (the main job below 5 rad/s) integrate with steps longer
+    than step / rho where their state matrix varies little over the period
+    (JenkinsMonodromy._stuck_step_factor): several times fewer steps, multipliers within 1e-9 of
+    a fine-step integration; a slipping orbit keeps its steps and its multipliers."""
+    import wm_casadi.stability as stm
+
+    _, hb, fr = main_job
+    idx = [int(np.argmin(np.abs(fr.omega - om))) for om in (1.0, 1.7, 2.6, 4.5, 12.0)]
+    xs, oms = [fr.x[i] for i in idx], [float(fr.omega[i]) for i in idx]
+    got = JenkinsMonodromy(hb).analyse_many(xs, oms, fr.p)
+    monkeypatch.setattr(stm, "STUCK_MAX_FACTOR", 1.0)
+    plain = JenkinsMonodromy(hb).analyse_many(xs, oms, fr.p)
+    fine = JenkinsMonodromy(hb, StabilitySettings(step=0.04)).analyse_many(xs, oms, fr.p)
+    assert all(np.all(g.never_slipping) for g in got[:4]) and not np.all(got[4].never_slipping)
+    assert got[0].steps < plain[0].steps / 5 and all(g.steps < p.steps for g, p in zip(got[:4], plain[:4]))
+    for g, f in zip(got[:4], fine[:4]):
+        assert g.label == f.label
+        assert max(np.min(np.abs(f.multipliers - m)) for m in g.multipliers) < 1e-9
+    # (to round-off: the step exponentials' scaling is shared by the batch)
+    assert got[4].steps == plain[4].steps and np.max(np.abs(got[4].multipliers - plain[4].multipliers)) < 1e-12
+
+
+def test_step_exponentials_equal_scipy_expm():
+    """stability._expm_taylor (Paterson-Stockmeyer, each matrix scaled by its own norm, in chunks)
+    equals scipy.linalg.expm on a stack mixing norms from 0 to 30 (0 to 7 squarings), more
+    matrices than one chunk."""
+    import scipy.linalg
+
+    import wm_casadi.stability as stm
+
+    rng = np.random.default_rng(3)
+    n = stm._EXPM_CHUNK + 77
+    A = rng.standard_normal((n, 8, 8)) * np.geomspace(1e-3, 4.0, n)[rng.permutation(n), None, None]
+    A[5] = 0.0
+    got = stm._expm_taylor(A)
+    ref = np.array([scipy.linalg.expm(a) for a in A])
+    err = np.max(np.abs(got - ref), axis=(1, 2)) / np.max(np.abs(ref), axis=(1, 2))
+    assert np.max(err) < 1e-13 and np.array_equal(got[5], np.eye(8))
+
+
+def test_spectral_radius_equals_the_largest_eigenvalue_modulus():
+    """stability._spectral_radius (eigenproblems only where a power-norm bound allows a larger
+    radius) returns max |eigenvalue| over each row of phases, the same numbers as computing all:
+    non-normal matrices, radii nearly equal over a row, a zero matrix."""
+    import wm_casadi.stability as stm
+
+    rng = np.random.default_rng(7)
+    P, k, m = 40, 16, 8
+    V = rng.standard_normal((P, 1, m, m)) * np.geomspace(1.0, 1e3, m)         # ill-conditioned bases
+    D = rng.standard_normal((P, k, m, m)) * (1.0 + 0.01 * rng.standard_normal((P, k, 1, 1)))
+    A = V @ np.triu(D) @ np.linalg.inv(V)
+    A[3] = 0.0
+    A[4, 5] = 1e3 * np.eye(m)[::-1]
+    ref = np.max(np.abs(np.linalg.eigvals(A)), axis=(1, 2))
+    np.testing.assert_array_equal(stm._spectral_radius(A), ref)
+
+
+def test_ordered_products_of_runs_equal_the_plain_products():
+    """stability._ordered_products (all orbits' step matrices multiplied level by level at once)
+    gives each run's product M_{K-1} ... M_0, for runs of odd and even lengths, one of length 1."""
+    import wm_casadi.stability as stm
+
+    rng = np.random.default_rng(5)
+    counts = np.array([1, 2, 3, 7, 8, 33, 64, 65])
+    M = np.eye(8) + 0.3 * rng.standard_normal((int(counts.sum()), 8, 8))
+    off = np.cumsum(counts) - counts
+    refs = []
+    for o, c in zip(off, counts):
+        ref = np.eye(8)
+        for k in range(o, o + c):
+            ref = M[k] @ ref
+        refs.append(ref)
+    few = stm._ordered_products(M, counts)                       # run by run
+    many = stm._ordered_products(np.concatenate([M, M]), np.concatenate([counts, counts]))   # all levels at once
+    np.testing.assert_array_equal(many[:len(counts)], few)
+    for g, ref in zip(few, refs):
+        assert np.max(np.abs(g - ref)) < 1e-12 * np.max(np.abs(ref))
+
+
 @pytest.mark.parametrize("bad", [dict(method="shooting"), dict(neutral_tol=0.0), dict(step=-1.0),
                                  dict(scan=-0.1)])
 def test_stability_settings_reject_bad_values(bad):

@@ -143,7 +143,9 @@ class StabilitySettings:
         can tell (> 0).
     step : float
         Monodromy method: Magnus step times the largest |eigenvalue| of the phase-domain
-        state matrix (> 0; 0.2 keeps the multipliers to ~1e-9).
+        state matrix (> 0; 0.2 keeps the multipliers to ~1e-9 on the oscillator, ~1e-5 on the
+        main job); longer on orbits with every element stuck whose state matrix varies little
+        (:meth:`JenkinsMonodromy._stuck_step_factor`).
     """
 
     selection: str = "symmetry"
@@ -683,44 +685,146 @@ class FloquetResult:
     frequency: float = math.nan
 
 
-def _expm_taylor(A: np.ndarray, degree: int = 12) -> np.ndarray:
-    """exp of a stack of small matrices (..., m, m) by scaling and squaring of a Taylor series.
+#: Taylor coefficients 1/k! of the degree-12 series, the Paterson-Stockmeyer blocks
+#: sum_{i < 4} B^i / (4 j + i)! as rows of weights on (B, B^2, B^3) and on the identity
+_PS_W = np.array([[1.0 / math.factorial(4 * j + i) for i in (1, 2, 3)] for j in range(3)])
+_PS_I = np.array([1.0 / math.factorial(4 * j) for j in range(3)])
+_PS_TOP = 1.0 / math.factorial(12)
+#: matrices per chunk of :func:`_expm_taylor` (its temporaries ~1 MB, in cache)
+_EXPM_CHUNK = 256
+
+
+def _expm_taylor(A: np.ndarray) -> np.ndarray:
+    """exp of a stack of small matrices (S, m, m) by scaling and squaring of a Taylor series.
 
     ``scipy.linalg.expm`` costs ~0.1 ms per 8 x 8 matrix; the steps here have a
-    (balanced) norm well below one, where a degree-12 series after scaling to a norm
-    of 1/4 is exact to round-off, for a dozen batched products.
+    (balanced) norm around one, where the degree-12 series after scaling each matrix to a
+    1-norm of at most 1/4 is exact to round-off (truncation below 3e-18). The series is
+    evaluated by Paterson-Stockmeyer (B^2, B^3, B^4, the three blocks of powers below 4 as
+    one BLAS product, then Horner in B^4: 5 matrix products instead of Horner's 11), each
+    matrix is squared as often as its own norm needs (a count shared by the batch, set by
+    its largest matrix, squared most of them 2-4 times too often), and the stack is done in
+    chunks of ``_EXPM_CHUNK`` matrices, whose temporaries stay in cache. Same values as the
+    plain Horner series to round-off (~1e-15 relative).
     """
-    nrm = float(np.max(np.sum(np.abs(A), axis=-2))) if A.size else 0.0
-    sq = max(0, int(math.ceil(math.log2(nrm / 0.25)))) if nrm > 0.25 else 0
-    m = A.shape[-1]
-    B = A / (2.0 ** sq)
-    # Horner's scheme E <- I + B E / k in place (the identity added on the diagonal only): the
-    # same arithmetic as with full identity matrices, without a new array per operation
-    E = B / degree
-    tmp = np.empty_like(E)
+    S, m = A.shape[0], A.shape[-1]
+    out = np.empty_like(A)
+    if not S:
+        return out
+    nrm = np.max(np.sum(np.abs(A), axis=-2), axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sq = np.where(nrm > 0.25, np.ceil(np.log2(nrm / 0.25)), 0.0)
+    sq = np.where(np.isfinite(sq), sq, 0.0).astype(int)
+    L = min(S, _EXPM_CHUNK)
+    P = np.empty((3, L, m, m))
+    B4, tmp = np.empty((L, m, m)), np.empty((L, m, m))
+    for c0 in range(0, S, L):
+        c1 = min(S, c0 + L)
+        n = c1 - c0
+        k = sq[c0:c1]
+        Pn, B4n = P[:, :n], B4[:n]
+        np.multiply(A[c0:c1], np.ldexp(1.0, -k)[:, None, None], out=Pn[0])
+        np.matmul(Pn[0], Pn[0], out=Pn[1])
+        np.matmul(Pn[1], Pn[0], out=Pn[2])
+        np.matmul(Pn[2], Pn[0], out=B4n)
+        C = (_PS_W @ Pn.reshape(3, -1)).reshape(3, n, m, m)
+        for j in range(3):
+            C[j].reshape(n, m * m)[:, ::m + 1] += _PS_I[j]
+        X, Y = C[2], tmp[:n]
+        X += _PS_TOP * B4n
+        for j in (1, 0):
+            np.matmul(B4n, X, out=Y)
+            Y += C[j]
+            X, Y = Y, X
+        for level in range(int(k.max())):
+            sel = k > level
+            if sel.all():
+                np.matmul(X, X, out=Y)
+                X, Y = Y, X
+            else:
+                X[sel] = X[sel] @ X[sel]
+        out[c0:c1] = X
+    return out
 
-    def add_eye(X):
-        X.reshape(-1, m * m)[:, ::m + 1] += 1.0
 
-    add_eye(E)
-    for k in range(degree - 1, 0, -1):
-        np.matmul(B, E, out=tmp)
-        np.divide(tmp, k, out=tmp)
-        add_eye(tmp)
-        E, tmp = tmp, E
-    for _ in range(sq):
-        np.matmul(E, E, out=tmp)
-        E, tmp = tmp, E
-    return E
+def _spectral_radius(A: np.ndarray, squarings: int = 10) -> np.ndarray:
+    """``max`` over axis 1 of the spectral radii of a stack of matrices (P, k, m, m): the same
+    numbers as ``np.max(np.abs(np.linalg.eigvals(A)), axis=(1, 2))``, with fewer eigenproblems.
+
+    ``rho(M) <= ||M^(2^s)||_F^(2^-s)`` for every matrix; with ``s`` = 10 squarings (normalised
+    every fourth: no overflow) the bound is within ~1 % of ``rho`` here. The eigenvalues are
+    computed for the matrix of each row with the largest bound and then only for those whose
+    bound reaches its radius (minus 1e-5 for round-off): every other one has a smaller
+    radius. On the main job 2.6 of 16 phases instead of 16 (eigvals is ~12 us per 8 x 8
+    matrix, the bound ~0.3 us).
+    """
+    P, k, m = A.shape[0], A.shape[1], A.shape[-1]
+    M = A.reshape(P * k, m, m).copy()
+    logb = np.zeros(P * k)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for i in range(squarings):
+            if i % 4 == 0:
+                # entries at most 1 grow to at most m^15 in four squarings (4e13 for m = 8): no overflow
+                sc = np.max(np.abs(M), axis=(1, 2))
+                sc = np.where(sc > 0, sc, 1.0)
+                M /= sc[:, None, None]
+                logb += np.log(sc) / 2.0 ** i
+            M = M @ M
+        ub = np.exp(logb + np.log(np.sqrt(np.sum(M * M, axis=(1, 2)))) / 2.0 ** squarings).reshape(P, k)
+    first = np.argmax(np.where(np.isfinite(ub), ub, np.inf), axis=1)
+    rows = np.arange(P)
+    flat = A.reshape(P * k, m, m)
+    rho = np.max(np.abs(np.linalg.eigvals(flat[rows * k + first])), axis=1)
+    need = ~(ub < rho[:, None] * (1.0 - 1e-5))          # a NaN bound: computed too
+    need[rows, first] = False
+    pi, ki = np.nonzero(need)
+    if len(pi):
+        r = np.max(np.abs(np.linalg.eigvals(flat[pi * k + ki])), axis=1)
+        np.maximum.at(rho, pi, r)
+    return rho
 
 
-def _ordered_product(mats: np.ndarray) -> np.ndarray:
-    """M_{K-1} ... M_1 M_0 of a stack (K, m, m) by pairwise (log-depth) batched products."""
-    while len(mats) > 1:
-        if len(mats) % 2:
-            mats = np.concatenate([mats, np.eye(mats.shape[-1])[None]], axis=0)
-        mats = mats[1::2] @ mats[0::2]
-    return mats[0]
+def _ordered_products(mats: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """M_{K-1} ... M_1 M_0 of each of the consecutive runs of ``counts`` matrices of a stack (S, m, m).
+
+    Pairwise (log-depth) products, all runs advancing one level together: one batched
+    product per level (a loop over the runs took ~7 per run); an odd run's last matrix is
+    carried up (what its product with an identity padding gives, exactly). Returns
+    (len(counts), m, m).
+    """
+    L = np.asarray(counts, int)
+    if np.any(L < 1):
+        raise ValueError("every run needs at least one matrix")
+    if len(L) <= 8:
+        # a few runs (the location's batches): the index bookkeeping of a joint level costs
+        # more than a level of one run; the same pairs and carries, run by run
+        out = np.empty((len(L),) + mats.shape[1:])
+        for j, (o, c) in enumerate(zip(np.cumsum(L) - L, L)):
+            run = mats[o:o + c]
+            while len(run) > 1:
+                prod = run[1::2] @ run[0:len(run) - 1:2]
+                run = np.concatenate([prod, run[-1:]]) if len(run) % 2 else prod
+            out[j] = run[0]
+        return out
+    while np.any(L > 1):
+        off = np.cumsum(L) - L
+        pairs = L // 2
+        first = np.repeat(off, pairs) + 2 * (np.arange(int(pairs.sum())) - np.repeat(np.cumsum(pairs) - pairs, pairs))
+        prod = mats[first + 1] @ mats[first]
+        odd = L % 2 == 1
+        nL = pairs + odd
+        noff = np.cumsum(nL) - nL
+        out = np.empty((int(nL.sum()),) + mats.shape[1:])
+        out[np.repeat(noff, pairs) + (np.arange(len(first)) - np.repeat(np.cumsum(pairs) - pairs, pairs))] = prod
+        out[(noff + pairs)[odd]] = mats[(off + L - 1)[odd]]
+        mats, L = out, nL
+    return mats
+
+
+#: an all-stuck orbit whose state matrix varies by less than this (relative) over the period
+#: integrates with longer steps, at most ``STUCK_MAX_FACTOR`` times (:meth:`JenkinsMonodromy._stuck_step_factor`)
+STUCK_DELTA = 0.1
+STUCK_MAX_FACTOR = 8.0
 
 
 class JenkinsMonodromy:
@@ -749,7 +853,9 @@ class JenkinsMonodromy:
     method (two Gauss nodes per step, steps ending at every switch), each step's
     exponential by a Taylor series after a diagonal balancing of the state. The step
     is ``StabilitySettings.step / rho`` with ``rho`` the largest ``|eigenvalue|`` of the
-    (all-stuck) phase-domain state matrix at 16 phases.
+    (all-stuck) phase-domain state matrix at 16 phases; up to 8 times longer on an orbit
+    whose elements all stick throughout and whose state matrix varies little over the period
+    (:meth:`_stuck_step_factor`).
 
     Parameters
     ----------
@@ -796,8 +902,14 @@ class JenkinsMonodromy:
         nh = m.n_hyst
         md, fr, sr = (ca.SX.sym(k, nh) for k in ("mode", "f_ref", "s_ref"))
         fh = ca.if_else(md == 0, fr + m.kd * (m.s_h - sr), md * m.muN)
+        Mq, Aq, Av, Df, Gq, Gv = ca.substitute(lin_out, [m.fh], [fh])
+        # in the layout the state matrix is assembled from: the right-hand sides of the
+        # velocity rows [dr/dq, dr/dqd, dr/df] / Omega (M^-1 applied afterwards) and the force
+        # rows kd [d(ds/dt)/dq, ds/dq] / Omega of the stuck elements (zero while slipping)
+        stuck = ca.if_else(md == 0, 1.0, 0.0)
+        G = ca.mtimes(ca.diag(stuck * m.kd), ca.horzcat(Gq, Gv)) / m.omega
         state = ca.Function("jm_state", [q, qd, qdd, m.tau, m.omega, m.p, md, fr, sr],
-                            ca.substitute(lin_out, [m.fh], [fh]), {"cse": True})
+                            [Mq, ca.densify(ca.horzcat(Aq, Av, Df) / m.omega), ca.densify(G)], {"cse": True})
         cache = {"elem": elem, "elem2": elem2, "lin": lin, "state": state, "maps": {}}
         hb.__dict__["_monodromy_fn"] = cache
         return cache
@@ -809,8 +921,10 @@ class JenkinsMonodromy:
     _BATCH = 128
 
     def _buffered(self, name, L):
-        """A zero-copy buffered map of Function ``name`` over ``L`` columns (rounded up to a multiple of 16)."""
-        Lb = 16 * max(1, -(-int(L) // 16))
+        """A zero-copy buffered map of Function ``name`` over ``L`` columns (rounded up to a multiple of 16,
+        below 16 to a power of 2: the location's small batches evaluated up to 15 padding columns)."""
+        L = max(1, int(L))
+        Lb = 16 * -(-L // 16) if L > 8 else 1 << (L - 1).bit_length()
         key = ("buffer", name, Lb)
         maps = self._fn["maps"]
         if key not in maps:
@@ -829,13 +943,13 @@ class JenkinsMonodromy:
             c1 = min(L, c0 + self._CHUNK)
             got = self._buffered(name, c1 - c0)(*[a if i in red else a[:, c0:c1] for i, a in enumerate(args)])
             Lb = got[0].shape[1] // (self._fn[name].size2_out(0))
-            part = [g[:, :(c1 - c0) * (g.shape[1] // Lb)].copy() for g in got]
-            if outs is None and c1 == L:
-                return part
-            outs = [[] for _ in part] if outs is None else outs
-            for o, g in zip(outs, part):
-                o.append(g)
-        return [np.concatenate(o, axis=1) for o in outs]
+            if outs is None:
+                # every chunk written once into the full outputs (the buffers are reused)
+                outs = [np.empty((g.shape[0], L * (g.shape[1] // Lb))) for g in got]
+            for o, g in zip(outs, got):
+                w = g.shape[1] // Lb
+                o[:, c0 * w:c1 * w] = g[:, :(c1 - c0) * w]
+        return outs
 
     # ---- orbit
     def _orbit(self, Xms, om, tau, pt=None):
@@ -856,11 +970,18 @@ class JenkinsMonodromy:
             n = Xms.shape[1]
             return tuple(v.transpose(1, 0, 2).reshape(n, -1) for v in (q, qd, qdd))
         X = Xms[pt]                                                          # (L, n, 2H + 1)
-        Xs, Xc = X[:, :, 1::2], X[:, :, 2::2]
+        # the basis in the coefficients' layout (mean, sin 1, cos 1, sin 2, ...) and its phase
+        # derivatives: one contraction per output instead of one per harmonic family
+        K = X.shape[2]
+        T = np.empty((3, K, len(t)))
+        T[0, 0], T[1:, 0] = 1.0, 0.0
+        T[0, 1::2], T[0, 2::2] = sn, cs
+        T[1, 1::2], T[1, 2::2] = h * cs, -h * sn
+        T[2, 1::2], T[2, 2::2] = -h * h * sn, -h * h * cs
         w = om[pt][None, :]
-        q = X[:, :, 0].T + np.einsum("lnh,hl->nl", Xs, sn) + np.einsum("lnh,hl->nl", Xc, cs)
-        qd = w * (np.einsum("lnh,hl->nl", Xs, h * cs) - np.einsum("lnh,hl->nl", Xc, h * sn))
-        qdd = -w ** 2 * (np.einsum("lnh,hl->nl", Xs, h * h * sn) + np.einsum("lnh,hl->nl", Xc, h * h * cs))
+        q = np.einsum("lnk,kl->nl", X, T[0])
+        qd = w * np.einsum("lnk,kl->nl", X, T[1])
+        qdd = w ** 2 * np.einsum("lnk,kl->nl", X, T[2])
         return q, qd, qdd
 
     def _elements(self, Xms, om, p, tau, pt=None):
@@ -960,6 +1081,13 @@ class JenkinsMonodromy:
         # the zeros of ds/dt in every sample interval where it changes sign, all orbits at once
         SDn, SDDn = np.roll(SD, -1, axis=2), np.roll(SDD, -1, axis=2)
         ie, pe, je = np.nonzero(SD * SDn < 0)
+        # only the elements whose sampled map slips are walked (and need them): at low speed,
+        # where every element sticks, none
+        with np.errstate(invalid="ignore"):
+            walked = (np.any(np.abs(F) >= MU[:, None, None] * (1.0 - 1e-12), axis=2)
+                      & ((KD > 0) & (MU > 0))[:, None])
+        keep = walked[ie, pe]
+        ie, pe, je = ie[keep], pe[keep], je[keep]
         r_t, r_s = self._roots(Xms, om, p, pe, ie, tg[je], tnext[je], 0.0, 1, SD[ie, pe, je], SDn[ie, pe, je],
                                SDD[ie, pe, je] / om[pe], SDDn[ie, pe, je] / om[pe])
         ext = {}
@@ -1041,6 +1169,8 @@ class JenkinsMonodromy:
         """
         s3 = np.concatenate([s, s, s, s[:1]])
         sd3 = np.concatenate([sd, sd, sd, sd[:1]])
+        # a slip in direction +-1 ends where the rate turns (mode * sd3 < 0): both masks once
+        turns = {1: sd3 < 0, -1: sd3 > 0}
         j0 = int(np.argmax(slip))
         mode = 1 if f[j0] > 0 else -1
         fr = sr = 0.0
@@ -1054,10 +1184,11 @@ class JenkinsMonodromy:
             if mode == 0:
                 bad = np.abs(fr + kd * (s3[k + 1:k_end + 1] - sr)) > mu
             else:
-                bad = mode * sd3[k + 1:k_end + 1] < 0
-            if not bad.any():
+                bad = turns[mode][k + 1:k_end + 1]
+            first = int(np.argmax(bad))
+            if not bad[first]:
                 break
-            k += int(np.argmax(bad))
+            k += first
             same = k == k_last
             if same and mine and mine[-1][2] == len(events) - 1:
                 # the previous (slip) event is in this interval: locate it now
@@ -1137,36 +1268,70 @@ class JenkinsMonodromy:
         return ev
 
     # ---- perturbation equations
-    def _state_matrices(self, Xms, om, p, pt, tau, modes, fref, sref, KD):
+    def _state_matrices(self, Xms, om, p, pt, tau, modes, fref, sref):
         """Phase-domain state matrices d z / d tau (L, n_state, n_state) at the columns (orbit ``pt``,
         phase ``tau``), element modes, f_ref and s_ref (n_h, L)."""
         n, nh, L = self.n_dof, self.n_h, len(tau)
         q, qd, qdd = self._orbit(Xms, om, tau, pt)
-        outs = self._call("state", q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref)
+        Mo, Ro, Go = self._call("state", q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref)
         # each output (rows, cols L): column l's matrix is the l-th block of cols columns
-        Mm, Aq, Av, Df, Gq, Gv = (o.reshape(o.shape[0], L, -1).transpose(1, 0, 2) for o in outs)
-        if np.all(Mm == Mm[:1]):
+        Mm = Mo.reshape(n, L, n)
+        A = np.zeros((L, self.n_state, self.n_state))
+        if np.all(Mm == Mm[:, :1]):
             # a constant mass matrix (the drums): its inverse once, applied to all right-hand
             # sides in their output layout by one matrix product (np.linalg.solve on the
             # 3 x 8L block cost 4x more: it copies it twice; the results agree to round-off)
-            w = (n, n, nh)
-            X = np.linalg.inv(Mm[0]) @ np.concatenate([outs[1], outs[2], outs[3]], axis=1)
-            parts = np.split(X, np.cumsum([c * L for c in w])[:-1], axis=1)
-            rhs = [v.reshape(n, L, c).transpose(1, 0, 2) for v, c in zip(parts, w)]
+            A[:, n:2 * n, :] = (np.linalg.inv(Mm[:, 0]) @ Ro).reshape(n, L, -1).transpose(1, 0, 2)
         else:
-            X = np.linalg.solve(Mm, np.concatenate([Aq, Av, Df], axis=2))
-            rhs = [X[:, :, :n], X[:, :, n:2 * n], X[:, :, 2 * n:]]
-        # the phase-domain matrix d z / d tau = (d z / d t) / Omega, block by block
-        w = om[pt][:, None, None]
-        A = np.zeros((L, self.n_state, self.n_state))
-        A[:, :n, n:2 * n] = np.eye(n)[None] / w
-        A[:, n:2 * n, :n] = rhs[0] / w
-        A[:, n:2 * n, n:2 * n] = rhs[1] / w
-        A[:, n:2 * n, 2 * n:] = rhs[2] / w
-        stuck = (modes == 0).T[:, :, None]                      # (L, nh, 1)
-        A[:, 2 * n:, :n] = KD[None, :, None] * Gq * stuck / w
-        A[:, 2 * n:, n:2 * n] = KD[None, :, None] * Gv * stuck / w
+            A[:, n:2 * n, :] = np.linalg.solve(Mm.transpose(1, 0, 2), Ro.reshape(n, L, -1).transpose(1, 0, 2))
+        # the phase-domain matrix d z / d tau = (d z / d t) / Omega
+        A[:, np.arange(n), n + np.arange(n)] = (1.0 / om[pt])[:, None]
+        A[:, 2 * n:, :2 * n] = Go.reshape(nh, L, -1).transpose(1, 0, 2)
         return A
+
+    def _stuck_step_factor(self, Xms, om, p, marches, rho):
+        """Per orbit, how many times longer than ``step / rho`` its Magnus steps may be (>= 1).
+
+        Only orbits on which every element sticks over the whole period (one smooth piece, no
+        switch) get a factor above 1: their state matrix is smooth and, at low speed, nearly
+        constant, and the fourth-order Magnus method is exact for a constant one whatever the
+        step. Its error grows with the variation ``delta`` of the state matrix over the period
+        (``max ||A(tau) - mean A|| / rho`` over 16 phases, after a diagonal balancing):
+        measured on the main job's stuck orbits like ``(h rho)^4 delta^2.5-3``. The factor
+        ``sqrt(STUCK_DELTA / delta)``, at most ``STUCK_MAX_FACTOR``, keeps the error below that of
+        an orbit with ``delta = STUCK_DELTA`` at the plain step even if it grew only like
+        ``delta^2``. Against a fine-step integration (step 0.04) the stuck orbits' multipliers
+        moved from within 1e-10 to within 6e-10 on the main job (at 1 rad/s 75 steps instead
+        of 500), from 3e-8 to 8e-8 on 2d_friction_thesis (whose fast stuck orbits, unchanged,
+        are off by up to 2e-3 at the plain step), and stayed within 2e-13 on chain8_jenkins
+        (7688 -> 981 steps).
+
+        Returns
+        -------
+        np.ndarray, shape (P,)
+            The factor per orbit (dimensionless, 1 <= f <= STUCK_MAX_FACTOR).
+        """
+        P = len(om)
+        f = np.ones(P)
+        stuck = [j for j in range(P) if len(marches[j][2]) and np.all(marches[j][2])]
+        if not stuck:
+            return f
+        nh = self.n_h
+        t16 = 2.0 * math.pi * (np.arange(16) + 0.5) / 16
+        # the stuck orbit's own element forces: f = kd (s - s_ref), s_ref its mean elongation
+        sref = np.repeat(np.array([[segs[0][4] for segs in marches[j][0]] for j in stuck]).T, 16, axis=1)
+        z = np.zeros((nh, 16 * len(stuck)))
+        A = self._state_matrices(Xms, om, p, np.repeat(np.asarray(stuck), 16), np.tile(t16, len(stuck)),
+                                 z, z, sref).reshape(len(stuck), 16, self.n_state, self.n_state)
+        for k, j in enumerate(stuck):
+            d = scipy.linalg.matrix_balance(np.mean(np.abs(A[k]), axis=0), permute=False, separate=True)[1][0]
+            dev = (A[k] - np.mean(A[k], axis=0)) * ((1.0 / d)[:, None] * d[None, :])
+            delta = float(np.max(np.sqrt(np.sum(dev ** 2, axis=(1, 2))))) / max(float(rho[j]), 1e-12)
+            if delta > 0:
+                f[j] = min(STUCK_MAX_FACTOR, max(1.0, math.sqrt(STUCK_DELTA / delta)))
+            else:
+                f[j] = STUCK_MAX_FACTOR
+        return f
 
     def analyse(self, x, omega: float, p=None) -> FloquetResult:
         """Monodromy matrix and Floquet multipliers of the HB solution ``x`` at ``omega`` (rad/s)."""
@@ -1198,12 +1363,13 @@ class JenkinsMonodromy:
         t16 = 2.0 * math.pi * (np.arange(16) + 0.5) / 16
         pt16 = np.repeat(np.arange(P), 16)
         z16 = np.zeros((nh, 16 * P))
-        A16 = self._state_matrices(Xms, om, p, pt16, np.tile(t16, P), z16, z16, z16, KD)
-        rho = np.max(np.abs(np.linalg.eigvals(A16)).reshape(P, -1), axis=1)
+        A16 = self._state_matrices(Xms, om, p, pt16, np.tile(t16, P), z16, z16, z16)
+        rho = _spectral_radius(A16.reshape(P, 16, ns, ns))
         # ---- the step plan of every orbit, vectorised over orbits and pieces
         # breakpoints: every switch; on each piece between them the element modes are constant
         two_pi = 2.0 * math.pi
         h_max = st.step / np.maximum(rho, 1e-12)
+        h_max *= self._stuck_step_factor(Xms, om, p, marches, rho)
         pa, pb, porb = [], [], []
         resets = []                          # (orbit, phase, element) of every slip onset
         for j in range(P):
@@ -1245,33 +1411,39 @@ class JenkinsMonodromy:
         rs = [(last[(j, t)], e) for j, t, e in resets if (j, t) in last]
         # the two Gauss nodes of every step: all first nodes, then all second ones
         A = self._state_matrices(Xms, om, p, np.concatenate([orb, orb]), np.concatenate([mid - c, mid + c]),
-                                 np.tile(modes, 2), np.tile(fref, 2), np.tile(sref, 2), KD)
+                                 np.tile(modes, 2), np.tile(fref, 2), np.tile(sref, 2))
         A1, A2 = A[:S_all], A[S_all:]
         # diagonal balancing per orbit (a similarity: the multipliers do not change) keeps the
-        # Taylor series of every step well scaled although q, qd and f differ in units
-        mean = 0.5 * (np.add.reduceat(np.abs(A1), off, axis=0) / K[:, None, None]
-                      + np.add.reduceat(np.abs(A2), off, axis=0) / K[:, None, None])
+        # Taylor series of every step well scaled although q, qd and f differ in units; the
+        # first Gauss nodes alone set the scale (the mean over both nodes, twice the cost, gave
+        # the main job's multipliers to 2e-15)
+        mean = np.add.reduceat(np.abs(A1), off, axis=0) / K[:, None, None]
         ds = np.array([scipy.linalg.matrix_balance(mean[j], permute=False, separate=True)[1][0] for j in range(P)])
-        D = ds[orb]
-        # d holds powers of 2: A (1/d_i) d_j is exact in either order, one factor matrix serves both
-        scale = (1.0 / D)[:, :, None] * D[:, None, :]
-        B1 = A1 * scale
-        B2 = A2 * scale
-        hh = h[:, None, None]
-        # fourth-order Magnus: (h/2)(B1 + B2) + (sqrt(3)/12) h^2 [B2, B1], in place (the same
-        # arithmetic as the expression, without its temporaries)
-        C = B2 @ B1
-        C -= B1 @ B2
-        C *= (math.sqrt(3.0) / 12.0) * hh ** 2
-        B1 += B2
-        B1 *= 0.5 * hh
-        B1 += C
-        E_all = _expm_taylor(B1)
+        # fourth-order Magnus: (h/2)(B1 + B2) + (sqrt(3)/12) h^2 [B2, B1] of the balanced node
+        # matrices, in place and in cache-sized chunks (the same arithmetic as the expression)
+        Om = np.empty_like(A1)
+        for c0 in range(0, S_all, _EXPM_CHUNK):
+            sl = slice(c0, min(S_all, c0 + _EXPM_CHUNK))
+            D = ds[orb[sl]]
+            # d holds powers of 2: A (1/d_i) d_j is exact in either order, one factor matrix serves both
+            scale = (1.0 / D)[:, :, None] * D[:, None, :]
+            B1 = A1[sl] * scale
+            B2 = A2[sl] * scale
+            hh = h[sl, None, None]
+            C = B2 @ B1
+            C -= B1 @ B2
+            C *= (math.sqrt(3.0) / 12.0) * hh ** 2
+            B1 += B2
+            B1 *= 0.5 * hh
+            B1 += C
+            Om[sl] = B1
+        E_all = _expm_taylor(Om)
         for t, e in rs:
             E_all[t, 2 * n + e, :] = 0.0
         Phis = []
+        prods = _ordered_products(E_all, K)
         for j in range(P):
-            Phi = _ordered_product(E_all[off[j]:off[j] + K[j]])
+            Phi = prods[j]
             # an element slipping at tau = 0 has no force perturbation to start with
             for e, segs in enumerate(marches[j][0]):
                 if segs[0][2] != 0:
@@ -1329,6 +1501,10 @@ def make_analyser(hb: HarmonicBalance, settings: StabilitySettings | None = None
     return JenkinsMonodromy(hb, s) if method == "monodromy" else HillStability(hb, s)
 
 
+#: Levenberg-Marquardt steps a secant solve of :func:`branch_stability` may take (:func:`_secant_solver`)
+SECANT_MAX_LM = 1
+
+
 def _secant_solver(hb, p, oscale, ya, yb, tol):
     """HB solution at fraction ``frac`` of the secant ya -> yb: R = 0 and d.(y - ya) = frac |d|^2.
 
@@ -1338,7 +1514,13 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
     ``guess`` and continues with Broyden steps from there (an HB Jacobian costs ~4
     residuals here: the first solve of a secant took 3 Jacobians with plain Newton, 1 and
     2-3 residuals so). Either falls back to exact Jacobians where Broyden steps do not
-    contract (:func:`~wm_casadi.continuation.newton`).
+    contract (:func:`~wm_casadi.continuation.newton`). A solve gives up after
+    ``SECANT_MAX_LM`` Levenberg-Marquardt steps: a secant point where Newton finds no descent
+    (a super-harmonic resonance the continuation stepped over, where the chord meets the
+    branch at a fold) took 15-25 of them, ~25 ms each solve on the main job, and failed anyway;
+    the successful solves of the main job, 2d_friction_thesis, 2d_linear_friction,
+    chain8_jenkins, jenkins_oscillator and 2d_viscous needed at most one (none with the
+    scan's parabolic start).
     """
     d = yb - ya
     dd = float(d @ d)
@@ -1354,7 +1536,8 @@ def _secant_solver(hb, p, oscale, ya, yb, tol):
         def G_r(y):
             return np.append(hb.residual_fast(y[:-1], y[-1] * oscale, p), d @ (y - ya) - target)
 
-        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd), fun_r=G_r, jac0=jac0)
+        return newton(G, guess, tol=tol, max_iters=30, max_step=2.0 * math.sqrt(dd), fun_r=G_r, jac0=jac0,
+                      max_lm=SECANT_MAX_LM)
 
     return solve
 
@@ -1659,9 +1842,9 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
         return np.append(pt.x, pt.omega / oscale)
 
     def unanalysed(rc, segment):
-        x = rc.x[:-1].copy()
-        om = float(rc.x[-1] * oscale)
-        return _Pt(x, om, segment, None, -1, float(np.linalg.norm(hb.residual_fast(x, om, fr.p))),
+        # the residual as the continuation records its points: the bordered system's norm
+        # at the solution (the border row is linear, solved to round-off)
+        return _Pt(rc.x[:-1].copy(), float(rc.x[-1] * oscale), segment, None, -1, float(rc.residual),
                    int(rc.iterations))
 
     def analyse_all(new):
@@ -1678,12 +1861,20 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
                 m = int(math.ceil(abs(b.omega - a.omega) / lim))
                 ya, yb = y_of(a), y_of(b)
                 solve = _secant_solver(hb, fr.p, oscale, ya, yb, tol)
-                jac = None
+                jac, prev = None, None
                 for k in range(1, m):
                     fk = k / m
+                    guess = ya + fk * (yb - ya)
+                    if prev is not None:
+                        # the branch's bow away from the chord, as a parabola through the last
+                        # scanned point (0 at both ends; orthogonal to the chord, so the guess
+                        # keeps its fraction): a closer start than the chord, one residual less
+                        fc, yc = prev
+                        guess += fk * (fk - 1.0) / (fc * (fc - 1.0)) * (yc - ya - fc * (yb - ya))
                     # the bordered Jacobian of the last scanned point starts the next solve (Broyden)
-                    rc = solve(fk, ya + fk * (yb - ya), jac)
+                    rc = solve(fk, guess, jac)
                     jac = rc.jac if rc.success else None
+                    prev = (fk, rc.x) if rc.success else prev
                     if rc.success:
                         out.append(unanalysed(rc, a.segment))
                         new.append(out[-1])

@@ -11,7 +11,7 @@ from wm_casadi.design.edges import locate_edge, locate_jump
 class _V:
     def __init__(self, F, rpm):
         self.max_total_force_N, self.max_total_force_rpm = F, rpm
-        self.complete, self.feasible = True, True
+        self.complete, self.feasible, self.gap_near_max = True, True, False
 
 
 class _Problem:
@@ -125,3 +125,59 @@ def test_the_detaching_tongue_of_the_2d_gravity_drum_is_bracketed_between_the_sc
     assert vb.max_total_force_N > 400 and abs(vb.max_total_force_rpm - v123.max_total_force_rpm) < 2.0
     slope = (v126.max_total_force_N - v124.max_total_force_N) / 2.0
     assert va.max_total_force_N == pytest.approx(v124.max_total_force_N + slope * (mu_a - 124.0), abs=0.5)
+
+
+def test_a_gap_next_to_the_max_makes_the_max_a_lower_bound():
+    """A branch whose continuation skipped a stretch next to its max (the narrow neck of a tongue
+    about to detach) does not verify its max; a gap far below the max does not matter."""
+    from types import SimpleNamespace
+
+    from wm_casadi.design.verification import GAP_REL, _gap_near_max
+
+    om = np.linspace(10.0, 20.0, 11)
+    F = np.array([100, 150, 180, 300, 370, 380, 375, 300, 200, 150, 100], float)
+    tab = {"omega": om, "F_total": F}
+    near = SimpleNamespace(omega=om, gaps=[SimpleNamespace(omega_from=14.0, omega_to=15.0)])
+    far = SimpleNamespace(omega=om, gaps=[SimpleNamespace(omega_from=11.0, omega_to=12.0)])
+    assert _gap_near_max(near, tab, float(F.max()))
+    assert not _gap_near_max(far, tab, float(F.max()))
+    assert 180.0 < (1 - GAP_REL) * 380.0 < 300.0  # the far gap's ends (150, 180 N) are below the threshold
+    # such a design is never a kept end of a jump's bracket
+    from wm_casadi.design.edges import _kept
+
+    a, b = _V(380.0, 180.0), _V(405.0, 156.0)
+    v = _V(379.0, 180.0)
+    assert _kept(v, a, b)
+    v.gap_near_max = True
+    assert not _kept(v, a, b)
+
+
+def test_a_design_verified_without_gap_beats_one_whose_max_may_hide_in_a_gap():
+    from wm_casadi.design.reduced import _better
+
+    clean, low_gapped = _V(380.0, 180.0), _V(374.5, 180.0)
+    clean.gap_near_max, low_gapped.gap_near_max = False, True
+    assert _better(clean, low_gapped) and not _better(low_gapped, clean)
+    other = _V(379.0, 180.0)
+    other.gap_near_max = False
+    assert _better(other, clean) and not _better(other, clean, rel=0.01)
+
+
+def test_a_jump_into_designs_whose_max_may_hide_in_a_gap_is_bracketed():
+    """Beyond the plane the verification has a gap next to its max and reports a lower bound that
+    is *below* the kept side's (the hidden tongue): the bracket must still end at the plane."""
+
+    class _Gapped(_Problem):
+        def verify(self, design, limits=None):
+            v = super().verify(design, limits)
+            if v.max_total_force_rpm == 156.0:
+                v = _V(v.max_total_force_N - 120.0, 179.0)  # the broad peak's value, the tongue skipped
+                v.gap_near_max = True
+            return v
+
+    pb = _Gapped([1.0, 0.0, 0.0], [0.5, 0.5, 0.5])
+    u_a, u_b = np.array([0.9, 0.5, 0.5]), np.array([0.1, 0.5, 0.5])
+    edge, _ = locate_edge(pb, {}, u_a, pb.verify(pb.from_u(u_a)), u_b, pb.verify(pb.from_u(u_b)), tol=1e-5)
+    assert edge is not None
+    assert _plane_distance(pb, edge.u) <= 1e-5
+    assert np.allclose(edge.normal, pb.n, atol=1e-3)

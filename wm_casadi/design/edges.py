@@ -74,6 +74,22 @@ def _same_side(v, a, b) -> bool:
     return abs(F - Fa) <= abs(F - Fb)
 
 
+def _kept(v, a, b) -> bool:
+    """Whether ``v`` is on the side of ``a``: its max is ``a``'s peak and is not hidden in a gap.
+
+    A branch whose gap lies near its max (``Verification.gap_near_max``: the continuation could not
+    pass the narrow neck of a tongue that is about to detach) may hide the other side's peak: it
+    counts as across, so a kept end is always a fully verified design.
+    """
+    if getattr(v, "gap_near_max", False):
+        return False
+    if getattr(b, "gap_near_max", False):
+        # the far end's max is no verified value to compare with: a design is on the kept side when
+        # its max is the kept end's peak
+        return abs(np.log(v.max_total_force_rpm / a.max_total_force_rpm)) <= 0.02
+    return _same_side(v, a, b)
+
+
 def locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol: float, jump_rel: float):
     """Bracket the place between designs ``u_a`` and ``u_b`` where the verified max jumps.
 
@@ -105,12 +121,14 @@ def locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol: float, jump_rel: float
         count += 1
         if not v_m.complete:
             return None, count
-        if _same_side(v_m, v_a, v_b):
+        if _kept(v_m, v_a, v_b):
             u_a, v_a = u_m, v_m
         else:
             u_b, v_b = u_m, v_m
     Fa, Fb = v_a.max_total_force_N, v_b.max_total_force_N
-    if abs(Fb - Fa) <= jump_rel * min(Fa, Fb):
+    if abs(Fb - Fa) <= jump_rel * min(Fa, Fb) and not getattr(v_b, "gap_near_max", False):
+        # (an end whose max may lie in a gap is no verified value: the bracket ends where the
+        # verification stops being trustworthy, which is a place to stay away from as well)
         return None, count
     return (u_a, v_a, u_b, v_b), count
 
@@ -139,9 +157,9 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
     if found is None:
         return None, None
     ea, ka, eb, kb = found
-    if kb.max_total_force_N < ka.max_total_force_N:
+    if kb.max_total_force_N < ka.max_total_force_N and not getattr(kb, "gap_near_max", False):
         # the max drops crossing it: the far side is better near the edge
-        better = kb if kb.feasible else None
+        better = kb if kb.feasible and not getattr(kb, "gap_near_max", False) else None
         return None, better
     if not ka.feasible:
         return None, None
@@ -166,7 +184,7 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
         count += 1
         if not v_c.complete:
             continue
-        kept = _same_side(v_c, ka, kb)
+        kept = _kept(v_c, ka, kb)
         u0, v0, h, got = c, v_c, half, None
         for _ in range(6):
             u1 = np.clip(u0 + (h if kept else -h) * d, 0.0, 1.0)
@@ -176,7 +194,7 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
             count += 1
             if not v1.complete:
                 break
-            if _same_side(v1, ka, kb) != kept:
+            if _kept(v1, ka, kb) != kept:
                 got = (u0, v0, u1, v1) if kept else (u1, v1, u0, v0)
                 break
             u0, v0, h = u1, v1, 2 * h

@@ -387,6 +387,18 @@ class ReducedResult:
     edges: list = field(default_factory=list)
 
 
+def _better(v, ref, rel: float = 0.0) -> bool:
+    """Whether verification ``v`` is a better design than ``ref``.
+
+    A max that may lie in a gap of the branch (``gap_near_max``) is only a lower bound: a design
+    verified without one beats any design with one, and among designs of the same kind the lower
+    max F_total (by more than ``rel``) wins.
+    """
+    if v.gap_near_max != ref.gap_near_max:
+        return ref.gap_near_max
+    return v.max_total_force_N < ref.max_total_force_N * (1 - rel)
+
+
 def _track(problem, ver, limits, force_rel: float, limit_rel: dict) -> list:
     """The peaks to track: of every load case's verified branch (``pk.case`` its index), or of ``ver``'s."""
     per_case = list(enumerate(ver.cases)) if ver.cases else [(None, ver)]
@@ -555,14 +567,15 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                                  for j, e in enumerate(edges)],
                        "verification": ver})
         log(f"reduced NLP solve {outer + 1}: {status}, {st.get('iter_count', 0)} iterations, objective "
-            f"{obj:.4f} N, verified {ver.max_total_force_N:.4f} N ({gap:+.2e}), feasible {ver.feasible}")
+            f"{obj:.4f} N, verified {ver.max_total_force_N:.4f} N ({gap:+.2e}), feasible {ver.feasible}"
+            + ("; a gap of its branch lies near the max (a lower bound)" if ver.gap_near_max else ""))
         for d, lim in limits.items():
             if ver.complete and ver.max_displacement.get(d, 0.0) > lim * (1 + problem.settings.feasibility_tol):
                 limit_rel[d] = min(limit_rel[d], 0.1)
         if ver.complete and gap > s.verify_tol:
             force_rel = min(0.98, 2 * force_rel + 0.2)
         prev_best = best
-        improved = ver.complete and ver.feasible and (best is None or ver.max_total_force_N < best.max_total_force_N)
+        improved = ver.complete and ver.feasible and (best is None or _better(ver, best))
         if improved:
             best = ver
             best_solve = (obj, status)
@@ -586,7 +599,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 # measured nearer to where IPOPT now steps (and it may have found more of its points)
                 edges = [e for e in edges if np.max(np.abs(e.u - edge.u)) > s.edge_offset] + [edge]
                 all_edges.append(edge)
-            if better is not None and better.max_total_force_N < prev_best.max_total_force_N * (1 - 1e-6):
+            if better is not None and _better(better, prev_best, 1e-6):
                 best, best_solve = better, (float("nan"), status)
                 backtracked.append(better)
                 log(f"reduced NLP solve {outer + 1}: a design at the jump of the verified max verifies at "
@@ -611,7 +624,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             for j in range(1, s.backtrack + 1):
                 d_a = problem.from_u(u_b + 0.5 ** j * (wopt[:n] - u_b))
                 v_a = problem.verify(d_a, limits)
-                if v_a.complete and v_a.feasible and v_a.max_total_force_N < prev_best.max_total_force_N * (1 - 1e-6):
+                if v_a.complete and v_a.feasible and _better(v_a, prev_best, 1e-6):
                     best, best_solve = v_a, (float("nan"), status)
                     backtracked.append(v_a)
                     log(f"reduced NLP solve {outer + 1}: {0.5 ** j:g} of its step verifies at "
@@ -628,7 +641,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                                         "Infeasible_Problem_Detected" else " without a better verified design")
                    + "; best verified design kept")
             break
-        if agrees and ver.feasible and ok_status and not on_trust:
+        if agrees and ver.feasible and not ver.gap_near_max and ok_status and not on_trust:
             success = True
             msg = f"IPOPT {status}; the verified maximum equals the NLP objective to {abs(gap):.1e}"
             break
@@ -648,7 +661,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                    f"best verified design kept")
             break
     if not success and best is not None and best is not ver and (
-            not (ver.complete and ver.feasible) or best.max_total_force_N < ver.max_total_force_N):
+            not (ver.complete and ver.feasible) or _better(best, ver)):
         # the run ended on a solve that did not improve: what it returns is the best verified design
         ver, design, obj = best, dict(best.design), best_solve[0] if best_solve is not None else float("nan")
     return ReducedResult(design, obj, ver, success, msg, status, iters,

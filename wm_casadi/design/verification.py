@@ -60,6 +60,12 @@ class Verification:
         With load cases, the verification of every case (this one is then their worst case:
         max F_total and displacements over the cases, feasible only if every case is, the
         branch and table of the case with the largest F_total).
+    gap_near_max : bool
+        The branch has a gap (a stretch the continuation skipped and restarted after) with an end
+        where F_total is above (1 - ``GAP_REL``) = half of the max: a higher peak may lie in the
+        skipped stretch (measured: a stick/slip tongue of 404.7 N whose narrow neck the continuation
+        could not pass, between gap ends at 304 and 307 N, reported max 374.5 N), so the max is only
+        a lower bound. The optimisers do not take such a design as an improvement.
     """
 
     design: dict
@@ -78,6 +84,7 @@ class Verification:
     refined_peaks: list = field(default_factory=list)
     case: str | None = None
     cases: list = field(default_factory=list)
+    gap_near_max: bool = False
 
     @property
     def worst_case(self) -> str | None:
@@ -158,6 +165,10 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
                     "verified beyond the speed reached and counts as infeasible")
     elif fr.gaps:
         msgs.append(f"{len(fr.gaps)} gap(s) in the branch: the maxima exclude the skipped stretches")
+    gap_near_max = _gap_near_max(fr, tab, fmax)
+    if gap_near_max:
+        msgs.append(f"a gap of the branch ends where F_total is above {1 - GAP_REL:.0%} of its max: the max may "
+                    "lie in the skipped stretch (a lower bound only)")
     tol = problem.settings.feasibility_tol
     for d, v in limits.items():
         if not maxd[d] <= v * (1 + tol):
@@ -167,7 +178,28 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
     return Verification(dict(design), fmax, frpm, fpk, maxd, maxm, feasible, complete,
                         "; ".join(msgs), fr.n_evaluations + ev_refine,
                         time.perf_counter() - t0, fr, tab, refined,
-                        case=None if case is None else problem.cases[case]["name"])
+                        case=None if case is None else problem.cases[case]["name"], gap_near_max=gap_near_max)
+
+
+GAP_REL = 0.5
+
+
+def _gap_near_max(fr, tab, fmax: float) -> bool:
+    """Whether a gap of branch ``fr`` has an end where F_total is within GAP_REL of ``fmax``."""
+    if not fr.gaps or not math.isfinite(fmax):
+        return False
+    om, F = np.asarray(fr.omega), np.asarray(tab["F_total"])
+    if len(F) != len(om):
+        om = np.asarray(tab["omega"])
+    for g in fr.gaps:
+        near = (np.abs(om - g.omega_from) <= 1e-9 * g.omega_from) | (np.abs(om - g.omega_to) <= 1e-9 * g.omega_to)
+        if not near.any():
+            # ends not among the rows: the rows next to the gap's speeds
+            near = np.zeros(len(om), bool)
+            near[np.argmin(np.abs(om - g.omega_from))] = near[np.argmin(np.abs(om - g.omega_to))] = True
+        if np.max(F[near]) >= (1 - GAP_REL) * fmax:
+            return True
+    return False
 
 
 def combine_cases(vers: list, names: list, limits: dict) -> Verification:
@@ -190,11 +222,13 @@ def combine_cases(vers: list, names: list, limits: dict) -> Verification:
                         max(v.max_peak_force_N for v in vers), maxd, maxm, all(v.feasible for v in vers),
                         all(v.complete for v in vers), "; ".join(msgs), sum(v.evaluations for v in vers),
                         sum(v.wall_time for v in vers), worst.response, worst.table, worst.refined_peaks,
-                        case=worst.case, cases=list(vers))
+                        case=worst.case, cases=list(vers), gap_near_max=any(v.gap_near_max for v in vers))
 
 
 def _best(cands, limits):
-    feas = [c for c in cands if c.feasible and math.isfinite(c.max_total_force_N)]
+    # a max that may hide in a gap of the branch is not a verified max: such designs come last
+    feas = [c for c in cands if c.feasible and math.isfinite(c.max_total_force_N) and not c.gap_near_max] or \
+        [c for c in cands if c.feasible and math.isfinite(c.max_total_force_N)]
     if feas:
         return min(feas, key=lambda c: c.max_total_force_N)
     ok = [c for c in cands if math.isfinite(c.max_total_force_N)] or cands

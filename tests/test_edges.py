@@ -55,7 +55,7 @@ def test_a_planar_jump_is_located_with_its_normal():
     assert np.allclose(edge.normal, pb.n, atol=1e-3)
     assert edge.crossed_N > edge.kept_N + 70
     # the kept end is nearer the edge than the start, and the smooth max falls that way
-    assert better is edge.verification and better.max_total_force_N < v_a.max_total_force_N
+    assert better is edge.verification and better.max_total_force_N < v_a.max_total_force_N  # nearer the edge
 
 
 def test_a_shift_that_leaves_the_box_is_taken_the_other_way():

@@ -143,14 +143,15 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
     n - 1 lines parallel to the step, through the edge point shifted by ``offset`` (fraction of
     the box) in directions orthogonal to it and to each other (taken the other way where they leave
     the box), searched from the shifted point in doubling steps (clipped to the box) until the side
-    changes; the normal of the plane through the edge points is the cut's; where a shifted search fails, the normal is the step direction orthogonalised
-    against the tangents found.
+    changes; the normal of the plane through the edge points is the cut's; where a shifted
+    search fails, the normal is the step direction orthogonalised against the tangents found.
 
     Returns
     -------
     (JumpEdge or None, Verification or None)
-        The edge (None if the max is continuous along the step) and a verified design better than
-        ``v_a`` found on the way (None if there is none).
+        The edge (None if the max is continuous along the step) and the verified design found on
+        the way that may be better than ``v_a`` (the edge's kept end, or the far end of a jump
+        down; None if there is none): the caller judges it.
     """
     log = log or (lambda msg: None)
     found, count = locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol, jump_rel)
@@ -159,8 +160,7 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
     ea, ka, eb, kb = found
     if kb.max_total_force_N < ka.max_total_force_N and not getattr(kb, "gap_near_max", False):
         # the max drops crossing it: the far side is better near the edge
-        better = kb if kb.feasible and not getattr(kb, "gap_near_max", False) else None
-        return None, better
+        return None, kb if kb.feasible else None
     if not ka.feasible:
         return None, None
     d = (eb - ea) / np.linalg.norm(eb - ea)
@@ -218,5 +218,4 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
     log(f"    jump edge located ({count} verifications, {len(points)} points): {ka.max_total_force_N:.4f} N at "
         f"{ka.max_total_force_rpm:.1f} rpm on the kept side, {kb.max_total_force_N:.4f} N at "
         f"{kb.max_total_force_rpm:.1f} rpm across; design {problem.from_u(ea)}")
-    better = ka if ka.max_total_force_N < v_a.max_total_force_N else None
-    return edge, better
+    return edge, ka

@@ -896,8 +896,7 @@ class JenkinsMonodromy:
         lin_out = [ca.densify(-ca.jacobian(m.residual, qdd)), ca.densify(ca.jacobian(m.residual, q)),
                    ca.densify(ca.jacobian(m.residual, qd)), ca.densify(ca.jacobian(m.residual, m.fh)),
                    ca.densify(ca.jacobian(sd, q)), ca.densify(Js)]
-        lin = ca.Function("jm_lin", m.sample_inputs(), lin_out, {"cse": True})
-        # the same with the element forces of the HB orbit's play operator substituted:
+        # with the element forces of the HB orbit's play operator substituted:
         # mode 0 stuck, f = f_ref + kd (s - s_ref); +-1 slipping, f = +-muN
         nh = m.n_hyst
         md, fr, sr = (ca.SX.sym(k, nh) for k in ("mode", "f_ref", "s_ref"))
@@ -910,7 +909,7 @@ class JenkinsMonodromy:
         G = ca.mtimes(ca.diag(stuck * m.kd), ca.horzcat(Gq, Gv)) / m.omega
         state = ca.Function("jm_state", [q, qd, qdd, m.tau, m.omega, m.p, md, fr, sr],
                             [Mq, ca.densify(ca.horzcat(Aq, Av, Df) / m.omega), ca.densify(G)], {"cse": True})
-        cache = {"elem": elem, "elem2": elem2, "lin": lin, "state": state, "maps": {}}
+        cache = {"elem": elem, "elem2": elem2, "state": state, "maps": {}}
         hb.__dict__["_monodromy_fn"] = cache
         return cache
 

@@ -153,7 +153,7 @@ def test_a_gap_next_to_the_max_makes_the_max_a_lower_bound():
 
 
 def test_a_design_verified_without_gap_beats_one_whose_max_may_hide_in_a_gap():
-    from wm_casadi.design.reduced import _better
+    from wm_casadi.design.verification import _better
 
     clean, low_gapped = _V(380.0, 180.0), _V(374.5, 180.0)
     clean.gap_near_max, low_gapped.gap_near_max = False, True

@@ -81,9 +81,9 @@ def _kept(v, a, b) -> bool:
     pass the narrow neck of a tongue that is about to detach) may hide the other side's peak: it
     counts as across, so a kept end is always a fully verified design.
     """
-    if getattr(v, "gap_near_max", False):
+    if v.gap_near_max:
         return False
-    if getattr(b, "gap_near_max", False):
+    if b.gap_near_max:
         # the far end's max is no verified value to compare with: a design is on the kept side when
         # its max is the kept end's peak
         return abs(np.log(v.max_total_force_rpm / a.max_total_force_rpm)) <= 0.02
@@ -126,7 +126,7 @@ def locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol: float, jump_rel: float
         else:
             u_b, v_b = u_m, v_m
     Fa, Fb = v_a.max_total_force_N, v_b.max_total_force_N
-    if abs(Fb - Fa) <= jump_rel * min(Fa, Fb) and not getattr(v_b, "gap_near_max", False):
+    if abs(Fb - Fa) <= jump_rel * min(Fa, Fb) and not v_b.gap_near_max:
         # (an end whose max may lie in a gap is no verified value: the bracket ends where the
         # verification stops being trustworthy, which is a place to stay away from as well)
         return None, count
@@ -158,7 +158,7 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
     if found is None:
         return None, None
     ea, ka, eb, kb = found
-    if kb.max_total_force_N < ka.max_total_force_N and not getattr(kb, "gap_near_max", False):
+    if kb.max_total_force_N < ka.max_total_force_N and not kb.gap_near_max:
         # the max drops crossing it: the far side is better near the edge
         return None, kb if kb.feasible else None
     if not ka.feasible:

@@ -32,6 +32,7 @@ from ..peaks import OMEGA_SCALE, PeakTracker, TrackedPeak, peaks_from_branch, va
 from ..postprocess import response_table
 from .edges import locate_edge
 from .grid import _branch_guess
+from .verification import _better
 
 
 @dataclass
@@ -387,18 +388,6 @@ class ReducedResult:
     edges: list = field(default_factory=list)
 
 
-def _better(v, ref, rel: float = 0.0) -> bool:
-    """Whether verification ``v`` is a better design than ``ref``.
-
-    A max that may lie in a gap of the branch (``gap_near_max``) is only a lower bound: a design
-    verified without one beats any design with one, and among designs of the same kind the lower
-    max F_total (by more than ``rel``) wins.
-    """
-    if v.gap_near_max != ref.gap_near_max:
-        return ref.gap_near_max
-    return v.max_total_force_N < ref.max_total_force_N * (1 - rel)
-
-
 def _track(problem, ver, limits, force_rel: float, limit_rel: dict) -> list:
     """The peaks to track: of every load case's verified branch (``pk.case`` its index), or of ``ver``'s."""
     per_case = list(enumerate(ver.cases)) if ver.cases else [(None, ver)]
@@ -583,6 +572,13 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         uo = wopt[:n]
         on_trust = bool(np.any(((uo - lo_u < 1e-6) & (lo_u > 0)) | ((hi_u - uo < 1e-6) & (hi_u < 1))))
         agrees = ver.complete and abs(gap) <= s.verify_tol
+
+        def keep_part(v, what):
+            """``v`` (from part of this solve's step, not its solution) as the best design."""
+            backtracked.append(v)
+            log(f"reduced NLP solve {outer + 1}: {what} verifies at {v.max_total_force_N:.4f} N (best so far)")
+            return v, (float("nan"), status)
+
         edge = None
         if s.edges and ver.complete and ver.feasible and not improved and prev_best is not None:
             # a jump of the verified max between the best design and this one: located, and kept as a
@@ -600,15 +596,12 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 edges = [e for e in edges if np.max(np.abs(e.u - edge.u)) > s.edge_offset] + [edge]
                 all_edges.append(edge)
             if better is not None and _better(better, prev_best, 1e-6):
-                best, best_solve = better, (float("nan"), status)
-                backtracked.append(better)
-                log(f"reduced NLP solve {outer + 1}: a design at the jump of the verified max verifies at "
-                    f"{better.max_total_force_N:.4f} N (best so far)")
+                best, best_solve = keep_part(better, "a design at the jump of the verified max")
         if not agrees and edge is None:
-            # (a located jump explains the disagreement: the cut keeps the next solve off it, and
-            # the trust region stays)
             # the NLP's model of the max was wrong over this region (a peak it did not see, or one
-            # that jumped): the next solve looks closer, from the best verified design
+            # that jumped): the next solve looks closer, from the best verified design (a located
+            # jump explains the disagreement instead: its cut keeps the next solve off it, and the
+            # trust region stays)
             radius *= 0.5
             shrunk = True
         elif on_trust and improved and not shrunk:
@@ -625,10 +618,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 d_a = problem.from_u(u_b + 0.5 ** j * (wopt[:n] - u_b))
                 v_a = problem.verify(d_a, limits)
                 if v_a.complete and v_a.feasible and _better(v_a, prev_best, 1e-6):
-                    best, best_solve = v_a, (float("nan"), status)
-                    backtracked.append(v_a)
-                    log(f"reduced NLP solve {outer + 1}: {0.5 ** j:g} of its step verifies at "
-                        f"{v_a.max_total_force_N:.4f} N (best so far)")
+                    best, best_solve = keep_part(v_a, f"{0.5 ** j:g} of its step")
                     break
         if status in ("Invalid_Number_Detected", "Restoration_Failed", "Error_In_Step_Computation") and \
                 int(st.get("iter_count", 0)) == 0:

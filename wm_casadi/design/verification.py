@@ -185,12 +185,11 @@ GAP_REL = 0.5
 
 
 def _gap_near_max(fr, tab, fmax: float) -> bool:
-    """Whether a gap of branch ``fr`` has an end where F_total is within GAP_REL of ``fmax``."""
+    """Whether a gap of branch ``fr`` has an end where F_total (its table ``tab``, one row per
+    branch point) is above (1 - GAP_REL) ``fmax``."""
     if not fr.gaps or not math.isfinite(fmax):
         return False
-    om, F = np.asarray(fr.omega), np.asarray(tab["F_total"])
-    if len(F) != len(om):
-        om = np.asarray(tab["omega"])
+    om, F = np.asarray(tab["omega"]), np.asarray(tab["F_total"])
     for g in fr.gaps:
         near = (np.abs(om - g.omega_from) <= 1e-9 * g.omega_from) | (np.abs(om - g.omega_to) <= 1e-9 * g.omega_to)
         if not near.any():
@@ -225,12 +224,23 @@ def combine_cases(vers: list, names: list, limits: dict) -> Verification:
                         case=worst.case, cases=list(vers), gap_near_max=any(v.gap_near_max for v in vers))
 
 
+def _better(v, ref, rel: float = 0.0) -> bool:
+    """Whether verification ``v`` is a better design than ``ref``.
+
+    A max that may lie in a gap of the branch (``gap_near_max``) is only a lower bound: a design
+    verified without one beats any design with one, and among designs of the same kind the lower
+    max F_total (by more than ``rel``) wins.
+    """
+    if v.gap_near_max != ref.gap_near_max:
+        return ref.gap_near_max
+    return v.max_total_force_N < ref.max_total_force_N * (1 - rel)
+
+
 def _best(cands, limits):
-    # a max that may hide in a gap of the branch is not a verified max: such designs come last
-    feas = [c for c in cands if c.feasible and math.isfinite(c.max_total_force_N) and not c.gap_near_max] or \
-        [c for c in cands if c.feasible and math.isfinite(c.max_total_force_N)]
+    feas = [c for c in cands if c.feasible and math.isfinite(c.max_total_force_N)]
     if feas:
-        return min(feas, key=lambda c: c.max_total_force_N)
+        # the order of _better: gap-free designs first, then the lower max
+        return min(feas, key=lambda c: (c.gap_near_max, c.max_total_force_N))
     ok = [c for c in cands if math.isfinite(c.max_total_force_N)] or cands
     return min(ok, key=lambda c: (not c.complete, c.violation(limits), c.max_total_force_N))
 

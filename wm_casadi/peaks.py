@@ -199,8 +199,9 @@ class TrackedPeak:
 
 
 def value_continues(old: float, new: float, change: float, jump_rel: float) -> bool:
-    """Whether a peak's new value continues its old one: within ``jump_rel`` of the old value
-    plus half the first-order predicted ``change`` of the prediction old + change (N or m)."""
+    """Whether a peak's new value continues its old one: it lies within ``jump_rel`` times the
+    old value plus half the first-order predicted ``change`` of the prediction old + change
+    (values and change in N or m)."""
     return abs(new - (old + change)) <= jump_rel * abs(old) + 0.5 * abs(change)
 
 

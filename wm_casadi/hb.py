@@ -23,6 +23,7 @@ from dataclasses import dataclass, asdict
 import casadi as ca
 import numpy as np
 
+from .compiled import check_policy, compiled, is_compiled
 from .errors import ConfigError
 from .jenkins import (jenkins_clip_function, jenkins_located_jacobian_matrix, jenkins_located_march_function,
                       jenkins_march_function)
@@ -69,6 +70,12 @@ class HBSettings:
         piecewise smooth in the unknowns and parameters at a fixed N (uniform
         quadrature only). The chain Jacobian differentiates it from its saturation
         pattern (:func:`wm_casadi.jenkins.jenkins_located_jacobian_matrix`).
+    compile : str
+        ``"auto"`` (default): large per-sample Functions (at least
+        :data:`wm_casadi.compiled.MIN_INSTRUCTIONS` SX instructions, e.g. the 3D drum's stability
+        state function) are compiled to C by the system compiler and cached on disk
+        (:mod:`wm_casadi.compiled`; same results, ~18x faster; without a compiler they run in
+        CasADi's virtual machine, with a warning); ``"always"``: every one of them; ``"never"``.
     """
 
     harmonics: int = 1
@@ -78,6 +85,7 @@ class HBSettings:
     graph: str = "auto"
     jacobian: str = "auto"
     jenkins: str = "sampled"
+    compile: str = "auto"
 
     def __post_init__(self):
         self.validate()
@@ -106,6 +114,7 @@ class HBSettings:
         if self.jenkins == "located" and self.quadrature != "uniform":
             raise ConfigError("hb.jenkins = 'located' needs hb.quadrature = 'uniform' (the located transitions "
                               "are integrated by the trapezoidal rule)")
+        check_policy(self.compile)
 
     @property
     def n_points(self) -> int:
@@ -208,6 +217,9 @@ class HarmonicBalance:
         # common-subexpression elimination takes ~20 % of the nodes every sample evaluates
         self._sample = ca.Function(f.name(), f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
                                    {"cse": True}) if f.is_a("SXFunction") else f
+        # for graphs that are only evaluated (the residual, the output sampler): compiled
+        # when large (the 3D drum's 970 instructions a sample, 5x faster); AD graphs keep the SX one
+        self._sample_eval = compiled(self._sample, s.compile) if self._sample.is_a("SXFunction") else self._sample
         self._hyst = model.hysteresis_function()
         if model.n_hyst:
             qp = ca.SX.sym("qp", model.n_dof)
@@ -228,11 +240,12 @@ class HarmonicBalance:
             Xm = ca.horzcat(ca.DM.zeros(self.n_dof, 1), Xm)
         return Xm
 
-    def signals(self, x, omega, p, tau, weights=None, march=None):
+    def signals(self, x, omega, p, tau, weights=None, march=None, evaluate_only=False):
         """Symbolic signals on the phases ``tau`` (time order).
 
         ``march(s, kd, muN) -> f`` (columns of N samples) replaces the exact Jenkins
-        return map, e.g. by a smoothed one inside an NLP.
+        return map, e.g. by a smoothed one inside an NLP. ``evaluate_only``: the per-sample
+        physics may be compiled (:mod:`wm_casadi.compiled`), so the graph has no derivatives.
 
         Returns a dict with q, qd, qdd (n_dof x N), s_h, f_h (n_h x N),
         r (n_dof x N), F (n_c x N).
@@ -263,7 +276,7 @@ class HarmonicBalance:
                 FH = ca.vertcat(*rows)
         else:
             S = FH = ca.DM.zeros(0, n)
-        smp = self._sample.map(n)
+        smp = (self._sample_eval if evaluate_only else self._sample).map(n)
         taus = ca.DM(np.asarray(tau, float)).T
         if FH_eff is None:
             Rs, Fs = smp(Q, Qd, Qdd, taus, omega, p, FH)
@@ -291,17 +304,24 @@ class HarmonicBalance:
         x = ca.MX.sym("X", self.n_x)
         om = ca.MX.sym("Omega")
         p = ca.MX.sym("p", self.n_p)
-        sig = self.signals(x, om, p, self.tau, None if self.settings.quadrature == "uniform" else self.weights)
-        Rm = ca.mtimes(sig["r"], ca.DM(self._projection()))
-        R = ca.vec(Rm) / ca.DM(self.r_scale)
+        wts = None if self.settings.quadrature == "uniform" else self.weights
+        P = ca.DM(self._projection())
+        sig = self.signals(x, om, p, self.tau, wts)
+        R = ca.vec(ca.mtimes(sig["r"], P)) / ca.DM(self.r_scale)
         names = ["X", "Omega", "p"]
-        f_R = ca.Function("hb_residual", [x, om, p], [R], names, ["R"])
         graph = self.settings.graph
         if graph == "auto":
             graph = "sx" if self.N * (self.n_dof + self.model.n_hyst) <= 4096 else "mx"
-        if graph == "sx":
-            f_R = f_R.expand()
         self.graph = graph
+        if is_compiled(self._sample_eval):
+            # evaluated only: the same residual around the compiled physics, an MX graph
+            r_c = self.signals(x, om, p, self.tau, wts, evaluate_only=True)["r"]
+            f_R = ca.Function("hb_residual", [x, om, p], [ca.vec(ca.mtimes(r_c, P)) / ca.DM(self.r_scale)],
+                              names, ["R"])
+        else:
+            f_R = ca.Function("hb_residual", [x, om, p], [R], names, ["R"])
+            if graph == "sx":
+                f_R = f_R.expand()
         self.f_residual = f_R
         self._R_mx = R
         self._sig_mx = sig
@@ -354,6 +374,8 @@ class HarmonicBalance:
             [m.residual, ca.jacobian(m.residual, m.q), ca.jacobian(m.residual, m.qd),
              ca.jacobian(m.residual, m.qdd), ca.jacobian(m.residual, m.omega), ca.jacobian(m.residual, m.fh)],
             {"cse": True})
+        # the 3D drum's 5300 instructions at every sample are most of the Jacobian's cost
+        local = compiled(local, self.settings.compile)
         hyst = ca.Function("hb_local_hyst", [m.q, m.p], [ca.jacobian(m.s_h, m.q)], {"cse": True})
         x, om, p = self._sym
         E0, E1, E2 = basis(self.H, self.tau)
@@ -387,7 +409,8 @@ class HarmonicBalance:
             shapes += [(ne, n, N), (2 * N, ne), (ne,)]
         # buffers receive the nonzeros only: every output must be dense
         f = ca.Function("hb_chain", [x, om, p], [ca.densify(o) for o in outs])
-        if self.graph == "sx":
+        # a compiled (external) local Function cannot be expanded: the graph around it stays MX
+        if self.graph == "sx" and not is_compiled(local):
             f = f.expand()
         self.f_chain = f
         self._buf_chain = Buffered(f, [self.n_x, 1, self.n_p], shapes)
@@ -549,7 +572,7 @@ class HarmonicBalance:
         if key not in cache:
             x, om, p = self._sym
             tau, _ = quadrature(key, "uniform")
-            sig = self.signals(x, om, p, tau)
+            sig = self.signals(x, om, p, tau, evaluate_only=True)
             outs = ["q", "qd", "s_h", "f_h", "F", "F_eff"]
             cache[key] = ca.Function("hb_sampler", [x, om, p], [sig[k] for k in outs],
                                      ["X", "Omega", "p"], outs)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .compiled import status as compiled_status
 from .config import RunConfig
 from .continuation import RPM, FrequencyResponse, frequency_response
 from .hb import HarmonicBalance
@@ -169,7 +170,7 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
                    "continuation_points": len(fr), "branch_points": len(branch),
                    "build_time_s": t_build, "postprocess_time_s": t_post,
                    "harmonics": hb.H, "collocation_points": hb.N, "quadrature": config.hb.quadrature,
-                   "unknowns": hb.n_x, "graph": hb.graph},
+                   "unknowns": hb.n_x, "graph": hb.graph, "compiled": compiled_status()},
         "model_info": model.info,
         "config": config.resolved(),
     }

@@ -99,6 +99,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from .compiled import compiled
 from .continuation import RPM, FrequencyResponse, newton
 from .errors import ConfigError
 from .hb import Buffered, HarmonicBalance, MappedBuffered, basis
@@ -891,8 +892,9 @@ class JenkinsMonodromy:
         elem = ca.Function("jm_elem", [q, qd, m.p], [m.s_h, sd, m.kd, m.muN])
         # per phase: the elongations and their first two time derivatives (root finding of the
         # stick/slip instants, vectorised over phases)
-        elem2 = ca.Function("jm_elem2", [q, qd, qdd, m.p], [ca.densify(v) for v in (m.s_h, sd, sdd, m.kd, m.muN)],
-                            {"cse": True})
+        elem2 = compiled(ca.Function("jm_elem2", [q, qd, qdd, m.p],
+                                     [ca.densify(v) for v in (m.s_h, sd, sdd, m.kd, m.muN)], {"cse": True}),
+                         hb.settings.compile)
         lin_out = [ca.densify(-ca.jacobian(m.residual, qdd)), ca.densify(ca.jacobian(m.residual, q)),
                    ca.densify(ca.jacobian(m.residual, qd)), ca.densify(ca.jacobian(m.residual, m.fh)),
                    ca.densify(ca.jacobian(sd, q)), ca.densify(Js)]
@@ -907,9 +909,18 @@ class JenkinsMonodromy:
         # rows kd [d(ds/dt)/dq, ds/dq] / Omega of the stuck elements (zero while slipping)
         stuck = ca.if_else(md == 0, 1.0, 0.0)
         G = ca.mtimes(ca.diag(stuck * m.kd), ca.horzcat(Gq, Gv)) / m.omega
+        rhs = ca.horzcat(Aq, Av, Df) / m.omega
+        # a mass matrix that moves with the orbit (the 3D drum's rotations) is solved with here,
+        # per column in the generated code (numpy's batched solve of 6 x 6 systems cost more
+        # than the whole compiled state function); a constant one is inverted once outside
+        solved = ca.depends_on(Mq, ca.vertcat(q, qd, qdd, m.tau, m.omega, md, fr, sr))
+        if solved:
+            rhs = ca.solve(Mq, rhs)
         state = ca.Function("jm_state", [q, qd, qdd, m.tau, m.omega, m.p, md, fr, sr],
-                            [Mq, ca.densify(ca.horzcat(Aq, Av, Df) / m.omega), ca.densify(G)], {"cse": True})
-        cache = {"elem": elem, "elem2": elem2, "state": state, "maps": {}}
+                            [Mq, ca.densify(rhs), ca.densify(G)], {"cse": True})
+        # evaluated at every Magnus node of every orbit: 3D drum 36 -> 2 us a column compiled
+        state = compiled(state, hb.settings.compile)
+        cache = {"elem": elem, "elem2": elem2, "state": state, "solved": solved, "maps": {}}
         hb.__dict__["_monodromy_fn"] = cache
         return cache
 
@@ -1274,15 +1285,14 @@ class JenkinsMonodromy:
         q, qd, qdd = self._orbit(Xms, om, tau, pt)
         Mo, Ro, Go = self._call("state", q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref)
         # each output (rows, cols L): column l's matrix is the l-th block of cols columns
-        Mm = Mo.reshape(n, L, n)
         A = np.zeros((L, self.n_state, self.n_state))
-        if np.all(Mm == Mm[:, :1]):
-            # a constant mass matrix (the drums): its inverse once, applied to all right-hand
+        if self._fn["solved"]:
+            A[:, n:2 * n, :] = Ro.reshape(n, L, -1).transpose(1, 0, 2)
+        else:
+            # a constant mass matrix (the 2D drums): its inverse once, applied to all right-hand
             # sides in their output layout by one matrix product (np.linalg.solve on the
             # 3 x 8L block cost 4x more: it copies it twice; the results agree to round-off)
-            A[:, n:2 * n, :] = (np.linalg.inv(Mm[:, 0]) @ Ro).reshape(n, L, -1).transpose(1, 0, 2)
-        else:
-            A[:, n:2 * n, :] = np.linalg.solve(Mm.transpose(1, 0, 2), Ro.reshape(n, L, -1).transpose(1, 0, 2))
+            A[:, n:2 * n, :] = (np.linalg.inv(Mo[:, :n]) @ Ro).reshape(n, L, -1).transpose(1, 0, 2)
         # the phase-domain matrix d z / d tau = (d z / d t) / Omega
         A[:, np.arange(n), n + np.arange(n)] = (1.0 / om[pt])[:, None]
         A[:, 2 * n:, :2 * n] = Go.reshape(nh, L, -1).transpose(1, 0, 2)

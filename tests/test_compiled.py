@@ -1,0 +1,143 @@
+"""Compiled per-sample Functions (wm_casadi.compiled): same numbers as CasADi's virtual machine,
+a disk cache, and every failure path falling back to the virtual machine."""
+import shutil
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from wm_casadi import compiled as C
+from wm_casadi.config import load_config
+from wm_casadi.errors import ConfigError
+from wm_casadi.hb import HarmonicBalance
+
+needs_cc = pytest.mark.skipif(C.compiler() is None, reason="no C compiler on this machine")
+
+
+@pytest.fixture(autouse=True)
+def fresh(tmp_path, monkeypatch):
+    """A private cache directory and no in-process memo of loaded libraries."""
+    monkeypatch.setenv("WM_CASADI_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(C, "_loaded", {})
+    monkeypatch.setattr(C, "_status", {})
+    monkeypatch.setattr(C, "_warned", set())
+    return tmp_path / "cache"
+
+
+def _sample_function(name="probe"):
+    x = ca.SX.sym("x", 3)
+    y = ca.SX.sym("y", 2)
+    out = ca.vertcat(ca.sin(x[0]) * ca.exp(y[1]) + x[1] ** 3 / (1 + y[0] ** 2),
+                     ca.fmin(ca.fmax(x[2] + 2 * y[0], -0.3), 0.3), ca.sqrt(x[0] ** 2 + x[1] ** 2 + 1e-3))
+    return ca.Function(name, [x, y], [out, ca.jacobian(out, x)], ["x", "y"], ["f", "J"])
+
+
+def _same(f, g):
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a, b = rng.standard_normal(3), rng.standard_normal(2)
+        for u, v in zip(f(a, b), g(a, b)):
+            assert np.array_equal(np.asarray(u), np.asarray(v))   # bit for bit, not to a tolerance
+
+
+@needs_cc
+def test_compiled_function_gives_the_same_bits_and_is_cached_on_disk(fresh, monkeypatch):
+    f = _sample_function()
+    g = C.compiled(f, "always")
+    assert g is not f and C.is_compiled(g)
+    assert C.status()["probe"] == "compiled"
+    _same(f, g)
+    libs = list(fresh.glob("probe_*.so"))
+    assert len(libs) == 1
+    assert not list(fresh.glob(".build-*"))              # the build directory is gone
+    # a new process (no memo) loads the library without running the compiler
+    monkeypatch.setattr(C, "_loaded", {})
+
+    def no_compiler(*a, **k):
+        raise AssertionError("the compiler ran although the library is cached")
+
+    monkeypatch.setattr(C.subprocess, "run", no_compiler)
+    h = C.compiled(f, "always")
+    assert C.status()["probe"] == "cached"
+    _same(f, h)
+
+
+def test_policies_and_threshold():
+    f = _sample_function()
+    assert f.n_instructions() < C.MIN_INSTRUCTIONS
+    assert C.compiled(f, "auto") is f                   # too small to pay for a build
+    assert C.compiled(f, "never") is f
+    with pytest.raises(ConfigError, match="hb.compile"):
+        C.compiled(f, "fast")
+    with pytest.raises(ConfigError, match="hb.compile = 'fast'"):
+        load_config("configs/duffing.toml", ["hb.compile='fast'"])
+
+
+def test_no_compiler_falls_back_with_a_warning(monkeypatch):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    f = _sample_function()
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        g = C.compiled(f, "always")
+    assert g is f
+    assert "virtual machine" in C.status()["probe"]
+
+
+@needs_cc
+def test_failing_build_falls_back(monkeypatch, fresh):
+    monkeypatch.setenv("CC", shutil.which("false"))
+    with pytest.warns(RuntimeWarning, match="failed"):
+        g = C.compiled(_sample_function(), "always")
+    assert not C.is_compiled(g)
+    assert not list(fresh.glob("*.so")) and not list(fresh.glob(".build-*"))
+
+
+@needs_cc
+def test_unwritable_cache_falls_back(monkeypatch, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("WM_CASADI_CACHE", str(blocker / "cache"))
+    with pytest.warns(RuntimeWarning, match="not writable"):
+        g = C.compiled(_sample_function(), "always")
+    assert not C.is_compiled(g)
+
+
+@needs_cc
+def test_broken_cached_library_is_rebuilt(fresh):
+    """A library in the cache that does not load (another platform sharing the cache, a full
+    disk) is built again."""
+    f = _sample_function()
+    lib = C.library_path(f)
+    lib.parent.mkdir(parents=True)
+    lib.write_bytes(b"truncated")
+    g = C.compiled(f, "always")
+    assert C.status()["probe"] == "compiled"
+    _same(f, g)
+    assert lib.stat().st_size > 1000
+
+
+@needs_cc
+def test_3d_drum_jacobian_and_stability_state_identical_compiled_and_not():
+    """The two large per-sample Functions of the 3D drum with gravity (chain Jacobian, Jenkins
+    monodromy state) compiled and in the virtual machine: the same bits."""
+    from wm_casadi.stability import JenkinsMonodromy
+
+    out = {}
+    for pol in ("never", "auto"):
+        cfg = load_config("configs/3d_friction.toml", ["model.gravity=true", "hb.harmonics=1",
+                                                        "hb.points=32", f"hb.compile='{pol}'"])
+        _, m = cfg.build()
+        hb = HarmonicBalance(m, cfg.hb)
+        rng = np.random.default_rng(3)
+        x = 0.1 * rng.standard_normal(hb.n_x)
+        jac = [np.array(v) for v in hb.jacobian(x, 17.0, m.param_values)]
+        st = JenkinsMonodromy._functions(hb)["state"]
+        args = [0.01 * rng.standard_normal(st.size_in(i)) for i in range(st.n_in())]
+        args[4], args[5], args[6] = 17.0, m.param_values, np.array([0.0, 1.0, -1.0, 0.0])
+        out[pol] = jac + [np.array(v) for v in st(*args)]
+        assert C.is_compiled(st) == (pol == "auto")
+    # the state function bit for bit; the Jacobian's DFT sums, expanded to SX without the
+    # compiled part and MX around it, add in another order: round-off
+    for a, b in zip(out["never"][:3], out["auto"][:3]):
+        assert np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(a))
+    for a, b in zip(out["never"][3:], out["auto"][3:]):
+        assert np.array_equal(a, b)

@@ -1,0 +1,154 @@
+"""Large per-sample CasADi Functions compiled to C once and cached on disk.
+
+CasADi evaluates an SX Function in its virtual machine at about 6 ns per instruction. The
+Jenkins-monodromy state function of the 3D drum has ~6500 instructions and is evaluated at
+every Magnus node of every orbit: 36 us a column in the virtual machine, 2 us compiled
+(``gcc -O1``, measured on this code). :func:`compiled` generates the C code of such a Function,
+builds it with the system C compiler into a shared library and loads it with
+:func:`casadi.external`; the library is cached under a key of the C source, the compiler, its
+flags and the CasADi version, so the build (about 1 s) is paid once per machine.
+
+The generated code does the same floating-point operations in the same order as the virtual
+machine (contraction to fused multiply-add is switched off), so the results are identical.
+
+Failure paths: no compiler, a failing build, an unwritable cache or a broken cached library
+give the original Function back (the reason is in :func:`status` and warned once); a library
+is written to a temporary file and renamed, so two processes building the same key, or an
+interrupt during the build, never leave a half-written library behind.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import casadi as ca
+
+from .errors import ConfigError
+
+#: ``hb.compile`` values
+POLICIES = ("auto", "always", "never")
+#: "auto" compiles Functions with at least this many SX instructions (below, the virtual
+#: machine's per-call cost is small and the build would not pay for itself)
+MIN_INSTRUCTIONS = 500
+#: compiler flags: -O1 builds the 3D state function in 0.8 s and runs it as fast as -O3
+FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off")
+
+_loaded: dict = {}
+_status: dict = {}
+_warned: set = set()
+
+
+def check_policy(policy) -> None:
+    if policy not in POLICIES:
+        raise ConfigError(f"hb.compile = {policy!r}: must be one of " + ", ".join(repr(p) for p in POLICIES))
+
+
+def cache_dir() -> Path:
+    """Where compiled libraries are kept: ``$WM_CASADI_CACHE``, else ``$XDG_CACHE_HOME/wm_casadi``
+    (``~/.cache/wm_casadi``)."""
+    env = os.environ.get("WM_CASADI_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "wm_casadi"
+
+
+def compiler() -> str | None:
+    """The C compiler: ``$CC`` if set (None if it is not found), else ``cc`` or ``gcc`` on the PATH."""
+    cc = os.environ.get("CC")
+    if cc:
+        return shutil.which(cc)
+    return shutil.which("cc") or shutil.which("gcc")
+
+
+def status() -> dict:
+    """Per Function name: ``"compiled"``, ``"cached"`` or why it runs in the virtual machine."""
+    return dict(_status)
+
+
+def is_compiled(f: ca.Function) -> bool:
+    """Whether ``f`` is a compiled (external) Function: it has no SX graph to expand or differentiate."""
+    return f.class_name() == "External"
+
+
+def _fallback(f: ca.Function, why: str) -> ca.Function:
+    _status[f.name()] = f"virtual machine ({why})"
+    if why not in _warned:
+        _warned.add(why)
+        warnings.warn(f"wm_casadi: {f.name()} runs in CasADi's virtual machine, not compiled: {why}",
+                      RuntimeWarning, stacklevel=3)
+    return f
+
+
+def _source(f: ca.Function) -> str:
+    cg = ca.CodeGenerator(f.name(), {"with_header": False})
+    cg.add(f)
+    return cg.dump()
+
+
+def library_path(f: ca.Function) -> Path:
+    """Where the compiled library of ``f`` is cached: named by a hash of its C source, the
+    compiler, the flags and the CasADi version."""
+    parts = [_source(f), compiler() or "", *FLAGS, ca.__version__]
+    key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:24]
+    return cache_dir() / f"{f.name()}_{key}.so"
+
+
+def compiled(f: ca.Function, policy: str = "auto") -> ca.Function:
+    """``f`` as a compiled external Function (same inputs, outputs and results), or ``f`` itself.
+
+    Parameters
+    ----------
+    f : casadi.Function
+        An SX Function without free variables (no derivatives are needed of the result:
+        the compiled Function has none).
+    policy : str
+        ``"auto"``: compile if ``f`` has at least :data:`MIN_INSTRUCTIONS` instructions;
+        ``"always"``: compile whatever its size; ``"never"``: return ``f``.
+    """
+    check_policy(policy)
+    if policy == "never" or (policy == "auto" and f.n_instructions() < MIN_INSTRUCTIONS):
+        return f
+    name = f.name()
+    cc = compiler()
+    if cc is None:
+        return _fallback(f, "no C compiler found (set CC, or install cc/gcc)")
+    source, lib = _source(f), library_path(f)
+    key = lib.name
+    if key in _loaded:
+        _status[name] = "cached"
+        return _loaded[key]
+    d = lib.parent
+    if lib.exists():
+        try:
+            ext = ca.external(name, str(lib))
+            _loaded[key] = ext
+            _status[name] = "cached"
+            return ext
+        except RuntimeError:
+            # a library that does not load (truncated, other platform): build it again
+            lib.unlink(missing_ok=True)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=d, prefix=".build-") as tmp:
+            src = Path(tmp) / f"{name}.c"
+            src.write_text(source)
+            out = Path(tmp) / "lib.so"
+            run = subprocess.run([cc, *FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True, text=True)
+            if run.returncode != 0:
+                return _fallback(f, f"{Path(cc).name} failed: {run.stderr.strip()[:300]}")
+            os.replace(out, lib)
+    except OSError as e:
+        return _fallback(f, f"cache {d} not writable ({e.strerror or e})")
+    try:
+        ext = ca.external(name, str(lib))
+    except RuntimeError as e:
+        return _fallback(f, f"the compiled library does not load ({str(e).splitlines()[0][:200]})")
+    _loaded[key] = ext
+    _status[name] = "compiled"
+    return ext

@@ -133,7 +133,7 @@ def test_3d_drum_jacobian_and_stability_state_identical_compiled_and_not():
         st = JenkinsMonodromy._functions(hb)["state"]
         args = [0.01 * rng.standard_normal(st.size_in(i)) for i in range(st.n_in())]
         args[4], args[5], args[6] = 17.0, m.param_values, np.array([0.0, 1.0, -1.0, 0.0])
-        out[pol] = jac + [np.array(v) for v in st(*args)]
+        out[pol] = jac + [np.array(v) for v in st.call([ca.DM(a) for a in args])]
         assert C.is_compiled(st) == (pol == "auto")
     # the state function bit for bit; the Jacobian's DFT sums, expanded to SX without the
     # compiled part and MX around it, add in another order: round-off

@@ -904,23 +904,23 @@ class JenkinsMonodromy:
         md, fr, sr = (ca.SX.sym(k, nh) for k in ("mode", "f_ref", "s_ref"))
         fh = ca.if_else(md == 0, fr + m.kd * (m.s_h - sr), md * m.muN)
         Mq, Aq, Av, Df, Gq, Gv = ca.substitute(lin_out, [m.fh], [fh])
-        # in the layout the state matrix is assembled from: the right-hand sides of the
-        # velocity rows [dr/dq, dr/dqd, dr/df] / Omega (M^-1 applied afterwards) and the force
-        # rows kd [d(ds/dt)/dq, ds/dq] / Omega of the stuck elements (zero while slipping)
+        # the whole phase-domain state matrix d z / d tau of z = (dq, dqd, df): the rows
+        # [0, I, 0] / Omega, the velocity rows M^-1 [dr/dq, dr/dqd, dr/df] / Omega (M solved
+        # with per column: the 3D drum's moves with its rotations, and numpy's batched solve of
+        # 6 x 6 systems cost more than the whole compiled function) and the force rows
+        # kd [d(ds/dt)/dq, ds/dq] / Omega of the stuck elements (zero while slipping)
+        n, nh = m.n_dof, m.n_hyst
         stuck = ca.if_else(md == 0, 1.0, 0.0)
         G = ca.mtimes(ca.diag(stuck * m.kd), ca.horzcat(Gq, Gv)) / m.omega
-        rhs = ca.horzcat(Aq, Av, Df) / m.omega
-        # a mass matrix that moves with the orbit (the 3D drum's rotations) is solved with here,
-        # per column in the generated code (numpy's batched solve of 6 x 6 systems cost more
-        # than the whole compiled state function); a constant one is inverted once outside
-        solved = ca.depends_on(Mq, ca.vertcat(q, qd, qdd, m.tau, m.omega, md, fr, sr))
-        if solved:
-            rhs = ca.solve(Mq, rhs)
-        state = ca.Function("jm_state", [q, qd, qdd, m.tau, m.omega, m.p, md, fr, sr],
-                            [Mq, ca.densify(rhs), ca.densify(G)], {"cse": True})
+        A = ca.vertcat(ca.horzcat(ca.SX(n, n), ca.SX.eye(n) / m.omega, ca.SX(n, nh)),
+                       ca.solve(Mq, ca.horzcat(Aq, Av, Df) / m.omega),
+                       ca.horzcat(G, ca.SX(nh, nh)))
+        # transposed: the column-major output of L columns is the row-major (L, n_z, n_z) stack
+        state = ca.Function("jm_state", [q, qd, qdd, m.tau, m.omega, m.p, md, fr, sr], [ca.densify(A.T)],
+                            {"cse": True})
         # evaluated at every Magnus node of every orbit: 3D drum 36 -> 2 us a column compiled
         state = compiled(state, hb.settings.compile)
-        cache = {"elem": elem, "elem2": elem2, "state": state, "solved": solved, "maps": {}}
+        cache = {"elem": elem, "elem2": elem2, "state": state, "maps": {}}
         hb.__dict__["_monodromy_fn"] = cache
         return cache
 
@@ -1281,21 +1281,17 @@ class JenkinsMonodromy:
     def _state_matrices(self, Xms, om, p, pt, tau, modes, fref, sref):
         """Phase-domain state matrices d z / d tau (L, n_state, n_state) at the columns (orbit ``pt``,
         phase ``tau``), element modes, f_ref and s_ref (n_h, L)."""
-        n, nh, L = self.n_dof, self.n_h, len(tau)
+        L, ns = len(tau), self.n_state
         q, qd, qdd = self._orbit(Xms, om, tau, pt)
-        Mo, Ro, Go = self._call("state", q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref)
-        # each output (rows, cols L): column l's matrix is the l-th block of cols columns
-        A = np.zeros((L, self.n_state, self.n_state))
-        if self._fn["solved"]:
-            A[:, n:2 * n, :] = Ro.reshape(n, L, -1).transpose(1, 0, 2)
-        else:
-            # a constant mass matrix (the 2D drums): its inverse once, applied to all right-hand
-            # sides in their output layout by one matrix product (np.linalg.solve on the
-            # 3 x 8L block cost 4x more: it copies it twice; the results agree to round-off)
-            A[:, n:2 * n, :] = (np.linalg.inv(Mo[:, :n]) @ Ro).reshape(n, L, -1).transpose(1, 0, 2)
-        # the phase-domain matrix d z / d tau = (d z / d t) / Omega
-        A[:, np.arange(n), n + np.arange(n)] = (1.0 / om[pt])[:, None]
-        A[:, 2 * n:, :2 * n] = Go.reshape(nh, L, -1).transpose(1, 0, 2)
+        args = [q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref]
+        A = np.empty((L, ns, ns))
+        flat = A.reshape(L, ns * ns)
+        for c0 in range(0, L, self._CHUNK):
+            c1 = min(L, c0 + self._CHUNK)
+            buf = self._buffered("state", c1 - c0)
+            buf(*[a if i == 5 else a[:, c0:c1] for i, a in enumerate(args)])
+            # the output buffer is the (c1 - c0, ns, ns) stack itself (see _functions): one copy
+            flat[c0:c1] = buf.outs[0][:(c1 - c0) * ns * ns].reshape(c1 - c0, ns * ns)
         return A
 
     def _stuck_step_factor(self, Xms, om, p, marches, rho):

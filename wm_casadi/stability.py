@@ -931,10 +931,11 @@ class JenkinsMonodromy:
     _BATCH = 128
 
     def _buffered(self, name, L):
-        """A zero-copy buffered map of Function ``name`` over ``L`` columns (rounded up to a multiple of 16,
-        below 16 to a power of 2: the location's small batches evaluated up to 15 padding columns)."""
+        """A zero-copy buffered map of Function ``name`` over ``L`` columns, rounded up to a power of 2
+        (at most 11 maps per Function for ``_CHUNK`` = 1024; building one costs ~2.5 ms, more than
+        the padding columns of the chunk it pads)."""
         L = max(1, int(L))
-        Lb = 16 * -(-L // 16) if L > 8 else 1 << (L - 1).bit_length()
+        Lb = 1 << (L - 1).bit_length()
         key = ("buffer", name, Lb)
         maps = self._fn["maps"]
         if key not in maps:
@@ -1369,7 +1370,8 @@ class JenkinsMonodromy:
         pt16 = np.repeat(np.arange(P), 16)
         z16 = np.zeros((nh, 16 * P))
         A16 = self._state_matrices(Xms, om, p, pt16, np.tile(t16, P), z16, z16, z16)
-        rho = _spectral_radius(A16.reshape(P, 16, ns, ns))
+        A16 = A16.reshape(P, 16, ns, ns)
+        rho = _spectral_radius(A16)
         # ---- the step plan of every orbit, vectorised over orbits and pieces
         # breakpoints: every switch; on each piece between them the element modes are constant
         two_pi = 2.0 * math.pi
@@ -1420,9 +1422,9 @@ class JenkinsMonodromy:
         A1, A2 = A[:S_all], A[S_all:]
         # diagonal balancing per orbit (a similarity: the multipliers do not change) keeps the
         # Taylor series of every step well scaled although q, qd and f differ in units; the
-        # first Gauss nodes alone set the scale (the mean over both nodes, twice the cost, gave
-        # the main job's multipliers to 2e-15)
-        mean = np.add.reduceat(np.abs(A1), off, axis=0) / K[:, None, None]
+        # 16 all-stuck matrices of the step size set the scale (the mean over every step's
+        # first Gauss node, ~6x the matrices, gave the same labels, multipliers to ~1e-12)
+        mean = np.mean(np.abs(A16), axis=1)
         ds = np.array([scipy.linalg.matrix_balance(mean[j], permute=False, separate=True)[1][0] for j in range(P)])
         # fourth-order Magnus: (h/2)(B1 + B2) + (sqrt(3)/12) h^2 [B2, B1] of the balanced node
         # matrices, in place and in cache-sized chunks (the same arithmetic as the expression)

@@ -915,8 +915,11 @@ class JenkinsMonodromy:
         A = ca.vertcat(ca.horzcat(ca.SX(n, n), ca.SX.eye(n) / m.omega, ca.SX(n, nh)),
                        ca.solve(Mq, ca.horzcat(Aq, Av, Df) / m.omega),
                        ca.horzcat(G, ca.SX(nh, nh)))
+        # balanced by the similarity diag(1/d) A diag(d) of the orbit (d powers of 2: exact)
+        d = ca.SX.sym("d", 2 * n + nh)
+        A = ca.mtimes(ca.mtimes(ca.diag(1.0 / d), A), ca.diag(d))
         # transposed: the column-major output of L columns is the row-major (L, n_z, n_z) stack
-        state = ca.Function("jm_state", [q, qd, qdd, m.tau, m.omega, m.p, md, fr, sr], [ca.densify(A.T)],
+        state = ca.Function("jm_state", [q, qd, qdd, m.tau, m.omega, m.p, md, fr, sr, d], [ca.densify(A.T)],
                             {"cse": True})
         # evaluated at every Magnus node of every orbit: 3D drum 36 -> 2 us a column compiled
         state = compiled(state, hb.settings.compile)
@@ -1279,12 +1282,15 @@ class JenkinsMonodromy:
         return ev
 
     # ---- perturbation equations
-    def _state_matrices(self, Xms, om, p, pt, tau, modes, fref, sref):
+    def _state_matrices(self, Xms, om, p, pt, tau, modes, fref, sref, balance=None):
         """Phase-domain state matrices d z / d tau (L, n_state, n_state) at the columns (orbit ``pt``,
-        phase ``tau``), element modes, f_ref and s_ref (n_h, L)."""
+        phase ``tau``), element modes, f_ref and s_ref (n_h, L); ``balance`` (P, n_state): each
+        orbit's diagonal similarity ``d`` (powers of 2), the matrices returned as
+        ``diag(1/d) A diag(d)`` (None: unbalanced)."""
         L, ns = len(tau), self.n_state
         q, qd, qdd = self._orbit(Xms, om, tau, pt)
-        args = [q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref]
+        d = np.ones((ns, L)) if balance is None else balance[pt].T
+        args = [q, qd, qdd, tau[None, :], om[pt][None, :], p, modes, fref, sref, d]
         A = np.empty((L, ns, ns))
         flat = A.reshape(L, ns * ns)
         for c0 in range(0, L, self._CHUNK):
@@ -1416,26 +1422,21 @@ class JenkinsMonodromy:
         # a slip onset resets the element's force perturbation after the step that ends there
         last = {(int(j), float(b)): int(t) for j, b, t in zip(porb, pb, first + k - 1)}
         rs = [(last[(j, t)], e) for j, t, e in resets if (j, t) in last]
-        # the two Gauss nodes of every step: all first nodes, then all second ones
-        A = self._state_matrices(Xms, om, p, np.concatenate([orb, orb]), np.concatenate([mid - c, mid + c]),
-                                 np.tile(modes, 2), np.tile(fref, 2), np.tile(sref, 2))
-        A1, A2 = A[:S_all], A[S_all:]
         # diagonal balancing per orbit (a similarity: the multipliers do not change) keeps the
         # Taylor series of every step well scaled although q, qd and f differ in units; the
         # 16 all-stuck matrices of the step size set the scale (the mean over every step's
         # first Gauss node, ~6x the matrices, gave the same labels, multipliers to ~1e-12)
         mean = np.mean(np.abs(A16), axis=1)
         ds = np.array([scipy.linalg.matrix_balance(mean[j], permute=False, separate=True)[1][0] for j in range(P)])
+        # the two Gauss nodes of every step, balanced: all first nodes, then all second ones
+        A = self._state_matrices(Xms, om, p, np.concatenate([orb, orb]), np.concatenate([mid - c, mid + c]),
+                                 np.tile(modes, 2), np.tile(fref, 2), np.tile(sref, 2), balance=ds)
+        A1, A2 = A[:S_all], A[S_all:]
         # fourth-order Magnus: (h/2)(B1 + B2) + (sqrt(3)/12) h^2 [B2, B1] of the balanced node
-        # matrices, in place and in cache-sized chunks (the same arithmetic as the expression)
-        Om = np.empty_like(A1)
+        # matrices, in place in A1 (which becomes the stack of exponents) and in cache-sized chunks
         for c0 in range(0, S_all, _EXPM_CHUNK):
             sl = slice(c0, min(S_all, c0 + _EXPM_CHUNK))
-            D = ds[orb[sl]]
-            # d holds powers of 2: A (1/d_i) d_j is exact in either order, one factor matrix serves both
-            scale = (1.0 / D)[:, :, None] * D[:, None, :]
-            B1 = A1[sl] * scale
-            B2 = A2[sl] * scale
+            B1, B2 = A1[sl], A2[sl]
             hh = h[sl, None, None]
             C = B2 @ B1
             C -= B1 @ B2
@@ -1443,8 +1444,7 @@ class JenkinsMonodromy:
             B1 += B2
             B1 *= 0.5 * hh
             B1 += C
-            Om[sl] = B1
-        E_all = _expm_taylor(Om)
+        E_all = _expm_taylor(A1)
         for t, e in rs:
             E_all[t, 2 * n + e, :] = 0.0
         Phis = []

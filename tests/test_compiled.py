@@ -141,3 +141,16 @@ def test_3d_drum_jacobian_and_stability_state_identical_compiled_and_not():
         assert np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(a))
     for a, b in zip(out["never"][3:], out["auto"][3:]):
         assert np.array_equal(a, b)
+
+
+@needs_cc
+def test_interrupt_during_the_build_leaves_no_library(fresh, monkeypatch):
+    """Ctrl-C while the compiler runs: the interrupt goes on to the caller (the CLI exits 130),
+    and neither a library nor the build directory is left in the cache."""
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(C.subprocess, "run", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        C.compiled(_sample_function(), "always")
+    assert not list(fresh.glob("*.so")) and not list(fresh.glob(".build-*"))

@@ -71,3 +71,29 @@ def test_chain_matches_finite_differences_2d_jenkins():
     assert np.median(err) < 1e-5 * max(1.0, np.abs(J).max())
     Jo_fd = (hb.residual(x, om + 1e-5) - hb.residual(x, om - 1e-5)) / 2e-5
     np.testing.assert_allclose(Jo, Jo_fd, rtol=1e-5, atol=1e-6 * max(1.0, abs(Jo).max()))
+
+
+def test_products_through_the_2H_lowest_harmonics():
+    """The Galerkin tensors factor through the harmonics 0..2H on a uniform grid (not on Gauss
+    points, and not when 4H + 1 >= N / 2); the factored chain Jacobian equals the dense one."""
+    _, m = build_model("3d", {"e1": 0.1}, dict(damper="jenkins", gravity=True))
+    hb = HarmonicBalance(m, HBSettings(harmonics=6, points=64))
+    assert hb._Zf is not None
+    F, Cs = hb._Zf
+    assert F.shape == (64, 25)
+    for Z, C in zip(hb._Z, Cs):
+        assert np.max(np.abs(F @ C - Z)) <= 1e-13 * np.max(np.abs(Z))
+    gauss = HarmonicBalance(build_model("2d", {}, dict(damper="both", gravity=False))[1],
+                            HBSettings(harmonics=2, points=33, quadrature="gauss"))
+    assert gauss._Zf is None
+    assert HarmonicBalance(m, HBSettings(harmonics=4, points=32))._Zf is None      # 17 >= 16: no gain
+    rng = np.random.default_rng(5)
+    p = m.param_values
+    for _ in range(3):
+        x = 0.3 * rng.standard_normal(hb.n_x)
+        R, J, Jo = (np.array(v) for v in hb.jacobian(x, 12.0, p))
+        hb._Zf, keep = None, hb._Zf
+        R2, J2, Jo2 = (np.array(v) for v in hb.jacobian(x, 12.0, p))
+        hb._Zf = keep
+        assert np.max(np.abs(J - J2)) <= 1e-13 * np.max(np.abs(J2))
+        assert np.array_equal(Jo, Jo2)

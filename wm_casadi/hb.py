@@ -168,6 +168,34 @@ def basis(H: int, tau: np.ndarray):
     return E0, E1, E2
 
 
+def product_factors(tau: np.ndarray, H: int, Zs):
+    """Factor the Galerkin tensors of products of two order-H bases through the 2H lowest harmonics.
+
+    ``Z[j, (h, k)] = P[j, h] E[k, j]`` (projection times basis, both of order H) is, on a uniform
+    grid, a trigonometric polynomial of order 2H in the sample phase (sin a sin b =
+    (cos(a - b) - cos(a + b)) / 2, ...), so ``Z = F C`` with ``F`` (N, 4H + 1) the basis of orders
+    0..2H on the samples and a constant ``C`` (4H + 1, n_harm^2): a product ``X @ Z`` over N
+    samples costs ``(X @ F) @ C``, (4H + 1)/N of the sample-side work.
+
+    Returns
+    -------
+    (F, [C, ...]) or None
+        None where the factorisation does not hold to round-off (Gauss points: the weights are not
+        trigonometric) or does not pay (4H + 1 >= N / 2).
+    """
+    N = len(tau)
+    if 4 * H + 1 >= N // 2:
+        return None
+    F = basis(2 * H, np.asarray(tau, float))[0].T
+    Cs = []
+    for Z in Zs:
+        C = np.linalg.lstsq(F, Z, rcond=None)[0]
+        if np.max(np.abs(F @ C - Z)) > 1e-12 * np.max(np.abs(Z)):
+            return None
+        Cs.append(C)
+    return F, Cs
+
+
 def harmonic_labels(H: int, mean: bool = True):
     """Names of the coefficient columns: ['0', 's1', 'c1', ...]."""
     lab = ["0"] + [f"{k}{h}" for h in range(1, H + 1) for k in ("s", "c")]
@@ -421,6 +449,8 @@ class HarmonicBalance:
         w = self.weights / self.weights.sum()
         self._wmean = w
         self._Z = [(self._P[:, :, None] * E.T[:, None, :]).reshape(N, -1) for E in self._E]
+        # the same products through the 2H lowest harmonics (H = 12, N = 512: 6 instead of 35 MFlop)
+        self._Zf = product_factors(self.tau, self.H, self._Z)
         self._scale_J = (1.0 / self.r_scale)[:, None] * self.x_scale[None, :]
         # structural nonzeros of the per-sample dr/dq, dr/dq', dr/dq'' (all pairs for the drums)
         pat = (ca.jacobian(m.residual, m.q).sparsity() + ca.jacobian(m.residual, m.qd).sparsity()
@@ -446,12 +476,19 @@ class HarmonicBalance:
         # J[h,a,k,b] = sum_j P[j,h] (A_j E0[k,j] + Omega B_j E1[k,j] + Omega^2 C_j E2[k,j])[a,b],
         # as BLAS products of the (a,b)-by-j local Jacobians with constant (j)-by-(h,k) tensors
         la, lb, lrows = self._local_pattern
+        if self._Zf is None:
+            def galerkin(XA, XB, XC):
+                return XA @ Z0 + omega * (XB @ Z1) + omega ** 2 * (XC @ Z2)
+        else:
+            F, (C0, C1, C2) = self._Zf
+
+            def galerkin(XA, XB, XC):
+                return (XA @ F) @ C0 + omega * ((XB @ F) @ C1) + omega ** 2 * ((XC @ F) @ C2)
         if len(lrows) == n * n:
-            M = (A.reshape(n * n, N) @ Z0 + omega * (B.reshape(n * n, N) @ Z1)
-                 + omega ** 2 * (C.reshape(n * n, N) @ Z2))
+            M = galerkin(A.reshape(n * n, N), B.reshape(n * n, N), C.reshape(n * n, N))
         else:  # only the structurally nonzero (a, b) pairs (a chain: 3n - 2 of n^2)
             M = np.zeros((n * n, nh * nh))
-            M[lrows] = A[la, lb] @ Z0 + omega * (B[la, lb] @ Z1) + omega ** 2 * (C[la, lb] @ Z2)
+            M[lrows] = galerkin(A[la, lb], B[la, lb], C[la, lb])
         v = np.einsum("abj,bj->aj", B, Qp) + 2.0 * omega * np.einsum("abj,bj->aj", C, Qpp) + W
         # with located transitions the march's part is added in the final layout below
         if self.model.n_hyst and not self._located:
@@ -467,13 +504,19 @@ class HarmonicBalance:
             last = np.maximum.accumulate(np.where(flags > 0.5, seq, -1), axis=0)[N:]   # (N, ne)
             moving = last != seq[N:]
             kD = KD[:, None, None] * D.transpose(1, 0, 2) * moving.T[:, None, :]    # (ne, na, N)
-            Mb = np.einsum("eaj,ebj->abj", kD, S).reshape(na * nb, N) @ Z0
-            jj, ee = np.nonzero(moving & (last >= 0))
-            if len(jj):
-                c = last[jj, ee] % N
-                U = kD[ee, :, jj][:, :, None] * S[ee, :, c][:, None, :]          # (m, na, nb)
-                Zc = (P[jj][:, :, None] * E0[:, c].T[:, None, :]).reshape(len(c), nh * nh)
-                Mb -= U.reshape(len(c), na * nb).T @ Zc
+            Mb = np.einsum("eaj,ebj->abj", kD, S).reshape(na * nb, N)
+            Mb = Mb @ Z0 if self._Zf is None else (Mb @ self._Zf[0]) @ self._Zf[1][0]
+            held = moving & (last >= 0)                           # (N, ne)
+            if held.any():
+                # - sum over the held (j, e) of kD_e[a, j] S_e[b, c] P[j, h] E0[k, c], c = c(j, e):
+                # first over the elements at each j (into W[j, ab, k]), then over j with P
+                # (12 instead of 27 MFlop at H = 12, N = 512, and no (pairs x n_harm^2) temporary)
+                ne = self.model.n_hyst
+                c = np.where(held, last % N, 0)
+                Uj = (kD.transpose(2, 0, 1)[:, :, :, None] * S[np.arange(ne)[None, :], :, c][:, :, None, :]
+                      * held[:, :, None, None]).reshape(N, ne, na * nb)
+                Wc = np.matmul(Uj.transpose(0, 2, 1), E0[:, c].transpose(1, 2, 0))           # (N, ab, k)
+                Mb -= (P.T @ Wc.reshape(N, -1)).reshape(nh, na * nb, nh).transpose(1, 0, 2).reshape(na * nb, -1)
             mean = moving & (last < 0)
             for e in np.nonzero(mean.any(axis=0))[0]:
                 me = mean[:, e]

@@ -625,10 +625,14 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             msg = (f"IPOPT {status} at its first iteration (peak tracking failed at the start design: "
                    f"{cons.failures} failed evaluations); best verified design kept")
             break
-        if status == "Infeasible_Problem_Detected" or (not ok_status and best is prev_best and edge is None):
-            # another solve from the same point would end the same way
+        if not ok_status and best is prev_best and edge is None:
+            # another solve from the same point would end the same way. An infeasibility that IPOPT
+            # reports is believed only here: a solve whose restoration phase stalls on the peak
+            # model (its rows are feasible at the start by construction, with t free, unless a limit
+            # row is violated) but whose point verifies better and within the limits goes on from it
             msg = (f"IPOPT {status}" + (": no design within the bounds meets the limits" if status ==
-                                        "Infeasible_Problem_Detected" else " without a better verified design")
+                                        "Infeasible_Problem_Detected" and not (ver.complete and ver.feasible)
+                                        else " without a better verified design")
                    + "; best verified design kept")
             break
         if agrees and ver.feasible and not ver.gap_near_max and ok_status and not on_trust:

@@ -4,6 +4,12 @@ scipy's differential evolution on continuation-evaluated max F_total.
 Usage: python benchmarks/bench_design.py [CONFIG ...] [--json out.json]
 (default: the shipped 2D problems). Prints a Markdown table for BENCHMARKS.md.
 
+``--ipopt-json design.json`` (one config only) takes the IPOPT leg from an earlier
+``wm-casadi optimize`` of the same config and H / N instead of repeating it (its verified
+optimum, evaluations, wall time as recorded there). ``--de-wall S`` stops DE at the first
+generation that ends after S seconds (a budget: the ratio is then a lower bound), and
+``--de-progress FILE`` appends each generation's trace entry to FILE as a JSON line.
+
 DE runs at most ``--de-maxiter`` generations of ``baseline_popsize x n_free`` members and stops
 at the first generation whose best objective is within ``--target`` (relative) of IPOPT's
 verified optimum: the table gives its cost to reach IPOPT's objective, or a lower bound.
@@ -17,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -38,33 +45,66 @@ def kkt(prob: DesignProblem, design: dict, step: float) -> dict:
             "best_max_total_force_N": None if best is None else best.max_total_force_N}
 
 
-def bench(path: str, de_maxiter: int, target_rel: float, kkt_step: float = 0.0) -> dict:
+def ipopt_from_json(path, prob: DesignProblem) -> dict:
+    """The IPOPT leg as recorded in an earlier ``wm-casadi optimize``'s design.json."""
+    doc = json.loads(Path(path).read_text())
+    if set(doc["design"]) != set(prob.free):
+        raise SystemExit(f"{path}: its free parameters {sorted(doc['design'])} are not the config's "
+                         f"{sorted(prob.free)}")
+    return {"design": doc["design"], "max_total_force_N": doc["max_total_force_N"],
+            "rpm": doc.get("max_total_force_rpm"), "feasible": doc["feasible"], "success": doc["success"],
+            "message": doc["message"], "wall_time_s": doc["wall_time_s"],
+            "model_evaluations": doc["model_evaluations"]["total"],
+            "nlp_evaluations": doc["model_evaluations"].get("nlp"), "iterations": doc["ipopt"]["iterations"],
+            "solves": doc["ipopt"]["solves"], "formulation": doc.get("formulation"),
+            "cases": [c["name"] for c in prob.cases], "from": str(path)}
+
+
+def bench(path: str, de_maxiter: int, target_rel: float, kkt_step: float = 0.0, ipopt_json=None,
+          de_wall=None, de_progress=None) -> dict:
+    load = {"start": os.getloadavg()}
     cfg = load_design_config(ROOT / path)
     prob = DesignProblem(cfg)
-    t = time.perf_counter()
-    r = optimize(prob)
-    t_ip = time.perf_counter() - t
-    th = prob.verify(prob.settings.thesis) if prob.settings.thesis else None
-    kkt_row = kkt(prob, r.design, kkt_step) if kkt_step > 0 else None
+    if ipopt_json:
+        ip = ipopt_from_json(ipopt_json, prob)
+        th, kkt_row = None, None
+    else:
+        t = time.perf_counter()
+        r = optimize(prob)
+        t_ip = time.perf_counter() - t
+        ip = {"design": r.design, "max_total_force_N": r.verified.max_total_force_N,
+              "rpm": r.verified.max_total_force_rpm, "feasible": r.verified.feasible, "success": r.success,
+              "message": r.message, "wall_time_s": t_ip, "model_evaluations": r.evaluations["total"],
+              "nlp_evaluations": r.evaluations["nlp"], "iterations": sum(s["iterations"] for s in r.solves),
+              "solves": len(r.solves), "formulation": r.formulation,
+              "cases": [c["name"] for c in prob.cases]}
+        th = prob.verify(prob.settings.thesis) if prob.settings.thesis else None
+        kkt_row = kkt(prob, r.design, kkt_step) if kkt_step > 0 else None
+    load["after_ipopt"] = os.getloadavg()
     prob2 = DesignProblem(cfg)
     # DE until its best (penalised) objective is within target_rel of IPOPT's verified optimum
-    target = r.verified.max_total_force_N * (1 + target_rel) if r.verified.feasible else None
-    b = baseline(prob2, maxiter=de_maxiter, target=target)
+    target = ip["max_total_force_N"] * (1 + target_rel) if ip["feasible"] else None
+
+    def progress(e):
+        if de_progress:
+            with open(de_progress, "a") as fh:
+                fh.write(json.dumps({**e, "loadavg": os.getloadavg(), "utc": time.strftime("%H:%M:%S", time.gmtime())})
+                         + "\n")
+
+    b = baseline(prob2, maxiter=de_maxiter, target=target, max_wall_s=de_wall, progress=progress)
+    load["end"] = os.getloadavg()
     return {
         "config": path,
-        "ipopt": {"design": r.design, "max_total_force_N": r.verified.max_total_force_N,
-                  "rpm": r.verified.max_total_force_rpm, "feasible": r.verified.feasible, "success": r.success,
-                  "message": r.message, "wall_time_s": t_ip, "model_evaluations": r.evaluations["total"],
-                  "nlp_evaluations": r.evaluations["nlp"], "iterations": sum(s["iterations"] for s in r.solves),
-                  "solves": len(r.solves), "formulation": r.formulation,
-                  "cases": [c["name"] for c in prob.cases]},
+        "ipopt": ip,
         "thesis": None if th is None else {"design": th.design, "max_total_force_N": th.max_total_force_N,
                                             "rpm": th.max_total_force_rpm, "feasible": th.feasible},
         "kkt": kkt_row,
         "de": {"design": b.design, "max_total_force_N": b.verified.max_total_force_N,
                "feasible": b.verified.feasible, "wall_time_s": b.wall_time, "model_evaluations": b.evaluations,
                "continuations": b.continuations, "message": b.message, "target_N": target,
-               "target_reached": b.target_reached, "maxiter": de_maxiter},
+               "target_reached": b.target_reached, "maxiter": de_maxiter, "wall_budget_s": de_wall,
+               "generations": len(b.trace), "trace": b.trace},
+        "loadavg": load,
     }
 
 
@@ -98,8 +138,9 @@ def table(rows) -> str:
             lines.append(f"| | ratio DE-to-target/IPOPT | | | | {hit['wall_time_s'] / i['wall_time_s']:.1f}x | "
                          f"{hit['model_evaluations'] / max(i['model_evaluations'], 1):.1f}x |")
         else:
-            lines.append(f"| | DE did not reach {d.get('target_N') or float('nan'):.2f} N in {d.get('maxiter')} "
-                         f"generations | | | | >= {d['wall_time_s'] / i['wall_time_s']:.1f}x | "
+            lines.append(f"| | DE did not reach {d.get('target_N') or float('nan'):.2f} N in "
+                         f"{d.get('generations', d.get('maxiter'))} generations | | | | "
+                         f">= {d['wall_time_s'] / i['wall_time_s']:.1f}x | "
                          f">= {d['model_evaluations'] / max(i['model_evaluations'], 1):.1f}x |")
     return "\n".join(lines)
 
@@ -113,10 +154,17 @@ def main():
                     help="DE stops within this relative excess over IPOPT's verified optimum")
     ap.add_argument("--kkt", type=float, default=0.0,
                     help="also verify the optimum moved by +-this fraction of the box per parameter")
+    ap.add_argument("--ipopt-json", default=None,
+                    help="take the IPOPT leg from this design.json of an earlier optimize (one config only)")
+    ap.add_argument("--de-wall", type=float, default=None,
+                    help="stop DE at the first generation ending after this many seconds")
+    ap.add_argument("--de-progress", default=None, help="append each DE generation's trace to this file")
     a = ap.parse_args()
+    if a.ipopt_json and len(a.configs) != 1:
+        ap.error("--ipopt-json needs exactly one config")
     rows = []
     for c in a.configs:
-        rows.append(bench(c, a.de_maxiter, a.target, a.kkt))
+        rows.append(bench(c, a.de_maxiter, a.target, a.kkt, a.ipopt_json, a.de_wall, a.de_progress))
         print(json.dumps(rows[-1], indent=1, default=str), file=sys.stderr)
         if a.json:
             Path(a.json).write_text(json.dumps(rows, indent=1, default=str))

@@ -162,6 +162,20 @@ def test_baseline_member_point_cap():
                                         ["design.baseline_max_points=-1"]))
 
 
+def test_baseline_wall_budget_stops_after_a_generation_and_reports_progress():
+    from wm_casadi.design import baseline
+
+    prob = DesignProblem(load_design_config(LIN))
+    seen = []
+    b = baseline(prob, maxiter=50, popsize=3, max_wall_s=0.0, progress=seen.append)
+    # a zero budget: the first generation's end is already past it
+    assert len(b.trace) == 1 and seen == b.trace
+    assert "wall-time budget" in b.message and "after 1 generations" in b.message
+    # the initial population and one generation, nothing after the stop
+    assert b.continuations == b.trace[0]["continuations"] > 0
+    assert b.evaluations == b.trace[0]["model_evaluations"]
+
+
 def test_refine_peaks_between_coarse_continuation_points():
     """A coarse branch misses the resonance peak; the bounded search recovers the closed-form max."""
     import dataclasses

@@ -55,7 +55,8 @@ class BaselineResult:
 
 def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | None = None,
              popsize: int | None = None, seed: int | None = None, target: float | None = None,
-             max_points: int | None = None) -> BaselineResult:
+             max_points: int | None = None, max_wall_s: float | None = None,
+             progress=None) -> BaselineResult:
     """``scipy.optimize.differential_evolution`` with a displacement penalty.
 
     The cost is bounded: ``maxiter`` generations of ``popsize * n_free`` members
@@ -64,7 +65,9 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
     Penalty: F_ref (10 v + 100 incomplete), v the largest relative displacement excess.
     With ``target`` (N) the search stops at the first generation whose best objective is
     at or below it (evaluations-to-target, for the benchmark). ``max_points`` overrides
-    ``baseline_max_points``.
+    ``baseline_max_points``. With ``max_wall_s`` it also stops at the first generation that ends
+    after that many seconds (a wall-time budget; the result then says so). ``progress``, if
+    given, is called with each generation's trace entry as it is recorded.
     """
     from scipy.optimize import differential_evolution
 
@@ -80,6 +83,7 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
     cap = (s.baseline_max_points if max_points is None else max_points) or None
     trace = []
     hit = {"at": None}
+    out_of_time = {"at": None}
 
     def obj(u):
         count["n"] += 1
@@ -95,8 +99,13 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
         e = {"continuations": count["n"], "model_evaluations": problem.evaluations - ev0,
              "wall_time_s": time.perf_counter() - t0, "best_objective_N": float(intermediate_result.fun)}
         trace.append(e)
+        if progress is not None:
+            progress(e)
         if target is not None and e["best_objective_N"] <= target and hit["at"] is None:
             hit["at"] = e
+            return True
+        if max_wall_s is not None and e["wall_time_s"] >= max_wall_s:
+            out_of_time["at"] = e
             return True
         return False
 
@@ -112,4 +121,7 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
                           f"no polishing, one process, <= {cap or problem.cont.max_points} continuation points "
                           "per member)"
                           + ("" if target is None else f"; target {target:.6g} N "
-                             + ("reached" if hit["at"] else "not reached")), trace, hit["at"])
+                             + ("reached" if hit["at"] else "not reached"))
+                          + ("" if out_of_time["at"] is None else
+                             f"; stopped by the wall-time budget of {max_wall_s:g} s after "
+                             f"{len(trace)} generations"), trace, hit["at"])

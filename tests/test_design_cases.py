@@ -215,3 +215,25 @@ def test_kkt_multipliers_of_a_design_found_without_nlp(load_case_run):
     ipopt_k = doc["sensitivities"]["bounds_N_per_unit"]["k"]["N_per_unit"]
     assert kkt["bound_sensitivity"]["k"] == pytest.approx(ipopt_k, rel=2e-2)
     assert kkt["bound_sensitivity"]["c"] == 0.0
+
+
+def test_active_constraints_come_from_the_solve_that_produced_the_design():
+    """The returned design came from an earlier solve than the last one (a later solve verified
+    worse): its active constraints, NLP value and bound sensitivities are reported, and
+    ``constraints_from_solve`` says which; a design that no solve ended at says None."""
+    from wm_casadi.design.optimization import DesignResult
+
+    def solve(k, status, active):
+        return {"status": status, "iterations": 10, "time_s": 1.0, "t": 300.0 + k, "evaluations": 5,
+                "design": {"k": 6000.0 + k, "muN": 100.0}, "active": [active],
+                "bound_sensitivity": {"k": float(k), "muN": 0.0}, "tracked": []}
+
+    solves = [solve(0, "Solve_Succeeded", "F_total at 145.0 rpm"),
+              solve(1, "Maximum_Iterations_Exceeded", "F_total at 186.4 rpm")]
+    res = DesignResult.__new__(DesignResult)
+    res.design, res.solves, res.kkt = {"k": 6000.0, "muN": 100.0}, solves, None
+    assert res.source() == (0, solves[0])
+    res.design = {"k": 6000.5, "muN": 100.0}
+    assert res.source() == (None, solves[1])
+    res.design = {"k": 6001.0, "muN": 100.0}
+    assert res.source()[0] == 1

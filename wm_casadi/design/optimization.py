@@ -70,8 +70,21 @@ class DesignResult:
     formulation: str = ""
     kkt: dict | None = None
 
+    def source(self) -> tuple:
+        """``(index, record)`` of the IPOPT solve whose solution is the returned design (its active
+        constraints and multipliers describe the optimum); the last solve (index None) if no solve
+        ended there (a design found on the way: at a jump, by backtracking or by the polish), and
+        the search's KKT fit if there was no solve."""
+        for k in range(len(self.solves) - 1, -1, -1):
+            d = self.solves[k].get("design")
+            if d is not None and d.keys() == self.design.keys() and all(
+                    math.isclose(float(d[n]), float(self.design[n]), rel_tol=1e-12, abs_tol=1e-12) for n in d):
+                return k, self.solves[k]
+        return None, (self.solves[-1] if self.solves else (self.kkt or {}))
+
     def to_dict(self) -> dict:
         v = self.verified
+        k_src, src = self.source()
         last = self.solves[-1] if self.solves else (self.kkt or {})
         return {
             "success": self.success, "message": self.message, "design": dict(self.design),
@@ -83,8 +96,10 @@ class DesignResult:
                                                 >= self.limits[d] * (1 - 1e-3))}
                                  for d in v.max_displacement},
             "feasible": v.feasible, "verified_over_whole_range": v.complete, "verification": v.message,
-            "active_constraints": last.get("active", []),
-            "nlp_max_total_force_N": last.get("t"),
+            "active_constraints": src.get("active", []),
+            # 1-based; None: the returned design is no solve's solution (the last solve's are given)
+            "constraints_from_solve": None if k_src is None else k_src + 1,
+            "nlp_max_total_force_N": src.get("t"),
             # no solve: the NLP was skipped (unverifiable start), which is not an IPOPT status
             "ipopt": {"status": last.get("status", "not run"),
                       "iterations": sum(s["iterations"] for s in self.solves),
@@ -94,7 +109,7 @@ class DesignResult:
                        for s in self.solves],
             "formulation": self.formulation or ("reduced" if any("tracked" in s for s in self.solves)
                                                 else "simultaneous"),
-            "bound_sensitivity_N_per_unit": last.get("bound_sensitivity"),
+            "bound_sensitivity_N_per_unit": src.get("bound_sensitivity"),
             "model_evaluations": dict(self.evaluations),
             "wall_time_s": self.wall_time,
             "start": self.start.summary(self.limits),

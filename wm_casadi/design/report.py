@@ -110,13 +110,14 @@ def designer_summary(problem, res) -> dict:
     case and which constraint is active, and the multipliers as sensitivities.
 
     Returns ``{"cases": [...] (only with load cases), "active": {...}, "sensitivities": {...}}``.
-    Sensitivities are those of the last IPOPT solve of the reduced NLP (first-order, at its
-    solution): d(optimal worst-case max F_total) / d(bound) in N per unit of the parameter, and
-    / d(limit) in N per m (or rad) of the clearance, per case and summed over the cases.
+    Sensitivities are those of the IPOPT solve of the reduced NLP whose solution is the returned
+    design (:meth:`DesignResult.source`; first-order, at its solution): d(optimal worst-case max
+    F_total) / d(bound) in N per unit of the parameter, and / d(limit) in N per m (or rad) of the
+    clearance, per case and summed over the cases.
     """
     limits = res.limits
     opt, st = res.verified, res.start
-    last = res.solves[-1] if res.solves else (res.kkt or {})
+    k_src, last = res.source()
     tracked = last.get("tracked") or []
 
     def at_limit(v):
@@ -161,7 +162,11 @@ def designer_summary(problem, res) -> dict:
         out["sensitivities"] = {
             "meaning": ("first-order change of the optimal (worst-case) verified max F_total per unit increase "
                         "of a bound or a limit, "
-                        + ("from IPOPT's multipliers at the last solve of the reduced NLP" if res.solves else
+                        + ((f"from IPOPT's multipliers at solve {k_src + 1} of the reduced NLP, whose solution is "
+                            "the returned design" if k_src is not None else
+                            "from IPOPT's multipliers at the last solve of the reduced NLP (the returned design "
+                            "is not a solve's solution: found on the way, so these are approximate)")
+                           if res.solves else
                            "from multipliers fitted by non-negative least squares to the KKT conditions at the "
                            "search's optimum (envelope gradients of its active peaks; relative stationarity "
                            f"residual {last.get('kkt_residual', float('nan')):.1e})")

@@ -91,10 +91,11 @@ def _source(f: ca.Function) -> str:
     return cg.dump()
 
 
-def library_path(f: ca.Function) -> Path:
-    """Where the compiled library of ``f`` is cached: named by a hash of its C source, the
-    compiler, the flags and the CasADi version."""
-    parts = [_source(f), compiler() or "", *FLAGS, ca.__version__]
+def library_path(f: ca.Function, source: str | None = None, cc: str | None = None) -> Path:
+    """Where the compiled library of ``f`` is cached: named by a hash of its C source (``source``,
+    generated if None), the compiler (``cc``, found if None), the flags and the CasADi version."""
+    parts = [_source(f) if source is None else source, (compiler() if cc is None else cc) or "", *FLAGS,
+             ca.__version__]
     key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:24]
     return cache_dir() / f"{f.name()}_{key}.so"
 
@@ -118,7 +119,8 @@ def compiled(f: ca.Function, policy: str = "auto") -> ca.Function:
     cc = compiler()
     if cc is None:
         return _fallback(f, "no C compiler found (set CC, or install cc/gcc)")
-    source, lib = _source(f), library_path(f)
+    source = _source(f)
+    lib = library_path(f, source, cc)
     key = lib.name
     if key in _loaded:
         _status[name] = "cached"

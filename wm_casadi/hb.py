@@ -467,28 +467,28 @@ class HarmonicBalance:
             ib = np.unique(ca.jacobian(m.s_h, m.q).sparsity().get_triplet()[1])
             self._jenkins_block = (ia, ib, (ia[:, None] * n + ib[None, :]).ravel())
 
+    def _galerkin(self, X, t: int) -> np.ndarray:
+        """``X @ Z_t`` (rows of per-sample values times the Galerkin tensor of basis derivative
+        ``t``), through the 2H lowest harmonics where :func:`product_factors` holds."""
+        if self._Zf is None:
+            return X @ self._Z[t]
+        F, Cs = self._Zf
+        return (X @ F) @ Cs[t]
+
     def _jacobian_chain(self, x, omega, p):
         out = self._buf_chain(x, omega, p)
         R, A, B, C, W, D, Qp, Qpp = out[:8]
         n, nh, N = self.n_dof, self.n_harm, self.N
         P = self._P
-        Z0, Z1, Z2 = self._Z
         # J[h,a,k,b] = sum_j P[j,h] (A_j E0[k,j] + Omega B_j E1[k,j] + Omega^2 C_j E2[k,j])[a,b],
         # as BLAS products of the (a,b)-by-j local Jacobians with constant (j)-by-(h,k) tensors
         la, lb, lrows = self._local_pattern
-        if self._Zf is None:
-            def galerkin(XA, XB, XC):
-                return XA @ Z0 + omega * (XB @ Z1) + omega ** 2 * (XC @ Z2)
-        else:
-            F, (C0, C1, C2) = self._Zf
-
-            def galerkin(XA, XB, XC):
-                return (XA @ F) @ C0 + omega * ((XB @ F) @ C1) + omega ** 2 * ((XC @ F) @ C2)
+        g = self._galerkin
         if len(lrows) == n * n:
-            M = galerkin(A.reshape(n * n, N), B.reshape(n * n, N), C.reshape(n * n, N))
+            M = g(A.reshape(n * n, N), 0) + omega * g(B.reshape(n * n, N), 1) + omega ** 2 * g(C.reshape(n * n, N), 2)
         else:  # only the structurally nonzero (a, b) pairs (a chain: 3n - 2 of n^2)
             M = np.zeros((n * n, nh * nh))
-            M[lrows] = galerkin(A[la, lb], B[la, lb], C[la, lb])
+            M[lrows] = g(A[la, lb], 0) + omega * g(B[la, lb], 1) + omega ** 2 * g(C[la, lb], 2)
         v = np.einsum("abj,bj->aj", B, Qp) + 2.0 * omega * np.einsum("abj,bj->aj", C, Qpp) + W
         # with located transitions the march's part is added in the final layout below
         if self.model.n_hyst and not self._located:
@@ -504,8 +504,7 @@ class HarmonicBalance:
             last = np.maximum.accumulate(np.where(flags > 0.5, seq, -1), axis=0)[N:]   # (N, ne)
             moving = last != seq[N:]
             kD = KD[:, None, None] * D.transpose(1, 0, 2) * moving.T[:, None, :]    # (ne, na, N)
-            Mb = np.einsum("eaj,ebj->abj", kD, S).reshape(na * nb, N)
-            Mb = Mb @ Z0 if self._Zf is None else (Mb @ self._Zf[0]) @ self._Zf[1][0]
+            Mb = g(np.einsum("eaj,ebj->abj", kD, S).reshape(na * nb, N), 0)
             held = moving & (last >= 0)                           # (N, ne)
             if held.any():
                 # - sum over the held (j, e) of kD_e[a, j] S_e[b, c] P[j, h] E0[k, c], c = c(j, e):

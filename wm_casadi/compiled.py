@@ -100,20 +100,27 @@ def library_path(f: ca.Function, source: str | None = None, cc: str | None = Non
     return cache_dir() / f"{f.name()}_{key}.so"
 
 
+def wanted(f: ca.Function, policy: str = "auto") -> bool:
+    """Whether :func:`compiled` compiles ``f`` under ``policy`` (by its size; a missing compiler
+    or a failing build are found only when it tries)."""
+    check_policy(policy)
+    return policy == "always" or (policy == "auto" and f.n_instructions() >= MIN_INSTRUCTIONS)
+
+
 def compiled(f: ca.Function, policy: str = "auto") -> ca.Function:
     """``f`` as a compiled external Function (same inputs, outputs and results), or ``f`` itself.
 
     Parameters
     ----------
     f : casadi.Function
-        An SX Function without free variables (no derivatives are needed of the result:
-        the compiled Function has none).
+        A Function without free variables that CasADi can generate C code for (an SX
+        Function, a map of one); no derivatives are needed of the result: the compiled
+        Function has none.
     policy : str
         ``"auto"``: compile if ``f`` has at least :data:`MIN_INSTRUCTIONS` instructions;
         ``"always"``: compile whatever its size; ``"never"``: return ``f``.
     """
-    check_policy(policy)
-    if policy == "never" or (policy == "auto" and f.n_instructions() < MIN_INSTRUCTIONS):
+    if not wanted(f, policy):
         return f
     name = f.name()
     cc = compiler()

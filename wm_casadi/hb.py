@@ -23,7 +23,7 @@ from dataclasses import dataclass, asdict
 import casadi as ca
 import numpy as np
 
-from .compiled import check_policy, compiled, is_compiled
+from .compiled import check_policy, compiled, is_compiled, wanted
 from .errors import ConfigError
 from .jenkins import (jenkins_clip_function, jenkins_located_jacobian_matrix, jenkins_located_march_function,
                       jenkins_march_function)
@@ -247,13 +247,46 @@ class HarmonicBalance:
                                    {"cse": True}) if f.is_a("SXFunction") else f
         # for graphs that are only evaluated (the residual, the output sampler): compiled
         # when large (the 3D drum's 970 instructions a sample, 5x faster); AD graphs keep the SX one
-        self._sample_eval = compiled(self._sample, s.compile) if self._sample.is_a("SXFunction") else self._sample
-        self._hyst = model.hysteresis_function()
+        self._compile_physics = self._sample.is_a("SXFunction") and wanted(self._sample, s.compile)
+        h = model.hysteresis_function()
+        self._hyst = ca.Function(h.name(), h.sx_in(), h.call(h.sx_in()), h.name_in(), h.name_out(), {"cse": True})
         if model.n_hyst:
             qp = ca.SX.sym("qp", model.n_dof)
             # d s_h / d tau = (d s_h / d q) q': the located march needs the elongation's slope
-            self._hyst_rate = ca.Function("hyst_rate", [model.q, qp, model.p], [ca.jtimes(model.s_h, model.q, qp)])
+            self._hyst_rate = ca.Function("hyst_rate", [model.q, qp, model.p], [ca.jtimes(model.s_h, model.q, qp)],
+                                          {"cse": True})
         self._build()
+
+    def _map(self, f: ca.Function, n: int, reduce=(), compile: bool = False) -> ca.Function:
+        """``f`` mapped over ``n`` columns, the inputs ``reduce`` shared by all columns; with
+        ``compile``, compiled as one C loop (:func:`wm_casadi.compiled.compiled`).
+
+        In the graphs that are only evaluated around compiled physics (MX graphs: the residual,
+        the chain Jacobian, the output sampler) all maps are compiled: there the
+        smaller per-sample functions cost as much as the physics in the virtual machine (the 3D
+        drum's damper elongations, 198 instructions a sample with the rotations' sines: 94 us
+        a residual at N = 128 in the virtual machine, 27 us mapped compiled, 15 us as one loop),
+        and a loop in C saves the per-call cost of a mapped external (the physics: 71 -> 50 us).
+        """
+        if not compile:
+            return f.map(n)
+        done = self.__dict__.setdefault("_compiled_maps", {})
+        key = (id(f), int(n), tuple(reduce))
+        if key not in done:
+            g = f.map(f"{f.name()}_{n}", "serial", int(n), list(reduce), [])
+            # f kept in the entry: its id stays its own
+            done[key] = (f, compiled(g, "never" if self.settings.compile == "never" else "always"))
+        return done[key][1]
+
+    def _companion(self, f: ca.Function, compile: bool) -> ca.Function:
+        """``f`` (an SX Function of a whole period, e.g. the Jenkins march), compiled with
+        ``compile`` (beside the compiled maps of :meth:`_map`)."""
+        if not compile:
+            return f
+        done = self.__dict__.setdefault("_compiled_maps", {})
+        if id(f) not in done:
+            done[id(f)] = (f, compiled(f, "never" if self.settings.compile == "never" else "always"))
+        return done[id(f)][1]
 
     # ------------------------------------------------------------------ graph
     def coefficient_matrix(self, x):
@@ -287,24 +320,27 @@ class HarmonicBalance:
         Qdd = omega ** 2 * ca.mtimes(Xm, ca.DM(E2))
         nh = m.n_hyst
         FH_eff = None
-        located = {}
+        extra = {}
+        ev = evaluate_only and self._compile_physics
         if nh:
-            S, KD, MU = self._hyst.map(n)(Q, p)
+            S, KD, MU = self._map(self._hyst, n, [1], ev)(Q, p)
+            extra = {"kd": KD[:, 0], "muN": MU[:, 0]}
             if march is None and self.settings.jenkins == "located":
-                Sr = self._hyst_rate.map(n)(Q, ca.mtimes(Xm, ca.DM(E1)), p)
-                loc = jenkins_located_march_function(n)
+                Sr = self._map(self._hyst_rate, n, [2], ev)(Q, ca.mtimes(Xm, ca.DM(E1)), p)
+                loc = self._companion(jenkins_located_march_function(n), ev)
                 trip = [loc(ca.transpose(S[i, :]), ca.transpose(Sr[i, :]), KD[i, 0], MU[i, 0]) for i in range(nh)]
                 FH = ca.vertcat(*[ca.transpose(a) for a, _, _ in trip])
                 FH_eff = ca.vertcat(*[ca.transpose(b) for _, b, _ in trip])
-                located = {"s_rate": Sr, "trace": ca.vertcat(*[ca.transpose(c) for _, _, c in trip])}
+                extra.update(s_rate=Sr, trace=ca.vertcat(*[ca.transpose(c) for _, _, c in trip]))
             else:
                 if march is None:
-                    march = jenkins_march_function(n, None if weights is None else tuple(float(v) for v in weights))
+                    march = self._companion(
+                        jenkins_march_function(n, None if weights is None else tuple(float(v) for v in weights)), ev)
                 rows = [ca.transpose(march(ca.transpose(S[i, :]), KD[i, 0], MU[i, 0])) for i in range(nh)]
                 FH = ca.vertcat(*rows)
         else:
             S = FH = ca.DM.zeros(0, n)
-        smp = (self._sample_eval if evaluate_only else self._sample).map(n)
+        smp = self._map(self._sample, n, [4, 5], ev)
         taus = ca.DM(np.asarray(tau, float)).T
         if FH_eff is None:
             Rs, Fs = smp(Q, Qd, Qdd, taus, omega, p, FH)
@@ -314,7 +350,7 @@ class HarmonicBalance:
             Rs, F_eff = smp(Q, Qd, Qdd, taus, omega, p, FH_eff)
             _, Fs = smp(Q, Qd, Qdd, taus, omega, p, FH)
         return {"q": Q, "qd": Qd, "qdd": Qdd, "s_h": S, "f_h": FH, "r": Rs, "F": Fs, "F_eff": F_eff,
-                "f_h_eff": FH if FH_eff is None else FH_eff, **located}
+                "f_h_eff": FH if FH_eff is None else FH_eff, **extra}
 
     def projection(self) -> np.ndarray:
         """(N x n_harm) matrix P: HB residual coefficients = (samples of the residual) @ P."""
@@ -341,11 +377,13 @@ class HarmonicBalance:
         if graph == "auto":
             graph = "sx" if self.N * (self.n_dof + self.model.n_hyst) <= 4096 else "mx"
         self.graph = graph
-        if is_compiled(self._sample_eval):
+        # the signals of the graphs that are only evaluated (the residual, the chain Jacobian)
+        self._sig_eval = sig
+        if self._compile_physics:
             # evaluated only: the same residual around the compiled physics, an MX graph
-            r_c = self.signals(x, om, p, self.tau, wts, evaluate_only=True)["r"]
-            f_R = ca.Function("hb_residual", [x, om, p], [ca.vec(ca.mtimes(r_c, P)) / ca.DM(self.r_scale)],
-                              names, ["R"])
+            self._sig_eval = self.signals(x, om, p, self.tau, wts, evaluate_only=True)
+            f_R = ca.Function("hb_residual", [x, om, p],
+                              [ca.vec(ca.mtimes(self._sig_eval["r"], P)) / ca.DM(self.r_scale)], names, ["R"])
         else:
             f_R = ca.Function("hb_residual", [x, om, p], [R], names, ["R"])
             if graph == "sx":
@@ -402,8 +440,6 @@ class HarmonicBalance:
             [m.residual, ca.jacobian(m.residual, m.q), ca.jacobian(m.residual, m.qd),
              ca.jacobian(m.residual, m.qdd), ca.jacobian(m.residual, m.omega), ca.jacobian(m.residual, m.fh)],
             {"cse": True})
-        # the 3D drum's 5300 instructions at every sample are most of the Jacobian's cost
-        local = compiled(local, self.settings.compile)
         hyst = ca.Function("hb_local_hyst", [m.q, m.p], [ca.jacobian(m.s_h, m.q)], {"cse": True})
         x, om, p = self._sym
         E0, E1, E2 = basis(self.H, self.tau)
@@ -412,33 +448,37 @@ class HarmonicBalance:
         wts = None if self.settings.quadrature == "uniform" else self.weights
         # the residual's signals (the march): a second signals() graph would be evaluated
         # twice, expanding to SX does not merge duplicates
-        sig = self._sig_mx
-        Rs, A, B, C, W, D = local.map(N)(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p, sig["f_h_eff"])
+        sig = self._sig_eval
+        # the chain is evaluated only: its maps are compiled where the physics is, or where the
+        # per-sample Jacobians alone are large (the 3D drum's 5300 instructions a sample)
+        cm = self._compile_physics or wanted(local, self.settings.compile)
+        f_local = self._map(local, N, [4, 5], cm)
+        Rs, A, B, C, W, D = f_local(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p,
+                                                            sig["f_h_eff"])
         R = ca.vec(ca.mtimes(Rs, ca.DM(self._projection()))) / ca.DM(self.r_scale)
         outs = [R, A, B, C, W, D, Qp, Qpp]
         shapes = [(self.n_x,), (n, n, N), (n, n, N), (n, n, N), (n, N), (n, ne, N), (n, N), (n, N)]
         self._located = bool(ne) and self.settings.jenkins == "located"
         if self._located:
-            S = hyst.map(N)(Q, p)
-            _, KD, MU = self._hyst.map(N)(Q, p)
+            S = self._map(hyst, N, [1], cm)(Q, p)
             qp = ca.SX.sym("qp", n)
-            rate_q = ca.Function("hb_local_rate", [m.q, qp, m.p],
-                                 [ca.jacobian(ca.jtimes(m.s_h, m.q, qp), m.q)], {"cse": True})
-            Sm = rate_q.map(N)(Q, Qp, p)
-            outs += [S, Sm, KD[:, 0], MU[:, 0], sig["s_h"], sig["s_rate"], sig["f_h"], sig["trace"]]
+            rate_q = ca.Function("hb_local_rate", [m.q, qp, m.p], [ca.jacobian(ca.jtimes(m.s_h, m.q, qp), m.q)],
+                                 {"cse": True})
+            Sm = self._map(rate_q, N, [2], cm)(Q, Qp, p)
+            outs += [S, Sm, sig["kd"], sig["muN"], sig["s_h"], sig["s_rate"], sig["f_h"], sig["trace"]]
             shapes += [(ne, n, N), (ne, n, N), (ne,), (ne,), (ne, N), (ne, N), (ne, N), (ne, 6 * N)]
         elif ne:
-            S = hyst.map(N)(Q, p)
-            _, KD, MU = self._hyst.map(N)(Q, p)
+            S = self._map(hyst, N, [1], cm)(Q, p)
+            KD, MU = sig["kd"], sig["muN"]
             wkey = None if wts is None else tuple(float(v) for v in wts)
-            clip = jenkins_clip_function(N, wkey)
-            flags = ca.horzcat(*[clip(ca.transpose(sig["s_h"][i, :]), KD[i, 0], MU[i, 0]) for i in range(ne)])
-            outs += [S, flags, KD[:, 0]]
+            clip = self._companion(jenkins_clip_function(N, wkey), cm)
+            flags = ca.horzcat(*[clip(ca.transpose(sig["s_h"][i, :]), KD[i], MU[i]) for i in range(ne)])
+            outs += [S, flags, KD]
             shapes += [(ne, n, N), (2 * N, ne), (ne,)]
         # buffers receive the nonzeros only: every output must be dense
         f = ca.Function("hb_chain", [x, om, p], [ca.densify(o) for o in outs])
         # a compiled (external) local Function cannot be expanded: the graph around it stays MX
-        if self.graph == "sx" and not is_compiled(local):
+        if self.graph == "sx" and not is_compiled(f_local):
             f = f.expand()
         self.f_chain = f
         self._buf_chain = Buffered(f, [self.n_x, 1, self.n_p], shapes)

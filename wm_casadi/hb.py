@@ -571,21 +571,21 @@ class HarmonicBalance:
         return R, J, Jo
 
     def _located_march_jacobian(self, outs, D):
-        """d R / d X (unscaled, layout of J) through the located Jenkins march, structured per element."""
+        """d R / d X (unscaled, layout of J) through the located Jenkins march, structured per
+        element (all elements in one block-diagonal product)."""
         S, Sm, KD, MU, s_v, m_v, f_v, trace = outs
-        n, nh, N = self.n_dof, self.n_harm, self.N
+        n, nh, N, ne = self.n_dof, self.n_harm, self.N, self.model.n_hyst
         E0, E1 = self._E[0], self._E[1]
-        P = self._P
-        J = np.zeros((nh * n, nh * n))
-        for e in range(self.model.n_hyst):
-            G, g_mean = jenkins_located_jacobian_matrix(s_v[e], m_v[e], f_v[e], trace[e], float(KD[e]), float(MU[e]))
-            # d s_k / d X[h n + b] = S_k[b] E0[h, k];  d m_k / d X = Sm_k[b] E0[h, k] + S_k[b] E1[h, k]
-            Ws = (E0.T[:, :, None] * S[e].T[:, None, :]).reshape(N, nh * n)
-            Wm = (E0.T[:, :, None] * Sm[e].T[:, None, :] + E1.T[:, :, None] * S[e].T[:, None, :]).reshape(N, nh * n)
-            dF = G @ np.vstack([Ws, Wm]) + np.outer(g_mean, Ws.mean(axis=0))    # (N, n_x)
-            T = (P[:, :, None] * D[:, e, :].T[:, None, :]).reshape(N, nh * n)    # [j, h n + a]
-            J += T.T @ dF
-        return J
+        G, g_mean = jenkins_located_jacobian_matrix(s_v, m_v, f_v, trace, KD, MU)   # (ne N, 2 ne N), (ne, N)
+        # d s_k / d X[h n + b] = S_k[b] E0[h, k];  d m_k / d X = Sm_k[b] E0[h, k] + S_k[b] E1[h, k]
+        St, Smt = S.transpose(0, 2, 1)[:, :, None, :], Sm.transpose(0, 2, 1)[:, :, None, :]   # (ne, N, 1, n)
+        e0, e1 = E0.T[None, :, :, None], E1.T[None, :, :, None]                               # (1, N, nh, 1)
+        Ws = (e0 * St).reshape(ne, N, nh * n)
+        Wm = (e0 * Smt + e1 * St).reshape(ne, N, nh * n)
+        dF = G @ np.concatenate([Ws, Wm], axis=1).reshape(2 * ne * N, nh * n)                 # (ne N, n_x)
+        dF += (g_mean[:, :, None] * Ws.mean(axis=1)[:, None, :]).reshape(ne * N, nh * n)
+        T = (self._P[None, :, :, None] * D.transpose(1, 2, 0)[:, :, None, :]).reshape(ne * N, nh * n)  # [e j, h n + a]
+        return T.T @ dF
 
     # --------------------------------------------------------------- numerics
     def residual(self, x, omega, p=None) -> np.ndarray:

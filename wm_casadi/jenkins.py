@@ -331,59 +331,72 @@ def jenkins_located_jacobian(s, m, f, trace, kd: float, muN: float):
     return G[:, :N], G[:, N:], g_mean
 
 
-def jenkins_located_jacobian_matrix(s, m, f, trace, kd: float, muN: float):
-    """:func:`jenkins_located_jacobian` as one sparse (N, 2N) matrix [d f_eff / d s, d f_eff / d m]
-    and the mean coefficients, assembled from one list of entries (one sparse construction per
-    call: at N = 128-256 the scipy overheads of composing the slip-onset correction as sparse
-    products cost more than the arithmetic)."""
+def jenkins_located_jacobian_matrix(s, m, f, trace, kd, muN):
+    """:func:`jenkins_located_jacobian` as one sparse matrix [d f_eff / d s, d f_eff / d m] and the
+    mean coefficients, for one element or several at once.
+
+    With 1-D ``s``, ``m``, ``f`` (N,), ``trace`` (6N,) and scalar ``kd``, ``muN``: G is (N, 2N) and
+    ``g_mean`` (N,). With rows of ``n_e`` elements, (n_e, N), (n_e, 6N) and (n_e,) arrays: G is the
+    block-diagonal (n_e N, 2 n_e N) matrix whose block e has rows e N + j and columns
+    2 e N + [s_j, m_j], and ``g_mean`` is (n_e, N). Assembled from one list of entries (one sparse
+    construction per call: at N = 128-256 the scipy overheads of composing the slip-onset
+    correction as sparse products, or of one construction per element, cost more than the
+    arithmetic).
+    """
     import scipy.sparse as sp
 
-    N = len(s)
+    one = np.ndim(s) == 1
+    s, m, f, trace = (np.atleast_2d(np.asarray(v, float)) for v in (s, m, f, trace))
+    kd, muN = np.atleast_1d(np.asarray(kd, float)), np.atleast_1d(np.asarray(muN, float))
+    ne, N = s.shape
     h = 2 * np.pi / N
-    outer = trace[:2 * N] > 0.5
-    inner = trace[2 * N:4 * N] > 0.5
-    turn = trace[4 * N:5 * N] > 0.5
-    t = trace[5 * N:6 * N]
+    outer = trace[:, :2 * N] > 0.5
+    inner = trace[:, 2 * N:4 * N] > 0.5
+    turn = trace[:, 4 * N:5 * N] > 0.5
+    t = trace[:, 5 * N:6 * N]
     h00 = 2 * t ** 3 - 3 * t ** 2 + 1
     h10 = t ** 3 - 2 * t ** 2 + t
     h01 = -2 * t ** 3 + 3 * t ** 2
     h11 = t ** 3 - t ** 2
     code = np.where(outer, 2, np.where(inner, 1, 0))
     seq = np.arange(2 * N)
-    last = np.maximum.accumulate(np.where(code > 0, seq, -1))[N:]
-    j = np.arange(N)
-    prev = (j - 1) % N
-    sat = code[N:] == 2
-    L = last
-    Lc = np.where(L >= 0, code[np.maximum(L, 0)], 0)
+    L = np.maximum.accumulate(np.where(code > 0, seq, -1), axis=1)[:, N:]      # (ne, N)
+    el = np.repeat(np.arange(ne), N).reshape(ne, N)
+    j = np.broadcast_to(np.arange(N), (ne, N))
+    row = el * N + j                                     # global row of (element, sample)
+    base = 2 * N * el                                    # first column of the element's block
+    prev = (np.arange(N) - 1) % N
+    kdb = np.broadcast_to(kd[:, None], (ne, N))
+    sat = code[:, N:] == 2
+    Lc = np.where(L >= 0, np.take_along_axis(code, np.maximum(L, 0), axis=1), 0)
     Lj = L % N
-    # D f_j as sparse entries (row, column in [s; m], value) and a mean coefficient
+    # D f_j as sparse entries (row, column in [s; m] of its element, value) and a mean coefficient
     rows, cols, vals = [], [], []
     free = ~sat
-    rows.append(j[free]); cols.append(j[free]); vals.append(np.full(free.sum(), kd))
-    g_mean = np.where(free & (L < 0), -kd, 0.0)
+    rows.append(row[free]); cols.append(base[free] + j[free]); vals.append(kdb[free])
+    g_mean = np.where(free & (L < 0), -kdb, 0.0)
     ref_s = free & (Lc == 2)
-    rows.append(j[ref_s]); cols.append(Lj[ref_s]); vals.append(np.full(ref_s.sum(), -kd))
+    rows.append(row[ref_s]); cols.append(base[ref_s] + Lj[ref_s]); vals.append(-kdb[ref_s])
     ref_e = free & (Lc == 1)
-    c = Lj[ref_e]
+    c, ec = Lj[ref_e], el[ref_e]
     ce = prev[c]
-    te = turn[c]
-    r = j[ref_e]
+    te = turn[ec, c]
+    r, b, kr = row[ref_e], base[ref_e], kdb[ref_e]
     # e_c = s_(c-1) without a turn, the Hermite extremum (envelope: p'(t*) = 0) with one
-    for cc, vv in ((ce, np.where(te, h00[c], 1.0)), (N + ce, np.where(te, h * h10[c], 0.0)),
-                   (c, np.where(te, h01[c], 0.0)), (N + c, np.where(te, h * h11[c], 0.0))):
-        rows.append(r); cols.append(cc); vals.append(-kd * vv)
+    for cc, vv in ((ce, np.where(te, h00[ec, c], 1.0)), (N + ce, np.where(te, h * h10[ec, c], 0.0)),
+                   (c, np.where(te, h01[ec, c], 0.0)), (N + c, np.where(te, h * h11[ec, c], 0.0))):
+        rows.append(r); cols.append(b + cc); vals.append(-kr * vv)
     rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
     # located slip onsets: interval prev -> j without a turn whose stick predictor passes muN
-    pre = f[prev] + kd * (s - s[prev])
-    onset = (~turn) & (np.abs(pre) > muN)
-    jo = j[onset]
-    io = prev[onset]
+    pre = f[:, prev] + kdb * (s - s[:, prev])
+    onset = (~turn) & (np.abs(pre) > muN[:, None])
+    eo, jo = np.nonzero(onset)
+    io = prev[jo]
     n_o = len(jo)
     if n_o:
-        lim = np.where(pre[onset] >= 0, muN, -muN)
-        u = lim - f[io]
-        v = pre[onset] - f[io]
+        lim = np.where(pre[eo, jo] >= 0, muN[eo], -muN[eo])
+        u = lim - f[eo, io]
+        v = pre[eo, jo] - f[eo, io]
         v = np.where(np.abs(v) > 1e-300, v, 1e-300)
         th = u / v
         inside = (th > 0) & (th < 1)
@@ -395,18 +408,17 @@ def jenkins_located_jacobian_matrix(s, m, f, trace, kd: float, muN: float):
         b_al = np.where(inside, th ** 2 * (3 - 2 * th) / 6, 0.0)
         a_be = np.where(inside, ((1 + th) * (2 * th - 1) - th * (1 - th)) / 6, 0.0)
         b_be = np.where(inside, 2 * th ** 3 / 6, 0.0)
+        ri, rj, bo, ko = eo * N + io, eo * N + jo, 2 * N * eo, kd[eo]
         # a * D f_i: the entries of row i (the onsets' rows i are distinct) copied to rows i and j
-        of_row = np.full(N, -1)
-        of_row[io] = np.arange(n_o)
+        of_row = np.full(ne * N, -1)
+        of_row[ri] = np.arange(n_o)
         sel = of_row[rows] >= 0
         k = of_row[rows[sel]]
         cs, vs = cols[sel], vals[sel]
-        kk = np.arange(n_o)
-        rows = np.concatenate([rows, io[k], jo[k], io, io, jo, jo])
-        cols = np.concatenate([cols, cs, cs, jo, io, jo, io])
-        vals = np.concatenate([vals, a_al[k] * vs, a_be[k] * vs, kd * b_al[kk], -kd * b_al[kk],
-                               kd * b_be[kk], -kd * b_be[kk]])
-        gm_i = g_mean[io]
-        g_mean = g_mean + np.bincount(io, a_al * gm_i, N) + np.bincount(jo, a_be * gm_i, N)
-    G = sp.csr_matrix((vals, (rows, cols)), shape=(N, 2 * N))  # duplicates are summed
-    return G, g_mean
+        rows = np.concatenate([rows, ri[k], rj[k], ri, ri, rj, rj])
+        cols = np.concatenate([cols, cs, cs, bo + jo, bo + io, bo + jo, bo + io])
+        vals = np.concatenate([vals, a_al[k] * vs, a_be[k] * vs, ko * b_al, -ko * b_al, ko * b_be, -ko * b_be])
+        gm_i = g_mean[eo, io]
+        g_mean = g_mean + (np.bincount(ri, a_al * gm_i, ne * N) + np.bincount(rj, a_be * gm_i, ne * N)).reshape(ne, N)
+    G = sp.csr_matrix((vals, (rows, cols)), shape=(ne * N, 2 * ne * N))  # duplicates are summed
+    return (G, g_mean[0]) if one else (G, g_mean)

@@ -221,7 +221,7 @@ def _hermite_extremum(s0, s1, M0, M1):
 
 @lru_cache(maxsize=64)
 def jenkins_located_march_function(n_points: int) -> ca.Function:
-    """SX Function ``(s[N], m[N], kd, muN) -> (f[N], f_eff[N])`` with transitions located in the samples.
+    """SX Function ``(s[N], m[N], kd, muN) -> (f[N], f_eff[N], trace[6N])`` with transitions located in the samples.
 
     The sampled return map puts every stick/slip transition on a sample, so the
     force, and the HB solution through it, move in steps of one sample as the
@@ -244,62 +244,64 @@ def jenkins_located_march_function(n_points: int) -> ca.Function:
       when a transition crosses a sample.
 
     ``f`` are the force values at the samples (for output quantities), ``f_eff``
-    the samples to balance (uniform trapezoidal quadrature only).
+    the samples to balance (uniform trapezoidal quadrature only), ``trace`` the saturation
+    pattern of the structured Jacobian (:func:`jenkins_located_jacobian`). The expansion of
+    :func:`jenkins_located_march_loop` (the same operations: the same bits).
+    """
+    return jenkins_located_march_loop(n_points).expand()
+
+
+@lru_cache(maxsize=64)
+def jenkins_located_march_loop(n_points: int) -> ca.Function:
+    """:func:`jenkins_located_march_function` as an MX Function of loops: the Hermite extrema of
+    the N intervals as a map, the 2N - 1 steps of the return map as a ``mapaccum``.
+
+    Generated as C (``wm_casadi.compiled``) it is a loop over a small step (N = 128: 24 us
+    against 65 us for the straight-line code of the SX Function, which also compiles slower).
     """
     N = n_points
-    s = ca.SX.sym("s", N)
-    m = ca.SX.sym("m", N)
-    kd = ca.SX.sym("kd")
-    muN = ca.SX.sym("muN")
     h = 2 * np.pi / N
-    mean = ca.sum1(s) / N
+    # per interval i = j - 1 -> j, independent of the force: the reversal point e (the Hermite
+    # extremum at a turn, else s_i)
+    s0, s1, m0, m1 = (ca.SX.sym(k) for k in ("s0", "s1", "m0", "m1"))
+    M0, M1 = h * m0, h * m1
+    turn = M0 * M1 < 0
+    e_h, t_h = _hermite_extremum(s0, s1, M0, M1)
+    interval = ca.Function("jl_interval", [s0, s1, m0, m1],
+                           [ca.if_else(turn, e_h, s0), turn, ca.if_else(turn, t_h, 0)])
+    # one step of the return map in two monotone pieces, s_i -> e -> s_j, and the share of a
+    # located slip onset's corner triangle for the samples i and j
+    f, e, tr, kd, muN = (ca.SX.sym(k) for k in ("f", "e", "turn", "kd", "muN"))
     clip = lambda z: ca.fmin(ca.fmax(z, -muN), muN)  # noqa: E731
-    f = clip(kd * (s[0] - mean))
-    out = [None] * N
-    corr = [0] * N
-    # the saturation pattern, for the structured Jacobian (jenkins_located_jacobian)
-    outer = [ca.SX(0)] * (2 * N)
-    inner = [ca.SX(0)] * (2 * N)
-    turns = [ca.SX(0)] * N
-    tstar = [ca.SX(0)] * N
-    outer[0] = ca.fabs(kd * (s[0] - mean)) > muN
-    for sweep in range(2):
-        for j in range(N):
-            if not (sweep or j):
-                continue
-            i = j - 1 if j else N - 1
-            s0, s1 = s[i], s[j]
-            M0, M1 = h * m[i], h * m[j]
-            turn = M0 * M1 < 0
-            e_h, t_h = _hermite_extremum(s0, s1, M0, M1)
-            e = ca.if_else(turn, e_h, s0)
-            pre = f + kd * (s1 - s0)
-            z1 = f + kd * (e - s0)
-            g = clip(z1)
-            z2 = g + kd * (s1 - e)
-            f_new = clip(z2)
-            k = sweep * N + j
-            outer[k] = ca.fabs(z2) > muN
-            inner[k] = ca.fabs(z1) > muN
-            if sweep:
-                turns[j] = turn
-                tstar[j] = ca.if_else(turn, t_h, 0)
-                sig = ca.if_else(pre >= 0, 1, -1)
-                lim = sig * muN
-                onset = ca.logic_and(ca.logic_not(turn), ca.fabs(pre) > muN)
-                den = pre - f
-                den = ca.if_else(ca.fabs(den) > 1e-30, den, 1e-30)
-                theta = ca.fmin(ca.fmax((lim - f) / den, 0), 1)
-                delta = ca.if_else(onset, (1 - theta) * (lim - f), 0)
-                cen = (1 + theta) / 3
-                corr[i] = corr[i] + 0.5 * delta * (1 - cen)
-                corr[j] = corr[j] + 0.5 * delta * cen
-                out[j] = f_new
-            f = f_new
-    f_eff = [out[j] + corr[j] for j in range(N)]
-    return ca.Function("jenkins_located_march", [s, m, kd, muN],
-                       [ca.vertcat(*out), ca.vertcat(*f_eff),
-                        ca.vertcat(*outer, *inner, *turns, *tstar)],
+    pre = f + kd * (s1 - s0)
+    z1 = f + kd * (e - s0)
+    z2 = clip(z1) + kd * (s1 - e)
+    sig = ca.if_else(pre >= 0, 1, -1)
+    lim = sig * muN
+    onset = ca.logic_and(ca.logic_not(tr), ca.fabs(pre) > muN)
+    den = pre - f
+    den = ca.if_else(ca.fabs(den) > 1e-30, den, 1e-30)
+    theta = ca.fmin(ca.fmax((lim - f) / den, 0), 1)
+    delta = ca.if_else(onset, (1 - theta) * (lim - f), 0)
+    cen = (1 + theta) / 3
+    step = ca.Function("jl_step", [f, s0, s1, e, tr, kd, muN],
+                       [clip(z2), ca.fabs(z2) > muN, ca.fabs(z1) > muN, 0.5 * delta * (1 - cen), 0.5 * delta * cen])
+    s, m = ca.MX.sym("s", N), ca.MX.sym("m", N)
+    KD, MU = ca.MX.sym("kd"), ca.MX.sym("muN")
+    ii = [(j - 1) % N for j in range(N)]
+    si, sj = s[ii].T, s.T
+    E, T, TS = interval.map(N)(si, sj, m[ii].T, m.T)
+    # the interval of each step: a settling sweep from j = 1, then the kept sweep from j = 0
+    jj = list(range(1, N)) + list(range(N))
+    mean = ca.sum1(s) / N
+    start = KD * (s[0] - mean)
+    F, OUT, INN, CI, CJ = step.mapaccum("jl_steps", 2 * N - 1)(
+        ca.fmin(ca.fmax(start, -MU), MU), si[:, jj], sj[:, jj], E[:, jj], T[:, jj], KD, MU)
+    kept = F[:, N - 1:].T
+    # sample j gets the onset share of its own step and that of step j + 1 (interval j -> j + 1)
+    corr = CJ[:, N - 1:] + CI[:, N - 1:][:, list(range(1, N)) + [0]]
+    trace = ca.vertcat(ca.fabs(start) > MU, OUT.T, ca.MX(1, 1), INN.T, T.T, TS.T)
+    return ca.Function("jenkins_located_march", [s, m, KD, MU], [kept, kept + corr.T, trace],
                        ["s", "m", "kd", "muN"], ["f", "f_eff", "trace"])
 
 

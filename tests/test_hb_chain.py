@@ -46,7 +46,8 @@ def test_chain_equals_ad(kind, params, opts, H, N, quad, mean):
         om = rng.uniform(0.5, 2.0) if kind in ("oscillator", "chain") else rng.uniform(5.0, 60.0)
         Rc, Jc, Joc = (a.copy() for a in chain.jacobian(x, om))
         Ra, Ja, Joa = (a.copy() for a in ad.jacobian(x, om))
-        np.testing.assert_allclose(Rc, Ra, rtol=0, atol=1e-12)
+        # the compiled chain graph and the expanded AD graph sum the DFTs in another order
+        np.testing.assert_allclose(Rc, Ra, rtol=0, atol=1e-13 * max(1.0, abs(Ra).max()))
         np.testing.assert_allclose(Jc, Ja, rtol=0, atol=1e-10 * max(1.0, abs(Ja).max()))
         np.testing.assert_allclose(Joc, Joa, rtol=0, atol=1e-10 * max(1.0, abs(Joa).max()))
         if model.n_hyst:

@@ -35,6 +35,11 @@ POLICIES = ("auto", "always", "never")
 #: "auto" compiles Functions with at least this many SX instructions (below, the virtual
 #: machine's per-call cost is small and the build would not pay for itself)
 MIN_INSTRUCTIONS = 500
+#: "auto" compiles the harmonic-balance graphs that are only evaluated when one evaluation runs at
+#: least this many SX instructions (~20 us in the virtual machine, the order of the calls'
+#: overhead in the MX graph around the compiled parts; measured on the continuation: the main
+#: job 1.7 -> 1.0 s CPU, a 2D located branch 14 -> 9 s, Duffing H = 7, N = 64 (1400) equal)
+MIN_WORK = 4000
 #: compiler flags: -O1 builds the 3D state function in 0.8 s and runs it as fast as -O3
 FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off")
 

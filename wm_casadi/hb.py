@@ -23,7 +23,7 @@ from dataclasses import dataclass, asdict
 import casadi as ca
 import numpy as np
 
-from .compiled import check_policy, compiled, is_compiled, wanted
+from .compiled import MIN_WORK, check_policy, compiled, is_compiled, wanted
 from .errors import ConfigError
 from .jenkins import (jenkins_clip_function, jenkins_located_jacobian_matrix, jenkins_located_march_function,
                       jenkins_located_march_loop, jenkins_march_function)
@@ -71,11 +71,15 @@ class HBSettings:
         quadrature only). The chain Jacobian differentiates it from its saturation
         pattern (:func:`wm_casadi.jenkins.jenkins_located_jacobian_matrix`).
     compile : str
-        ``"auto"`` (default): large per-sample Functions (at least
-        :data:`wm_casadi.compiled.MIN_INSTRUCTIONS` SX instructions, e.g. the 3D drum's stability
-        state function) are compiled to C by the system compiler and cached on disk
-        (:mod:`wm_casadi.compiled`; same results, ~18x faster; without a compiler they run in
-        CasADi's virtual machine, with a warning); ``"always"``: every one of them; ``"never"``.
+        ``"auto"`` (default): the graphs that are only evaluated (the residual, the chain
+        Jacobian, the output sampler: their per-sample maps and Jenkins marches, as loops)
+        when one residual evaluation runs at least :data:`wm_casadi.compiled.MIN_WORK` SX
+        instructions, and large per-sample Functions (at least
+        :data:`wm_casadi.compiled.MIN_INSTRUCTIONS`, e.g. the 3D drum's stability state
+        function), are compiled to C by the system compiler and cached on disk
+        (:mod:`wm_casadi.compiled`; the same operations, 1.5-18x faster; without a compiler
+        they run in CasADi's virtual machine, with a warning); ``"always"``: all of them
+        whatever their size; ``"never"``: none.
     """
 
     harmonics: int = 1
@@ -245,9 +249,6 @@ class HarmonicBalance:
         # common-subexpression elimination takes ~20 % of the nodes every sample evaluates
         self._sample = ca.Function(f.name(), f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
                                    {"cse": True}) if f.is_a("SXFunction") else f
-        # for graphs that are only evaluated (the residual, the output sampler): compiled
-        # when large (the 3D drum's 970 instructions a sample, 5x faster); AD graphs keep the SX one
-        self._compile_physics = self._sample.is_a("SXFunction") and wanted(self._sample, s.compile)
         h = model.hysteresis_function()
         self._hyst = ca.Function(h.name(), h.sx_in(), h.call(h.sx_in()), h.name_in(), h.name_out(), {"cse": True})
         if model.n_hyst:
@@ -255,7 +256,23 @@ class HarmonicBalance:
             # d s_h / d tau = (d s_h / d q) q': the located march needs the elongation's slope
             self._hyst_rate = ca.Function("hyst_rate", [model.q, qp, model.p], [ca.jtimes(model.s_h, model.q, qp)],
                                           {"cse": True})
+        # the graphs that are only evaluated (the residual, the chain Jacobian, the output
+        # sampler) are compiled when one evaluation is large for the virtual machine; the AD
+        # graphs keep the SX functions
+        self._compile_physics = self._sample.is_a("SXFunction") and (
+            s.compile == "always" or (s.compile == "auto" and self._vm_work() >= MIN_WORK))
         self._build()
+
+    def _vm_work(self) -> int:
+        """SX instructions of one residual evaluation: the per-sample physics and elongations at
+        the N samples and the Jenkins marches."""
+        m, N = self.model, self.N
+        work = N * self._sample.n_instructions()
+        if m.n_hyst:
+            march = (jenkins_located_march_function(N) if self.settings.jenkins == "located"
+                     else jenkins_march_function(N))
+            work += N * self._hyst.n_instructions() + m.n_hyst * march.n_instructions()
+        return work
 
     def _map(self, f: ca.Function, n: int, reduce=(), compile: bool = False) -> ca.Function:
         """``f`` mapped over ``n`` columns, the inputs ``reduce`` shared by all columns; with

@@ -256,23 +256,26 @@ class HarmonicBalance:
             # d s_h / d tau = (d s_h / d q) q': the located march needs the elongation's slope
             self._hyst_rate = ca.Function("hyst_rate", [model.q, qp, model.p], [ca.jtimes(model.s_h, model.q, qp)],
                                           {"cse": True})
-        # the graphs that are only evaluated (the residual, the chain Jacobian, the output
-        # sampler) are compiled when one evaluation is large for the virtual machine; the AD
-        # graphs keep the SX functions
-        self._compile_physics = self._sample.is_a("SXFunction") and (
-            s.compile == "always" or (s.compile == "auto" and self._vm_work() >= MIN_WORK))
         self._build()
 
-    def _vm_work(self) -> int:
-        """SX instructions of one residual evaluation: the per-sample physics and elongations at
-        the N samples and the Jenkins marches."""
-        m, N = self.model, self.N
-        work = N * self._sample.n_instructions()
+    def _compiles(self, n: int) -> bool:
+        """Whether the graphs on ``n`` phases that are only evaluated (the residual, the chain
+        Jacobian, the output sampler) are compiled (``hb.compile``): for ``"auto"`` when one
+        evaluation runs at least :data:`wm_casadi.compiled.MIN_WORK` SX instructions in the
+        virtual machine (the per-sample physics and elongations and the Jenkins marches). The
+        AD graphs keep the SX functions."""
+        policy = self.settings.compile
+        if policy == "never" or not self._sample.is_a("SXFunction"):
+            return False
+        if policy == "always":
+            return True
+        m = self.model
+        per = self._sample.n_instructions()
         if m.n_hyst:
-            march = (jenkins_located_march_function(N) if self.settings.jenkins == "located"
-                     else jenkins_march_function(N))
-            work += N * self._hyst.n_instructions() + m.n_hyst * march.n_instructions()
-        return work
+            march = (jenkins_located_march_function(16) if self.settings.jenkins == "located"
+                     else jenkins_march_function(16))
+            per += self._hyst.n_instructions() + m.n_hyst * march.n_instructions() / 16
+        return n * per >= MIN_WORK
 
     def _map(self, f: ca.Function, n: int, reduce=(), compile: bool = False) -> ca.Function:
         """``f`` mapped over ``n`` columns, the inputs ``reduce`` shared by all columns; with
@@ -338,7 +341,7 @@ class HarmonicBalance:
         nh = m.n_hyst
         FH_eff = None
         extra = {}
-        ev = evaluate_only and self._compile_physics
+        ev = evaluate_only and self._compiles(n)
         if nh:
             S, KD, MU = self._map(self._hyst, n, [1], ev)(Q, p)
             extra = {"kd": KD[:, 0], "muN": MU[:, 0]}
@@ -397,7 +400,7 @@ class HarmonicBalance:
         self.graph = graph
         # the signals of the graphs that are only evaluated (the residual, the chain Jacobian)
         self._sig_eval = sig
-        if self._compile_physics:
+        if self._compiles(self.N):
             # evaluated only: the same residual around the compiled physics, an MX graph
             self._sig_eval = self.signals(x, om, p, self.tau, wts, evaluate_only=True)
             f_R = ca.Function("hb_residual", [x, om, p],
@@ -469,7 +472,7 @@ class HarmonicBalance:
         sig = self._sig_eval
         # the chain is evaluated only: its maps are compiled where the physics is, or where the
         # per-sample Jacobians alone are large (the 3D drum's 5300 instructions a sample)
-        cm = self._compile_physics or wanted(local, self.settings.compile)
+        cm = self._compiles(N) or wanted(local, self.settings.compile)
         f_local = self._map(local, N, [4, 5], cm)
         Rs, A, B, C, W, D = f_local(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p,
                                                             sig["f_h_eff"])

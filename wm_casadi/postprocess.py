@@ -74,9 +74,7 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
         cols["newton_iters"] = np.zeros(0, int)
         cols["segment"] = np.zeros(0, int)
         return cols
-    q, F, F_eff = _sample_points(hb, fine_points, fr.x, fr.omega, fr.p)
-    X0 = np.array([fr.coefficients(i)[:, 0] for i in range(n)])  # (n, n_dof)
-    cols.update(_signal_columns(m, q, F, X0, F_eff))
+    cols.update(_output_columns(hb, fine_points, fr.x, fr.omega, fr.p))
     cols["residual"] = fr.residual.copy()
     cols["newton_iters"] = fr.newton_iters.copy()
     cols["segment"] = (np.zeros(n, int) if fr.segment is None or len(fr.segment) != n
@@ -84,40 +82,51 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
     return cols
 
 
+#: points per output-sampler call (the table's rows are evaluated in chunks of this many)
 _CHUNK = 32
 
 
-def _sample_points(hb, fine_points: int, xs, omegas, p):
-    """q (n_dof, n, M), F and F_eff (n_force, n, M) of solutions ``xs`` (n, n_x) on ``M`` fine phases.
+def _output_columns(hb, fine_points: int, xs, omegas, p) -> dict:
+    """The signal columns of :func:`response_table` for solutions ``xs`` (n, n_x) at ``omegas`` (rad/s).
 
-    ``hb.sampler`` mapped over chunks of ``_CHUNK`` points (or one) and evaluated into reused
-    numpy buffers: no map is built per branch length and no CasADi matrix is converted.
+    The sampler runs on chunks of ``_CHUNK`` points (or one point); each chunk's columns are
+    reduced from its samples at once, so the samples of the whole branch are never held.
+
+    Returns
+    -------
+    dict of str -> np.ndarray, shape (n,)
+        ``mean_<d>``, ``amp_<d>``, ``max_<d>`` (m or rad) and for models with cabinet forces
+        ``F_<c>``, ``F_total``, ``F_peak`` (N).
     """
-    from .hb import MappedBuffered
-
-    m = hb.model
     xs = np.atleast_2d(np.asarray(xs, float))
     om = np.atleast_1d(np.asarray(omegas, float))
-    n, M = len(om), int(fine_points)
-    cache = hb.__dict__.setdefault("_sample_buffers", {})
-    size = 1 if n == 1 else _CHUNK
-    key = (M, size)
-    if key not in cache:
-        f = hb.sampler(M)
-        sel = [f.name_out().index(k) for k in ("q", "F", "F_eff")]
-        cache[key] = MappedBuffered(ca_function_outputs(f, sel), size, [2])  # p: the same for every point
-    buf = cache[key]
-    q = np.empty((m.n_dof, n, M))
-    F = np.empty((m.n_force, n, M))
-    Fe = np.empty((m.n_force, n, M))
-    for c0 in range(0, n, size):
-        c1 = min(n, c0 + size)
+    n, fine_points = len(om), int(fine_points)
+    buf = _sampler_buffer(hb, fine_points, 1 if n == 1 else _CHUNK)
+    cols = {}
+    for c0 in range(0, n, buf.L):
+        c1 = min(n, c0 + buf.L)
         k = c1 - c0
         vq, vF, vFe = buf(xs[c0:c1].T, om[None, c0:c1], p)
-        q[:, c0:c1] = vq.reshape(m.n_dof, size, M)[:, :k]
-        F[:, c0:c1] = vF.reshape(m.n_force, size, M)[:, :k]
-        Fe[:, c0:c1] = vFe.reshape(m.n_force, size, M)[:, :k]
-    return q, F, Fe
+        # C-ordered copies: numpy's pairwise sum (the period means) depends on the memory layout
+        q, F, Fe = (np.ascontiguousarray(v.reshape(-1, buf.L, fine_points)[:, :k]) for v in (vq, vF, vFe))
+        X0 = np.array([hb.coefficient_matrix(x)[:, 0] for x in xs[c0:c1]])  # (k, n_dof)
+        for name, v in _signal_columns(hb.model, q, F, X0, Fe).items():
+            cols.setdefault(name, np.empty(n))[c0:c1] = v
+    return cols
+
+
+def _sampler_buffer(hb, fine_points: int, size: int):
+    """``hb.sampler``'s q, F and F_eff mapped over ``size`` points, evaluated into reused numpy
+    buffers (kept on ``hb``: no map is built per branch length and no CasADi matrix is converted)."""
+    from .hb import MappedBuffered
+
+    cache = hb.__dict__.setdefault("_sample_buffers", {})
+    key = (fine_points, size)
+    if key not in cache:
+        f = hb.sampler(fine_points)
+        sel = [f.name_out().index(k) for k in ("q", "F", "F_eff")]
+        cache[key] = MappedBuffered(ca_function_outputs(f, sel), size, [2])  # p: the same for every point
+    return cache[key]
 
 
 def ca_function_outputs(f, sel):
@@ -135,20 +144,26 @@ def _signal_columns(m, q: np.ndarray, F: np.ndarray, X0: np.ndarray, F_eff: np.n
 
     ``F_eff`` (same shape): the quadrature-equivalent force samples whose mean is the period
     mean (with located Jenkins transitions they differ from the values at the samples).
+    Every maximum is taken by one :func:`refined_max` over the stacked signals (per signal the
+    same operations as one call each, which cost more in numpy overhead than in arithmetic).
     """
+    nd = m.n_dof
+    sig = [np.abs(q - X0.T[:, :, None]), np.abs(q)]  # amplitudes about the mean, |q| with the mean
+    if m.n_force:
+        mean = (F if F_eff is None else F_eff).mean(axis=-1)
+        sig += [np.abs(F - mean[..., None]), np.sqrt(np.sum(F ** 2, axis=0))[None]]
+    top = refined_max(np.concatenate(sig))
     cols = {}
     for j, d in enumerate(m.dofs):
         cols[f"mean_{d}"] = X0[:, j]
-        cols[f"amp_{d}"] = amplitude(q[j], X0[:, j])
-        cols[f"max_{d}"] = refined_max(np.abs(q[j]))
+        cols[f"amp_{d}"] = top[j]
+        cols[f"max_{d}"] = top[nd + j]
     if m.n_force:
-        amps = []
+        amps = top[2 * nd:2 * nd + m.n_force]
         for j, c in enumerate(m.force_components):
-            a = amplitude(F[j], None if F_eff is None else F_eff[j].mean(axis=-1))
-            cols[c] = a
-            amps.append(a)
+            cols[c] = amps[j]
         cols["F_total"] = np.sqrt(np.sum(np.square(amps), axis=0))
-        cols["F_peak"] = refined_max(np.sqrt(np.sum(F ** 2, axis=0)))
+        cols["F_peak"] = top[-1]
     return cols
 
 
@@ -181,10 +196,7 @@ def local_maxima(cols: dict, name: str, min_rel: float = 0.02) -> list:
 
 def point_columns(hb, x, omega: float, p, fine_points: int = 512) -> dict:
     """The output columns of :func:`response_table` for one solution ``x`` at ``omega`` (rad/s)."""
-    m = hb.model
-    q, F, F_eff = _sample_points(hb, fine_points, np.asarray(x, float).ravel()[None, :], [float(omega)], p)
-    X0 = hb.coefficient_matrix(np.asarray(x, float).ravel())[:, 0]
-    cols = _signal_columns(m, q, F, X0[None, :], F_eff)
+    cols = _output_columns(hb, fine_points, np.asarray(x, float).ravel()[None, :], [float(omega)], p)
     return {k: float(v[0]) for k, v in cols.items()}
 
 

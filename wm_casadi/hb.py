@@ -620,6 +620,35 @@ class HarmonicBalance:
                                      ["X", "Omega", "p"], outs)
         return cache[key]
 
+    def output_sampler(self, n_fine: int = 512):
+        """Function (X, Omega, p) -> q, F, F_eff on ``n_fine`` uniform phases, compiled to C.
+
+        The outputs of :meth:`sampler` that the output quantities read, evaluated at every
+        branch point and every trial of a located maximum. Built on the SX per-sample physics
+        (a compiled one is an external call that generated code cannot contain) and compiled
+        as a whole (:mod:`wm_casadi.compiled`; the same bits as :meth:`sampler`): its MX graph
+        has a few dozen nodes, but one call runs ~10^5 SX instructions (the per-sample physics
+        and the march of the hysteretic elements at every phase), so ``hb.compile = "auto"``
+        compiles it; 0.68 -> 0.24 ms a point on the 2D friction drum at 512 phases.
+        """
+        key = int(n_fine)
+        cache = self.__dict__.setdefault("_output_samplers", {})
+        if key not in cache:
+            outs = ["q", "F", "F_eff"]
+            if self._sample.is_a("SXFunction"):
+                x, om, p = self._sym
+                sig = self.signals(x, om, p, quadrature(key, "uniform")[0])
+                f = ca.Function("hb_output_sampler", [x, om, p], [ca.densify(sig[k]) for k in outs],
+                                ["X", "Omega", "p"], outs)
+                cache[key] = compiled(f, "never" if self.settings.compile == "never" else "always")
+            else:  # physics given as another kind of Function: the sampler's outputs as they are
+                f = self.sampler(key)
+                args = f.mx_in()
+                res = dict(zip(f.name_out(), f.call(args)))
+                cache[key] = ca.Function("hb_output_sampler", args, [ca.densify(res[k]) for k in outs],
+                                         ["X", "Omega", "p"], outs)
+        return cache[key]
+
     def sample(self, x, omega, p=None, n_fine: int = 512) -> dict:
         """Numeric signals over one period on ``n_fine`` uniform phases (dict of arrays)."""
         p = self.model.param_values if p is None else p

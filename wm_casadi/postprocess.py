@@ -116,27 +116,15 @@ def _output_columns(hb, fine_points: int, xs, omegas, p) -> dict:
 
 
 def _sampler_buffer(hb, fine_points: int, size: int):
-    """``hb.sampler``'s q, F and F_eff mapped over ``size`` points, evaluated into reused numpy
-    buffers (kept on ``hb``: no map is built per branch length and no CasADi matrix is converted)."""
+    """``hb.output_sampler`` mapped over ``size`` points, evaluated into reused numpy buffers
+    (kept on ``hb``: no map is built per branch length and no CasADi matrix is converted)."""
     from .hb import MappedBuffered
 
     cache = hb.__dict__.setdefault("_sample_buffers", {})
     key = (fine_points, size)
     if key not in cache:
-        f = hb.sampler(fine_points)
-        sel = [f.name_out().index(k) for k in ("q", "F", "F_eff")]
-        cache[key] = MappedBuffered(ca_function_outputs(f, sel), size, [2])  # p: the same for every point
+        cache[key] = MappedBuffered(hb.output_sampler(fine_points), size, [2])  # p: the same for every point
     return cache[key]
-
-
-def ca_function_outputs(f, sel):
-    """The CasADi Function ``f`` restricted to the outputs ``sel`` (dense)."""
-    import casadi as ca
-
-    args = f.mx_in()
-    outs = f.call(args)
-    return ca.Function(f"{f.name()}_sel", args, [ca.densify(outs[i]) for i in sel],
-                       f.name_in(), [f.name_out()[i] for i in sel])
 
 
 def _signal_columns(m, q: np.ndarray, F: np.ndarray, X0: np.ndarray, F_eff: np.ndarray | None = None) -> dict:

@@ -118,10 +118,15 @@ def read_csv(path) -> dict:
     return out
 
 
-def save_figure(fig, path) -> Path:
-    """Render a matplotlib figure to PNG and write it atomically."""
+def save_figure(fig, path, crop: bool = True) -> Path:
+    """Render a matplotlib figure to PNG and write it atomically.
+
+    ``crop``: cut the image to the drawn artists (``bbox_inches="tight"``), which lays the
+    figure out once more before it is drawn; False for figures already laid out to their size
+    (``tight_layout``).
+    """
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight" if crop else None)
     return atomic_write_bytes(path, buf.getvalue())
 
 

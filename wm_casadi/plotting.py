@@ -396,11 +396,12 @@ def save_response_plots(out_dir, cols, dofs, units, force_components=(), folds=(
     figures get a resonance panel.
     """
     paths = []
+    # both figures are laid out by tight_layout: saved uncropped, without a second layout pass
     fig = plot_response(cols, dofs, units, force_components, folds, title, stable, note, bifurcations, natural)
-    paths.append(save_figure(fig, f"{out_dir}/response.png"))
+    paths.append(save_figure(fig, f"{out_dir}/response.png", crop=False))
     plt.close(fig)
     if force_components:
         fig = plot_force(cols, folds, title, stable, bifurcations, natural)
-        paths.append(save_figure(fig, f"{out_dir}/force.png"))
+        paths.append(save_figure(fig, f"{out_dir}/force.png", crop=False))
         plt.close(fig)
     return paths

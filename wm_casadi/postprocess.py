@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from .continuation import RPM, FrequencyResponse, solve_fixed
 
@@ -233,6 +232,8 @@ def refine_peaks(fr: FrequencyResponse, cols: dict, column: str, fine_points: in
     list of RefinedPeak
         Largest first; empty when there is nothing to refine.
     """
+    from scipy.optimize import minimize_scalar
+
     hb = fr.hb
     v = np.asarray(cols.get(column, ()), float)
     n = len(v)
@@ -310,6 +311,40 @@ class LocatedMaximum:
 _PROBES = (1e-4, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0 - 1e-4)
 
 
+class _Secant:
+    """The branch between continuation points ``a`` and ``b``, solved at fractions of their secant.
+
+    Every solution is kept with its output columns (all of them: the columns searched on this
+    step share the solves).
+    """
+
+    def __init__(self, fr, a: int, b: int, oscale: float, tol: float, fine_points: int):
+        from .stability import _secant_solver   # (stability imports this package's continuation)
+
+        self.fr, self.oscale, self.fine_points = fr, oscale, fine_points
+        self.ya = np.append(fr.x[a], fr.omega[a] / oscale)
+        self.yb = np.append(fr.x[b], fr.omega[b] / oscale)
+        self.solve = _secant_solver(fr.hb, fr.p, oscale, self.ya, self.yb, tol)
+        self.jac = None
+        self.values = {}
+        self.solves = 0
+
+    def columns(self, frac: float):
+        """``(omega, columns)`` of the solution at secant fraction ``frac``, or None if none converged."""
+        key = round(float(frac), 12)
+        if key not in self.values:
+            # the bordered Jacobian of the last solve on this secant starts Newton (Broyden)
+            rc = self.solve(frac, self.ya + frac * (self.yb - self.ya), self.jac)
+            self.solves += 1
+            if not rc.success:
+                self.values[key] = None
+            else:
+                self.jac = rc.jac
+                om = float(rc.x[-1] * self.oscale)
+                self.values[key] = (om, point_columns(self.fr.hb, rc.x[:-1], om, self.fr.p, self.fine_points))
+        return self.values[key]
+
+
 def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 512,
                   xtol: float = 1e-7) -> dict:
     """Maxima of output columns located between the continuation points around the largest one.
@@ -320,8 +355,9 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
     fold, where a search in the speed cannot go), sampled at the fractions ``_PROBES`` (shared by
     all columns) and, where a probe exceeds the largest row, refined by a bounded scalar search
     (Brent, tolerance ``xtol``) between the best probe's neighbours; a step whose probes all lie
-    below the largest row has its maximum there. The located value therefore does not depend on where the
-    continuation happened to put its points: two equivalent models report the same maximum.
+    below the largest row has its maximum there. The located value therefore does not depend on
+    where the continuation happened to put its points: two equivalent models report the same
+    maximum.
 
     Parameters
     ----------
@@ -340,16 +376,17 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
     -------
     dict of str -> LocatedMaximum
     """
-    from .stability import _secant_solver   # (stability imports this package's continuation)
+    # (the columns are not smooth in the fraction, e.g. where the largest phase sample changes:
+    # Brent's parabolic steps are rejected there and it takes 20-30 golden-section steps; started
+    # from the probes' values instead of its own golden-section point it saved 3 % of the solves)
+    from scipy.optimize import minimize_scalar
 
-    hb = fr.hb
     n = len(fr)
     cs = fr.settings
     oscale = (cs.omega_scale or (cs.omega_max - cs.omega_min)) if cs is not None else 1.0
     tol = cs.tol if cs is not None else 1e-9
     seg = np.zeros(n, int) if fr.segment is None or len(fr.segment) != n else np.asarray(fr.segment)
-    cache = {}
-    solvers = {}
+    secants = {}
     out = {}
     for name in names:
         v = np.asarray(cols.get(name, ()), float)
@@ -362,25 +399,14 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
             if a < 0 or b >= n or seg[a] != seg[b]:
                 continue
             best.located = True
-            ya = np.append(fr.x[a], fr.omega[a] / oscale)
-            yb = np.append(fr.x[b], fr.omega[b] / oscale)
-            if (a, b) not in solvers:
-                solvers[(a, b)] = [_secant_solver(hb, fr.p, oscale, ya, yb, tol), None]
-            sv = solvers[(a, b)]
+            if (a, b) not in secants:
+                secants[(a, b)] = _Secant(fr, a, b, oscale, tol, int(fine_points))
+            sec = secants[(a, b)]
 
-            def value(frac, a=a, b=b, ya=ya, yb=yb, sv=sv):
-                key = (a, b, round(float(frac), 12))
-                if key not in cache:
-                    # the bordered Jacobian of the last solve on this secant starts Newton (Broyden)
-                    rc = sv[0](frac, ya + frac * (yb - ya), sv[1])
-                    best.evaluations += 1
-                    if not rc.success:
-                        cache[key] = None
-                    else:
-                        sv[1] = rc.jac
-                        om = float(rc.x[-1] * oscale)
-                        cache[key] = (om, point_columns(hb, rc.x[:-1], om, fr.p, fine_points))
-                got = cache[key]
+            def value(frac, sec=sec):
+                solves = sec.solves
+                got = sec.columns(frac)
+                best.evaluations += sec.solves - solves
                 if got is None:
                     return np.inf
                 om, pc = got
@@ -388,8 +414,8 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
                     best.value, best.omega, best.rpm = float(pc[name]), om, om * RPM
                 return -pc[name]
 
-            # probes along the step (shared by every column through the cache): none above the
-            # largest row, the step's maximum is that row; else the search brackets the best probe
+            # probes along the step (solved once for every column): none above the largest row,
+            # the step's maximum is that row; else the search brackets the best probe
             vals = [-value(f) for f in _PROBES]
             k = int(np.argmax(vals))
             if not vals[k] > v[i]:

@@ -315,7 +315,11 @@ class _Secant:
     """The branch between continuation points ``a`` and ``b``, solved at fractions of their secant.
 
     Every solution is kept with its output columns (all of them: the columns searched on this
-    step share the solves).
+    step share the solves). A solve starts from the piecewise-linear interpolation, in the
+    fraction, of the solutions known on this secant (its two ends at first): the trial points of
+    a scalar search close in on each other, and the neighbours' solutions are a far better start
+    than the secant point, which is off the branch by its curvature (main job: 0-2 Broyden steps
+    a solve instead of 3, the located maxima 0.74 -> 0.50 s).
     """
 
     def __init__(self, fr, a: int, b: int, oscale: float, tol: float, fine_points: int):
@@ -325,6 +329,7 @@ class _Secant:
         self.ya = np.append(fr.x[a], fr.omega[a] / oscale)
         self.yb = np.append(fr.x[b], fr.omega[b] / oscale)
         self.solve = _secant_solver(fr.hb, fr.p, oscale, self.ya, self.yb, tol)
+        self.fracs, self.ys = [0.0, 1.0], [self.ya, self.yb]   # the solutions known, by fraction
         self.jac = None
         self.values = {}
         self.solves = 0
@@ -333,13 +338,19 @@ class _Secant:
         """``(omega, columns)`` of the solution at secant fraction ``frac``, or None if none converged."""
         key = round(float(frac), 12)
         if key not in self.values:
+            j = min(max(int(np.searchsorted(self.fracs, frac)), 1), len(self.fracs) - 1)
+            f0, f1 = self.fracs[j - 1], self.fracs[j]
+            guess = self.ys[j - 1] + (frac - f0) / (f1 - f0) * (self.ys[j] - self.ys[j - 1])
             # the bordered Jacobian of the last solve on this secant starts Newton (Broyden)
-            rc = self.solve(frac, self.ya + frac * (self.yb - self.ya), self.jac)
+            rc = self.solve(frac, guess, self.jac)
             self.solves += 1
             if not rc.success:
                 self.values[key] = None
             else:
                 self.jac = rc.jac
+                if f0 < frac < f1:
+                    self.fracs.insert(j, float(frac))
+                    self.ys.insert(j, np.array(rc.x, float))
                 om = float(rc.x[-1] * self.oscale)
                 self.values[key] = (om, point_columns(self.fr.hb, rc.x[:-1], om, self.fr.p, self.fine_points))
         return self.values[key]

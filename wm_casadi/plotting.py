@@ -275,6 +275,13 @@ def _finish_columns(axes, window, x, xlabel, springs, stuck):
         axes[-1, c].set_xlabel(f"{xlabel} ({what})" if window is not None else xlabel)
 
 
+def _tight_layout(fig):
+    """``fig.tight_layout()``, done once: without the layout engine it leaves behind (a placeholder,
+    matplotlib >= 3.6), ``savefig`` does not draw the whole figure once more before drawing it."""
+    fig.tight_layout()
+    fig.set_layout_engine(None)
+
+
 def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title="", stable=None,
                   note=None, bifurcations=(), natural=None):
     """Figure of amplitudes, mean offsets and (if any) transmitted forces against speed.
@@ -353,7 +360,7 @@ def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title=
         axes[2, 0].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    _tight_layout(fig)
     if note:
         # wrapped to the figure's width (a one-line list of warnings would widen the saved PNG)
         import textwrap
@@ -382,7 +389,7 @@ def plot_force(cols: dict, folds=(), title="", stable=None, bifurcations=(), nat
     axes[0, 0].legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
+    _tight_layout(fig)
     fig.resonance_window = window
     return fig
 
@@ -396,7 +403,7 @@ def save_response_plots(out_dir, cols, dofs, units, force_components=(), folds=(
     figures get a resonance panel.
     """
     paths = []
-    # both figures are laid out by tight_layout: saved uncropped, without a second layout pass
+    # both figures are laid out by _tight_layout: saved uncropped, without another layout pass
     fig = plot_response(cols, dofs, units, force_components, folds, title, stable, note, bifurcations, natural)
     paths.append(save_figure(fig, f"{out_dir}/response.png", crop=False))
     plt.close(fig)

@@ -106,9 +106,8 @@ def compiled(f: ca.Function, policy: str = "auto") -> ca.Function:
     Parameters
     ----------
     f : casadi.Function
-        An SX Function, or an MX graph whose calls are all to SX Functions, without free
-        variables (no derivatives are needed of the result: the compiled Function has none).
-        For an MX graph ``"auto"`` counts its nodes, not the SX instructions they run.
+        An SX Function without free variables (no derivatives are needed of the result:
+        the compiled Function has none).
     policy : str
         ``"auto"``: compile if ``f`` has at least :data:`MIN_INSTRUCTIONS` instructions;
         ``"always"``: compile whatever its size; ``"never"``: return ``f``.

@@ -144,6 +144,26 @@ def test_3d_drum_jacobian_and_stability_state_identical_compiled_and_not():
 
 
 @needs_cc
+@pytest.mark.parametrize("jenkins", ["sampled", "located"])
+def test_output_sampler_compiled_gives_the_sampler_bits(jenkins):
+    """hb.output_sampler (the SX physics and the march compiled as a whole) and hb.sampler (the
+    virtual machine): the same q, F and F_eff bit for bit, with dampers that slip. The located
+    march (17765 straight-line instructions at 64 phases) is too long to compile."""
+    cfg = load_config("configs/2d_friction.toml", [f"hb.jenkins='{jenkins}'"])
+    _, m = cfg.build()
+    hb = HarmonicBalance(m, cfg.hb)
+    f, g = hb.sampler(64), hb.output_sampler(64)
+    assert C.is_compiled(g) == (jenkins == "sampled") and g.name_out() == ["q", "F", "F_eff"]
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        x = 3.0 * rng.standard_normal(hb.n_x)
+        ref = dict(zip(f.name_out(), f(x, 12.0, m.param_values)))
+        assert np.max(np.abs(np.asarray(ref["f_h"]))) == pytest.approx(100.0)   # at the slip load muN
+        for k, v in zip(g.name_out(), g(x, 12.0, m.param_values)):
+            assert np.array_equal(np.asarray(v), np.asarray(ref[k]))
+
+
+@needs_cc
 def test_interrupt_during_the_build_leaves_no_library(fresh, monkeypatch):
     """Ctrl-C while the compiler runs: the interrupt goes on to the caller (the CLI exits 130),
     and neither a library nor the build directory is left in the cache."""

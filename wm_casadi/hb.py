@@ -202,6 +202,13 @@ def harmonic_labels(H: int, mean: bool = True):
     return lab if mean else lab[1:]
 
 
+#: the output sampler (:meth:`HarmonicBalance.output_sampler`) is compiled only while the SX
+#: Functions it calls have at most this many instructions together: each becomes one straight-line
+#: C function, whose build time grows faster than its length (gcc -O1: 1.5 s for the sampled
+#: march at 512 phases, 7700 instructions; the located march there, 143000, did not finish in 14 min)
+OUTPUT_SAMPLER_MAX_INSTRUCTIONS = 10_000
+
+
 class HarmonicBalance:
     """Frequency-domain equations of a model: R(X, Omega, p) = 0 with AD Jacobians.
 
@@ -629,7 +636,9 @@ class HarmonicBalance:
         as a whole (:mod:`wm_casadi.compiled`; the same bits as :meth:`sampler`): its MX graph
         has a few dozen nodes, but one call runs ~10^5 SX instructions (the per-sample physics
         and the march of the hysteretic elements at every phase), so ``hb.compile = "auto"``
-        compiles it; 0.68 -> 0.24 ms a point on the 2D friction drum at 512 phases.
+        compiles it; 0.68 -> 0.24 ms a point on the 2D friction drum at 512 phases. Not
+        compiled (the same graph in the virtual machine) when the SX Functions it calls have more
+        than :data:`OUTPUT_SAMPLER_MAX_INSTRUCTIONS` instructions together.
         """
         key = int(n_fine)
         cache = self.__dict__.setdefault("_output_samplers", {})
@@ -640,7 +649,9 @@ class HarmonicBalance:
                 sig = self.signals(x, om, p, quadrature(key, "uniform")[0])
                 f = ca.Function("hb_output_sampler", [x, om, p], [ca.densify(sig[k]) for k in outs],
                                 ["X", "Omega", "p"], outs)
-                cache[key] = compiled(f, "never" if self.settings.compile == "never" else "always")
+                small = sum(g.n_instructions() for g in f.find_functions() if g.is_a("SXFunction"))
+                build = self.settings.compile != "never" and small <= OUTPUT_SAMPLER_MAX_INSTRUCTIONS
+                cache[key] = compiled(f, "always") if build else f
             else:  # physics given as another kind of Function: the sampler's outputs as they are
                 f = self.sampler(key)
                 args = f.mx_in()

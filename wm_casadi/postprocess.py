@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from .continuation import RPM, FrequencyResponse, solve_fixed
 
@@ -74,9 +73,7 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
         cols["newton_iters"] = np.zeros(0, int)
         cols["segment"] = np.zeros(0, int)
         return cols
-    q, F, F_eff = _sample_points(hb, fine_points, fr.x, fr.omega, fr.p)
-    X0 = np.array([fr.coefficients(i)[:, 0] for i in range(n)])  # (n, n_dof)
-    cols.update(_signal_columns(m, q, F, X0, F_eff))
+    cols.update(_output_columns(hb, fine_points, fr.x, fr.omega, fr.p))
     cols["residual"] = fr.residual.copy()
     cols["newton_iters"] = fr.newton_iters.copy()
     cols["segment"] = (np.zeros(n, int) if fr.segment is None or len(fr.segment) != n
@@ -84,50 +81,49 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
     return cols
 
 
+#: points per output-sampler call (the table's rows are evaluated in chunks of this many)
 _CHUNK = 32
 
 
-def _sample_points(hb, fine_points: int, xs, omegas, p):
-    """q (n_dof, n, M), F and F_eff (n_force, n, M) of solutions ``xs`` (n, n_x) on ``M`` fine phases.
+def _output_columns(hb, fine_points: int, xs, omegas, p) -> dict:
+    """The signal columns of :func:`response_table` for solutions ``xs`` (n, n_x) at ``omegas`` (rad/s).
 
-    ``hb.sampler`` mapped over chunks of ``_CHUNK`` points (or one) and evaluated into reused
-    numpy buffers: no map is built per branch length and no CasADi matrix is converted.
+    The sampler runs on chunks of ``_CHUNK`` points (or one point); each chunk's columns are
+    reduced from its samples at once, so the samples of the whole branch are never held.
+
+    Returns
+    -------
+    dict of str -> np.ndarray, shape (n,)
+        ``mean_<d>``, ``amp_<d>``, ``max_<d>`` (m or rad) and for models with cabinet forces
+        ``F_<c>``, ``F_total``, ``F_peak`` (N).
     """
-    from .hb import MappedBuffered
-
-    m = hb.model
     xs = np.atleast_2d(np.asarray(xs, float))
     om = np.atleast_1d(np.asarray(omegas, float))
-    n, M = len(om), int(fine_points)
-    cache = hb.__dict__.setdefault("_sample_buffers", {})
-    size = 1 if n == 1 else _CHUNK
-    key = (M, size)
-    if key not in cache:
-        f = hb.sampler(M)
-        sel = [f.name_out().index(k) for k in ("q", "F", "F_eff")]
-        cache[key] = MappedBuffered(ca_function_outputs(f, sel), size, [2])  # p: the same for every point
-    buf = cache[key]
-    q = np.empty((m.n_dof, n, M))
-    F = np.empty((m.n_force, n, M))
-    Fe = np.empty((m.n_force, n, M))
-    for c0 in range(0, n, size):
-        c1 = min(n, c0 + size)
+    n, fine_points = len(om), int(fine_points)
+    buf = _sampler_buffer(hb, fine_points, 1 if n == 1 else _CHUNK)
+    cols = {}
+    for c0 in range(0, n, buf.L):
+        c1 = min(n, c0 + buf.L)
         k = c1 - c0
         vq, vF, vFe = buf(xs[c0:c1].T, om[None, c0:c1], p)
-        q[:, c0:c1] = vq.reshape(m.n_dof, size, M)[:, :k]
-        F[:, c0:c1] = vF.reshape(m.n_force, size, M)[:, :k]
-        Fe[:, c0:c1] = vFe.reshape(m.n_force, size, M)[:, :k]
-    return q, F, Fe
+        # C-ordered copies: numpy's pairwise sum (the period means) depends on the memory layout
+        q, F, Fe = (np.ascontiguousarray(v.reshape(-1, buf.L, fine_points)[:, :k]) for v in (vq, vF, vFe))
+        X0 = np.array([hb.coefficient_matrix(x)[:, 0] for x in xs[c0:c1]])  # (k, n_dof)
+        for name, v in _signal_columns(hb.model, q, F, X0, Fe).items():
+            cols.setdefault(name, np.empty(n))[c0:c1] = v
+    return cols
 
 
-def ca_function_outputs(f, sel):
-    """The CasADi Function ``f`` restricted to the outputs ``sel`` (dense)."""
-    import casadi as ca
+def _sampler_buffer(hb, fine_points: int, size: int):
+    """``hb.output_sampler`` mapped over ``size`` points, evaluated into reused numpy buffers
+    (kept on ``hb``: no map is built per branch length and no CasADi matrix is converted)."""
+    from .hb import MappedBuffered
 
-    args = f.mx_in()
-    outs = f.call(args)
-    return ca.Function(f"{f.name()}_sel", args, [ca.densify(outs[i]) for i in sel],
-                       f.name_in(), [f.name_out()[i] for i in sel])
+    cache = hb.__dict__.setdefault("_sample_buffers", {})
+    key = (fine_points, size)
+    if key not in cache:
+        cache[key] = MappedBuffered(hb.output_sampler(fine_points), size, [2])  # p: the same for every point
+    return cache[key]
 
 
 def _signal_columns(m, q: np.ndarray, F: np.ndarray, X0: np.ndarray, F_eff: np.ndarray | None = None) -> dict:
@@ -135,20 +131,26 @@ def _signal_columns(m, q: np.ndarray, F: np.ndarray, X0: np.ndarray, F_eff: np.n
 
     ``F_eff`` (same shape): the quadrature-equivalent force samples whose mean is the period
     mean (with located Jenkins transitions they differ from the values at the samples).
+    Every maximum is taken by one :func:`refined_max` over the stacked signals (per signal the
+    same operations as one call each, which cost more in numpy overhead than in arithmetic).
     """
+    nd = m.n_dof
+    sig = [np.abs(q - X0.T[:, :, None]), np.abs(q)]  # amplitudes about the mean, |q| with the mean
+    if m.n_force:
+        mean = (F if F_eff is None else F_eff).mean(axis=-1)
+        sig += [np.abs(F - mean[..., None]), np.sqrt(np.sum(F ** 2, axis=0))[None]]
+    top = refined_max(np.concatenate(sig))
     cols = {}
     for j, d in enumerate(m.dofs):
         cols[f"mean_{d}"] = X0[:, j]
-        cols[f"amp_{d}"] = amplitude(q[j], X0[:, j])
-        cols[f"max_{d}"] = refined_max(np.abs(q[j]))
+        cols[f"amp_{d}"] = top[j]
+        cols[f"max_{d}"] = top[nd + j]
     if m.n_force:
-        amps = []
+        amps = top[2 * nd:2 * nd + m.n_force]
         for j, c in enumerate(m.force_components):
-            a = amplitude(F[j], None if F_eff is None else F_eff[j].mean(axis=-1))
-            cols[c] = a
-            amps.append(a)
+            cols[c] = amps[j]
         cols["F_total"] = np.sqrt(np.sum(np.square(amps), axis=0))
-        cols["F_peak"] = refined_max(np.sqrt(np.sum(F ** 2, axis=0)))
+        cols["F_peak"] = top[-1]
     return cols
 
 
@@ -181,10 +183,7 @@ def local_maxima(cols: dict, name: str, min_rel: float = 0.02) -> list:
 
 def point_columns(hb, x, omega: float, p, fine_points: int = 512) -> dict:
     """The output columns of :func:`response_table` for one solution ``x`` at ``omega`` (rad/s)."""
-    m = hb.model
-    q, F, F_eff = _sample_points(hb, fine_points, np.asarray(x, float).ravel()[None, :], [float(omega)], p)
-    X0 = hb.coefficient_matrix(np.asarray(x, float).ravel())[:, 0]
-    cols = _signal_columns(m, q, F, X0[None, :], F_eff)
+    cols = _output_columns(hb, fine_points, np.asarray(x, float).ravel()[None, :], [float(omega)], p)
     return {k: float(v[0]) for k, v in cols.items()}
 
 
@@ -233,6 +232,8 @@ def refine_peaks(fr: FrequencyResponse, cols: dict, column: str, fine_points: in
     list of RefinedPeak
         Largest first; empty when there is nothing to refine.
     """
+    from scipy.optimize import minimize_scalar
+
     hb = fr.hb
     v = np.asarray(cols.get(column, ()), float)
     n = len(v)
@@ -310,6 +311,51 @@ class LocatedMaximum:
 _PROBES = (1e-4, 0.1, 0.3, 0.5, 0.7, 0.9, 1.0 - 1e-4)
 
 
+class _Secant:
+    """The branch between continuation points ``a`` and ``b``, solved at fractions of their secant.
+
+    Every solution is kept with its output columns (all of them: the columns searched on this
+    step share the solves). A solve starts from the piecewise-linear interpolation, in the
+    fraction, of the solutions known on this secant (its two ends at first): the trial points of
+    a scalar search close in on each other, and the neighbours' solutions are a far better start
+    than the secant point, which is off the branch by its curvature (main job: 0-2 Broyden steps
+    a solve instead of 3, the located maxima 0.74 -> 0.50 s).
+    """
+
+    def __init__(self, fr, a: int, b: int, oscale: float, tol: float, fine_points: int):
+        from .stability import _secant_solver   # (stability imports this package's continuation)
+
+        self.fr, self.oscale, self.fine_points = fr, oscale, fine_points
+        self.ya = np.append(fr.x[a], fr.omega[a] / oscale)
+        self.yb = np.append(fr.x[b], fr.omega[b] / oscale)
+        self.solve = _secant_solver(fr.hb, fr.p, oscale, self.ya, self.yb, tol)
+        self.fracs, self.ys = [0.0, 1.0], [self.ya, self.yb]   # the solutions known, by fraction
+        self.jac = None
+        self.values = {}
+        self.solves = 0
+
+    def columns(self, frac: float):
+        """``(omega, columns)`` of the solution at secant fraction ``frac``, or None if none converged."""
+        key = round(float(frac), 12)
+        if key not in self.values:
+            j = min(max(int(np.searchsorted(self.fracs, frac)), 1), len(self.fracs) - 1)
+            f0, f1 = self.fracs[j - 1], self.fracs[j]
+            guess = self.ys[j - 1] + (frac - f0) / (f1 - f0) * (self.ys[j] - self.ys[j - 1])
+            # the bordered Jacobian of the last solve on this secant starts Newton (Broyden)
+            rc = self.solve(frac, guess, self.jac)
+            self.solves += 1
+            if not rc.success:
+                self.values[key] = None
+            else:
+                self.jac = rc.jac
+                if f0 < frac < f1:
+                    self.fracs.insert(j, float(frac))
+                    self.ys.insert(j, np.array(rc.x, float))
+                om = float(rc.x[-1] * self.oscale)
+                self.values[key] = (om, point_columns(self.fr.hb, rc.x[:-1], om, self.fr.p, self.fine_points))
+        return self.values[key]
+
+
 def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 512,
                   xtol: float = 1e-7) -> dict:
     """Maxima of output columns located between the continuation points around the largest one.
@@ -320,8 +366,9 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
     fold, where a search in the speed cannot go), sampled at the fractions ``_PROBES`` (shared by
     all columns) and, where a probe exceeds the largest row, refined by a bounded scalar search
     (Brent, tolerance ``xtol``) between the best probe's neighbours; a step whose probes all lie
-    below the largest row has its maximum there. The located value therefore does not depend on where the
-    continuation happened to put its points: two equivalent models report the same maximum.
+    below the largest row has its maximum there. The located value therefore does not depend on
+    where the continuation happened to put its points: two equivalent models report the same
+    maximum.
 
     Parameters
     ----------
@@ -340,16 +387,17 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
     -------
     dict of str -> LocatedMaximum
     """
-    from .stability import _secant_solver   # (stability imports this package's continuation)
+    # (the columns are not smooth in the fraction, e.g. where the largest phase sample changes:
+    # Brent's parabolic steps are rejected there and it takes 20-30 golden-section steps; started
+    # from the probes' values instead of its own golden-section point it saved 3 % of the solves)
+    from scipy.optimize import minimize_scalar
 
-    hb = fr.hb
     n = len(fr)
     cs = fr.settings
     oscale = (cs.omega_scale or (cs.omega_max - cs.omega_min)) if cs is not None else 1.0
     tol = cs.tol if cs is not None else 1e-9
     seg = np.zeros(n, int) if fr.segment is None or len(fr.segment) != n else np.asarray(fr.segment)
-    cache = {}
-    solvers = {}
+    secants = {}
     out = {}
     for name in names:
         v = np.asarray(cols.get(name, ()), float)
@@ -362,25 +410,14 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
             if a < 0 or b >= n or seg[a] != seg[b]:
                 continue
             best.located = True
-            ya = np.append(fr.x[a], fr.omega[a] / oscale)
-            yb = np.append(fr.x[b], fr.omega[b] / oscale)
-            if (a, b) not in solvers:
-                solvers[(a, b)] = [_secant_solver(hb, fr.p, oscale, ya, yb, tol), None]
-            sv = solvers[(a, b)]
+            if (a, b) not in secants:
+                secants[(a, b)] = _Secant(fr, a, b, oscale, tol, int(fine_points))
+            sec = secants[(a, b)]
 
-            def value(frac, a=a, b=b, ya=ya, yb=yb, sv=sv):
-                key = (a, b, round(float(frac), 12))
-                if key not in cache:
-                    # the bordered Jacobian of the last solve on this secant starts Newton (Broyden)
-                    rc = sv[0](frac, ya + frac * (yb - ya), sv[1])
-                    best.evaluations += 1
-                    if not rc.success:
-                        cache[key] = None
-                    else:
-                        sv[1] = rc.jac
-                        om = float(rc.x[-1] * oscale)
-                        cache[key] = (om, point_columns(hb, rc.x[:-1], om, fr.p, fine_points))
-                got = cache[key]
+            def value(frac, sec=sec):
+                solves = sec.solves
+                got = sec.columns(frac)
+                best.evaluations += sec.solves - solves
                 if got is None:
                     return np.inf
                 om, pc = got
@@ -388,8 +425,8 @@ def locate_maxima(fr: FrequencyResponse, cols: dict, names, fine_points: int = 5
                     best.value, best.omega, best.rpm = float(pc[name]), om, om * RPM
                 return -pc[name]
 
-            # probes along the step (shared by every column through the cache): none above the
-            # largest row, the step's maximum is that row; else the search brackets the best probe
+            # probes along the step (solved once for every column): none above the largest row,
+            # the step's maximum is that row; else the search brackets the best probe
             vals = [-value(f) for f in _PROBES]
             k = int(np.argmax(vals))
             if not vals[k] > v[i]:

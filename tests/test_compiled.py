@@ -145,18 +145,22 @@ def test_3d_drum_jacobian_and_stability_state_identical_compiled_and_not():
 
 @needs_cc
 @pytest.mark.parametrize("jenkins", ["sampled", "located"])
-def test_output_sampler_compiled_gives_the_sampler_bits(jenkins):
-    """hb.output_sampler (the SX physics and the march compiled as a whole) and hb.sampler (the
-    virtual machine): the same q, F and F_eff bit for bit, with dampers that slip. The located
-    march (17765 straight-line instructions at 64 phases) is too long to compile."""
-    cfg = load_config("configs/2d_friction.toml", [f"hb.jenkins='{jenkins}'"])
-    _, m = cfg.build()
-    hb = HarmonicBalance(m, cfg.hb)
-    f, g = hb.sampler(64), hb.output_sampler(64)
-    assert C.is_compiled(g) == (jenkins == "sampled") and g.name_out() == ["q", "F", "F_eff"]
+def test_output_sampler_compiled_gives_the_virtual_machine_bits(jenkins):
+    """hb.output_sampler with its maps and Jenkins marches compiled (the located march as loops)
+    and hb.sampler with hb.compile = "never" (the virtual machine): the same q, F and F_eff bit
+    for bit, with dampers that slip."""
+    hbs = {}
+    for pol in ("auto", "never"):
+        cfg = load_config("configs/2d_friction.toml", [f"hb.jenkins='{jenkins}'", f"hb.compile='{pol}'"])
+        _, m = cfg.build()
+        hbs[pol] = HarmonicBalance(m, cfg.hb)
+    g, f = hbs["auto"].output_sampler(64), hbs["never"].sampler(64)
+    assert g.name_out() == ["q", "F", "F_eff"]
+    assert any(C.is_compiled(h) for h in g.find_functions())
+    assert not any(C.is_compiled(h) for h in f.find_functions())
     rng = np.random.default_rng(5)
     for _ in range(5):
-        x = 3.0 * rng.standard_normal(hb.n_x)
+        x = 3.0 * rng.standard_normal(hbs["auto"].n_x)
         ref = dict(zip(f.name_out(), f(x, 12.0, m.param_values)))
         assert np.max(np.abs(np.asarray(ref["f_h"]))) == pytest.approx(100.0)   # at the slip load muN
         for k, v in zip(g.name_out(), g(x, 12.0, m.param_values)):

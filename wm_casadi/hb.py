@@ -206,11 +206,6 @@ def harmonic_labels(H: int, mean: bool = True):
     return lab if mean else lab[1:]
 
 
-#: the output sampler (:meth:`HarmonicBalance.output_sampler`) is compiled only while the SX
-#: Functions it calls have at most this many instructions together: each becomes one straight-line
-#: C function, whose build time grows faster than its length (gcc -O1: 1.5 s for the sampled
-#: march at 512 phases, 7700 instructions; the located march there, 143000, did not finish in 14 min)
-OUTPUT_SAMPLER_MAX_INSTRUCTIONS = 10_000
 
 
 class HarmonicBalance:
@@ -689,36 +684,20 @@ class HarmonicBalance:
         return cache[key]
 
     def output_sampler(self, n_fine: int = 512):
-        """Function (X, Omega, p) -> q, F, F_eff on ``n_fine`` uniform phases, compiled to C.
-
-        The outputs of :meth:`sampler` that the output quantities read, evaluated at every
-        branch point and every trial of a located maximum. Built on the SX per-sample physics
-        (a compiled one is an external call that generated code cannot contain) and compiled
-        as a whole (:mod:`wm_casadi.compiled`; the same bits as :meth:`sampler`): its MX graph
-        has a few dozen nodes, but one call runs ~10^5 SX instructions (the per-sample physics
-        and the march of the hysteretic elements at every phase), so ``hb.compile = "auto"``
-        compiles it; 0.68 -> 0.24 ms a point on the 2D friction drum at 512 phases. Not
-        compiled (the same graph in the virtual machine) when the SX Functions it calls have more
-        than :data:`OUTPUT_SAMPLER_MAX_INSTRUCTIONS` instructions together.
-        """
+        """Function (X, Omega, p) -> q, F, F_eff on ``n_fine`` uniform phases: the outputs of
+        :meth:`sampler` that the output quantities read (at every branch point and every trial
+        of a located maximum), with its compiled maps and marches (the same bits as in the
+        virtual machine; 2D friction drum at 512 phases 0.68 -> 0.25 ms a point, 3D located
+        ~10x faster than the whole graph in the virtual machine)."""
         key = int(n_fine)
         cache = self.__dict__.setdefault("_output_samplers", {})
         if key not in cache:
             outs = ["q", "F", "F_eff"]
-            if self._sample.is_a("SXFunction"):
-                x, om, p = self._sym
-                sig = self.signals(x, om, p, quadrature(key, "uniform")[0])
-                f = ca.Function("hb_output_sampler", [x, om, p], [ca.densify(sig[k]) for k in outs],
-                                ["X", "Omega", "p"], outs)
-                small = sum(g.n_instructions() for g in f.find_functions() if g.is_a("SXFunction"))
-                build = self.settings.compile != "never" and small <= OUTPUT_SAMPLER_MAX_INSTRUCTIONS
-                cache[key] = compiled(f, "always") if build else f
-            else:  # physics given as another kind of Function: the sampler's outputs as they are
-                f = self.sampler(key)
-                args = f.mx_in()
-                res = dict(zip(f.name_out(), f.call(args)))
-                cache[key] = ca.Function("hb_output_sampler", args, [ca.densify(res[k]) for k in outs],
-                                         ["X", "Omega", "p"], outs)
+            f = self.sampler(key)
+            args = f.mx_in()
+            res = dict(zip(f.name_out(), f.call(args)))
+            cache[key] = ca.Function("hb_output_sampler", args, [ca.densify(res[k]) for k in outs],
+                                     ["X", "Omega", "p"], outs)
         return cache[key]
 
     def sample(self, x, omega, p=None, n_fine: int = 512) -> dict:

@@ -292,23 +292,22 @@ class HarmonicBalance:
         """
         if not compile:
             return f.map(n)
-        done = self.__dict__.setdefault("_compiled_maps", {})
-        key = (id(f), int(n), tuple(reduce))
-        if key not in done:
-            g = f.map(f"{f.name()}_{n}", "serial", int(n), list(reduce), [])
-            # f kept in the entry: its id stays its own
-            done[key] = (f, compiled(g, "never" if self.settings.compile == "never" else "always"))
-        return done[key][1]
+        return self._compiled_once(f, (int(n), tuple(reduce)),
+                                   lambda: f.map(f"{f.name()}_{n}", "serial", int(n), list(reduce), []))
 
     def _companion(self, f: ca.Function, compile: bool) -> ca.Function:
         """``f`` (an SX Function of a whole period, e.g. the Jenkins march), compiled with
         ``compile`` (beside the compiled maps of :meth:`_map`)."""
-        if not compile:
-            return f
+        return self._compiled_once(f, (), lambda: f) if compile else f
+
+    def _compiled_once(self, f: ca.Function, key: tuple, build) -> ca.Function:
+        """The compiled ``build()`` (a Function made from ``f``), made once per ``f`` and ``key``."""
         done = self.__dict__.setdefault("_compiled_maps", {})
-        if id(f) not in done:
-            done[id(f)] = (f, compiled(f, "never" if self.settings.compile == "never" else "always"))
-        return done[id(f)][1]
+        k = (id(f), *key)
+        if k not in done:
+            # f kept in the entry: its id stays its own
+            done[k] = (f, compiled(build(), "never" if self.settings.compile == "never" else "always"))
+        return done[k][1]
 
     # ------------------------------------------------------------------ graph
     def coefficient_matrix(self, x):

@@ -206,8 +206,6 @@ def harmonic_labels(H: int, mean: bool = True):
     return lab if mean else lab[1:]
 
 
-
-
 class HarmonicBalance:
     """Frequency-domain equations of a model: R(X, Omega, p) = 0 with AD Jacobians.
 
@@ -475,8 +473,7 @@ class HarmonicBalance:
         # per-sample Jacobians alone are large (the 3D drum's 5300 instructions a sample)
         cm = self._compiles(N) or wanted(local, self.settings.compile)
         f_local = self._map(local, N, [4, 5], cm)
-        Rs, A, B, C, W, D = f_local(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p,
-                                                            sig["f_h_eff"])
+        Rs, A, B, C, W, D = f_local(Q, om * Qp, om ** 2 * Qpp, ca.DM(self.tau).T, om, p, sig["f_h_eff"])
         R = ca.vec(ca.mtimes(Rs, ca.DM(self._projection()))) / ca.DM(self.r_scale)
         outs = [R, A, B, C, W, D, Qp, Qpp]
         shapes = [(self.n_x,), (n, n, N), (n, n, N), (n, n, N), (n, N), (n, ne, N), (n, N), (n, N)]

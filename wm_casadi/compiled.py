@@ -105,11 +105,17 @@ def library_path(f: ca.Function, source: str | None = None, cc: str | None = Non
     return cache_dir() / f"{f.name()}_{key}.so"
 
 
-def wanted(f: ca.Function, policy: str = "auto") -> bool:
+def wanted(f: ca.Function, policy: str = "auto", work: float | None = None) -> bool:
     """Whether :func:`compiled` compiles ``f`` under ``policy`` (by its size; a missing compiler
-    or a failing build are found only when it tries)."""
+    or a failing build are found only when it tries).
+
+    ``work``: for ``"auto"``, the SX instructions of one evaluation of the graph ``f`` is part
+    of, against :data:`MIN_WORK`; None: ``f``'s own instructions against :data:`MIN_INSTRUCTIONS`.
+    """
     check_policy(policy)
-    return policy == "always" or (policy == "auto" and f.n_instructions() >= MIN_INSTRUCTIONS)
+    if policy != "auto":
+        return policy == "always"
+    return f.n_instructions() >= MIN_INSTRUCTIONS if work is None else work >= MIN_WORK
 
 
 def compiled(f: ca.Function, policy: str = "auto") -> ca.Function:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, asdict
 import casadi as ca
 import numpy as np
 
-from .compiled import MIN_WORK, check_policy, compiled, is_compiled, wanted
+from .compiled import check_policy, compiled, is_compiled, wanted
 from .errors import ConfigError
 from .jenkins import (jenkins_clip_function, jenkins_located_jacobian_matrix, jenkins_located_march_function,
                       jenkins_located_march_loop, jenkins_march_function)
@@ -264,18 +264,15 @@ class HarmonicBalance:
         evaluation runs at least :data:`wm_casadi.compiled.MIN_WORK` SX instructions in the
         virtual machine (the per-sample physics and elongations and the Jenkins marches). The
         AD graphs keep the SX functions."""
-        policy = self.settings.compile
-        if policy == "never" or not self._sample.is_a("SXFunction"):
+        if not self._sample.is_a("SXFunction"):
             return False
-        if policy == "always":
-            return True
         m = self.model
         per = self._sample.n_instructions()
         if m.n_hyst:
             march = (jenkins_located_march_function(16) if self.settings.jenkins == "located"
                      else jenkins_march_function(16))
             per += self._hyst.n_instructions() + m.n_hyst * march.n_instructions() / 16
-        return n * per >= MIN_WORK
+        return wanted(self._sample, self.settings.compile, work=n * per)
 
     def _map(self, f: ca.Function, n: int, reduce=(), compile: bool = False) -> ca.Function:
         """``f`` mapped over ``n`` columns, the inputs ``reduce`` shared by all columns; with

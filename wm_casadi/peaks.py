@@ -178,7 +178,8 @@ class TrackedPeak:
     half_width : float
         Search interval of the section offset sigma (branch coordinates).
     end : bool
-        The range end Omega = Omega_max rather than an interior peak.
+        A fixed speed rather than an interior peak: the range end Omega_max, or the lowest
+        speed of a limit's range (``DesignSettings.limit_from``).
     value, omega : float
         Last value and its speed (rad/s).
     y : np.ndarray
@@ -438,7 +439,7 @@ class PeakTracker:
 
 
 def peaks_from_branch(fr, table: dict, column: str, threshold: float, omega_end: float | None = None,
-                      max_count: int = 4) -> list:
+                      max_count: int = 4, omega_start: float | None = None) -> list:
     """Tracked peaks of ``column`` on a verified branch: interior local maxima >= threshold, the range end.
 
     Parameters
@@ -451,12 +452,28 @@ def peaks_from_branch(fr, table: dict, column: str, threshold: float, omega_end:
         Smallest value worth tracking (column units).
     omega_end : float, optional
         The range end; tracked when the branch ends there above the threshold.
+    omega_start : float, optional
+        Lowest speed of the column's range (rad/s): maxima below it are dropped, and each
+        crossing of this speed by the branch where the column is above the threshold is
+        tracked as a fixed-speed point (the max over the range may lie on a flank there).
     """
     v = np.asarray(table[column], float)
     n = len(v)
     Y = np.hstack([fr.x, (fr.omega / OMEGA_SCALE)[:, None]])
     out = []
-    idx = [i for i in range(1, n - 1) if v[i] >= v[i - 1] and v[i] > v[i + 1] and v[i] >= threshold]
+    lo = -np.inf if omega_start is None else omega_start
+    idx = [i for i in range(1, n - 1) if v[i] >= v[i - 1] and v[i] > v[i + 1] and v[i] >= threshold
+           and fr.omega[i] >= lo]
+    if omega_start is not None:
+        for i in range(n - 1):
+            a, b = fr.omega[i] - lo, fr.omega[i + 1] - lo
+            if a == 0.0 or a * b < 0.0:
+                w = 0.0 if a == 0.0 else a / (a - b)
+                val = (1 - w) * v[i] + w * v[i + 1]
+                if val >= threshold:
+                    y = (1 - w) * Y[i] + w * Y[i + 1]
+                    y[-1] = lo / OMEGA_SCALE
+                    out.append(TrackedPeak(column, y, None, 0.0, end=True, value=float(val), omega=float(lo)))
     kept = []
     for i in sorted(idx, key=lambda i: -v[i]):
         # a zigzag of the branch (stick/slip corners) repeats one peak at nearly one point

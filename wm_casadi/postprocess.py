@@ -272,6 +272,31 @@ def refine_peaks(fr: FrequencyResponse, cols: dict, column: str, fine_points: in
     return sorted(out, key=lambda r: -r.value)
 
 
+def range_max(fr: FrequencyResponse, cols: dict, column: str, omega_from: float | None = None,
+              fine_points: int = 512) -> tuple:
+    """Max of ``column`` along branch ``fr`` over the speeds >= ``omega_from`` (rad/s).
+
+    Where the branch crosses ``omega_from`` (between two of its points) the HB equations are
+    solved at that speed from the branch interpolated there and the column's value at the
+    solution counts too (linear between the two points if Newton fails). ``omega_from``
+    None: the max of the whole column. Returns (max, HB evaluations spent).
+    """
+    v = np.asarray(cols[column], float)
+    if omega_from is None:
+        return float(np.max(v)), 0
+    om = fr.omega
+    vals = list(v[om >= omega_from])
+    evals = 0
+    a, b = om[:-1] - omega_from, om[1:] - omega_from
+    for i in np.flatnonzero(a * b < 0.0):
+        w = a[i] / (a[i] - b[i])
+        r = solve_fixed(fr.hb, float(omega_from), (1 - w) * fr.x[i] + w * fr.x[i + 1], fr.p)
+        evals += r.iterations + 1
+        vals.append(point_columns(fr.hb, r.x, float(omega_from), fr.p, fine_points)[column] if r.success
+                    else (1 - w) * v[i] + w * v[i + 1])
+    return (float(max(vals)) if vals else float("nan")), evals
+
+
 @dataclass
 class LocatedMaximum:
     """The maximum of an output column along the branch, located between continuation points.

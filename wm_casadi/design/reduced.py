@@ -115,8 +115,12 @@ def reseed(problem, tracker: PeakTracker, pk: TrackedPeak, fr_ref, p, width: flo
     response that changes shape, a maximum that merges with a minimum): the branch is traced
     over ``pk.omega`` (1 -+ width) at the new design, started from the reference branch
     ``fr_ref`` at the window's lower end, and its highest local maximum of the column (the
-    window's end for a range-end peak) is located and returned; None when there is none.
+    window's end for a range-end peak) is located and returned; None when there is none, and
+    for the lowest speed of a limit's range (several branch points may lie at that speed: the
+    verification after the solve finds them again).
     """
+    if pk.end and pk.omega < problem.cont.omega_max * (1 - 1e-9):
+        return None
     cs = copy.copy(problem.cont)
     cs.omega_min = max(problem.cont.omega_min, pk.omega * (1 - width))
     cs.omega_max = problem.cont.omega_max if pk.end else min(problem.cont.omega_max, pk.omega * (1 + width))
@@ -399,7 +403,7 @@ def _track(problem, ver, limits, force_rel: float, limit_rel: dict) -> list:
         pk = peaks_from_branch(fr, tab, "F_total", (1 - force_rel) * top, problem.settings.omega_max, max_count=6)
         for d, lim in limits.items():
             pk += peaks_from_branch(fr, tab, f"max_{d}", limit_rel[d] * lim, problem.settings.omega_max,
-                                    max_count=6)
+                                    max_count=6, omega_start=problem.settings.limit_from.get(d))
         for q in pk:
             q.case = c
         out += pk

@@ -1,9 +1,14 @@
 """Plots of a design run: verified responses (:func:`plot_design`) and the Pareto front (:func:`plot_pareto`)."""
 from __future__ import annotations
 
+import math
 
-def plot_design(path, curves, limits, dofs, title=""):
-    """Displacement maxima and F_total vs rpm for labelled verifications ``curves``: [(label, Verification)]."""
+
+def plot_design(path, curves, limits, dofs, title="", limit_from=None):
+    """Displacement maxima and F_total vs rpm for labelled verifications ``curves``: [(label, Verification)].
+
+    ``limit_from`` (DOF -> rad/s): a limit is drawn from that speed on, the speeds below shaded.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -23,7 +28,11 @@ def plot_design(path, curves, limits, dofs, title=""):
         axes[-1].plot(tab["rpm"], tab["F_total"], styles[k % 4],
                       label=f"{label}: max {v.max_total_force_N:.1f} N")
     for a, d in zip(axes[:-1], lim_dofs):
-        if d in limits:
+        if d in limits and d in (limit_from or {}):
+            lo = limit_from[d] * 30.0 / math.pi
+            a.axvspan(a.get_xlim()[0], lo, color="0.9", zorder=0, label=f"limit applied from {lo:.0f} rpm")
+            a.hlines(limits[d] * 1e3, lo, a.get_xlim()[1], color="k", lw=0.8, label="limit")
+        elif d in limits:
             a.axhline(limits[d] * 1e3, color="k", lw=0.8, label="limit")
         a.set_xlabel("speed, rpm")
         a.set_ylabel(f"max |{d}|, mm")
@@ -66,7 +75,7 @@ def _slug(name: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)
 
 
-def plot_cases(out_dir, optimum, start, limits, dofs, title="") -> list:
+def plot_cases(out_dir, optimum, start, limits, dofs, title="", limit_from=None) -> list:
     """Per load case: ``design_<case>.png``, start vs optimum (F_total and the limited displacements
     against rpm, limits drawn); and ``design_cases.png``, F_total of every case on one axis.
 
@@ -87,7 +96,7 @@ def plot_cases(out_dir, optimum, start, limits, dofs, title="") -> list:
     for vo, vs in zip(optimum.cases, start.cases):
         worst = " (worst case)" if vo.case == optimum.case else ""
         paths.append(plot_design(out / f"design_{_slug(vo.case)}.png", [("optimum", vo), ("start", vs)], limits,
-                                 dofs, f"{title}: load case {vo.case}{worst}, verified responses"))
+                                 dofs, f"{title}: load case {vo.case}{worst}, verified responses", limit_from))
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for k, (vo, vs) in enumerate(zip(optimum.cases, start.cases)):
         col = f"C{k % 10}"

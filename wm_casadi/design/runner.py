@@ -95,9 +95,10 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
         curves = [("optimum", res.verified), ("start", res.start)] + ([("thesis", thesis)] if thesis else [])
         plot_design(out / "design.png", curves, s.limits, prob.model.dofs,
                     f"{Path(config.source).name}: verified responses (optimum vs start vs thesis design)"
-                    + (f", worst case {res.verified.case}" if prob.cases else ""))
+                    + (f", worst case {res.verified.case}" if prob.cases else ""), s.limit_from)
         if prob.cases and res.verified.cases and res.start.cases:
             doc["plots"] = [Path(p).name for p in plot_cases(out, res.verified, res.start, s.limits,
-                                                            prob.model.dofs, Path(config.source).name)]
+                                                            prob.model.dofs, Path(config.source).name,
+                                                            s.limit_from)]
     write_json(out / "design.json", doc)
     return doc

@@ -44,6 +44,11 @@ class DesignSettings:
         A reference design (parameter -> value) evaluated and plotted for comparison.
     limits : dict
         DOF name -> limit on max_tau |q_j(tau)| including the mean (m or rad).
+    limit_from : dict
+        DOF name -> lowest speed (rad/s) at which its limit applies (``[design.limit_from]``;
+        default ``omega_min``). For a limit that the rigid-unbalance model cannot judge at low
+        speed: below the laundry's satellisation speed sqrt(g / R) the load tumbles instead of
+        turning with the drum as one mass, so a response there is not the machine's.
     omega_min, omega_max : float
         Speed range of the max, rad/s.
     grid_points : int
@@ -136,6 +141,7 @@ class DesignSettings:
 
     free: dict
     limits: dict
+    limit_from: dict = field(default_factory=dict)
     start: dict = field(default_factory=dict)
     thesis: dict = field(default_factory=dict)
     omega_min: float = 1.0
@@ -190,7 +196,7 @@ _SCALARS = {
     "print_level": int, "seed": int, "baseline_maxiter": int, "baseline_popsize": int,
     "baseline_max_points": int,
 }
-_TABLES = ("free", "limits", "start", "thesis")
+_TABLES = ("free", "limits", "limit_from", "start", "thesis")
 _LISTS = ("smoothing", "pareto_dofs", "cases")
 
 
@@ -261,6 +267,11 @@ def parse_design(config: RunConfig) -> DesignSettings:
         if v <= 0:
             raise ConfigError(f"design.limits.{d} = {v:g}: must be > 0")
         limits[d] = v
+    limit_from = {}
+    for d, v in doc.get("limit_from", {}).items():
+        if d not in limits:
+            raise ConfigError(f"design.limit_from.{d}: {d!r} has no limit in design.limits")
+        limit_from[d] = _num(f"limit_from.{d}", v)
     start = {}
     for name, v in doc.get("start", {}).items():
         if name not in free:
@@ -288,7 +299,7 @@ def parse_design(config: RunConfig) -> DesignSettings:
         if d not in limits:
             raise ConfigError(f"design.pareto_dofs: {d!r} has no limit in design.limits")
         pareto_dofs.append(d)
-    s = DesignSettings(free=free, limits=limits, start=start, thesis=thesis, smoothing=smoothing,
+    s = DesignSettings(free=free, limits=limits, limit_from=limit_from, start=start, thesis=thesis, smoothing=smoothing,
                        pareto_dofs=pareto_dofs, cases=cases, **out)
     _check_settings(s, model)
     return s
@@ -298,6 +309,13 @@ def _check_settings(s: DesignSettings, model) -> None:
     if not 0 < s.omega_min < s.omega_max:
         raise ConfigError(f"design.omega_min = {s.omega_min:g}, design.omega_max = {s.omega_max:g}: "
                           "need 0 < omega_min < omega_max (rad/s)")
+    for d, w in s.limit_from.items():
+        if not s.omega_min <= w < s.omega_max:
+            raise ConfigError(f"design.limit_from.{d} = {w:g}: must be in [omega_min, omega_max) = "
+                              f"[{s.omega_min:g}, {s.omega_max:g}) rad/s")
+    if s.limit_from and s.formulation == "simultaneous":
+        raise ConfigError("design.limit_from: not available with formulation = 'simultaneous' (its grid "
+                          "constraints hold at every speed); use 'reduced' or 'search'")
     for key, lo in (("grid_points", 3), ("peak_points", 1), ("max_iter", 1), ("baseline_maxiter", 1),
                     ("baseline_popsize", 2)):
         if getattr(s, key) < lo:

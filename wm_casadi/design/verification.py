@@ -19,7 +19,7 @@ import numpy as np
 
 from ..continuation import RPM, frequency_response
 from ..hb import HarmonicBalance
-from ..postprocess import refine_peaks, response_table
+from ..postprocess import range_max, refine_peaks, response_table
 
 if TYPE_CHECKING:
     from .problem import DesignProblem
@@ -139,7 +139,11 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
         fmax, frpm, fpk = float(tab["F_total"][i]), float(tab["rpm"][i]), float(np.max(tab["F_peak"]))
     else:
         fmax = frpm = fpk = float("nan")
-    maxd = {d: float(np.max(tab[f"max_{d}"])) if len(fr) else float("nan") for d in m.dofs}
+    lo = problem.settings.limit_from
+    maxd, ev_from = {}, 0
+    for d in m.dofs:
+        maxd[d], e = range_max(fr, tab, f"max_{d}", lo.get(d), problem.fine) if len(fr) else (float("nan"), 0)
+        ev_from += e
     # the continuation resolves a sharp (stick/slip) peak only to its step: search between its points
     refined = []
     if len(fr) and problem.settings.refine_peaks:
@@ -148,12 +152,13 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
     for r in refined:
         if r.column == "F_total" and r.value > fmax:
             fmax, frpm = r.value, r.rpm
-        elif r.column != "F_total":
+        elif r.column != "F_total" and r.omega >= lo.get(r.column[4:], -np.inf):
             d = r.column[4:]
             maxd[d] = max(maxd[d], r.value)
-    ev_refine = sum(r.evaluations for r in refined)
+    ev_refine = sum(r.evaluations for r in refined) + ev_from
     problem.evaluations += ev_refine
-    maxm = {d: float(np.max(np.abs(tab[f"mean_{d}"]))) if len(fr) else float("nan") for d in m.dofs}
+    maxm = {d: float(np.max(np.abs(tab[f"mean_{d}"])[fr.omega >= lo.get(d, -np.inf)], initial=0.0))
+            if len(fr) else float("nan") for d in m.dofs}
     msgs = [fr.message]
     complete = bool(fr.success)
     if not complete:

@@ -189,3 +189,65 @@ def test_branch_point_of_a_smooth_branch_is_passed_straight():
     # a straight line is followed without a rejected step (a tangent reversed at the branch
     # point is rejected by max_angle, halved down and left by a kink step)
     assert fr.rejected_steps == 0 and fr.kinks == 0
+
+
+def _blocked_once(monkeypatch, w_block):
+    """Make the corrector fail at every step from the first branch point past ``w_block`` (scaled
+    speed), as it does at a corner of a Jenkins residual that it cannot step over (measured: the 3D
+    drum with gravity at 5.69 and 10.26 rad/s). Returns the marked point's holder."""
+    from wm_casadi.continuation import _Tracer
+
+    mark = {}
+    correct = _Tracer.correct
+
+    def blocked(self, yp):
+        if "y" not in mark and self.y[-1] > w_block:
+            mark["y"] = self.y
+        if mark.get("y") is self.y:
+            return False, SimpleNamespace(success=False, message="blocked corner"), None, None, None
+        return correct(self, yp)
+
+    from types import SimpleNamespace
+
+    monkeypatch.setattr(_Tracer, "correct", blocked)
+    return mark
+
+
+def test_a_corner_the_corrector_cannot_pass_is_passed_by_a_fixed_speed_step(monkeypatch):
+    """Before, the step halved to step_min and the branch restarted past the corner (a gap)."""
+    _, model = build_model("oscillator", DUFFING)
+    hb = HarmonicBalance(model, HBSettings(harmonics=1, points=16))
+    cs = ContinuationSettings(omega_min=0.1, omega_max=1.2)
+    mark = _blocked_once(monkeypatch, 0.5)
+    fr = frequency_response(hb, cs)
+    assert "y" in mark and fr.success and not fr.gaps and fr.corners == 1, fr.message
+    w_k = mark["y"][-1] * (cs.omega_max - cs.omega_min)  # the speed scale when omega_scale = 0
+    i = int(np.flatnonzero(np.isclose(fr.omega, w_k, rtol=1e-12, atol=0))[0])
+    assert fr.omega[i + 1] == pytest.approx(w_k * (1 + 1e-5), rel=1e-12)  # the fixed-speed step
+    # every point, the corner's neighbours included, is on the closed-form curve
+    for w, x in zip(fr.omega, fr.x):
+        A = float(np.hypot(*hb.coefficient_matrix(x)[0, 1:3]))
+        assert np.min(np.abs(duffing_h1_amplitudes(w, **DUFFING) - A)) < 1e-6 * max(A, 1.0)
+
+
+def test_a_fixed_speed_step_onto_another_sheet_is_not_taken(monkeypatch):
+    """The point beyond the corner must lie on a curve through the last one (its distance scales
+    with the speed step): a solution at a finite distance is another sheet, and the branch restarts
+    as before, with a gap."""
+    from wm_casadi.continuation import NewtonResult, _Tracer
+
+    _, model = build_model("oscillator", DUFFING)
+    hb = HarmonicBalance(model, HBSettings(harmonics=1, points=16))
+    cs = ContinuationSettings(omega_min=0.1, omega_max=1.2)
+    mark = _blocked_once(monkeypatch, 0.5)
+    fixed = _Tracer.fixed
+
+    def far_sheet(self, x_guess, w):
+        r = fixed(self, x_guess, w)
+        if "y" in mark and abs(w / mark["y"][-1] - 1) < 1e-3:  # the corner step's speeds only
+            return NewtonResult(r.x + 0.3, r.success, r.message, r.iterations, r.residual, r.lm_steps)
+        return r
+
+    monkeypatch.setattr(_Tracer, "fixed", far_sheet)
+    fr = frequency_response(hb, cs)
+    assert fr.corners == 0 and len(fr.gaps) == 1 and "blocked corner" in fr.gaps[0].reason

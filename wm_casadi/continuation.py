@@ -464,6 +464,9 @@ class FrequencyResponse:
     reoriented : int
         Points past a corner whose tangent the determinant orientation reversed against
         the secant (the branch turns there by more than 90 degrees; ``_Tracer.orientation``).
+    corners : int
+        Corners passed by a fixed-speed step where the corrector failed at ``step_min``
+        (``_Tracer.pass_corner``; each a gap before).
     gaps : list of Gap
         Restarts past stretches that could not be followed (see ``max_jumps``).
     segment : np.ndarray
@@ -486,6 +489,7 @@ class FrequencyResponse:
     rejected_steps: int = 0
     lm_points: int = 0
     kinks: int = 0
+    corners: int = 0
     retraces: int = 0
     reoriented: int = 0
     gaps: list = field(default_factory=list)
@@ -517,6 +521,7 @@ class FrequencyResponse:
             "rejected_steps": int(self.rejected_steps),
             "levenberg_marquardt_points": int(self.lm_points),
             "kinks": int(self.kinks),
+            "corners": int(self.corners),
             "retraces": int(self.retraces),
             "reoriented": int(self.reoriented),
             "gaps": len(self.gaps),
@@ -631,7 +636,7 @@ class _Tracer:
     * corrector: :meth:`correct` (Newton on the bordered plane, the sphere for sharp
       kinks, one-sided null directions at a corner of the piecewise-smooth residual);
     * step control: :meth:`control_step` (from the corrector's effort), :meth:`reject`
-      (halve after a failure);
+      (halve after a failure; at ``step_min`` first :meth:`pass_corner`, a fixed-speed step);
     * restart: :meth:`restart` (past the highest speed reached, after a stall, a corrector
       failure at ``step_min`` or a branch turning back below ``omega_min``; a gap each).
     """
@@ -649,7 +654,7 @@ class _Tracer:
         self.pts, self.res, self.its, self.tw, self.seg = [], [], [], [], []
         self.folds: list = []
         self.gaps: list = []
-        self.stats = {"rejected": 0, "lm": 0, "kinks": 0, "retraces": 0, "reoriented": 0}
+        self.stats = {"rejected": 0, "lm": 0, "kinks": 0, "retraces": 0, "reoriented": 0, "corners": 0}
         self.tan = []  # full unit tangents of the accepted points (retrace check)
         self.ds_cap, self.cap_left = math.inf, 0
         self._P, self._P_n = np.zeros((0, hb.n_x + 1)), 0
@@ -674,6 +679,7 @@ class _Tracer:
             hb=self.hb, p=self.p, tangent_omega=np.array(self.tw), n_evaluations=self.F.n,
             n_residuals=self.F.n_r, wall_time=time.perf_counter() - self.t0, rejected_steps=st["rejected"],
             lm_points=st["lm"], kinks=st["kinks"], retraces=st["retraces"], reoriented=st["reoriented"],
+            corners=st["corners"],
             gaps=self.gaps, segment=np.array(self.seg, int), settings=self.s)
 
     def accept(self, y, r: NewtonResult, t):
@@ -984,6 +990,8 @@ class _Tracer:
         s = self.s
         self.stats["rejected"] += 1
         self.ds *= 0.5
+        if self.ds < s.step_min and self.pass_corner():
+            return None
         if self.ds < s.step_min:
             om = self.y[-1] * self.oscale
             why = rc.message if not rc.success else "tangent turned by more than max_angle"
@@ -992,6 +1000,49 @@ class _Tracer:
             if not self.restart(msg):
                 return self.finish(False, msg)
         return None
+
+    def pass_corner(self, rel=(1e-5, 1e-4)) -> bool:
+        """Step past a corner of the branch at a fixed speed just beyond the current point.
+
+        Where the branch of a piecewise-smooth residual turns sharply at a facet (a Jenkins
+        element starting or ending a slip), the pseudo-arc-length corrector can fail at every
+        step size, while Newton at the fixed speed Omega_k (1 + delta) converges at once to
+        the next piece (measured on the 3D drum with gravity, located transitions, H = 3:
+        three such corners between 5.7 and 10.3 rad/s, each a gap before). Beyond means
+        on the side the branch is traversed (Omega decreasing if it runs backwards). The point found
+        is kept only if it is on a curve through the current one: its distance must scale
+        with delta (checked at delta and 2 delta) and stay below ``step_max``; a solution on
+        another sheet of the branch is at a finite distance. Returns whether it was kept
+        (then the step restarts from it), False to fall back to a restart.
+        """
+        s, yk = self.s, self.y
+        sign = -1.0 if self.t[-1] < 0 else 1.0  # the way the branch is traversed
+        for d in rel:
+            w1, w2 = yk[-1] * (1.0 + sign * d), yk[-1] * (1.0 + 2.0 * sign * d)
+            if w2 > self.w_end or w2 < self.w_lo:
+                return False
+            r1 = self.fixed(yk[:-1], w1)
+            if not r1.success:
+                continue
+            r2 = self.fixed(r1.x, w2)
+            if not r2.success:
+                continue
+            y1, y2 = np.append(r1.x, w1), np.append(r2.x, w2)
+            a, b = float(np.linalg.norm(y1 - yk)), float(np.linalg.norm(y2 - yk))
+            if not (0.0 < a <= s.step_max and 1.5 <= b / a <= 2.5):
+                continue
+            t1 = self.tangent(y1, (y2 - y1) / max(np.linalg.norm(y2 - y1), 1e-300))
+            if not np.all(np.isfinite(t1)):
+                continue
+            self.record_fold(yk, self.t, t1)
+            self.y, self.t, self.J_last = y1, t1, None
+            self.accept(y1, r1, t1)
+            if y1[-1] > self.top["w"] * (1.0 + 1e-9):
+                self.top.update(w=y1[-1], y=y1.copy(), since=0, arc=0.0)
+            self.ds = min(s.step, max(a, 10 * s.step_min))
+            self.stats["corners"] += 1
+            return True
+        return False
 
     def control_step(self, rc):
         """Next step from the corrector's effort (a Broyden step costs a residual, a

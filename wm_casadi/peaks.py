@@ -36,6 +36,7 @@ import numpy as np
 
 from .continuation import bordered_tangent, newton
 from .hb import HarmonicBalance, quadrature
+from .postprocess import crossings
 
 #: speed scale of the branch coordinates y = (X, Omega / OMEGA_SCALE), rad/s
 OMEGA_SCALE = 10.0
@@ -465,15 +466,12 @@ def peaks_from_branch(fr, table: dict, column: str, threshold: float, omega_end:
     idx = [i for i in range(1, n - 1) if v[i] >= v[i - 1] and v[i] > v[i + 1] and v[i] >= threshold
            and fr.omega[i] >= lo]
     if omega_start is not None:
-        for i in range(n - 1):
-            a, b = fr.omega[i] - lo, fr.omega[i + 1] - lo
-            if a == 0.0 or a * b < 0.0:
-                w = 0.0 if a == 0.0 else a / (a - b)
-                val = (1 - w) * v[i] + w * v[i + 1]
-                if val >= threshold:
-                    y = (1 - w) * Y[i] + w * Y[i + 1]
-                    y[-1] = lo / OMEGA_SCALE
-                    out.append(TrackedPeak(column, y, None, 0.0, end=True, value=float(val), omega=float(lo)))
+        for i, w in crossings(fr.omega, lo):
+            val = (1 - w) * v[i] + w * v[i + 1]
+            if val >= threshold:
+                y = (1 - w) * Y[i] + w * Y[i + 1]
+                y[-1] = lo / OMEGA_SCALE
+                out.append(TrackedPeak(column, y, None, 0.0, end=True, value=float(val), omega=float(lo)))
     kept = []
     for i in sorted(idx, key=lambda i: -v[i]):
         # a zigzag of the branch (stick/slip corners) repeats one peak at nearly one point

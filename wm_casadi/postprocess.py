@@ -272,6 +272,13 @@ def refine_peaks(fr: FrequencyResponse, cols: dict, column: str, fine_points: in
     return sorted(out, key=lambda r: -r.value)
 
 
+def crossings(omega, omega_c: float) -> list:
+    """Where a branch (speeds ``omega``, rad/s) passes ``omega_c`` between two of its points:
+    [(i, w)], the crossing at (1 - w) point i + w point i+1, 0 < w < 1."""
+    a, b = np.asarray(omega[:-1], float) - omega_c, np.asarray(omega[1:], float) - omega_c
+    return [(int(i), float(a[i] / (a[i] - b[i]))) for i in np.flatnonzero(a * b < 0.0)]
+
+
 def range_max(fr: FrequencyResponse, cols: dict, column: str, omega_from: float | None = None,
               fine_points: int = 512) -> tuple:
     """Max of ``column`` along branch ``fr`` over the speeds >= ``omega_from`` (rad/s).
@@ -287,9 +294,7 @@ def range_max(fr: FrequencyResponse, cols: dict, column: str, omega_from: float 
     om = fr.omega
     vals = list(v[om >= omega_from])
     evals = 0
-    a, b = om[:-1] - omega_from, om[1:] - omega_from
-    for i in np.flatnonzero(a * b < 0.0):
-        w = a[i] / (a[i] - b[i])
+    for i, w in crossings(om, omega_from):
         r = solve_fixed(fr.hb, float(omega_from), (1 - w) * fr.x[i] + w * fr.x[i + 1], fr.p)
         evals += r.iterations + 1
         vals.append(point_columns(fr.hb, r.x, float(omega_from), fr.p, fine_points)[column] if r.success

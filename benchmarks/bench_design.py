@@ -9,6 +9,9 @@ Usage: python benchmarks/bench_design.py [CONFIG ...] [--json out.json]
 optimum, evaluations, wall time as recorded there). ``--de-wall S`` stops DE at the first
 generation that ends after S seconds (a budget: the ratio is then a lower bound), and
 ``--de-progress FILE`` appends each generation's trace entry to FILE as a JSON line.
+``--set SECTION.KEY=VALUE`` (repeatable, as in ``wm-casadi``) overrides every config for both legs,
+e.g. a cheaper discretisation (``--set hb.harmonics=1 --set hb.points=32``); with ``--ipopt-json``
+the design.json's ``[hb]`` must be the overridden config's (else the legs would not share an objective).
 
 DE runs at most ``--de-maxiter`` generations of ``baseline_popsize x n_free`` members and stops
 at the first generation whose best objective is within ``--target`` (relative) of IPOPT's
@@ -31,6 +34,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from dataclasses import asdict  # noqa: E402
+
 from wm_casadi.design import DesignProblem, baseline, load_design_config, optimize, perturbations  # noqa: E402
 
 DEFAULT = ["configs/opt_2d_linear_viscous.toml", "configs/opt_2d_friction.toml"]
@@ -45,12 +50,20 @@ def kkt(prob: DesignProblem, design: dict, step: float) -> dict:
             "best_max_total_force_N": None if best is None else best.max_total_force_N}
 
 
-def ipopt_from_json(path, prob: DesignProblem) -> dict:
-    """The IPOPT leg as recorded in an earlier ``wm-casadi optimize``'s design.json."""
+def ipopt_from_json(path, prob: DesignProblem, hb=None) -> dict:
+    """The IPOPT leg as recorded in an earlier ``wm-casadi optimize``'s design.json.
+
+    ``hb`` (the config's ``[hb]`` as a dict), if given, must equal the design.json's ``hb``.
+    """
     doc = json.loads(Path(path).read_text())
     if set(doc["design"]) != set(prob.free):
         raise SystemExit(f"{path}: its free parameters {sorted(doc['design'])} are not the config's "
                          f"{sorted(prob.free)}")
+    if hb is not None and "hb" in doc:
+        hb = json.loads(json.dumps(hb, default=str))  # as design.json writes it
+        diff = {k: (doc["hb"].get(k), v) for k, v in hb.items() if doc["hb"].get(k) != v}
+        if diff:
+            raise SystemExit(f"{path}: its [hb] differs from the config's (design.json, config): {diff}")
     return {"design": doc["design"], "max_total_force_N": doc["max_total_force_N"],
             "rpm": doc.get("max_total_force_rpm"), "feasible": doc["feasible"], "success": doc["success"],
             "message": doc["message"], "wall_time_s": doc["wall_time_s"],
@@ -61,12 +74,12 @@ def ipopt_from_json(path, prob: DesignProblem) -> dict:
 
 
 def bench(path: str, de_maxiter: int, target_rel: float, kkt_step: float = 0.0, ipopt_json=None,
-          de_wall=None, de_progress=None) -> dict:
+          de_wall=None, de_progress=None, overrides=()) -> dict:
     load = {"start": os.getloadavg()}
-    cfg = load_design_config(ROOT / path)
+    cfg = load_design_config(ROOT / path, list(overrides))
     prob = DesignProblem(cfg)
     if ipopt_json:
-        ip = ipopt_from_json(ipopt_json, prob)
+        ip = ipopt_from_json(ipopt_json, prob, asdict(cfg.hb))
         th, kkt_row = None, None
     else:
         t = time.perf_counter()
@@ -95,6 +108,8 @@ def bench(path: str, de_maxiter: int, target_rel: float, kkt_step: float = 0.0, 
     load["end"] = os.getloadavg()
     return {
         "config": path,
+        "overrides": list(overrides),
+        "hb": asdict(cfg.hb),
         "ipopt": ip,
         "thesis": None if th is None else {"design": th.design, "max_total_force_N": th.max_total_force_N,
                                             "rpm": th.max_total_force_rpm, "feasible": th.feasible},
@@ -113,6 +128,8 @@ def table(rows) -> str:
              "|---|---|---|---|---|---|---|"]
     for r in rows:
         name = Path(r["config"]).stem
+        if r.get("overrides"):
+            name += " (" + ", ".join(r["overrides"]) + ")"
         f = lambda d: ", ".join(f"{k} {v:.5g}" for k, v in d.items())  # noqa: E731
         i, d = r["ipopt"], r["de"]
         method = {"reduced": "IPOPT (reduced)", "simultaneous": "IPOPT (simultaneous)",
@@ -159,12 +176,15 @@ def main():
     ap.add_argument("--de-wall", type=float, default=None,
                     help="stop DE at the first generation ending after this many seconds")
     ap.add_argument("--de-progress", default=None, help="append each DE generation's trace to this file")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a config value for both legs (repeatable), as in wm-casadi")
     a = ap.parse_args()
     if a.ipopt_json and len(a.configs) != 1:
         ap.error("--ipopt-json needs exactly one config")
     rows = []
     for c in a.configs:
-        rows.append(bench(c, a.de_maxiter, a.target, a.kkt, a.ipopt_json, a.de_wall, a.de_progress))
+        rows.append(bench(c, a.de_maxiter, a.target, a.kkt, a.ipopt_json, a.de_wall, a.de_progress,
+                          a.set))
         print(json.dumps(rows[-1], indent=1, default=str), file=sys.stderr)
         if a.json:
             Path(a.json).write_text(json.dumps(rows, indent=1, default=str))

@@ -69,7 +69,8 @@ class ReducedSettings:
     trust_radius : float
         Each IPOPT solve keeps the design within this fraction of the box around its start
         (a trust region, doubled after a confirmed solve that ends on it until a verification
-        has disagreed, halved after each one whose verification disagrees): L-BFGS's first
+        has disagreed and then after three such solves in a row, halved after each one whose
+        verification disagrees): L-BFGS's first
         steps can cross the whole box, where every peak would have to be followed from far away.
     min_radius : float
         When every solve disagrees with its verification down to a trust region of this
@@ -453,6 +454,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     best = ver if ver.feasible else None
     radius = s.trust_radius
     shrunk = False
+    confirmed = 0  # solves in a row confirmed by their verification and ended on the trust region
     best_solve = None  # (NLP objective (nan: kept from part of a step), IPOPT status) of the best design
     backtracked = []  # verifications of the parts of steps kept by backtracking
     edges = []  # located jumps of the verified max, kept as linear cuts of u
@@ -601,6 +603,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 all_edges.append(edge)
             if better is not None and _better(better, prev_best, 1e-6):
                 best, best_solve = keep_part(better, "a design at the jump of the verified max")
+        confirmed = confirmed + 1 if (agrees and on_trust and improved) else 0
         if not agrees and edge is None:
             # the NLP's model of the max was wrong over this region (a peak it did not see, or one
             # that jumped): the next solve looks closer, from the best verified design (a located
@@ -608,11 +611,14 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             # trust region stays)
             radius *= 0.5
             shrunk = True
-        elif on_trust and improved and not shrunk:
-            # a trust region grows only after steps that the verification confirms, and not again
-            # once it has had to shrink: the max then jumps somewhere near (a response that
-            # changes shape), and growing would cross that place again
+        elif on_trust and improved and (not shrunk or confirmed >= 3):
+            # a trust region grows only after steps that the verification confirms; once it has had
+            # to shrink (the max jumps somewhere near: a response that changes shape, and growing
+            # would cross that place again) only after three confirmed steps in a row, each ended on
+            # it (measured on the 3D drum with gravity: solves 6-8 crept along kd at 1.25 % of the
+            # box per solve towards the bound, each confirmed to 1e-11)
             radius = min(1.0, 2 * radius)
+            confirmed = 0
         if ver.complete and not improved and prev_best is not None and s.backtrack > 0 and edge is None \
                 and best is prev_best:
             # the step as a whole is worse on the verified branch: the part of it that is still

@@ -1008,8 +1008,8 @@ class _Tracer:
         element starting or ending a slip), the pseudo-arc-length corrector can fail at every
         step size, while Newton at the fixed speed Omega_k (1 + delta) converges at once to
         the next piece (measured on the 3D drum with gravity, located transitions, H = 3:
-        three such corners between 5.7 and 10.3 rad/s, each a gap before). Beyond means
-        on the side the branch is traversed (Omega decreasing if it runs backwards). The point found
+        corners at 5.69 and 10.26 rad/s, each a gap before). Beyond means on the side the
+        branch is traversed (Omega decreasing if it runs backwards). The point found
         is kept only if it is on a curve through the current one: its distance must scale
         with delta (checked at delta and 2 delta) and stay below ``step_max``; a solution on
         another sheet of the branch is at a finite distance. Returns whether it was kept

@@ -69,7 +69,7 @@ class ReducedSettings:
     trust_radius : float
         Each IPOPT solve keeps the design within this fraction of the box around its start
         (a trust region, doubled after a confirmed solve that ends on it until a verification
-        has disagreed and then after three such solves in a row, halved after each one whose
+        has disagreed and then from the third such solve in a row, halved after each one whose
         verification disagrees): L-BFGS's first
         steps can cross the whole box, where every peak would have to be followed from far away.
     min_radius : float
@@ -614,11 +614,10 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         elif on_trust and improved and (not shrunk or confirmed >= 3):
             # a trust region grows only after steps that the verification confirms; once it has had
             # to shrink (the max jumps somewhere near: a response that changes shape, and growing
-            # would cross that place again) only after three confirmed steps in a row, each ended on
-            # it (measured on the 3D drum with gravity: solves 6-8 crept along kd at 1.25 % of the
+            # would cross that place again) only from the third confirmed step in a row, each ended
+            # on it (measured on the 3D drum with gravity: solves 6-8 crept along kd at 1.25 % of the
             # box per solve towards the bound, each confirmed to 1e-11)
             radius = min(1.0, 2 * radius)
-            confirmed = 0
         if ver.complete and not improved and prev_best is not None and s.backtrack > 0 and edge is None \
                 and best is prev_best:
             # the step as a whole is worse on the verified branch: the part of it that is still

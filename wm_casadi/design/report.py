@@ -1,7 +1,7 @@
 """Plots of a design run: verified responses (:func:`plot_design`) and the Pareto front (:func:`plot_pareto`)."""
 from __future__ import annotations
 
-import math
+from ..continuation import RPM
 
 
 def plot_design(path, curves, limits, dofs, title="", limit_from=None):
@@ -29,7 +29,7 @@ def plot_design(path, curves, limits, dofs, title="", limit_from=None):
                       label=f"{label}: max {v.max_total_force_N:.1f} N")
     for a, d in zip(axes[:-1], lim_dofs):
         if d in limits and d in (limit_from or {}):
-            lo = limit_from[d] * 30.0 / math.pi
+            lo = limit_from[d] * RPM
             a.axvspan(a.get_xlim()[0], lo, color="0.9", zorder=0, label=f"limit applied from {lo:.0f} rpm")
             a.hlines(limits[d] * 1e3, lo, a.get_xlim()[1], color="k", lw=0.8, label="limit")
         elif d in limits:

@@ -56,7 +56,9 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
         # a friction optimum judged at one H / N can be a few per cent off: raise both until it stops moving
         def converged(design, first):
             return converged_verification(prob, design, first=first, rel=s.converged_tol,
-                                          max_harmonics=s.converged_max_harmonics, max_points=s.converged_max_points)
+                                          max_harmonics=s.converged_max_harmonics, max_points=s.converged_max_points,
+                                          window_harmonics=s.converged_window_harmonics,
+                                          window_points=s.converged_window_points)
 
         conv = {"optimum": converged(res.design, res.verified)}
         if thesis is not None and thesis.complete:
@@ -65,7 +67,9 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
         o = conv["optimum"]
         if log:
             log("converged verification of the optimum: " + ", ".join(
-                f"H={lv['harmonics']}/N={lv['points']}: {lv['max_total_force_N']:.5g} N" for lv in o.levels)
+                f"H={lv['harmonics']}/N={lv['points']}"
+                + (" (window {:.0f}-{:.0f} rpm)".format(*lv["window_rpm"]) if "window_rpm" in lv else "")
+                + f": {lv['max_total_force_N']:.5g} N" for lv in o.levels)
                 + ("" if o.converged else " (NOT converged within the limits)"))
     if with_baseline:
         b = baseline(prob)

@@ -34,7 +34,11 @@ class DesignSettings:
     converged_tol : float
         Relative change that counts as converged in the discretisation (-).
     converged_max_harmonics, converged_max_points : int
-        Largest H and N the converged check may use.
+        Largest H and N the converged check may use for a full continuation.
+    converged_window_harmonics, converged_window_points : int
+        Beyond those, largest H and N of levels that follow only the stretch of the branch
+        where F_total is within 10 % of the max (from the last full level's solution lifted to
+        the new H; :func:`~wm_casadi.design.verification.converged_verification`); 0: none.
     free : dict
         Free parameter -> (lower, upper) bound, in the parameter's unit
         (``[design.free] c = [10.0, 1000.0]``).
@@ -151,6 +155,8 @@ class DesignSettings:
     converged_tol: float = 1e-3
     converged_max_harmonics: int = 11
     converged_max_points: int = 4096
+    converged_window_harmonics: int = 0
+    converged_window_points: int = 0
     grid_points: int = 30
     peak_points: int = 9
     peak_width: float = 0.08
@@ -187,7 +193,8 @@ class DesignSettings:
 
 _SCALARS = {
     "omega_min": float, "omega_max": float, "formulation": str, "converged_check": bool,
-    "converged_tol": float, "converged_max_harmonics": int, "converged_max_points": int, "grid_points": int, "peak_points": int, "peak_width": float,
+    "converged_tol": float, "converged_max_harmonics": int, "converged_max_points": int,
+    "converged_window_harmonics": int, "converged_window_points": int, "grid_points": int, "peak_points": int, "peak_width": float,
     "resonance_width": float, "surrogate": str, "surrogate_points": int, "exact_final": bool,
     "nlp_harmonics": int, "nlp_points": int,
     "refine_peaks": bool, "polish": int, "fold_sections": int, "fold_window": float,
@@ -347,6 +354,9 @@ def _check_settings(s: DesignSettings, model) -> None:
                           "verified objective and needs a budget of verified evaluations (design.polish >= 1)")
     if not 0 < s.converged_tol < 0.1:
         raise ConfigError(f"design.converged_tol = {s.converged_tol:g}: must be in (0, 0.1)")
+    for key in ("converged_window_harmonics", "converged_window_points"):
+        if getattr(s, key) < 0:
+            raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= 0 (0: no windowed levels)")
     if s.converged_max_harmonics < 1 or s.converged_max_points < 8:
         raise ConfigError(f"design.converged_max_harmonics = {s.converged_max_harmonics}, "
                           f"design.converged_max_points = {s.converged_max_points}: need >= 1 and >= 8")

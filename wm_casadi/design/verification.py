@@ -117,12 +117,15 @@ class Verification:
 
 
 def verify_design(problem: DesignProblem, design: dict, limits: dict | None = None, max_points: int | None = None,
-                  hb: HarmonicBalance | None = None, case: int | None = None) -> Verification:
+                  hb: HarmonicBalance | None = None, case: int | None = None, window=None) -> Verification:
     """Full continuation of ``design`` with the exact model; verified maxima and feasibility.
 
     ``max_points`` (optional) lowers the point cap of this continuation (DE members);
     ``hb`` replaces the ``[hb]`` discretisation (the NLP's own, for its grid refinement);
-    ``case`` is the index of a load case of the problem (None: ``[params]`` as given).
+    ``case`` is the index of a load case of the problem (None: ``[params]`` as given);
+    ``window`` = (omega_a, omega_b, x0) follows the branch over [omega_a, omega_b] rad/s only,
+    from the guess x0 at omega_a (the converged check's windowed levels): its maxima and
+    limits are those of that window.
     """
     limits = problem.settings.limits if limits is None else limits
     t0 = time.perf_counter()
@@ -130,7 +133,11 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
     if max_points:
         cont = copy.copy(cont)
         cont.max_points = max(2, min(int(max_points), cont.max_points))
-    fr = frequency_response(hb or problem.hb, cont, p=problem.p_of(design, case))
+    x0 = None
+    if window is not None:
+        cont = dataclasses.replace(cont, omega_min=float(window[0]), omega_max=float(window[1]))
+        x0 = window[2]
+    fr = frequency_response(hb or problem.hb, cont, p=problem.p_of(design, case), x0=x0)
     problem.evaluations += fr.n_evaluations
     tab = response_table(fr, problem.fine)
     m = problem.model
@@ -294,9 +301,64 @@ class ConvergedVerification:
                 / first["max_total_force_N"]}
 
 
+def lift(x, hb_from: HarmonicBalance, hb_to: HarmonicBalance) -> np.ndarray:
+    """Scaled HB coefficients of ``hb_from`` as a guess for ``hb_to`` (higher harmonics zero, lower ones cut)."""
+    X = hb_from.coefficient_matrix(np.asarray(x, float))
+    out = np.zeros((hb_to.n_dof, 2 * hb_to.H + 1))
+    k = min(X.shape[1], out.shape[1])
+    out[:, :k] = X[:, :k]
+    if not hb_to.settings.mean:
+        out = out[:, 1:]
+    return hb_to.scale(out.ravel(order="F"))
+
+
+def peak_window(ver: Verification, rel: float = 0.1, margin: float = 0.15):
+    """The stretch of ``ver``'s branch that holds every point with F_total within ``rel`` of its max.
+
+    From the last branch point before them below the lowest such speed / (1 + ``margin``) to the
+    highest x (1 + ``margin``) (clipped to the branch's range), so that a refined
+    discretisation can re-locate the max on that stretch alone.
+
+    Returns
+    -------
+    (index, omega_end) or None
+        The branch point to start from and the window's upper end (rad/s); None when the stretch
+        is the whole branch or the branch leaves and re-enters it (a fold back across the end).
+    """
+    fr, F = ver.response, np.asarray(ver.table["F_total"], float)
+    om = np.asarray(fr.omega, float)
+    n = len(om)
+    if n < 3:
+        return None
+    top = (1 - rel) * ver.max_total_force_N
+    # every point that high, not only the peaks: a shoulder can become the peak at a higher H
+    idx = [int(i) for i in np.flatnonzero(F >= top)]
+    ws = [om[i] for i in idx] + [r.omega for r in ver.refined_peaks if r.column == "F_total" and r.value >= top]
+    if not idx:
+        return None
+    a, b = min(ws) / (1 + margin), min(max(ws) * (1 + margin), float(np.max(om)))
+    before = [i for i in range(idx[0]) if om[i] <= a]
+    if not before:
+        return None
+    i_s = before[-1]
+    past = np.flatnonzero((np.arange(n) > i_s) & (om >= b))
+    if len(past) == 0 or past[0] < idx[-1] or b >= float(np.max(om)) and i_s == 0:
+        return None
+    return i_s, float(b)
+
+
 def converged_verification(problem, design: dict, limits: dict | None = None, rel: float = 1e-3,
-                           max_harmonics: int = 15, max_points: int = 4096, first=None) -> ConvergedVerification:
+                           max_harmonics: int = 15, max_points: int = 4096, first=None,
+                           window_harmonics: int = 0, window_points: int = 0) -> ConvergedVerification:
     """Verify ``design`` at the problem's H/N, then raise H by 2 and double N until F_total moves < ``rel``.
+
+    Levels up to ``max_harmonics`` / ``max_points`` are full continuations. Beyond them, up to
+    ``window_harmonics`` / ``window_points``, each level follows only the stretch of the branch
+    where F_total is within 10 % of the max (:func:`peak_window` of the last full level; started from
+    that level's solution lifted to the new H): the max of a full branch at a level the run
+    cannot afford, with every other part of the range judged at the last full level. Such a
+    level says so (``window_rpm``); without a window (the max at a range end, a fold back across
+    it) the check stops.
 
     Parameters
     ----------
@@ -310,13 +372,33 @@ def converged_verification(problem, design: dict, limits: dict | None = None, re
     levels = [{"harmonics": H, "points": N, "max_total_force_N": ver.max_total_force_N,
                "rpm": ver.max_total_force_rpm, "feasible": bool(ver.feasible), "change": None}]
     converged = False
-    while H + 2 <= max_harmonics and 2 * N <= max_points:
+    full = ver  # the last full-branch level: the windows are cut from it
+    while H + 2 <= max(max_harmonics, window_harmonics) and 2 * N <= max(max_points, window_points):
+        windowed = not (H + 2 <= max_harmonics and 2 * N <= max_points)
+        if windowed and not (H + 2 <= window_harmonics and 2 * N <= window_points):
+            break
+        win = peak_window(full) if windowed else None
+        if windowed and (win is None or problem.cases):
+            break  # (with load cases the worst case may move between cases: full levels only)
         H, N = H + 2, 2 * N
         hb = HarmonicBalance(problem.model, dataclasses.replace(hs, harmonics=H, points=N))
-        new = problem.verify(design, limits, hb=hb)
+        if windowed:
+            i_s, w_end = win
+            fr_full = full.response
+            new = verify_design(problem, design, limits, hb=hb,
+                                window=(float(fr_full.omega[i_s]), w_end, lift(fr_full.x[i_s], fr_full.hb, hb)))
+        else:
+            new = problem.verify(design, limits, hb=hb)
+            full = new
         change = abs(new.max_total_force_N - ver.max_total_force_N) / abs(ver.max_total_force_N)
-        levels.append({"harmonics": H, "points": N, "max_total_force_N": new.max_total_force_N,
-                       "rpm": new.max_total_force_rpm, "feasible": bool(new.feasible), "change": change})
+        level = {"harmonics": H, "points": N, "max_total_force_N": new.max_total_force_N,
+                 "rpm": new.max_total_force_rpm, "feasible": bool(new.feasible), "change": change}
+        if windowed:
+            level["window_rpm"] = [float(fr_full.omega[i_s]) * RPM, w_end * RPM]
+            level["complete"] = bool(new.complete)
+        levels.append(level)
+        if windowed and not new.complete:
+            break  # (the last complete level stands)
         ver = new
         if change < rel:
             converged = True

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from wm_casadi.design import DesignProblem, load_design_config
-from wm_casadi.design.edges import locate_edge, locate_jump
+from wm_casadi.design.edges import locate_edge, locate_jump, merged
 
 
 class _V:
@@ -67,6 +67,66 @@ def test_a_shift_that_leaves_the_box_is_taken_the_other_way():
     assert edge is not None and len(edge.points) == 3
     assert all(p.min() >= 0.0 and p.max() <= 1.0 for p in edge.points)
     assert np.allclose(edge.normal, pb.n, atol=1e-3)
+
+
+def test_an_edge_whose_sideways_searches_fail_takes_its_tangents_from_earlier_points_of_its_jump():
+    """A step that grazes the edge (IPOPT sliding along an earlier cut past where it fits) finds no
+    edge point sideways: its own cut would be normal to the step, nearly across the edge. The
+    earlier edge's points of the same jump give the missing tangents, so the cut is the plane's."""
+    pb = _Problem([0.0, 1.0, 0.3], [0.5, 0.5, 0.5])
+    u_a, u_b = np.array([0.3, 0.8, 0.5]), np.array([0.3, 0.2, 0.5])
+    first, _ = locate_edge(pb, {}, u_a, pb.verify(pb.from_u(u_a)), u_b, pb.verify(pb.from_u(u_b)), tol=1e-5,
+                           offset=0.05)
+    assert first.tangents_found == 2
+    along = np.cross(pb.n, [0.0, 0.0, 1.0])
+    along /= np.linalg.norm(along)
+    ua2 = first.u + 0.1 * along + 0.002 * pb.n
+    ub2 = ua2 + 0.3 * along - 0.02 * pb.n
+
+    class _Blind(_Problem):
+        def verify(self, design, limits=None):
+            v = super().verify(design, limits)
+            u = np.array([design[k] for k in self.free])
+            off = (u - ua2) - ((u - ua2) @ (ub2 - ua2)) / ((ub2 - ua2) @ (ub2 - ua2)) * (ub2 - ua2)
+            v.complete = bool(np.linalg.norm(off) < 1e-3)  # only along the step itself
+            return v
+
+    blind = _Blind(pb.n, pb.c)
+    second, _ = locate_edge(blind, {}, ua2, blind.verify(blind.from_u(ua2)), ub2, blind.verify(blind.from_u(ub2)),
+                            tol=1e-5, offset=0.05)
+    assert second is not None and second.tangents_found == 0 and _plane_distance(pb, second.u) <= 1e-5
+    assert abs(second.normal @ pb.n) < 0.2  # the step's own plane: nearly across the edge
+    fixed = merged(second, [first], 1e-5)
+    assert np.allclose(fixed.normal, pb.n, atol=1e-3)
+    assert len(fixed.points) == 3 and fixed.margin(ua2) > 0 and fixed.margin(ub2) < 0
+    # located with the earlier edge at hand, the same (the projection of the trial is blind here)
+    again, _ = locate_edge(blind, {}, ua2, blind.verify(blind.from_u(ua2)), ub2, blind.verify(blind.from_u(ub2)),
+                           tol=1e-5, offset=0.05, earlier=[first])
+    assert np.allclose(again.normal, pb.n, atol=1e-3)
+
+    class _Projectable(_Blind):
+        def verify(self, design, limits=None):
+            v = super().verify(design, limits)
+            u = np.array([design[k] for k in self.free])
+            r = (u - ub2) - ((u - ub2) @ pb.n) * pb.n
+            v.complete = v.complete or bool(np.linalg.norm(r) < 1e-3)  # and along the normal through the trial
+            return v
+
+    proj = _Projectable(pb.n, pb.c)
+    third, better = locate_edge(proj, {}, ua2, proj.verify(proj.from_u(ua2)), ub2, proj.verify(proj.from_u(ub2)),
+                                tol=1e-5, offset=0.05, earlier=[first])
+    # the trial projected back onto the edge: a second point of it near where the step went
+    p = third.points[1]
+    assert _plane_distance(pb, p) <= 1e-5 and np.linalg.norm(p - (ub2 - ((ub2 - pb.c) @ pb.n) * pb.n)) < 1e-4
+    assert np.allclose(third.normal, pb.n, atol=1e-3)
+    # the smooth max grows with a (20 N per box): the projected design is worse, the kept end stays the candidate
+    assert better is third.verification and p[0] > third.u[0]
+    # an edge of another jump (another peak across) lends no points
+    other = _Problem(pb.n, pb.c)
+    other_first, _ = locate_edge(other, {}, u_a, other.verify(other.from_u(u_a)), u_b,
+                                 other.verify(other.from_u(u_b)), tol=1e-5, offset=0.05)
+    other_first.crossed_rpm = 120.0
+    assert merged(second, [other_first], 1e-5) is second
 
 
 def test_a_jump_down_gives_the_better_design_and_no_cut():

@@ -12,6 +12,13 @@ along segments shifted sideways (:func:`locate_edge`), its points give the edge'
 tangent plane, and the edge enters the reduced NLP as a linear inequality
 n . (u - u_edge) >= 0 in the normalised design u: IPOPT then slides along it to the best
 design on the kept side, and reports its multiplier like any other constraint.
+
+IPOPT then slides along the cut; where the edge curves away from the cut the next step crosses
+it a little further on, nearly along it, and the sideways searches find nothing. The trial is
+then projected back onto the edge along the earlier cut's normal (a point of the edge where
+IPOPT went, often the better design), and the tangents still missing are secants to the earlier
+points of the same jump (:func:`merged`), so that the new cut follows the edge instead of
+standing across it.
 """
 from __future__ import annotations
 
@@ -37,11 +44,16 @@ class JumpEdge:
     width : float
         Bracket width along the step (fraction of the box).
     points : list of ndarray
-        Kept-side edge points found (the first along the step, the others along shifted segments).
+        Kept-side edge points (the first along the step, the others along shifted segments, then
+        any taken over from earlier edges of the same jump by :func:`merged`).
     verification : Verification
         The kept-side end's verification (a verified design on the edge).
     evaluations : int
         Verifications spent locating the edge.
+    direction : ndarray or None
+        Unit direction of the crossing step (from the kept side across).
+    tangents_found : int
+        Independent tangent directions that this edge's own sideways searches found (n - 1: all).
     """
 
     u: np.ndarray
@@ -54,6 +66,8 @@ class JumpEdge:
     verification: object
     points: list = field(default_factory=list)
     evaluations: int = 0
+    direction: np.ndarray | None = None
+    tangents_found: int = 0
 
     def margin(self, u) -> float:
         """Distance of ``u`` from the cut into the kept side (fraction of the box; < 0: crossed)."""
@@ -88,6 +102,106 @@ def _kept(v, a, b) -> bool:
         # its max is the kept end's peak
         return abs(np.log(v.max_total_force_rpm / a.max_total_force_rpm)) <= 0.02
     return _same_side(v, a, b)
+
+
+def _tangents(origin, points, tol: float) -> np.ndarray:
+    """Orthonormal rows spanning the directions from ``origin`` to ``points`` (rank-revealing)."""
+    if not points:
+        return np.zeros((0, len(origin)))
+    # a clipped shift can repeat a direction: the rank decides, counting a direction only where the
+    # points spread along it by more than their location error (``tol`` each)
+    _, sv, vt = np.linalg.svd(np.array([p - origin for p in points]), full_matrices=False)
+    return vt[sv > max(1e-6 * sv[0], 8 * tol)]
+
+
+def _normal(guess, tangents) -> np.ndarray:
+    """``guess`` made orthogonal to the rows of ``tangents``, unit length."""
+    n = guess - tangents.T @ (tangents @ guess)
+    return n / np.linalg.norm(n)
+
+
+def same_jump_rpm(a: JumpEdge, kept_rpm: float, crossed_rpm: float, rel: float = 0.02) -> bool:
+    """Whether edge ``a`` is the jump between peaks at ``kept_rpm`` (kept side) and ``crossed_rpm``."""
+    return abs(np.log(a.kept_rpm / kept_rpm)) <= rel and abs(np.log(a.crossed_rpm / crossed_rpm)) <= rel
+
+
+def same_jump(a: JumpEdge, b: JumpEdge, rel: float = 0.02) -> bool:
+    """Whether two located edges are one jump: the same peak kept and the same peak across (rpm)."""
+    return same_jump_rpm(a, b.kept_rpm, b.crossed_rpm, rel)
+
+
+SECANT_REACH = 0.25  # farthest earlier edge point used for a secant (fraction of the box, max norm)
+
+
+def _secants(origin, own: list, older: list, tol: float):
+    """The ``older`` points, nearest first, that add directions to those of ``own`` (from ``origin``).
+
+    Returns (points taken, orthonormal tangent rows of ``own`` and them together), at most
+    n - 1 directions; points nearer than 8 ``tol`` or farther than ``SECANT_REACH`` add nothing.
+    """
+    n = len(origin)
+    tangents = _tangents(origin, own, tol)
+    taken = []
+    for p in sorted(older, key=lambda p: float(np.max(np.abs(p - origin)))):
+        if len(tangents) >= n - 1:
+            break
+        dist = np.max(np.abs(p - origin))
+        if dist <= 8 * tol or dist > SECANT_REACH:
+            continue
+        t = _tangents(origin, own + taken + [p], tol)
+        if len(t) > len(tangents):
+            taken.append(p)
+            tangents = t
+    return taken, tangents
+
+
+def merged(edge: JumpEdge, older: list, tol: float) -> JumpEdge:
+    """``edge`` with the tangents its own sideways searches missed taken from ``older`` edges of its jump.
+
+    A sideways search fails where the crossing step runs nearly along the edge (IPOPT sliding along
+    an earlier cut of the same jump, past where that cut still fits a curved edge): the cut would
+    then be the plane normal to the step, nearly *across* the edge, and with the earlier cut it
+    would make a wedge that stops IPOPT short of the best design along the edge (measured on the
+    2D drum with gravity: 379.3 N against 374.6 N at the kd bound). The earlier edges' points are
+    points of the same edge: the nearest ones that add a direction give the missing tangents
+    (secants of the edge), and the most recent earlier normal, rather than the step, is the guess
+    made orthogonal to them.
+
+    Parameters
+    ----------
+    edge : JumpEdge
+        Just located.
+    older : list of JumpEdge
+        Earlier edges, oldest first; only those of the same jump (:func:`same_jump`) are used.
+    tol : float
+        Bracket width of the location (fraction of the box): points nearer than that add nothing.
+
+    Returns
+    -------
+    JumpEdge
+        ``edge`` itself when its own search found every tangent or no earlier edge is of its jump,
+        else a copy with the points taken over appended and the new normal.
+    """
+    n = len(edge.u)
+    same = [e for e in older if same_jump(e, edge)]
+    if edge.tangents_found >= n - 1 or not same:
+        return edge
+    own = list(edge.points)
+    taken, tangents = _secants(edge.u, own[1:], [p for e in same for p in e.points], tol)
+    if not taken:
+        return edge
+    into = -edge.direction if edge.direction is not None else edge.normal
+    normal = None
+    for guess in (same[-1].normal, into):
+        cand = guess - tangents.T @ (tangents @ guess)
+        if np.linalg.norm(cand) > 1e-3 and cand @ into > 0:
+            # (the kept side is where the step came from: a normal pointing away from it is no cut of it)
+            normal = cand / np.linalg.norm(cand)
+            break
+    if normal is None:
+        return edge
+    return JumpEdge(edge.u, normal, edge.kept_N, edge.crossed_N, edge.kept_rpm, edge.crossed_rpm, edge.width,
+                    edge.verification, own + taken, edge.evaluations, edge.direction, edge.tangents_found)
 
 
 def locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol: float, jump_rel: float):
@@ -133,8 +247,46 @@ def locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol: float, jump_rel: float
     return (u_a, v_a, u_b, v_b), count
 
 
+def _edge_point(problem, limits, u0, v0, direction, h, ka, kb, tol: float, jump_rel: float, steps: int = 6):
+    """A point of the edge between ``ka``'s and ``kb``'s sides, searched from ``u0`` along ``direction``.
+
+    Doubling steps from ``h`` (``steps`` at most, clipped to the box), forwards from a kept-side start and
+    backwards from a crossed-side one, until the side changes; then bisected (:func:`locate_jump`).
+
+    Returns
+    -------
+    ((u, Verification) or None, int)
+        The kept-side end of the bracket and its verification (None if not found), and the
+        verifications run.
+    """
+    count = 0
+    if v0 is None:
+        v0 = problem.verify(problem.from_u(u0), limits)
+        count += 1
+    if not v0.complete:
+        return None, count
+    kept = _kept(v0, ka, kb)
+    got = None
+    for _ in range(steps):
+        u1 = np.clip(u0 + (h if kept else -h) * direction, 0.0, 1.0)
+        if np.allclose(u1, u0):
+            break
+        v1 = problem.verify(problem.from_u(u1), limits)
+        count += 1
+        if not v1.complete:
+            break
+        if _kept(v1, ka, kb) != kept:
+            got = (u0, v0, u1, v1) if kept else (u1, v1, u0, v0)
+            break
+        u0, v0, h = u1, v1, 2 * h
+    if got is None:
+        return None, count
+    found, c2 = locate_jump(problem, limits, *got, tol, jump_rel)
+    return (None if found is None else (found[0], found[1])), count + c2
+
+
 def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel: float = 0.02,
-                offset: float = 0.02, log=None):
+                offset: float = 0.02, log=None, earlier: list = ()):
     """The jump of the verified max between a design and a worse trial, as a :class:`JumpEdge`.
 
     The jump is bracketed along the step ``u_a -> u_b``; if the max jumps *down* crossing it
@@ -145,6 +297,11 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
     the box), searched from the shifted point in doubling steps (clipped to the box) until the side
     changes; the normal of the plane through the edge points is the cut's; where a shifted
     search fails, the normal is the step direction orthogonalised against the tangents found.
+
+    With ``earlier`` edges of the same jump (same peaks on the two sides) and a sideways search
+    that failed, the trial ``u_b`` is also projected back onto the edge along the latest such
+    edge's normal (a point of the edge where IPOPT went, and a candidate design), and the
+    tangents still missing come from the earlier edges' points (:func:`merged`).
 
     Returns
     -------
@@ -164,13 +321,31 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
     if not ka.feasible:
         return None, None
     d = (eb - ea) / np.linalg.norm(eb - ea)
+    better = ka
     points = [ea]
     n = len(ea)
     half = max(offset, 8 * tol)
-    # n - 1 sideways directions, orthonormal and orthogonal to the step
-    basis = np.linalg.qr(np.column_stack([d, np.eye(n)]))[0][:, 1:n]
-    for j in range(n - 1):
-        w = basis[:, j]
+    same = [e for e in earlier if same_jump_rpm(e, ka.max_total_force_rpm, kb.max_total_force_rpm)]
+    if same:
+        # an edge of a jump cut before: IPOPT slid along that cut and crossed the edge where it
+        # curves away, the step running nearly along it. The trial design projected back onto the
+        # edge along that cut's normal is a point of the edge near where IPOPT went, and may be the
+        # better design (from a short first step: the trial usually ends just across, and far from
+        # the edge the kept side's peak has moved on, so that its speed no longer tells the side)
+        p, c2 = _edge_point(problem, limits, np.asarray(u_b, float), v_b, -same[-1].normal, 4 * tol, ka, kb, tol,
+                            jump_rel, steps=int(np.ceil(np.log2(0.1 / (4 * tol)))) + 1)  # out to ~0.1 of the box
+        count += c2
+        if p is not None and np.max(np.abs(p[0] - ea)) > 8 * tol:
+            points.append(p[0])
+            if p[1].feasible and p[1].max_total_force_N < ka.max_total_force_N:
+                better = p[1]
+            log(f"    jump edge: the trial projected onto it verifies at {p[1].max_total_force_N:.4f} N")
+    if same and len(_secants(ea, points[1:], [q for e in same for q in e.points], tol)[1]) >= n - 1:
+        sideways = []  # the earlier points of the edge give the tangents: no sideways search
+    else:
+        # n - 1 sideways directions, orthonormal and orthogonal to the step
+        sideways = list(np.linalg.qr(np.column_stack([d, np.eye(n)]))[0][:, 1:n].T)
+    for j, w in enumerate(sideways):
         for sign in (1.0, -1.0):
             c = ea + sign * offset * w
             if c.min() >= 0.0 and c.max() <= 1.0:
@@ -180,42 +355,18 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
         # from the shifted point along the step (towards the other side) in doubling steps until the
         # side changes: the step can be nearly tangent to the edge, which then crosses the shifted
         # line far from the shifted point
-        v_c = problem.verify(problem.from_u(c), limits)
-        count += 1
-        if not v_c.complete:
-            continue
-        kept = _kept(v_c, ka, kb)
-        u0, v0, h, got = c, v_c, half, None
-        for _ in range(6):
-            u1 = np.clip(u0 + (h if kept else -h) * d, 0.0, 1.0)
-            if np.allclose(u1, u0):
-                break
-            v1 = problem.verify(problem.from_u(u1), limits)
-            count += 1
-            if not v1.complete:
-                break
-            if _kept(v1, ka, kb) != kept:
-                got = (u0, v0, u1, v1) if kept else (u1, v1, u0, v0)
-                break
-            u0, v0, h = u1, v1, 2 * h
-        if got is None:
-            log(f"    jump edge: not found along sideways shift {j + 1}")
-            continue
-        lo, v_lo, hi, v_hi = got
-        got, c2 = locate_jump(problem, limits, lo, v_lo, hi, v_hi, tol, jump_rel)
+        p, c2 = _edge_point(problem, limits, c, None, d, half, ka, kb, tol, jump_rel)
         count += c2
-        if got is not None:
-            points.append(got[0])
-    normal = -d.copy()  # into the kept side
-    if len(points) > 1:
-        # the tangents found (a clipped shift can repeat a direction: the rank decides)
-        _, sv, vt = np.linalg.svd(np.array([p - ea for p in points[1:]]), full_matrices=False)
-        tangents = vt[sv > 1e-6 * max(sv[0], tol)]
-        normal -= tangents.T @ (tangents @ normal)
-        normal /= np.linalg.norm(normal)
+        if p is None:
+            log(f"    jump edge: not found along sideways shift {j + 1}")
+        else:
+            points.append(p[0])
+    tangents = _tangents(ea, points[1:], tol)
+    normal = _normal(-d, tangents)  # into the kept side
     edge = JumpEdge(ea, normal, ka.max_total_force_N, kb.max_total_force_N, ka.max_total_force_rpm,
-                    kb.max_total_force_rpm, float(np.max(np.abs(eb - ea))), ka, points, count)
+                    kb.max_total_force_rpm, float(np.max(np.abs(eb - ea))), ka, points, count, d, len(tangents))
+    edge = merged(edge, same, tol)
     log(f"    jump edge located ({count} verifications, {len(points)} points): {ka.max_total_force_N:.4f} N at "
         f"{ka.max_total_force_rpm:.1f} rpm on the kept side, {kb.max_total_force_N:.4f} N at "
         f"{kb.max_total_force_rpm:.1f} rpm across; design {problem.from_u(ea)}")
-    return edge, ka
+    return edge, better

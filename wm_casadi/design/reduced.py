@@ -30,7 +30,7 @@ from .. import interrupt
 from ..continuation import frequency_response
 from ..peaks import OMEGA_SCALE, PeakTracker, TrackedPeak, peaks_from_branch, value_continues
 from ..postprocess import response_table
-from .edges import locate_edge
+from .edges import locate_edge, same_jump
 from .grid import _branch_guess
 from .verification import _better
 
@@ -595,11 +595,13 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             edge, better = locate_edge(problem, limits, problem.to_u(prev_best.design), prev_best,
                                        wopt[:n], ver, tol=s.edge_tol,
                                        jump_rel=s.jump_rel if s.jump_rel is not None else 0.02,
-                                       offset=s.edge_offset, log=log)
+                                       offset=s.edge_offset, log=log, earlier=all_edges)
             if edge is not None:
-                # an edge found again near one already kept replaces it: its tangent plane is the one
-                # measured nearer to where IPOPT now steps (and it may have found more of its points)
-                edges = [e for e in edges if np.max(np.abs(e.u - edge.u)) > s.edge_offset] + [edge]
+                # an edge of a jump already cut (or found again near a cut) replaces that cut: its
+                # tangent plane is the one measured nearer to where IPOPT now steps, with the tangents
+                # its own search missed taken from the earlier points of the same edge
+                edges = [e for e in edges if np.max(np.abs(e.u - edge.u)) > s.edge_offset
+                         and not same_jump(e, edge)] + [edge]
                 all_edges.append(edge)
             if better is not None and _better(better, prev_best, 1e-6):
                 best, best_solve = keep_part(better, "a design at the jump of the verified max")

@@ -275,9 +275,11 @@ class ConvergedVerification:
     ----------
     levels : list of dict
         Per discretisation: harmonics, points, max F_total (N) and where (rpm),
-        relative change from the previous level, feasibility.
+        relative change from the previous level, feasibility, whether the max may lie in a gap
+        (``gap_near_max``); a windowed level also its window (``window_rpm``) and ``complete``.
     converged : bool
-        The last change was below ``rel``.
+        The last change was below ``rel``, between two maxima neither of which may lie in a gap
+        of its branch (``gap_near_max`` of each level).
     harmonics, points : int
         The last discretisation.
     max_total_force_N : float
@@ -312,11 +314,16 @@ def lift(x, hb_from: HarmonicBalance, hb_to: HarmonicBalance) -> np.ndarray:
     return hb_to.scale(out.ravel(order="F"))
 
 
-def peak_window(ver: Verification, rel: float = 0.1, margin: float = 0.15):
+START_MARGINS = (0.15, 0.4, 1.0)
+
+
+def peak_window(ver: Verification, rel: float = 0.1, margin: float = 0.15, start_margin: float | None = None):
     """The stretch of ``ver``'s branch that holds every point with F_total within ``rel`` of its max.
 
-    From the last branch point before them below the lowest such speed / (1 + ``margin``) to the
-    highest x (1 + ``margin``) (clipped to the branch's range), so that a refined
+    From the last branch point before them below the lowest such speed / (1 + ``start_margin``,
+    default ``margin``) that
+    the branch does not pass again below its own speed before them, to the highest such speed
+    x (1 + ``margin``) (clipped to the branch's range), so that a refined
     discretisation can re-locate the max on that stretch alone.
 
     Returns
@@ -336,8 +343,12 @@ def peak_window(ver: Verification, rel: float = 0.1, margin: float = 0.15):
     ws = [om[i] for i in idx] + [r.omega for r in ver.refined_peaks if r.column == "F_total" and r.value >= top]
     if not idx:
         return None
-    a, b = min(ws) / (1 + margin), min(max(ws) * (1 + margin), float(np.max(om)))
-    before = [i for i in range(idx[0]) if om[i] <= a]
+    a = min(ws) / (1 + (margin if start_margin is None else start_margin))
+    b = min(max(ws) * (1 + margin), float(np.max(om)))
+    # a start that the branch never passes again below its own speed before the peaks: on a
+    # folded stretch (stick/slip tongues) a start inside the folds is left backwards at a higher H
+    later_min = np.minimum.accumulate(om[:idx[0]][::-1])[::-1]  # min of om[i:idx[0]]
+    before = [i for i in range(idx[0] - 1) if om[i] <= a and om[i] < later_min[i + 1]]
     if not before:
         return None
     i_s = before[-1]
@@ -357,8 +368,9 @@ def converged_verification(problem, design: dict, limits: dict | None = None, re
     where F_total is within 10 % of the max (:func:`peak_window` of the last full level; started from
     that level's solution lifted to the new H): the max of a full branch at a level the run
     cannot afford, with every other part of the range judged at the last full level. Such a
-    level says so (``window_rpm``); without a window (the max at a range end, a fold back across
-    it) the check stops.
+    level says so (``window_rpm``); a branch that turns back below the window's start at the new H
+    is followed again from further below (``START_MARGINS``); without a window (the max at a range
+    end, a fold back across it) the check stops.
 
     Parameters
     ----------
@@ -370,37 +382,49 @@ def converged_verification(problem, design: dict, limits: dict | None = None, re
     H, N = hs.harmonics, hs.points
     ver = first if first is not None else problem.verify(design, limits)
     levels = [{"harmonics": H, "points": N, "max_total_force_N": ver.max_total_force_N,
-               "rpm": ver.max_total_force_rpm, "feasible": bool(ver.feasible), "change": None}]
+               "rpm": ver.max_total_force_rpm, "feasible": bool(ver.feasible), "change": None,
+               "gap_near_max": bool(ver.gap_near_max)}]
     converged = False
     full = ver  # the last full-branch level: the windows are cut from it
     while H + 2 <= max(max_harmonics, window_harmonics) and 2 * N <= max(max_points, window_points):
         windowed = not (H + 2 <= max_harmonics and 2 * N <= max_points)
         if windowed and not (H + 2 <= window_harmonics and 2 * N <= window_points):
             break
-        win = peak_window(full) if windowed else None
-        if windowed and (win is None or problem.cases):
+        if windowed and (peak_window(full) is None or problem.cases):
             break  # (with load cases the worst case may move between cases: full levels only)
         H, N = H + 2, 2 * N
         hb = HarmonicBalance(problem.model, dataclasses.replace(hs, harmonics=H, points=N))
         if windowed:
-            i_s, w_end = win
-            fr_full = full.response
-            new = verify_design(problem, design, limits, hb=hb,
-                                window=(float(fr_full.omega[i_s]), w_end, lift(fr_full.x[i_s], fr_full.hb, hb)))
+            fr_full, tried = full.response, set()
+            for start_margin in START_MARGINS:
+                # a branch that turns back below the start at this H (a fold there that the last full
+                # level did not have): again from further below
+                win = peak_window(full, start_margin=start_margin)
+                if win is None or win[0] in tried:
+                    continue
+                tried.add(win[0])
+                i_s, w_end = win
+                new = verify_design(problem, design, limits, hb=hb,
+                                    window=(float(fr_full.omega[i_s]), w_end, lift(fr_full.x[i_s], fr_full.hb, hb)))
+                if new.complete:
+                    break
         else:
             new = problem.verify(design, limits, hb=hb)
             full = new
         change = abs(new.max_total_force_N - ver.max_total_force_N) / abs(ver.max_total_force_N)
         level = {"harmonics": H, "points": N, "max_total_force_N": new.max_total_force_N,
-                 "rpm": new.max_total_force_rpm, "feasible": bool(new.feasible), "change": change}
+                 "rpm": new.max_total_force_rpm, "feasible": bool(new.feasible), "change": change,
+                 "gap_near_max": bool(new.gap_near_max)}
         if windowed:
             level["window_rpm"] = [float(fr_full.omega[i_s]) * RPM, w_end * RPM]
             level["complete"] = bool(new.complete)
         levels.append(level)
         if windowed and not new.complete:
             break  # (the last complete level stands)
-        ver = new
-        if change < rel:
+        # (a max that may lie in a gap of either branch is a lower bound: no agreement of two values)
+        if change < rel and not (new.gap_near_max or ver.gap_near_max):
+            ver = new
             converged = True
             break
+        ver = new
     return ConvergedVerification(levels, converged, H, N, ver.max_total_force_N, ver)

@@ -605,6 +605,22 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 all_edges.append(edge)
             if better is not None and _better(better, prev_best, 1e-6):
                 best, best_solve = keep_part(better, "a design at the jump of the verified max")
+            u_best = problem.to_u(best.design)
+            if (edge is not None and ok_status and not on_trust and best.feasible and not best.gap_near_max
+                    and np.max(np.abs(edge.u - u_best)) <= 2 * s.edge_tol
+                    and np.max(np.abs(wopt[:n] - u_best)) <= s.edge_offset
+                    and abs(obj - best.max_total_force_N) <= s.verify_tol * best.max_total_force_N):
+                # the best verified design lies on the jump (the edge located from it has it as its
+                # kept end, to the bracket width) and IPOPT's optimum is a step just across it, at a
+                # value the best design verifies to within verify_tol: the optimum is on the jump,
+                # and this kept-side design is it (another solve would cross the same place again)
+                ver, design = best, dict(best.design)
+                success = True
+                msg = (f"IPOPT {status} on a jump of the verified max: its solution lies "
+                       f"{np.max(np.abs(wopt[:n] - u_best)):.1e} of the box across the jump from the best "
+                       f"verified design, whose verified max equals the NLP objective to "
+                       f"{abs(obj - best.max_total_force_N) / best.max_total_force_N:.1e}")
+                break
         confirmed = confirmed + 1 if (agrees and on_trust and improved) else 0
         if not agrees and edge is None:
             # the NLP's model of the max was wrong over this region (a peak it did not see, or one

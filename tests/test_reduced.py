@@ -79,6 +79,35 @@ def test_implicit_function_gradient_equals_central_differences(config, sets, des
                                      / abs(p[i])), name
 
 
+@pytest.mark.parametrize("config,sets", [
+    ("opt_2d_friction_gravity.toml", ["hb.harmonics=1", "hb.points=32", "hb.jenkins='located'",
+                                      "output.fine_points=256"]),
+    ("opt_2d_linear_viscous.toml", []),
+])
+def test_forward_slope_of_an_output_equals_its_reverse_gradient_and_finite_differences(config, sets):
+    """The slope along a branch section (forward mode, the peak search's hot path) equals the
+    reverse-mode gradient dotted with the direction, and central differences of the measured
+    value along it (F_total and a displacement, at three branch points)."""
+    prob = DesignProblem(load_design_config(CFG / config, sets))
+    design = dict(prob.settings.start)
+    ver = prob.verify(design)
+    fr, p = ver.response, prob.p_of(design)
+    out = PeakTracker(prob.hb, prob.fine).out
+    rng = np.random.default_rng(1)
+    for i in (len(fr) // 5, len(fr) // 2, 4 * len(fr) // 5):
+        x, om = np.array(fr.x[i]), float(fr.omega[i])
+        dx, dom = 1e-2 * rng.standard_normal(prob.hb.n_x) * np.maximum(np.abs(x), 1e-3), 0.3
+        for col in ("F_total", "max_" + prob.hb.model.dofs[0]):
+            m = out(x, om, p, col, True)
+            val, slope = out.directional(x, om, p, col, dx, dom)
+            assert val == m.value
+            assert slope == pytest.approx(float(m.grad_x @ dx + m.grad_omega * dom), rel=1e-10, abs=1e-12 * abs(val))
+            h = 1e-6
+            fd = (out(x + h * dx, om + h * dom, p, col, False).value
+                  - out(x - h * dx, om - h * dom, p, col, False).value) / (2 * h)
+            assert slope == pytest.approx(fd, rel=1e-4, abs=1e-5 * abs(val)), (col, om)
+
+
 def _scan(sets, n):
     """max F_total of the peak at the 2D friction optimum for muN over +-5 %, n steps (H = 1)."""
     prob = DesignProblem(load_design_config(CFG / "opt_2d_friction.toml",

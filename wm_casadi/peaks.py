@@ -128,11 +128,41 @@ class OutputSensitivity:
             self._grad = self._grad.expand()
         except RuntimeError:
             pass
+        # the slope along a branch needs one direction only: forward mode beside the signals costs
+        # about half the signals again, the reverse sweep of the whole gradient seven times them
+        # (3D drum, 512 phases, located Jenkins march: 7 ms signals, 48 ms gradient)
+        sym = ca.SX if self._sig.is_a("SXFunction") else ca.MX
+        zs, ps, vs = sym.sym("z", hb.n_x + 1), sym.sym("p", hb.n_p), sym.sym("v", hb.n_x + 1)
+        sig_z = self._sig(zs[:hb.n_x], zs[hb.n_x], ps)
+        self._jvp = ca.Function("out_jvp", [zs, ps, vs],
+                                [*sig_z, *(ca.jtimes(e, zs, vs) if e.numel() else e for e in sig_z)])
 
     def __call__(self, x, omega: float, p, column: str, with_grad: bool = True) -> Measure:
         """Measure ``column`` (``F_total`` or ``max_<dof>``) at (x, omega, p)."""
-        m = self.hb.model
         Q, F, Fe = (np.asarray(v) for v in self._sig(x, omega, p))
+        val, WQ, WF, WE = self._weights(column, Q, F, Fe)
+        if not with_grad:
+            return Measure(val, None, None, None)
+        gx, go, gp = (np.asarray(v).ravel() for v in self._grad(x, omega, p, WQ, WF, WE))
+        return Measure(val, gx, float(go[0]), gp)
+
+    def directional(self, x, omega: float, p, column: str, dx, domega: float) -> tuple:
+        """``column`` at (x, omega, p) and its derivative along (dx, domega) at fixed p.
+
+        Equal to ``grad_x . dx + grad_omega * domega`` of :meth:`__call__` (the same weights
+        of the sampled signals), by one forward sweep instead of the reverse sweep of the
+        whole gradient.
+        """
+        out = [np.asarray(v) for v in self._jvp(np.append(x, omega), p, np.append(dx, domega))]
+        Q, F, Fe, dQ, dF, dFe = out
+        val, WQ, WF, WE = self._weights(column, Q, F, Fe)
+        slope = float(np.sum(WQ * dQ)) + (float(np.sum(WF * dF) + np.sum(WE * dFe)) if WF.size else 0.0)
+        return val, slope
+
+    def _weights(self, column: str, Q, F, Fe) -> tuple:
+        """The value of ``column`` from the sampled signals and the weights (WQ, WF, WE) of the
+        signals in its first-order change."""
+        m = self.hb.model
         WQ = np.zeros((m.n_dof, self.fine))
         WF = np.zeros((m.n_force, self.fine))
         WE = np.zeros((m.n_force, self.fine))
@@ -158,10 +188,7 @@ class OutputSensitivity:
             WQ[j] = np.sign(Q[j]) * g
         else:
             raise ValueError(f"unknown output column {column!r}: allowed F_total or max_<dof>")
-        if not with_grad:
-            return Measure(val, None, None, None)
-        gx, go, gp = (np.asarray(v).ravel() for v in self._grad(x, omega, p, WQ, WF, WE))
-        return Measure(val, gx, float(go[0]), gp)
+        return val, WQ, WF, WE
 
 
 @dataclass
@@ -266,13 +293,13 @@ class PeakTracker:
         y, ok, A = self.solve_section(ys, p, pk.y0, pk.t0, sigma)
         if not ok or A is None:
             return None
-        m = self.out(y[:-1], y[-1] * OMEGA_SCALE, p, pk.column, True)
         # branch tangent per unit sigma from the bordered Jacobian Newton ended with
         e = np.zeros(len(y))
         e[-1] = 1.0
         dy = np.linalg.solve(A, e)
-        slope = float(np.append(m.grad_x, m.grad_omega * OMEGA_SCALE) @ dy)
-        return y, m.value, slope
+        value, slope = self.out.directional(y[:-1], y[-1] * OMEGA_SCALE, p, pk.column, dy[:-1],
+                                            dy[-1] * OMEGA_SCALE)
+        return y, value, slope
 
     def locate(self, pk: TrackedPeak, p, recentre: int = 6, max_trials: int = 40) -> bool:
         """Find the maximum of ``pk.column`` along the branch near ``pk`` at parameters p.

@@ -390,20 +390,23 @@ def converged_verification(problem, design: dict, limits: dict | None = None, re
         windowed = not (H + 2 <= max_harmonics and 2 * N <= max_points)
         if windowed and not (H + 2 <= window_harmonics and 2 * N <= window_points):
             break
-        if windowed and (peak_window(full) is None or problem.cases):
-            break  # (with load cases the worst case may move between cases: full levels only)
+        wins = {}
+        if windowed and not problem.cases:  # (with load cases the worst case may move between cases)
+            for start_margin in START_MARGINS:
+                win = peak_window(full, start_margin=start_margin)
+                if win is None and not wins:
+                    break  # the nearest start has no window: neither do the further ones count
+                if win is not None:
+                    wins.setdefault(win[0], win)  # by start point: a start reached twice is tried once
+        if windowed and not wins:
+            break  # full levels only: no window (load cases, the max at a range end, a fold back across it)
         H, N = H + 2, 2 * N
         hb = HarmonicBalance(problem.model, dataclasses.replace(hs, harmonics=H, points=N))
         if windowed:
-            fr_full, tried = full.response, set()
-            for start_margin in START_MARGINS:
+            fr_full = full.response
+            for i_s, w_end in wins.values():
                 # a branch that turns back below the start at this H (a fold there that the last full
                 # level did not have): again from further below
-                win = peak_window(full, start_margin=start_margin)
-                if win is None or win[0] in tried:
-                    continue
-                tried.add(win[0])
-                i_s, w_end = win
                 new = verify_design(problem, design, limits, hb=hb,
                                     window=(float(fr_full.omega[i_s]), w_end, lift(fr_full.x[i_s], fr_full.hb, hb)))
                 if new.complete:

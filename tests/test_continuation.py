@@ -93,31 +93,37 @@ def test_newton_levenberg_marquardt_on_singular_system():
     assert r.success and abs(r.x[1] - 1.0) < 1e-9 and abs(r.x[0]) < 1e-4
 
 
-def test_restart_is_backfilled_so_the_speed_range_is_covered():
-    """configs/2d_friction_thesis.toml leaves its branch at 31.81 rad/s and restarts at 31.87: the
-    restarted branch is followed backwards below 31.81 (issue 18, item 5), and without the
-    backfill the range between is not covered."""
-    from pathlib import Path
-
-    from wm_casadi.config import load_config
-
-    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "2d_friction_thesis.toml",
-                      ["continuation.omega_max=33"])
-    _, model = cfg.build()
-    hb = HarmonicBalance(model, cfg.hb)
-    fr = frequency_response(hb, cfg.continuation)
-    assert fr.success and len(fr.gaps) == 1
-    g = fr.gaps[0]
-    assert g.backfilled and g.omega_to > g.omega_from
-    new = fr.omega[fr.segment == 1]
-    assert new[0] < g.omega_from and np.any(np.isclose(new, g.omega_to))
-    # every residual is converged on the backfilled piece too
-    assert np.all(fr.residual[fr.segment == 1] < 1e-8)
+def test_restart_is_backfilled_so_the_speed_range_is_covered(monkeypatch):
+    """A corrector that fails at every step (and no corner step past it) makes the branch restart
+    past the highest speed reached: the restarted branch is followed backwards below the gap
+    (issue 18, item 5), and without the backfill the range between is not covered. (The real
+    case this was written for, configs/2d_friction_thesis.toml leaving its branch at 31.81 rad/s,
+    was a 158-degree stick/slip corner that the continuation now follows.)"""
     import dataclasses
 
-    off = frequency_response(hb, dataclasses.replace(cfg.continuation, backfill=0))
-    assert not off.gaps[0].backfilled
-    assert off.omega[off.segment == 1][0] == pytest.approx(g.omega_to)
+    from wm_casadi.continuation import _Tracer
+
+    _, model = build_model("oscillator", DUFFING)
+    hb = HarmonicBalance(model, HBSettings(harmonics=1, points=16))
+    cs = ContinuationSettings(omega_min=0.1, omega_max=1.2)
+    _blocked_once(monkeypatch, 0.5)
+    monkeypatch.setattr(_Tracer, "pass_corner", lambda self, *a, **k: False)
+    fr = frequency_response(hb, cs)
+    assert fr.success and len(fr.gaps) == 1
+    g = fr.gaps[0]
+    assert g.backfilled and g.omega_to > g.omega_from and "blocked corner" in g.reason
+    new = fr.omega[fr.segment == 1]
+    assert new[0] < g.omega_from and np.any(np.isclose(new, g.omega_to))
+    # every residual is converged on the backfilled piece too, and on the closed-form curve
+    assert np.all(fr.residual[fr.segment == 1] < 1e-8)
+    for w, x in zip(fr.omega[fr.segment == 1], fr.x[fr.segment == 1]):
+        A = float(np.hypot(*hb.coefficient_matrix(x)[0, 1:3]))
+        assert np.min(np.abs(duffing_h1_amplitudes(w, **DUFFING) - A)) < 1e-6 * max(A, 1.0)
+
+    _blocked_once(monkeypatch, 0.5)  # a fresh block for the second run
+    off = frequency_response(hb, dataclasses.replace(cs, backfill=0))
+    assert len(off.gaps) == 1 and not off.gaps[0].backfilled
+    assert off.omega[off.segment == 1][0] == pytest.approx(off.gaps[0].omega_to)
     assert len(fr) > len(off)
 
 
@@ -189,6 +195,71 @@ def test_branch_point_of_a_smooth_branch_is_passed_straight():
     # a straight line is followed without a rejected step (a tangent reversed at the branch
     # point is rejected by max_angle, halved down and left by a kink step)
     assert fr.rejected_steps == 0 and fr.kinks == 0
+
+
+def z_hb(s=10.0, x1=0.0, x2=0.02, w1=0.7):
+    """A one-unknown stand-in for :class:`HarmonicBalance` whose branch is Omega / 3 = g(x), g
+    continuous and piecewise linear with slopes +s, -s, +s (corners at x1 and x2): in the scaled
+    plane (``omega_scale = 3``) two corners that are also folds, each turning the branch by
+    180 - 2 atan(1 / s) degrees (168.6 for s = 10). Returns (hb, g)."""
+    from types import SimpleNamespace
+
+    def g(x):
+        return w1 + s * min(x - x1, 0.0) - s * min(max(x - x1, 0.0), x2 - x1) + s * max(x - x2, 0.0)
+
+    def dg(x):
+        return s if x < x1 else (-s if x < x2 else s)
+
+    def residual(x, omega, p):
+        return np.array([omega / 3.0 - g(x[0])])
+
+    def jacobian(x, omega, p):
+        return residual(x, omega, p), np.array([[-dg(x[0])]]), np.array([1.0 / 3.0])
+
+    hb = SimpleNamespace(model=SimpleNamespace(param_values=np.zeros(0)), n_x=1, n_dof=1,
+                         settings=SimpleNamespace(mean=False), zero=lambda: np.array([-0.05]),
+                         jacobian=jacobian, residual_fast=residual)
+    return hb, g
+
+
+def test_a_corner_that_turns_the_branch_back_by_more_than_150_degrees_is_followed():
+    """At each corner of z_hb the plane ahead misses the outgoing piece and a fixed-speed step
+    beyond the corner finds nothing near; the one-sided null direction that leaves the corner is
+    told from the incoming one by the orientation det [dR/dy; t], not by its angle (measured on
+    the 3D drum with gravity, H = 5, N = 256: a 158-degree corner at 14.5029 rad/s, where the
+    angle test left a gap to 16.36 rad/s)."""
+    hb, g = z_hb()
+    fr = frequency_response(hb, ContinuationSettings(omega_min=1.5, omega_max=2.4, omega_scale=3.0),
+                            x0=np.array([-0.05]))
+    assert fr.success and not fr.gaps, fr.message
+    x = fr.x[:, 0]
+    assert x[0] < 0.0 and x[-1] > 0.02 and np.all(np.diff(x) > 0)  # along the Z, never back
+    assert np.any((x > 1e-3) & (x < 0.02 - 1e-3))  # the middle piece, traversed with Omega falling
+    assert np.allclose(fr.omega / 3.0, [g(v) for v in x], atol=1e-9)
+    assert len(fr.folds) == 2 and fr.kinks == 2
+
+
+def test_the_sphere_root_on_a_piece_turned_back_past_154_degrees_is_kept(monkeypatch):
+    """The sphere corrector's root at cos < -0.9 to the incoming tangent is either the branch we
+    came along or a piece that a corner turned back: the orientation tells which."""
+    from wm_casadi import continuation
+    from wm_casadi.continuation import _Tracer
+
+    hb, g = z_hb()
+    monkeypatch.setattr(continuation, "_kink_step", lambda *a: None)  # the sphere alone answers
+    tr = _Tracer(hb, ContinuationSettings(omega_min=1.5, omega_max=2.4, omega_scale=3.0), None, None)
+    corner = np.array([0.0, 0.7])
+    t_in, t_out = np.array([1.0, 10.0]) / np.sqrt(101.0), np.array([1.0, -10.0]) / np.sqrt(101.0)
+    a, ds = 1e-6, 5e-5  # ds < 100 step_min: a sharp turn is taken for a kink
+    yk = corner - a * t_in
+    tr.y, tr.t, tr.ds = yk, t_in, ds
+    b = float(np.roots([1.0, 2.0 * a * float(t_in @ t_out), a * a - ds * ds]).max())  # |yk - (corner + b t_out)| = ds
+    y_out = corner + b * t_out
+    ok, rc, yn, tn, _ = tr.correct(y_out)
+    assert ok and np.allclose(yn, y_out, atol=1e-12) and float(tn @ t_out) > 0.999
+    # from a start on the incoming piece the sphere's root there is refused
+    ok_back, *_ = tr.correct(yk - ds * t_in)
+    assert not ok_back
 
 
 def _blocked_once(monkeypatch, w_block):

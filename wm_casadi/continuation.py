@@ -570,17 +570,42 @@ def null_direction(F, y):
 _null_direction = null_direction
 
 
+def _orientation(jac, t) -> float:
+    """Sign of det [dR/dy; t] for the n x (n+1) Jacobian ``jac`` (0 if singular)."""
+    return float(np.linalg.slogdet(np.vstack([jac[:jac.shape[1] - 1], t[None, :]]))[0])
+
+
 def _kink_step(F, yk, tk, y_prev, ds, s):
     """Try to leave a corner of the branch along one-sided null directions.
 
+    Which way a one-sided null direction leaves the corner is decided by the orientation
+    sign det [dR/dy; t], which a branch of a continuous piecewise-smooth residual keeps
+    across a corner (see ``_Tracer.orientation``), not by its angle to the incoming
+    tangent: a stick/slip corner can turn the branch back by more than 150 degrees
+    (measured: the 3D drum with gravity, located transitions, H = 5, N = 256, 14.5029
+    rad/s, a turn of 158 degrees, where an angle test took the outgoing piece for the
+    incoming one and the continuation left a gap to 16.36 rad/s).
+
     Returns (NewtonResult, y_new, t_new) or None.
     """
-    cands = [_null_direction(F, yk), _null_direction(F, yk + ds * tk), tk]
+    def jac_at(y):
+        R, Jx, Jo = F(y)
+        return np.hstack([Jx, Jo[:, None]])
+
+    J_k = jac_at(yk)
+    o_in = _orientation(J_k, tk)
+    y_ahead = yk + ds * tk
+    J_ahead = jac_at(y_ahead)
+    cands = [(np.linalg.svd(J_k)[2][-1], J_k), (np.linalg.svd(J_ahead)[2][-1], J_ahead), (tk, J_k)]
     back = None if y_prev is None else (yk - y_prev) / max(np.linalg.norm(yk - y_prev), 1e-300)
-    for d0 in cands:
+    for d0, J_d in cands:
         for d in (d0, -d0):
-            if back is not None and float(d @ back) < -0.5:
-                continue  # that is the way we came
+            o_d = _orientation(J_d, d)
+            if o_in != 0 and o_d != 0:
+                if o_d != o_in:
+                    continue  # the orientation says this is the way the branch comes in
+            elif back is not None and float(d @ back) < -0.5:
+                continue  # singular: fall back on the angle to the way we came
 
             def G(z, d=d):
                 R, Jx, Jo = F(z)
@@ -590,11 +615,19 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
             if not rc.success:
                 continue
             sec = rc.x - yk
-            if back is not None and float(sec @ back) < -0.5 * np.linalg.norm(sec):
-                continue
-            tn = _null_direction(F, rc.x)
-            if float(tn @ sec) < 0:
-                tn = -tn
+            J_n = jac_at(rc.x)
+            tn = np.linalg.svd(J_n)[2][-1]
+            o_n = _orientation(J_n, tn)
+            if o_in != 0 and o_n != 0:
+                if o_n != o_in:
+                    tn = -tn
+                if float(tn @ sec) <= 0:
+                    continue  # oriented along the branch it points back at y_k: the incoming piece
+            else:
+                if back is not None and float(sec @ back) < -0.5 * np.linalg.norm(sec):
+                    continue
+                if float(tn @ sec) < 0:
+                    tn = -tn
             return rc, rc.x, tn
     return None
 
@@ -922,7 +955,15 @@ class _Tracer:
             yn = rc.x
             sec = yn - yk
             if G is G_sphere and float(sec @ tk) < -0.9 * ds:
-                continue  # the sphere's other root: the branch we came along
+                # the sphere's other root, the branch we came along, or a corner that turns the
+                # branch back by more than 154 degrees: the orientation tells them apart
+                _, Jx_n, Jo_n = F(yn)
+                J_n = np.hstack([Jx_n, Jo_n[:, None]])
+                t_o = bordered_tangent(J_n[:self.n], tk)
+                if self.orientation(yn, t_o, J_n) * self.orientation(yk, tk, J_last) < 0:
+                    t_o = -t_o
+                if float(t_o @ sec) <= 0:
+                    continue
             # the exact Jacobian at the new point gives an exact tangent (folds are located
             # by its sign) and starts the next corrector's Broyden iteration; the corrector's
             # own is exact there if its last step was a Newton step (a Broyden-updated one

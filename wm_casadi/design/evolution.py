@@ -29,7 +29,8 @@ class BaselineResult:
     message : str
         scipy's message and the cost bound used.
     trace : list of dict
-        Per generation: continuations, model evaluations and seconds so far, best objective (N).
+        Per generation: continuations, model evaluations, wall and process CPU seconds so far,
+        best objective (N).
     target_reached : dict or None
         With a ``target``: the trace entry of the first generation whose best objective was
         at or below it (None if never).
@@ -77,6 +78,7 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
     popsize = s.baseline_popsize if popsize is None else popsize
     seed = s.seed if seed is None else seed
     t0 = time.perf_counter()
+    c0 = time.process_time()
     ev0 = problem.evaluations
     count = {"n": 0}
     ref = {"F": None}
@@ -97,7 +99,8 @@ def baseline(problem: DesignProblem, limits: dict | None = None, maxiter: int | 
 
     def generation(intermediate_result):
         e = {"continuations": count["n"], "model_evaluations": problem.evaluations - ev0,
-             "wall_time_s": time.perf_counter() - t0, "best_objective_N": float(intermediate_result.fun)}
+             "wall_time_s": time.perf_counter() - t0, "cpu_time_s": time.process_time() - c0,
+             "best_objective_N": float(intermediate_result.fun)}
         trace.append(e)
         if progress is not None:
             progress(e)

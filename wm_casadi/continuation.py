@@ -584,7 +584,9 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
     tangent: a stick/slip corner can turn the branch back by more than 150 degrees
     (measured: the 3D drum with gravity, located transitions, H = 5, N = 256, 14.5029
     rad/s, a turn of 158 degrees, where an angle test took the outgoing piece for the
-    incoming one and the continuation left a gap to 16.36 rad/s).
+    incoming one and the continuation left a gap to 16.36 rad/s). Where no piece leaves by
+    the orientation (more than two pieces meeting at y_k; measured on the 2D drum with
+    gravity at 15.0992 rad/s), the angle to the way we came decides, as before.
 
     Returns (NewtonResult, y_new, t_new) or None.
     """
@@ -598,36 +600,50 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
     J_ahead = jac_at(y_ahead)
     cands = [(np.linalg.svd(J_k)[2][-1], J_k), (np.linalg.svd(J_ahead)[2][-1], J_ahead), (tk, J_k)]
     back = None if y_prev is None else (yk - y_prev) / max(np.linalg.norm(yk - y_prev), 1e-300)
-    for d0, J_d in cands:
-        for d in (d0, -d0):
-            o_d = _orientation(J_d, d)
-            if o_in != 0 and o_d != 0:
-                if o_d != o_in:
-                    continue  # the orientation says this is the way the branch comes in
-            elif back is not None and float(d @ back) < -0.5:
-                continue  # singular: fall back on the angle to the way we came
+    solved = {}
+
+    def solve(i, sign):
+        if (i, sign) not in solved:
+            d = sign * cands[i][0]
 
             def G(z, d=d):
                 R, Jx, Jo = F(z)
                 return np.append(R, d @ (z - yk) - ds), np.vstack([np.hstack([Jx, Jo[:, None]]), d[None, :]])
 
             rc = newton(G, yk + ds * d, tol=s.tol, max_iters=s.max_iters, max_step=2.0 * ds)
-            if not rc.success:
+            solved[i, sign] = (d, rc, None)
+            if rc.success:
+                J_n = jac_at(rc.x)
+                solved[i, sign] = (d, rc, (np.linalg.svd(J_n)[2][-1], _orientation(J_n, np.linalg.svd(J_n)[2][-1])))
+        return solved[i, sign]
+
+    if o_in != 0:
+        for i, (d0, J_d) in enumerate(cands):
+            o_d = _orientation(J_d, d0)
+            # the sign the orientation of the candidate's own piece says first, the other one
+            # too: where two facets meet within the step that piece need not be the outgoing
+            # one; the found point's orientation decides
+            for sign in ((1.0, -1.0) if o_d in (o_in, 0.0) else (-1.0, 1.0)):
+                d, rc, nul = solve(i, sign)
+                if nul is None or nul[1] == 0:
+                    continue
+                sec = rc.x - yk
+                tn = nul[0] if nul[1] == o_in else -nul[0]
+                if float(tn @ sec) > 0:  # oriented along the branch it leads away from y_k
+                    return rc, rc.x, tn
+    # no piece leaves y_k by the orientation (a point where more than two pieces meet, where
+    # it is not defined): the angle to the way we came, as before the orientation rule
+    for i in range(len(cands)):
+        for sign in (1.0, -1.0):
+            if back is not None and float(sign * cands[i][0] @ back) < -0.5:
+                continue
+            d, rc, nul = solve(i, sign)
+            if nul is None:
                 continue
             sec = rc.x - yk
-            J_n = jac_at(rc.x)
-            tn = np.linalg.svd(J_n)[2][-1]
-            o_n = _orientation(J_n, tn)
-            if o_in != 0 and o_n != 0:
-                if o_n != o_in:
-                    tn = -tn
-                if float(tn @ sec) <= 0:
-                    continue  # oriented along the branch it points back at y_k: the incoming piece
-            else:
-                if back is not None and float(sec @ back) < -0.5 * np.linalg.norm(sec):
-                    continue
-                if float(tn @ sec) < 0:
-                    tn = -tn
+            if back is not None and float(sec @ back) < -0.5 * np.linalg.norm(sec):
+                continue
+            tn = nul[0] if float(nul[0] @ sec) >= 0 else -nul[0]
             return rc, rc.x, tn
     return None
 

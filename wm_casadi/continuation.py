@@ -578,15 +578,15 @@ def _orientation(jac, t) -> float:
 def _kink_step(F, yk, tk, y_prev, ds, s):
     """Try to leave a corner of the branch along one-sided null directions.
 
-    Which way a one-sided null direction leaves the corner is decided by the orientation
-    sign det [dR/dy; t], which a branch of a continuous piecewise-smooth residual keeps
-    across a corner (see ``_Tracer.orientation``), not by its angle to the incoming
-    tangent: a stick/slip corner can turn the branch back by more than 150 degrees
-    (measured: the 3D drum with gravity, located transitions, H = 5, N = 256, 14.5029
-    rad/s, a turn of 158 degrees, where an angle test took the outgoing piece for the
-    incoming one and the continuation left a gap to 16.36 rad/s). Where no piece leaves by
-    the orientation (more than two pieces meeting at y_k; measured on the 2D drum with
-    gravity at 15.0992 rad/s), the angle to the way we came decides, as before.
+    A found point is kept if its secant does not run back along the way we came (angle
+    test); where no candidate passes that, a stick/slip corner may turn the branch back by
+    more than 120 degrees (measured: the 3D drum with gravity, located transitions, H = 5,
+    N = 256, 14.5029 rad/s, a turn of 158 degrees, a gap to 16.36 rad/s before), and the
+    orientation sign det [dR/dy; t], which a branch of a continuous piecewise-smooth residual
+    keeps across a facet (see ``_Tracer.orientation``), tells the outgoing piece from the
+    incoming one. Not the orientation first: where more than two pieces meet within the
+    step it admits more than one way out (2D drum with gravity at 15.0992 rad/s, 3D drum
+    with gravity at H = 3 near 5.28 rad/s: the branch closed on itself).
 
     Returns (NewtonResult, y_new, t_new) or None.
     """
@@ -617,6 +617,24 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
                 solved[i, sign] = (d, rc, (np.linalg.svd(J_n)[2][-1], _orientation(J_n, np.linalg.svd(J_n)[2][-1])))
         return solved[i, sign]
 
+    # first the angle to the way we came (the rule that passes most corners, kept because where
+    # more than two pieces meet within the step, the orientation admits more than one way out:
+    # the 3D drum with gravity at H = 3 near 5.28 rad/s, where the orientation's first choice
+    # led the branch round a closed loop and left two gaps)
+    for i in range(len(cands)):
+        for sign in (1.0, -1.0):
+            if back is not None and float(sign * cands[i][0] @ back) < -0.5:
+                continue
+            d, rc, nul = solve(i, sign)
+            if nul is None:
+                continue
+            sec = rc.x - yk
+            if back is not None and float(sec @ back) < -0.5 * np.linalg.norm(sec):
+                continue
+            tn = nul[0] if float(nul[0] @ sec) >= 0 else -nul[0]
+            return rc, rc.x, tn
+    # none: a corner that turns the branch back by more than ~120 degrees, where the angle test
+    # takes the outgoing piece for the incoming one; the orientation tells them apart
     if o_in != 0:
         for i, (d0, J_d) in enumerate(cands):
             o_d = _orientation(J_d, d0)
@@ -631,20 +649,6 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
                 tn = nul[0] if nul[1] == o_in else -nul[0]
                 if float(tn @ sec) > 0:  # oriented along the branch it leads away from y_k
                     return rc, rc.x, tn
-    # no piece leaves y_k by the orientation (a point where more than two pieces meet, where
-    # it is not defined): the angle to the way we came, as before the orientation rule
-    for i in range(len(cands)):
-        for sign in (1.0, -1.0):
-            if back is not None and float(sign * cands[i][0] @ back) < -0.5:
-                continue
-            d, rc, nul = solve(i, sign)
-            if nul is None:
-                continue
-            sec = rc.x - yk
-            if back is not None and float(sec @ back) < -0.5 * np.linalg.norm(sec):
-                continue
-            tn = nul[0] if float(nul[0] @ sec) >= 0 else -nul[0]
-            return rc, rc.x, tn
     return None
 
 

@@ -322,3 +322,20 @@ def test_a_fixed_speed_step_onto_another_sheet_is_not_taken(monkeypatch):
     monkeypatch.setattr(_Tracer, "fixed", far_sheet)
     fr = frequency_response(hb, cs)
     assert fr.corners == 0 and len(fr.gaps) == 1 and "blocked corner" in fr.gaps[0].reason
+
+
+def test_shipped_3d_drum_with_gravity_at_h3_has_no_gap():
+    """configs/3d_friction.toml with gravity at H = 3 (located transitions): no gap and the 30 folds
+    that N = 512 confirms (BENCHMARKS.md, issue 17). Asking the orientation before the angle rule at
+    a corner where more than two pieces meet closed this branch on itself near 5.28 rad/s (two gaps,
+    23 folds)."""
+    from pathlib import Path
+
+    from wm_casadi.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "3d_friction.toml",
+                      ["model.gravity=true", "hb.harmonics=3"])
+    _, model = cfg.build()
+    fr = frequency_response(HarmonicBalance(model, cfg.hb), cfg.continuation)
+    assert fr.success and not fr.gaps, fr.message
+    assert len(fr.folds) == 30

@@ -127,14 +127,22 @@ def test_restart_is_backfilled_so_the_speed_range_is_covered(monkeypatch):
     assert len(fr) > len(off)
 
 
+def one_unknown_hb(residual, jacobian, x0=0.0):
+    """A one-unknown stand-in for :class:`HarmonicBalance` with the given ``residual(x, omega, p)``
+    and ``jacobian(x, omega, p) -> (R, dR/dx, dR/domega)``, starting from ``x0``."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(model=SimpleNamespace(param_values=np.zeros(0)), n_x=1, n_dof=1,
+                           settings=SimpleNamespace(mean=False), zero=lambda: np.array([x0]),
+                           jacobian=jacobian, residual_fast=residual)
+
+
 def corner_hb(slope):
     """A one-unknown stand-in for :class:`HarmonicBalance` whose branch is x = 1 - |w - w_c| / slope
     (w = Omega / 3 rad/s, w_c = 2/3): a corner at 2 rad/s that turns the branch (in the scaled
     (x, w) plane the continuation steps in with ``omega_scale = 3``) by 180 - 2 atan(slope)
     degrees, 127 for slope 0.5. Continuous and piecewise linear, like a Jenkins residual at a
     stick/slip switch."""
-    from types import SimpleNamespace
-
     wc = 2.0 / 3.0
 
     def residual(x, omega, p):
@@ -144,9 +152,7 @@ def corner_hb(slope):
         side = 1.0 if omega / 3.0 >= wc else -1.0
         return residual(x, omega, p), np.array([[1.0]]), np.array([side / (3.0 * slope)])
 
-    return SimpleNamespace(model=SimpleNamespace(param_values=np.zeros(0)), n_x=1, n_dof=1,
-                           settings=SimpleNamespace(mean=False), zero=lambda: np.zeros(1),
-                           jacobian=jacobian, residual_fast=residual)
+    return one_unknown_hb(residual, jacobian)
 
 
 def test_tangent_just_past_a_sharp_corner_points_away_from_it():
@@ -176,8 +182,6 @@ def test_branch_point_of_a_smooth_branch_is_passed_straight():
     """R = x (w - w_c): the branch x = 0 crosses the branch w = w_c at a branch point, where
     det [dR/dy; t] changes sign along x = 0. The tangent line does not turn there, so the
     determinant orientation (used only at corners) must not reverse the continuation."""
-    from types import SimpleNamespace
-
     wc = 0.7  # w = 0.7 (2.1 rad/s) falls between two steps: on a step det = 0 and there is no sign to test
 
     def residual(x, omega, p):
@@ -186,9 +190,7 @@ def test_branch_point_of_a_smooth_branch_is_passed_straight():
     def jacobian(x, omega, p):
         return residual(x, omega, p), np.array([[omega / 3.0 - wc]]), np.array([x[0] / 3.0])
 
-    hb = SimpleNamespace(model=SimpleNamespace(param_values=np.zeros(0)), n_x=1, n_dof=1,
-                         settings=SimpleNamespace(mean=False), zero=lambda: np.zeros(1),
-                         jacobian=jacobian, residual_fast=residual)
+    hb = one_unknown_hb(residual, jacobian)
     fr = frequency_response(hb, ContinuationSettings(omega_min=0.5, omega_max=3.5, omega_scale=3.0))
     assert fr.success and not fr.gaps and not fr.folds and fr.reoriented == 0
     assert np.all(np.diff(fr.omega) > 0) and np.all(fr.x == 0.0)
@@ -202,8 +204,6 @@ def z_hb(s=10.0, x1=0.0, x2=0.02, w1=0.7):
     continuous and piecewise linear with slopes +s, -s, +s (corners at x1 and x2): in the scaled
     plane (``omega_scale = 3``) two corners that are also folds, each turning the branch by
     180 - 2 atan(1 / s) degrees (168.6 for s = 10). Returns (hb, g)."""
-    from types import SimpleNamespace
-
     def g(x):
         return w1 + s * min(x - x1, 0.0) - s * min(max(x - x1, 0.0), x2 - x1) + s * max(x - x2, 0.0)
 
@@ -216,10 +216,7 @@ def z_hb(s=10.0, x1=0.0, x2=0.02, w1=0.7):
     def jacobian(x, omega, p):
         return residual(x, omega, p), np.array([[-dg(x[0])]]), np.array([1.0 / 3.0])
 
-    hb = SimpleNamespace(model=SimpleNamespace(param_values=np.zeros(0)), n_x=1, n_dof=1,
-                         settings=SimpleNamespace(mean=False), zero=lambda: np.array([-0.05]),
-                         jacobian=jacobian, residual_fast=residual)
-    return hb, g
+    return one_unknown_hb(residual, jacobian, x0=-0.05), g
 
 
 def test_a_corner_that_turns_the_branch_back_by_more_than_150_degrees_is_followed():

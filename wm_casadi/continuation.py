@@ -561,17 +561,27 @@ def bordered_tangent(jac, t_ref):
     return t / np.linalg.norm(t)
 
 
+def _jacobian(F, y) -> np.ndarray:
+    """[dR/dX, dR/dw] of ``F`` (a :class:`Counter`) at ``y``, n x (n+1)."""
+    R, Jx, Jo = F(y)
+    return np.hstack([Jx, Jo[:, None]])
+
+
+def _null(jac) -> np.ndarray:
+    """Unit null direction (unoriented) of an n x (n+1) Jacobian."""
+    return np.linalg.svd(jac)[2][-1]
+
+
 def null_direction(F, y):
     """Unit null direction (unoriented) of the Jacobian [dR/dX, dR/dw] of ``F`` (a :class:`Counter`) at ``y``."""
-    R, Jx, Jo = F(y)
-    return np.linalg.svd(np.hstack([Jx, Jo[:, None]]))[2][-1]
+    return _null(_jacobian(F, y))
 
 
 _null_direction = null_direction
 
 
 def _orientation(jac, t) -> float:
-    """Sign of det [dR/dy; t] for the n x (n+1) Jacobian ``jac`` (0 if singular)."""
+    """Sign of det [dR/dy; t] for the Jacobian ``jac`` (its first n rows; 0 if singular)."""
     return float(np.linalg.slogdet(np.vstack([jac[:jac.shape[1] - 1], t[None, :]]))[0])
 
 
@@ -590,15 +600,10 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
 
     Returns (NewtonResult, y_new, t_new) or None.
     """
-    def jac_at(y):
-        R, Jx, Jo = F(y)
-        return np.hstack([Jx, Jo[:, None]])
-
-    J_k = jac_at(yk)
+    J_k = _jacobian(F, yk)
     o_in = _orientation(J_k, tk)
-    y_ahead = yk + ds * tk
-    J_ahead = jac_at(y_ahead)
-    cands = [(np.linalg.svd(J_k)[2][-1], J_k), (np.linalg.svd(J_ahead)[2][-1], J_ahead), (tk, J_k)]
+    J_ahead = _jacobian(F, yk + ds * tk)
+    cands = [(_null(J_k), J_k), (_null(J_ahead), J_ahead), (tk, J_k)]
     back = None if y_prev is None else (yk - y_prev) / max(np.linalg.norm(yk - y_prev), 1e-300)
     solved = {}
 
@@ -611,10 +616,12 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
                 return np.append(R, d @ (z - yk) - ds), np.vstack([np.hstack([Jx, Jo[:, None]]), d[None, :]])
 
             rc = newton(G, yk + ds * d, tol=s.tol, max_iters=s.max_iters, max_step=2.0 * ds)
-            solved[i, sign] = (d, rc, None)
+            nul = None
             if rc.success:
-                J_n = jac_at(rc.x)
-                solved[i, sign] = (d, rc, (np.linalg.svd(J_n)[2][-1], _orientation(J_n, np.linalg.svd(J_n)[2][-1])))
+                J_n = _jacobian(F, rc.x)
+                t_n = _null(J_n)
+                nul = (t_n, _orientation(J_n, t_n))
+            solved[i, sign] = (rc, nul)
         return solved[i, sign]
 
     # first the angle to the way we came (the rule that passes most corners, kept because where
@@ -625,7 +632,7 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
         for sign in (1.0, -1.0):
             if back is not None and float(sign * cands[i][0] @ back) < -0.5:
                 continue
-            d, rc, nul = solve(i, sign)
+            rc, nul = solve(i, sign)
             if nul is None:
                 continue
             sec = rc.x - yk
@@ -642,7 +649,7 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
             # too: where two facets meet within the step that piece need not be the outgoing
             # one; the found point's orientation decides
             for sign in ((1.0, -1.0) if o_d in (o_in, 0.0) else (-1.0, 1.0)):
-                d, rc, nul = solve(i, sign)
+                rc, nul = solve(i, sign)
                 if nul is None or nul[1] == 0:
                     continue
                 sec = rc.x - yk
@@ -743,10 +750,7 @@ class _Tracer:
             self.progress(y[-1] * self.oscale)
 
     def tangent(self, y, t_ref, jac=None):
-        if jac is None:
-            R, Jx, Jo = self.F(y)
-            jac = np.hstack([Jx, Jo[:, None]])
-        return bordered_tangent(jac[:self.n], t_ref)
+        return bordered_tangent((_jacobian(self.F, y) if jac is None else jac)[:self.n], t_ref)
 
     def forward_tangent(self, y):
         t = self.tangent(y, self.e_w)
@@ -785,7 +789,7 @@ class _Tracer:
             return r
         z = np.append(r.x, 1.0)
         _, J = fun(z)
-        tz = np.linalg.svd(J)[2][-1]
+        tz = _null(J)
         if tz[-1] > 0:
             tz = -tz
         h = 0.05
@@ -974,24 +978,19 @@ class _Tracer:
                 continue
             yn = rc.x
             sec = yn - yk
-            if G is G_sphere and float(sec @ tk) < -0.9 * ds:
-                # the sphere's other root, the branch we came along, or a corner that turns the
-                # branch back by more than 154 degrees: the orientation tells them apart
-                _, Jx_n, Jo_n = F(yn)
-                J_n = np.hstack([Jx_n, Jo_n[:, None]])
-                t_o = bordered_tangent(J_n[:self.n], tk)
-                if self.orientation(yn, t_o, J_n) * self.orientation(yk, tk, J_last) < 0:
-                    t_o = -t_o
-                if float(t_o @ sec) <= 0:
-                    continue
             # the exact Jacobian at the new point gives an exact tangent (folds are located
             # by its sign) and starts the next corrector's Broyden iteration; the corrector's
             # own is exact there if its last step was a Newton step (a Broyden-updated one
             # would save the evaluation but mislead the predictor at stick-slip kinks)
-            jac_n = rc.jac if rc.jac_exact else None
-            if jac_n is None:
-                _, Jx_n, Jo_n = F(yn)
-                jac_n = np.hstack([Jx_n, Jo_n[:, None]])
+            jac_n = rc.jac if rc.jac_exact else _jacobian(F, yn)
+            if G is G_sphere and float(sec @ tk) < -0.9 * ds:
+                # the sphere's other root, the branch we came along, or a corner that turns the
+                # branch back by more than 154 degrees: the orientation tells them apart
+                t_o = bordered_tangent(jac_n[:self.n], tk)
+                if self.orientation(yn, t_o, jac_n) * self.orientation(yk, tk, J_last) < 0:
+                    t_o = -t_o
+                if float(t_o @ sec) <= 0:
+                    continue
             tn = self.tangent(yn, sec / max(np.linalg.norm(sec), 1e-300), jac_n)
             flipped = abs(float(tn @ tk)) < self.cos_max and self.orientation(yn, tn, jac_n) * \
                 self.orientation(yk, tk, J_last) < 0
@@ -1037,10 +1036,7 @@ class _Tracer:
         orientation sent every later prediction off the branch and the corrector stalled
         at a nonzero minimum of the residual, 1.4e-9 against tol = 1e-9, at every step).
         """
-        if jac is None:
-            R, Jx, Jo = self.F(y)
-            jac = np.hstack([Jx, Jo[:, None]])
-        return float(np.linalg.slogdet(np.vstack([jac[:self.n], t[None, :]]))[0])
+        return _orientation(_jacobian(self.F, y) if jac is None else jac[:self.n], t)
 
     # -------------------------------------------------------------- step control
     def reject(self, rc):

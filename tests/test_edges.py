@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from wm_casadi.design import DesignProblem, load_design_config
-from wm_casadi.design.edges import locate_edge, locate_jump, merged
+from wm_casadi.design.edges import SEARCH_REACH, locate_edge, locate_jump, merged
 
 
 class _V:
@@ -241,3 +241,30 @@ def test_a_jump_into_designs_whose_max_may_hide_in_a_gap_is_bracketed():
     assert edge is not None
     assert _plane_distance(pb, edge.u) <= 1e-5
     assert np.allclose(edge.normal, pb.n, atol=1e-3)
+
+
+def test_sideways_searches_stay_near_the_edge():
+    """A step that crosses the edge at a shallow angle: the line shifted sideways into the kept side
+    meets the edge only 0.6 of the box further on. That point would give a secant across the box, not
+    the local tangent, and designs that far away are the expensive ones to verify: the search stops
+    at SEARCH_REACH (measured on the 2D drum with gravity: 17 300 of 178 500 evaluations on two
+    designs 0.6 and 1.3 of the box away whose search found nothing). The tangent it would have given
+    is then missing, and the cut is the step's plane until an earlier edge of the same jump lends it."""
+
+    class _Recording(_Problem):
+        def verify(self, design, limits=None):
+            self.seen.append(np.array([design[k] for k in self.free]))
+            return super().verify(design, limits)
+
+    pb = _Recording([1.0, 0.0, 0.0], [0.5, 0.5, 0.5])
+    pb.seen = []
+    u_a, u_b = np.array([0.51, 0.0, 0.5]), np.array([0.49, 0.6, 0.5])
+    offset = 0.02
+    edge, _ = locate_edge(pb, {}, u_a, pb.verify(pb.from_u(u_a)), u_b, pb.verify(pb.from_u(u_b)), tol=1e-5,
+                          offset=offset)
+    assert edge is not None and _plane_distance(pb, edge.u) <= 1e-5
+    far = max(float(np.max(np.abs(u - edge.u))) for u in pb.seen[2:])
+    assert far <= SEARCH_REACH + offset + 1e-9
+    # the other shift (across the step, in the plane) finds the edge at once: one tangent of two
+    assert edge.tangents_found == 1
+    assert abs(edge.normal @ edge.direction) > 0.99

@@ -131,6 +131,7 @@ def same_jump(a: JumpEdge, b: JumpEdge, rel: float = 0.02) -> bool:
 
 
 SECANT_REACH = 0.25  # farthest earlier edge point used for a secant (fraction of the box, max norm)
+SEARCH_REACH = 0.32  # farthest a sideways search for an edge point goes along the step (fraction of the box)
 
 
 def _secants(origin, own: list, older: list, tol: float):
@@ -247,11 +248,13 @@ def locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol: float, jump_rel: float
     return (u_a, v_a, u_b, v_b), count
 
 
-def _edge_point(problem, limits, u0, v0, direction, h, ka, kb, tol: float, jump_rel: float, steps: int = 6):
+def _edge_point(problem, limits, u0, v0, direction, h, ka, kb, tol: float, jump_rel: float, steps: int = 6,
+                reach: float = np.inf):
     """A point of the edge between ``ka``'s and ``kb``'s sides, searched from ``u0`` along ``direction``.
 
-    Doubling steps from ``h`` (``steps`` at most, clipped to the box), forwards from a kept-side start and
-    backwards from a crossed-side one, until the side changes; then bisected (:func:`locate_jump`).
+    Doubling steps from ``h`` (``steps`` at most, clipped to the box, none that would end further than
+    ``reach`` from ``u0``), forwards from a kept-side start and backwards from a crossed-side one, until
+    the side changes; then bisected (:func:`locate_jump`).
 
     Returns
     -------
@@ -267,7 +270,11 @@ def _edge_point(problem, limits, u0, v0, direction, h, ka, kb, tol: float, jump_
         return None, count
     kept = _kept(v0, ka, kb)
     got = None
+    went = 0.0
     for _ in range(steps):
+        if went + h > reach:
+            break
+        went += h
         u1 = np.clip(u0 + (h if kept else -h) * direction, 0.0, 1.0)
         if np.allclose(u1, u0):
             break
@@ -355,7 +362,11 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
         # from the shifted point along the step (towards the other side) in doubling steps until the
         # side changes: the step can be nearly tangent to the edge, which then crosses the shifted
         # line far from the shifted point
-        p, c2 = _edge_point(problem, limits, c, None, d, half, ka, kb, tol, jump_rel)
+        # (out to SEARCH_REACH: an edge that crosses the shifted line further away gives a secant
+        # across the box, not the local tangent, and the designs out there are the expensive ones
+        # to verify: measured on the 2D drum with gravity, 17 300 of 178 500 evaluations on two
+        # designs 0.6 and 1.3 of the box away whose search found nothing)
+        p, c2 = _edge_point(problem, limits, c, None, d, half, ka, kb, tol, jump_rel, reach=SEARCH_REACH)
         count += c2
         if p is None:
             log(f"    jump edge: not found along sideways shift {j + 1}")

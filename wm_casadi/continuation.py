@@ -1036,7 +1036,7 @@ class _Tracer:
         orientation sent every later prediction off the branch and the corrector stalled
         at a nonzero minimum of the residual, 1.4e-9 against tol = 1e-9, at every step).
         """
-        return _orientation(_jacobian(self.F, y) if jac is None else jac[:self.n], t)
+        return _orientation(_jacobian(self.F, y) if jac is None else jac, t)
 
     # -------------------------------------------------------------- step control
     def reject(self, rc):

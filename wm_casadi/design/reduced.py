@@ -89,10 +89,10 @@ class ReducedSettings:
         is used where no jump is found.
     edge_tol : float
         Width to which a jump is bracketed, fraction of the box (each halving: one verification).
-        Each halving further costs a verification per bracket, and the located jumps only
-        have to hold IPOPT on the kept side (measured on the 2D drum with gravity: 2.5e-4 took
-        161 253 evaluations to 374.566 N, 10^-3 111 002 to 374.653 N; on the six-parameter
-        problem 10^-3 also reached a better optimum, 334.83 N against 341.79 N).
+        A located jump only has to hold IPOPT on the kept side, so no finer (measured on the 2D
+        drum with gravity: 2.5e-4 took 161 253 evaluations to 374.566 N, 10^-3 111 002 to
+        374.653 N; on the six-parameter problem 10^-3 also reached a better optimum, 334.83 N
+        against 341.79 N).
     edge_offset : float
         Sideways shift of the segments along which the jump is found again for the edge's
         tangent plane, fraction of the box.

@@ -187,20 +187,45 @@ def test_the_detaching_tongue_of_the_2d_gravity_drum_is_bracketed_between_the_sc
     assert va.max_total_force_N == pytest.approx(v124.max_total_force_N + slope * (mu_a - 124.0), abs=0.5)
 
 
+def test_a_gap_that_skipped_the_neck_of_a_tongue_is_bridged_and_the_tongue_verified():
+    """opt_2d_friction_gravity, k 6000, muN 123.615, kd 200 000: the continuation stalls at the
+    narrow neck of the tongue and restarts past it (16.117 -> 16.246 rad/s, ends 304 / 307 N),
+    which hid the tongue (a false optimum of 374.5 N, BENCHMARKS.md). The branch after the restart,
+    followed backwards, meets the branch before the gap; the verified max is the tongue's, between
+    the gap-free verifications of muN 123.6 and 123.65 (independent full continuations)."""
+    from wm_casadi.continuation import bridge_gap
+
+    prob = DesignProblem(load_design_config(ROOT / "configs" / "opt_2d_friction_gravity.toml",
+                                            ["hb.points=128", "hb.jenkins='located'"]))
+    v = prob.verify({"k": 6000.0, "muN": 123.615, "kd": 200000.0})
+    v_lo, v_hi = (prob.verify({"k": 6000.0, "muN": mu, "kd": 200000.0}) for mu in (123.6, 123.65))
+    assert [len(w.response.gaps) for w in (v_lo, v_hi)] == [0, 0]
+    gaps = v.response.gaps
+    assert len(gaps) == 1 and 16.0 < gaps[0].omega_from < gaps[0].omega_to < 16.3
+    b = bridge_gap(v.response, gaps[0])
+    assert b is not None and b.omega.min() < gaps[0].omega_from
+    assert np.allclose(b.x[0], v.response.x[gaps[0].index - 1]) and np.allclose(b.x[-1], v.response.x[gaps[0].index])
+    assert not v.gap_near_max and "bridged" in v.message
+    assert v.max_total_force_N > 400.0
+    mid = v_lo.max_total_force_N + (v_hi.max_total_force_N - v_lo.max_total_force_N) * 0.3
+    assert v.max_total_force_N == pytest.approx(mid, rel=1e-3)
+    assert abs(v.max_total_force_rpm - v_lo.max_total_force_rpm) < 1.0
+
+
 def test_a_gap_next_to_the_max_makes_the_max_a_lower_bound():
     """A branch whose continuation skipped a stretch next to its max (the narrow neck of a tongue
     about to detach) does not verify its max; a gap far below the max does not matter."""
     from types import SimpleNamespace
 
-    from wm_casadi.design.verification import GAP_REL, _gap_near_max
+    from wm_casadi.design.verification import GAP_REL, _gap_near
 
     om = np.linspace(10.0, 20.0, 11)
     F = np.array([100, 150, 180, 300, 370, 380, 375, 300, 200, 150, 100], float)
     tab = {"omega": om, "F_total": F}
-    near = SimpleNamespace(omega=om, gaps=[SimpleNamespace(omega_from=14.0, omega_to=15.0)])
-    far = SimpleNamespace(omega=om, gaps=[SimpleNamespace(omega_from=11.0, omega_to=12.0)])
-    assert _gap_near_max(near, tab, float(F.max()))
-    assert not _gap_near_max(far, tab, float(F.max()))
+    fr = SimpleNamespace(omega=om)
+    near, far = SimpleNamespace(omega_from=14.0, omega_to=15.0), SimpleNamespace(omega_from=11.0, omega_to=12.0)
+    assert _gap_near(fr, tab, near, float(F.max()))
+    assert not _gap_near(fr, tab, far, float(F.max()))
     assert 180.0 < (1 - GAP_REL) * 380.0 < 300.0  # the far gap's ends (150, 180 N) are below the threshold
     # such a design is never a kept end of a jump's bracket
     from wm_casadi.design.edges import _kept

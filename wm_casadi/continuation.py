@@ -687,6 +687,85 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
     return _Tracer(hb, settings, p, progress).run(x0)
 
 
+def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> FrequencyResponse | None:
+    """The stretch of branch ``fr`` skipped at ``gap``, traced backwards from the point after it.
+
+    The continuation restarts past a place where it could not go on (a corner of the
+    piecewise-smooth branch that the corrector failed at, a stall); the stretch it skipped may
+    hold a higher response (a stick/slip tongue behind a narrow neck) or nothing at all (the
+    branch passes the corner and comes back as the lower branch of a jump). The branch after the
+    restart, followed against its direction with the same corrector and step control, shows
+    which: if it passes within a fraction of a step of the last point before the gap, the
+    branch is connected and its points are the skipped stretch. Measured on the 2D drum with
+    gravity (light load case, N = 128): a jump down at 15.09 rad/s whose upper branch turns back
+    to a corner at 14.160 rad/s, 360.7 N; the lower branch followed backwards from the restart at
+    15.08 rad/s climbs to 360.66 N at 14.1604 rad/s and meets it after 38 points.
+
+    Parameters
+    ----------
+    fr : FrequencyResponse
+        A branch with ``gap`` among its gaps.
+    gap : Gap
+        The gap to bridge (``gap.index`` the first point after it).
+    max_points : int
+        Points followed at most.
+
+    Returns
+    -------
+    FrequencyResponse or None
+        The connecting stretch in branch order, from the meeting point (the last before the gap)
+        to the point after the gap, both included; None if the backward trace did not meet it
+        within ``max_points`` (then the stretch stays unknown). Its ``n_evaluations`` counts the
+        trace.
+    """
+    s = fr.settings
+    i = int(gap.index)
+    if s is None or i < 1 or i >= len(fr):
+        return None
+    tr = _Tracer(fr.hb, s, fr.p, None)
+    sc = tr.oscale
+    y_end = np.append(fr.x[i - 1], fr.omega[i - 1] / sc)
+    y0 = np.append(fr.x[i], fr.omega[i] / sc)
+    if i + 1 < len(fr) and fr.segment[i + 1] == fr.segment[i]:
+        ref = np.append(fr.x[i + 1], fr.omega[i + 1] / sc) - y0  # branch order
+    else:
+        ref = tr.e_w
+    t0 = tr.tangent(y0, ref)
+    tr.y, tr.t, tr.ds, tr.J_last = y0, -t0, s.step, None
+    got = [(y0, 0.0, 0)]
+    y_prev = y0
+    while len(got) <= max_points:
+        ok, rc, yn, tn, jac_n = tr.correct(tr.y + tr.ds * tr.t)
+        if not ok:
+            tr.ds *= 0.5
+            if tr.ds < s.step_min:
+                return None
+            continue
+        tr.y, tr.t = yn, tn
+        tr.J_last = np.array(jac_n[:tr.n]) if jac_n is not None else None
+        got.append((yn, rc.residual, rc.iterations))
+        # met: the last point before the gap lies within a tenth of this step's chord of it, or
+        # within 1e-3 of its size (the corrector stops short of a corner in ever smaller steps:
+        # measured, 6.6e-4 of a point of norm 6.3 after 36 points)
+        seg = yn - y_prev
+        h = float(np.linalg.norm(seg))
+        lam = min(1.0, max(0.0, float((y_end - y_prev) @ seg) / max(h * h, 1e-300)))
+        if np.linalg.norm(y_prev + lam * seg - y_end) <= max(0.1 * h, 1e-3 * (1.0 + np.linalg.norm(y_end))):
+            got[-1] = (y_end, 0.0, 0)
+            P = np.array([g[0] for g in got[::-1]])
+            return FrequencyResponse(
+                omega=P[:, -1] * sc, x=P[:, :-1], residual=np.array([g[1] for g in got[::-1]]),
+                newton_iters=np.array([g[2] for g in got[::-1]], int), folds=[], success=True,
+                message=f"bridged the gap at {gap.omega_from:.6g} rad/s in {len(P)} points", hb=fr.hb,
+                p=fr.p, tangent_omega=np.zeros(len(P)), n_evaluations=tr.F.n, n_residuals=tr.F.n_r,
+                wall_time=time.perf_counter() - tr.t0, segment=np.zeros(len(P), int), settings=s)
+        if yn[-1] < tr.w_lo or yn[-1] > tr.w_end:
+            return None
+        y_prev = yn
+        tr.control_step(rc)
+    return None
+
+
 class _Tracer:
     """The state of one continuation and its pieces (see :func:`frequency_response`).
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..continuation import RPM, frequency_response
+from ..continuation import RPM, bridge_gap, frequency_response
 from ..hb import HarmonicBalance
 from ..postprocess import range_max, refine_peaks, response_table
 
@@ -64,8 +64,11 @@ class Verification:
         The branch has a gap (a stretch the continuation skipped and restarted after) with an end
         where F_total is above (1 - ``GAP_REL``) = half of the max: a higher peak may lie in the
         skipped stretch (measured: a stick/slip tongue of 404.7 N whose narrow neck the continuation
-        could not pass, between gap ends at 304 and 307 N, reported max 374.5 N), so the max is only
-        a lower bound. The optimisers do not take such a design as an improvement.
+        could not pass, between gap ends at 304 and 307 N, reported max 374.5 N), and the gap could
+        not be bridged (:func:`~wm_casadi.continuation.bridge_gap`: the branch after the restart
+        followed backwards until it meets the branch before it; a bridged gap's stretch is part of
+        the verified maxima, and that tongue is found so at 404.78 N). The max is then only a lower
+        bound; the optimisers do not take such a design as an improvement.
     """
 
     design: dict
@@ -177,7 +180,31 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
                     "verified beyond the speed reached and counts as infeasible")
     elif fr.gaps:
         msgs.append(f"{len(fr.gaps)} gap(s) in the branch: the maxima exclude the skipped stretches")
-    gap_near_max = _gap_near_max(fr, tab, fmax)
+    # a gap near the max is bridged (the branch after it followed backwards until it meets the
+    # branch before it): its stretch is then verified too, and the max is no lower bound
+    open_gaps, ev_bridge = [], 0
+    for g in fr.gaps:
+        if not _gap_near(fr, tab, g, fmax):
+            continue
+        b = bridge_gap(fr, g)
+        if b is None:
+            open_gaps.append(g)
+            continue
+        ev_bridge += b.n_evaluations
+        tb = response_table(b, problem.fine)
+        k = int(np.argmax(tb["F_total"]))
+        msgs.append(f"the gap at {g.omega_from:.5g} rad/s bridged in {len(b)} points (its stretch peaks at "
+                    f"{float(tb['F_total'][k]):.5g} N)")
+        if float(tb["F_total"][k]) > fmax:
+            fmax, frpm = float(tb["F_total"][k]), float(tb["rpm"][k])
+        fpk = max(fpk, float(np.max(tb["F_peak"])))
+        for d in m.dofs:
+            sel = b.omega >= lo.get(d, -np.inf)
+            if sel.any():
+                maxd[d] = max(maxd[d], float(np.max(np.asarray(tb[f"max_{d}"])[sel])))
+    problem.evaluations += ev_bridge
+    ev_refine += ev_bridge
+    gap_near_max = any(_gap_near(fr, tab, g, fmax) for g in open_gaps)
     if gap_near_max:
         msgs.append(f"a gap of the branch ends where F_total is above {1 - GAP_REL:.0%} of its max: the max may "
                     "lie in the skipped stretch (a lower bound only)")
@@ -196,21 +223,18 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
 GAP_REL = 0.5
 
 
-def _gap_near_max(fr, tab, fmax: float) -> bool:
-    """Whether a gap of branch ``fr`` has an end where F_total (its table ``tab``, one row per
+def _gap_near(fr, tab, g, fmax: float) -> bool:
+    """Whether gap ``g`` of branch ``fr`` has an end where F_total (its table ``tab``, one row per
     branch point) is above (1 - GAP_REL) ``fmax``."""
-    if not fr.gaps or not math.isfinite(fmax):
+    if not math.isfinite(fmax):
         return False
     om, F = np.asarray(tab["omega"]), np.asarray(tab["F_total"])
-    for g in fr.gaps:
-        near = (np.abs(om - g.omega_from) <= 1e-9 * g.omega_from) | (np.abs(om - g.omega_to) <= 1e-9 * g.omega_to)
-        if not near.any():
-            # ends not among the rows: the rows next to the gap's speeds
-            near = np.zeros(len(om), bool)
-            near[np.argmin(np.abs(om - g.omega_from))] = near[np.argmin(np.abs(om - g.omega_to))] = True
-        if np.max(F[near]) >= (1 - GAP_REL) * fmax:
-            return True
-    return False
+    near = (np.abs(om - g.omega_from) <= 1e-9 * g.omega_from) | (np.abs(om - g.omega_to) <= 1e-9 * g.omega_to)
+    if not near.any():
+        # ends not among the rows: the rows next to the gap's speeds
+        near = np.zeros(len(om), bool)
+        near[np.argmin(np.abs(om - g.omega_from))] = near[np.argmin(np.abs(om - g.omega_to))] = True
+    return bool(np.max(F[near]) >= (1 - GAP_REL) * fmax)
 
 
 def combine_cases(vers: list, names: list, limits: dict) -> Verification:

@@ -187,7 +187,7 @@ def test_the_detaching_tongue_of_the_2d_gravity_drum_is_bracketed_between_the_sc
     assert va.max_total_force_N == pytest.approx(v124.max_total_force_N + slope * (mu_a - 124.0), abs=0.5)
 
 
-def test_a_gap_that_skipped_the_neck_of_a_tongue_is_bridged_and_the_tongue_verified():
+def test_a_gap_that_skipped_the_neck_of_a_tongue_is_bridged_and_the_tongue_verified(monkeypatch):
     """opt_2d_friction_gravity, k 6000, muN 123.615, kd 200 000: the continuation stalls at the
     narrow neck of the tongue and restarts past it (16.117 -> 16.246 rad/s, ends 304 / 307 N),
     which hid the tongue (a false optimum of 374.5 N, BENCHMARKS.md). The branch after the restart,
@@ -205,11 +205,16 @@ def test_a_gap_that_skipped_the_neck_of_a_tongue_is_bridged_and_the_tongue_verif
     b = bridge_gap(v.response, gaps[0])
     assert b is not None and b.omega.min() < gaps[0].omega_from
     assert np.allclose(b.x[0], v.response.x[gaps[0].index - 1]) and np.allclose(b.x[-1], v.response.x[gaps[0].index])
+    assert bridge_gap(v.response, gaps[0], max_points=len(b) // 2) is None  # not met that soon: unknown
     assert not v.gap_near_max and "bridged" in v.message
     assert v.max_total_force_N > 400.0
     mid = v_lo.max_total_force_N + (v_hi.max_total_force_N - v_lo.max_total_force_N) * 0.3
     assert v.max_total_force_N == pytest.approx(mid, rel=1e-3)
     assert abs(v.max_total_force_rpm - v_lo.max_total_force_rpm) < 1.0
+    # a gap that cannot be bridged leaves the max a lower bound: the tongue is missed
+    monkeypatch.setattr("wm_casadi.design.verification.bridge_gap", lambda fr, gap: None)
+    w = prob.verify({"k": 6000.0, "muN": 123.615, "kd": 200000.0})
+    assert w.gap_near_max and w.max_total_force_N < 380.0
 
 
 def test_a_gap_next_to_the_max_makes_the_max_a_lower_bound():

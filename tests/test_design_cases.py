@@ -237,3 +237,27 @@ def test_active_constraints_come_from_the_solve_that_produced_the_design():
     assert res.source() == (None, solves[1])
     res.design = {"k": 6001.0, "muN": 100.0}
     assert res.source()[0] == 1
+
+
+
+def test_the_neighbour_check_finds_the_jump_down_next_to_the_attached_peak_optimum():
+    """opt_2d_friction_loads at H = 3: the optimum of the heavy case's attached peak (k 6000,
+    muN 198.98, kd 200 000, 601.48 N at 161 rpm) has a jump down next to it: past muN ~201.9 that
+    peak detaches and the max is the one at ~200 rpm (a scan by full continuations of the three
+    cases: muN 201 -> 601.76 N, 202 -> 575.90 N, 204 -> 579.33 N, 206 -> 582.78 N). The neighbour
+    check (+-2 % of the box per parameter) says so: muN + 5.8 N verifies lower, every other move
+    higher (k and kd sit at their bounds: one move each)."""
+    from wm_casadi.design.verification import neighbour_check
+
+    prob = DesignProblem(load_design_config(ROOT / "configs" / "opt_2d_friction_loads.toml"))
+    v = prob.verify({"k": 6000.0, "muN": 198.98, "kd": 200000.0})
+    assert v.max_total_force_N == pytest.approx(601.48, abs=0.05) and abs(v.max_total_force_rpm - 161.2) < 1.0
+    nb = neighbour_check(prob, v, prob.settings.limits, 0.02)
+    assert [(r["parameter"], r["direction"]) for r in nb["neighbours"]] == [("k", 1), ("muN", 1), ("muN", -1),
+                                                                             ("kd", -1)]
+    assert not nb["local_optimum"] and [r["parameter"] for r in nb["better"]] == ["muN"]
+    up = nb["better"][0]
+    assert up["direction"] == 1 and up["design"]["muN"] == pytest.approx(198.98 + 0.02 * 290.0)
+    # between the scan's 579.33 (muN 204) and 582.78 N (206)
+    assert 579.3 < up["max_total_force_N"] < 582.8
+    assert all(r["change_N"] > 0 for r in nb["neighbours"] if r is not up)

@@ -411,6 +411,9 @@ class Gap:
     backfilled : bool
         The branch after the restart was followed backwards below ``omega_from``: the
         speed range is covered (``index`` is then the first of those points).
+    closed : bool
+        The branch before the gap closed on itself (a loop, traced whole): nothing of it
+        continues into the gap.
     """
 
     index: int
@@ -418,6 +421,7 @@ class Gap:
     omega_to: float
     reason: str
     backfilled: bool = False
+    closed: bool = False
 
 
 @dataclass
@@ -710,13 +714,20 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> Freque
     max_points : int
         Points followed at most.
 
+    Where the branch before the gap closed on itself (``gap.closed``: a loop traced whole, which
+    does not run into the gap), a backward trace that leaves the speed range instead also
+    settles it: both pieces are then traced whole (measured on the gravity load cases, heavy
+    case, k 6000, muN 204.78, kd 200000: the trace folds at 15.24 rad/s and runs out past
+    150 rad/s, its max 580.63 N against the branch's 580.67 N).
+
     Returns
     -------
     FrequencyResponse or None
         The connecting stretch in branch order, from the meeting point (the last before the gap)
-        to the point after the gap, both included; None if the backward trace did not meet it
-        within ``max_points`` (then the stretch stays unknown). Its ``n_evaluations`` counts the
-        trace.
+        to the point after the gap, both included (for a closed gap: the backward trace, from its
+        last point inside the range to the point after the gap); None if the backward trace did
+        not settle it within ``max_points`` (then the stretch stays unknown). Its
+        ``n_evaluations`` counts the trace.
     """
     s = fr.settings
     i = int(gap.index)
@@ -752,18 +763,35 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> Freque
         lam = min(1.0, max(0.0, float((y_end - y_prev) @ seg) / max(h * h, 1e-300)))
         if np.linalg.norm(y_prev + lam * seg - y_end) <= max(0.1 * h, 1e-3 * (1.0 + np.linalg.norm(y_end))):
             got[-1] = (y_end, 0.0, 0)
-            P = np.array([g[0] for g in got[::-1]])
-            return FrequencyResponse(
-                omega=P[:, -1] * sc, x=P[:, :-1], residual=np.array([g[1] for g in got[::-1]]),
-                newton_iters=np.array([g[2] for g in got[::-1]], int), folds=[], success=True,
-                message=f"bridged the gap at {gap.omega_from:.6g} rad/s in {len(P)} points", hb=fr.hb,
-                p=fr.p, tangent_omega=np.zeros(len(P)), n_evaluations=tr.F.n, n_residuals=tr.F.n_r,
-                wall_time=time.perf_counter() - tr.t0, segment=np.zeros(len(P), int), settings=s)
+            return _piece(got[::-1], gap, tr, fr, f"bridged the gap at {gap.omega_from:.6g} rad/s in {len(got)} points")
         if yn[-1] < tr.w_lo or yn[-1] > tr.w_end:
+            if gap.closed:
+                # the branch before the gap is a closed loop (nothing of it runs into the gap) and
+                # the one after it, followed backwards, leaves the speed range: both are traced
+                # whole, so the gap hides no part of either. The last step is cut at the range's end
+                w_b = tr.w_end if yn[-1] > tr.w_end else tr.w_lo
+                lam = (w_b - y_prev[-1]) / (yn[-1] - y_prev[-1])
+                r = tr.fixed(y_prev[:-1] + lam * (yn[:-1] - y_prev[:-1]), w_b)
+                if not r.success:
+                    return None
+                got[-1] = (np.append(r.x, w_b), r.residual, r.iterations)
+                return _piece(got[::-1], gap, tr, fr, f"the branch after the gap at {gap.omega_from:.6g} rad/s "
+                              f"followed backwards to {yn[-1] * sc:.6g} rad/s, out of the range")
             return None
         y_prev = yn
         tr.control_step(rc)
     return None
+
+
+def _piece(got, gap, tr, fr, message) -> FrequencyResponse:
+    """The points ``got`` = [(y, residual, iterations), ...] (scaled y) as a branch piece."""
+    sc = tr.oscale
+    P = np.array([g[0] for g in got])
+    return FrequencyResponse(
+        omega=P[:, -1] * sc, x=P[:, :-1], residual=np.array([g[1] for g in got]),
+        newton_iters=np.array([g[2] for g in got], int), folds=[], success=True, message=message, hb=fr.hb,
+        p=fr.p, tangent_omega=np.zeros(len(P)), n_evaluations=tr.F.n, n_residuals=tr.F.n_r,
+        wall_time=time.perf_counter() - tr.t0, segment=np.zeros(len(P), int), settings=fr.settings)
 
 
 class _Tracer:
@@ -923,7 +951,7 @@ class _Tracer:
         return y
 
     # ------------------------------------------------------------------- restart
-    def jump(self, reason):
+    def jump(self, reason, closed: bool = False):
         """Restart past the highest speed reached; returns (y, t) or None."""
         s, top = self.s, self.top
         if len(self.gaps) >= s.max_jumps:
@@ -941,7 +969,7 @@ class _Tracer:
             if not r.success and len(self.mean_idx):
                 r = self.fixed_homotopy(w)
             if r.success:
-                gap = Gap(len(self.pts), float(yb[-1] * self.oscale), float(w * self.oscale), reason)
+                gap = Gap(len(self.pts), float(yb[-1] * self.oscale), float(w * self.oscale), reason, closed=closed)
                 self.gaps.append(gap)
                 yn = np.append(r.x, w)
                 tn = self.forward_tangent(yn)
@@ -987,9 +1015,9 @@ class _Tracer:
         finally:
             self.y, self.t, self.ds, self.J_last = saved
 
-    def restart(self, reason) -> bool:
+    def restart(self, reason, closed: bool = False) -> bool:
         """Jump past the highest speed reached and reset the step; False if that failed."""
-        got = self.jump(reason)
+        got = self.jump(reason, closed)
         if got is None:
             return False
         self.y, self.t = got
@@ -1315,7 +1343,7 @@ class _Tracer:
                 om = self.pts[self.closed][-1] * self.oscale
                 self.closed = None
                 msg = f"the branch closed on itself (back at its point at {om:.6g} rad/s)"
-                if not self.restart(msg):
+                if not self.restart(msg, closed=True):
                     return self.finish(False, msg)
                 continue
             if yn[-1] > top["w"] * (1.0 + 1e-9):

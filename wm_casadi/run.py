@@ -164,7 +164,7 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
         "folds": [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in branch.folds],
         "gaps": [{"index": g.index, "omega_from": g.omega_from, "omega_to": g.omega_to,
                   "rpm_from": g.omega_from * RPM, "rpm_to": g.omega_to * RPM, "reason": g.reason,
-                  "backfilled": bool(g.backfilled)} for g in branch.gaps],
+                  "backfilled": bool(g.backfilled), "closed": bool(g.closed)} for g in branch.gaps],
         "warnings": warnings,
         "solver": {**{k: v for k, v in fr.stats().items() if k != "points"},
                    "continuation_points": len(fr), "branch_points": len(branch),

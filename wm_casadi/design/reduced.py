@@ -463,6 +463,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     backtracked = []  # verifications of the parts of steps kept by backtracking
     edges = []  # located jumps of the verified max, kept as linear cuts of u
     all_edges = []
+    last = None  # (start, solution) in u of the last solve
     # displacement peaks tracked per DOF: above track_limit_rel of the limit, all but the
     # smallest once a solve's design has broken that limit
     limit_rel = {d: s.track_limit_rel for d in limits}
@@ -575,6 +576,16 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             force_rel = min(0.98, 2 * force_rel + 0.2)
         prev_best = best
         improved = ver.complete and ver.feasible and (best is None or _better(ver, best))
+        if (not improved and last is not None and np.allclose(u0, last[0], rtol=0, atol=1e-12)
+                and np.allclose(wopt[:n], last[1], rtol=0, atol=1e-9)):
+            # the same start and the same end as the solve before, whose verification changed
+            # nothing: every further solve would repeat it (measured: the 3D gasket problem at
+            # H = 7, solves 8-12 identical)
+            msg = (f"IPOPT {status}; the solve repeats the one before it (same start and solution, verified "
+                   f"{ver.max_total_force_N:.4f} N" + ("" if ver.feasible else ", breaks a limit")
+                   + "): best verified design kept")
+            break
+        last = (u0.copy(), wopt[:n].copy())
         if improved:
             best = ver
             best_solve = (obj, status)

@@ -35,6 +35,11 @@ class DesignSettings:
         Relative change that counts as converged in the discretisation (-).
     converged_max_harmonics, converged_max_points : int
         Largest H and N the converged check may use for a full continuation.
+    neighbour_check : float
+        After the optimum, move each free parameter by +- this fraction of the box (the moves
+        that stay in it) and verify each design; design.json lists them and says whether one
+        is better (0: no check). A check of the optimum's label, not part of the search: the
+        NLP's peaks cannot see a jump *down* of the verified max next to it.
     converged_window_harmonics, converged_window_points : int
         Beyond those, largest H and N of levels that follow only the stretch of the branch
         where F_total is within 10 % of the max (from the last full level's solution lifted to
@@ -157,6 +162,7 @@ class DesignSettings:
     converged_max_points: int = 4096
     converged_window_harmonics: int = 0
     converged_window_points: int = 0
+    neighbour_check: float = 0.02
     grid_points: int = 30
     peak_points: int = 9
     peak_width: float = 0.08
@@ -194,7 +200,7 @@ class DesignSettings:
 _SCALARS = {
     "omega_min": float, "omega_max": float, "formulation": str, "converged_check": bool,
     "converged_tol": float, "converged_max_harmonics": int, "converged_max_points": int,
-    "converged_window_harmonics": int, "converged_window_points": int, "grid_points": int, "peak_points": int, "peak_width": float,
+    "converged_window_harmonics": int, "converged_window_points": int, "neighbour_check": float, "grid_points": int, "peak_points": int, "peak_width": float,
     "resonance_width": float, "surrogate": str, "surrogate_points": int, "exact_final": bool,
     "nlp_harmonics": int, "nlp_points": int,
     "refine_peaks": bool, "polish": int, "fold_sections": int, "fold_window": float,
@@ -357,6 +363,9 @@ def _check_settings(s: DesignSettings, model) -> None:
     for key in ("converged_window_harmonics", "converged_window_points"):
         if getattr(s, key) < 0:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= 0 (0: no windowed levels)")
+    if not 0 <= s.neighbour_check <= 0.25:
+        raise ConfigError(f"design.neighbour_check = {s.neighbour_check:g}: must be in [0, 0.25] "
+                          "(fraction of the box; 0: no check)")
     if s.converged_max_harmonics < 1 or s.converged_max_points < 8:
         raise ConfigError(f"design.converged_max_harmonics = {s.converged_max_harmonics}, "
                           f"design.converged_max_points = {s.converged_max_points}: need >= 1 and >= 8")

@@ -455,3 +455,42 @@ def converged_verification(problem, design: dict, limits: dict | None = None, re
             break
         ver = new
     return ConvergedVerification(levels, converged, H, N, ver.max_total_force_N, ver)
+
+
+def neighbour_check(problem, v_opt: Verification, limits: dict | None = None, step: float = 0.02,
+                    rel: float = 1e-3) -> dict:
+    """Verify the designs one step from ``v_opt`` along each free parameter.
+
+    Each free parameter in turn is moved by +``step`` and -``step`` (fraction of its box; moves
+    that leave the box are skipped) and the design verified by a full continuation. A check of
+    the label "optimum" by the exact model, independent of the NLP: a neighbour that verifies
+    better by more than ``rel`` means the optimum is not a local one at this step (a jump *down*
+    of the verified max next to it, which the NLP's peaks cannot see).
+
+    Returns
+    -------
+    dict
+        ``step``; ``neighbours``: per move the parameter, the direction (+1 / -1), the design,
+        its verified max F_total, feasibility and ``gap_near_max``; ``better``: the moves that
+        are feasible and verify better; ``maybe_better``: those whose max is lower but only a
+        lower bound (``gap_near_max``); ``local_optimum``: neither kind exists.
+    """
+    limits = problem.settings.limits if limits is None else limits
+    u = problem.to_u(v_opt.design)
+    rows = []
+    for i, name in enumerate(problem.free):
+        for sign in (1, -1):
+            ui = u.copy()
+            ui[i] += sign * step
+            if ui[i] < 0.0 or ui[i] > 1.0:
+                continue
+            v = problem.verify(problem.from_u(ui), limits)
+            rows.append({"parameter": name, "direction": sign, "design": dict(v.design),
+                         "max_total_force_N": v.max_total_force_N, "change_N": v.max_total_force_N
+                         - v_opt.max_total_force_N, "feasible": bool(v.feasible), "gap_near_max": bool(v.gap_near_max),
+                         "lower": bool(v.complete and v.feasible
+                                       and v.max_total_force_N < v_opt.max_total_force_N * (1 - rel))})
+    better = [r for r in rows if r["lower"] and not r["gap_near_max"]]
+    maybe = [r for r in rows if r["lower"] and r["gap_near_max"]]
+    return {"step": step, "neighbours": rows, "better": better, "maybe_better": maybe,
+            "local_optimum": not (better or maybe)}

@@ -703,7 +703,13 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> Freque
     branch is connected and its points are the skipped stretch. Measured on the 2D drum with
     gravity (light load case, N = 128): a jump down at 15.09 rad/s whose upper branch turns back
     to a corner at 14.160 rad/s, 360.7 N; the lower branch followed backwards from the restart at
-    15.08 rad/s climbs to 360.66 N at 14.1604 rad/s and meets it after 38 points.
+    15.08 rad/s climbs to 360.66 N at 14.1604 rad/s and meets it after 34 points.
+
+    Where the branch before the gap closed on itself (``gap.closed``: a loop traced whole, which
+    does not run into the gap), a backward trace that leaves the speed range instead also
+    settles it: both pieces are then traced whole (measured on the gravity load cases, heavy
+    case, k 6000, muN 204.78, kd 200000: the trace folds at 15.24 rad/s and runs out past
+    150 rad/s, its max 580.63 N against the branch's 580.67 N).
 
     Parameters
     ----------
@@ -713,12 +719,6 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> Freque
         The gap to bridge (``gap.index`` the first point after it).
     max_points : int
         Points followed at most.
-
-    Where the branch before the gap closed on itself (``gap.closed``: a loop traced whole, which
-    does not run into the gap), a backward trace that leaves the speed range instead also
-    settles it: both pieces are then traced whole (measured on the gravity load cases, heavy
-    case, k 6000, muN 204.78, kd 200000: the trace folds at 15.24 rad/s and runs out past
-    150 rad/s, its max 580.63 N against the branch's 580.67 N).
 
     Returns
     -------

@@ -741,19 +741,9 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> Freque
         ref = np.append(fr.x[i + 1], fr.omega[i + 1] / sc) - y0  # branch order
     else:
         ref = tr.e_w
-    t0 = tr.tangent(y0, ref)
-    tr.y, tr.t, tr.ds, tr.J_last = y0, -t0, s.step, None
     got = [(y0, 0.0, 0)]
     y_prev = y0
-    while len(got) <= max_points:
-        ok, rc, yn, tn, jac_n = tr.correct(tr.y + tr.ds * tr.t)
-        if not ok:
-            tr.ds *= 0.5
-            if tr.ds < s.step_min:
-                return None
-            continue
-        tr.y, tr.t = yn, tn
-        tr.J_last = np.array(jac_n[:tr.n]) if jac_n is not None else None
+    for yn, rc, _ in tr.backward(y0, tr.tangent(y0, ref)):
         got.append((yn, rc.residual, rc.iterations))
         # met: the last point before the gap lies within a tenth of this step's chord of it, or
         # within 1e-3 of its size (the corrector stops short of a corner in ever smaller steps:
@@ -763,7 +753,7 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> Freque
         lam = min(1.0, max(0.0, float((y_end - y_prev) @ seg) / max(h * h, 1e-300)))
         if np.linalg.norm(y_prev + lam * seg - y_end) <= max(0.1 * h, 1e-3 * (1.0 + np.linalg.norm(y_end))):
             got[-1] = (y_end, 0.0, 0)
-            return _piece(got[::-1], gap, tr, fr, f"bridged the gap at {gap.omega_from:.6g} rad/s in {len(got)} points")
+            return _piece(got[::-1], tr, fr, f"bridged the gap at {gap.omega_from:.6g} rad/s in {len(got)} points")
         if yn[-1] < tr.w_lo or yn[-1] > tr.w_end:
             if gap.closed:
                 # the branch before the gap is a closed loop (nothing of it runs into the gap) and
@@ -775,15 +765,16 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> Freque
                 if not r.success:
                     return None
                 got[-1] = (np.append(r.x, w_b), r.residual, r.iterations)
-                return _piece(got[::-1], gap, tr, fr, f"the branch after the gap at {gap.omega_from:.6g} rad/s "
+                return _piece(got[::-1], tr, fr, f"the branch after the gap at {gap.omega_from:.6g} rad/s "
                               f"followed backwards to {yn[-1] * sc:.6g} rad/s, out of the range")
             return None
+        if len(got) > max_points:
+            return None
         y_prev = yn
-        tr.control_step(rc)
     return None
 
 
-def _piece(got, gap, tr, fr, message) -> FrequencyResponse:
+def _piece(got, tr, fr, message) -> FrequencyResponse:
     """The points ``got`` = [(y, residual, iterations), ...] (scaled y) as a branch piece."""
     sc = tr.oscale
     P = np.array([g[0] for g in got])
@@ -993,27 +984,39 @@ class _Tracer:
         if not s.backfill:
             return []
         saved = (self.y, self.t, self.ds, self.J_last)
-        self.y, self.t, self.ds, self.J_last = y0, -t0, s.step, None
         got = []
         try:
-            while len(got) < s.backfill:
-                ok, rc, yn, tn, jac_n = self.correct(self.y + self.ds * self.t)
-                if not ok:
-                    self.ds *= 0.5
-                    if self.ds < s.step_min:
-                        return []
-                    continue
-                self.y, self.t = yn, tn
-                self.J_last = np.array(jac_n[:self.n]) if jac_n is not None else None
+            for yn, rc, tn in self.backward(y0, t0):
                 got.append((yn, rc, -tn))
                 if yn[-1] < w_stop:
                     return got[::-1]
-                if yn[-1] < self.w_lo or yn[-1] > self.w_end:
+                if yn[-1] < self.w_lo or yn[-1] > self.w_end or len(got) >= s.backfill:
                     return []
-                self.control_step(rc)
             return []
         finally:
             self.y, self.t, self.ds, self.J_last = saved
+
+    def backward(self, y0, t0):
+        """Follow the branch through ``y0`` against ``t0`` with the corrector and step control.
+
+        Yields ``(y, NewtonResult, tangent)`` for every accepted point (the tangent along the
+        way followed); the step for the next one is set when the caller asks for it. Ends when
+        the corrector fails at ``step_min``. Overwrites the current state (``y``, ``t``, ``ds``,
+        ``J_last``): a caller that goes on afterwards saves it.
+        """
+        s = self.s
+        self.y, self.t, self.ds, self.J_last = y0, -t0, s.step, None
+        while True:
+            ok, rc, yn, tn, jac_n = self.correct(self.y + self.ds * self.t)
+            if not ok:
+                self.ds *= 0.5
+                if self.ds < s.step_min:
+                    return
+                continue
+            self.y, self.t = yn, tn
+            self.J_last = np.array(jac_n[:self.n]) if jac_n is not None else None
+            yield yn, rc, tn
+            self.control_step(rc)
 
     def restart(self, reason, closed: bool = False) -> bool:
         """Jump past the highest speed reached and reset the step; False if that failed."""

@@ -247,12 +247,14 @@ def test_the_neighbour_check_finds_the_jump_down_next_to_the_attached_peak_optim
     cases: muN 201 -> 601.76 N, 202 -> 575.90 N, 204 -> 579.33 N, 206 -> 582.78 N). The neighbour
     check (+-2 % of the box per parameter) says so: muN + 5.8 N verifies lower, every other move
     higher (k and kd sit at their bounds: one move each)."""
+    from wm_casadi.design.edges import locate_jump
     from wm_casadi.design.verification import neighbour_check
 
     prob = DesignProblem(load_design_config(ROOT / "configs" / "opt_2d_friction_loads.toml"))
     v = prob.verify({"k": 6000.0, "muN": 198.98, "kd": 200000.0})
     assert v.max_total_force_N == pytest.approx(601.48, abs=0.05) and abs(v.max_total_force_rpm - 161.2) < 1.0
-    nb = neighbour_check(prob, v, prob.settings.limits, 0.02)
+    vers = []
+    nb = neighbour_check(prob, v, prob.settings.limits, 0.02, keep=vers)
     assert [(r["parameter"], r["direction"]) for r in nb["neighbours"]] == [("k", 1), ("muN", 1), ("muN", -1),
                                                                              ("kd", -1)]
     assert not nb["local_optimum"] and [r["parameter"] for r in nb["better"]] == ["muN"]
@@ -261,3 +263,45 @@ def test_the_neighbour_check_finds_the_jump_down_next_to_the_attached_peak_optim
     # between the scan's 579.33 (muN 204) and 582.78 N (206)
     assert 579.3 < up["max_total_force_N"] < 582.8
     assert all(r["change_N"] > 0 for r in nb["neighbours"] if r is not up)
+    # where a restart starts (restart_from_neighbours): just past the jump down, bracketed to 1e-3
+    # of the box between the optimum and that neighbour; the scan puts it between muN 201.884
+    # (602.06 N) and 202 (575.90 N)
+    found, n = locate_jump(prob, prob.settings.limits, prob.to_u(v.design), v, prob.to_u(up["design"]),
+                           vers[1], 1e-3, 0.02)
+    assert found is not None and n == 5
+    _, kept, _, past = found
+    assert 201.87 < kept.design["muN"] < past.design["muN"] < 202.2
+    assert kept.max_total_force_N == pytest.approx(602.06, abs=0.3) and abs(kept.max_total_force_rpm - 161.8) < 1.0
+    assert past.complete and not past.gap_near_max and 575.8 < past.max_total_force_N < 576.3
+
+
+def test_restart_from_a_better_neighbour_reaches_the_closed_form_optimum():
+    """restart_from_neighbours: a 'result' stuck at c = 300 (k 6000) of the linear viscous drum is
+    not a local optimum (F_total rises with c beyond c* = 145.4): the neighbour check finds
+    c - 2 % of the box lower, the NLP started from there with its trust region at that step reaches
+    the closed-form optimum, and the next check confirms it. The returned result adds up the runs."""
+    from scipy.optimize import minimize_scalar
+
+    from wm_casadi.design.optimization import DesignResult, restart_from_neighbours
+
+    prob = DesignProblem(load_design_config(LIN))
+    e0 = prob.evaluations
+    v = prob.verify({"k": 6000.0, "c": 300.0})
+    stuck = DesignResult(False, "stuck", dict(v.design), v, v, [], {"nlp": 0, "continuation": prob.evaluations - e0,
+                                                                    "total": prob.evaluations - e0},
+                         0.0, dict(prob.settings.limits), "reduced")
+    res, nb, restarts = restart_from_neighbours(prob, stuck)
+    assert len(restarts) == 1 and restarts[0]["improved"]
+    first = restarts[0]["from"]
+    assert (first["parameter"], first["direction"]) == ("c", -1)
+    assert first["design"]["c"] == pytest.approx(300.0 - 0.02 * 990.0)
+    c_star = minimize_scalar(_closed_form_max, bounds=(100.0, 200.0), method="bounded",
+                             options={"xatol": 1e-8}).x
+    assert res.design["c"] == pytest.approx(c_star, rel=2e-3)
+    assert res.verified.max_total_force_N == pytest.approx(_closed_form_max(c_star), rel=2e-3)
+    # the check after the restart: every neighbour worse (k sits at its lower bound: one move)
+    assert nb["local_optimum"] and len(nb["neighbours"]) == 3
+    assert res.solves and res.evaluations["neighbour_check"] == restarts[0]["neighbour_check_evaluations"] > 0
+    assert res.evaluations["total"] == (stuck.evaluations["total"] + restarts[0]["model_evaluations"]
+                                        + res.evaluations["neighbour_check"])
+    assert "started again from the neighbour c -" in res.message

@@ -117,7 +117,7 @@ class DesignResult:
 
 
 def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | None = None,
-             log=None) -> DesignResult:
+             log=None, trust_radius: float | None = None, start_verification=None) -> DesignResult:
     """Solve the min-max design NLP with grid refinement until the verified peak agrees.
 
     Parameters
@@ -129,6 +129,11 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
         Displacement limits (default ``settings.limits``), e.g. for the Pareto sweep.
     log : callable, optional
         Called with progress lines.
+    trust_radius : float, optional
+        Reduced NLP only: the first solve's trust region (fraction of the box; default
+        :class:`~wm_casadi.design.reduced.ReducedSettings`'s), e.g. to search near a restart.
+    start_verification : Verification, optional
+        The start design's verification with these ``limits``, if already computed.
     """
     t0 = time.perf_counter()
     s = problem.settings
@@ -136,7 +141,7 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
     say = log or (lambda msg: None)
     ev0 = problem.evaluations
     design = dict(s.start if start is None else start)
-    ver0 = problem.verify(design, limits)
+    ver0 = problem.verify(design, limits) if start_verification is None else start_verification
     say(f"start {_fmt(design)}: max F_total {ver0.max_total_force_N:.6g} N ({ver0.message[:60]})")
     cands = [ver0]
     solves = []
@@ -196,8 +201,9 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
         res.kkt = kkt
         return res
     if s.formulation == "reduced":
-        from .reduced import solve_reduced
-        red = solve_reduced(problem, design, limits, log=say, start_verification=ver0)
+        from .reduced import reduced_settings, solve_reduced
+        rs = None if trust_radius is None else reduced_settings(problem, trust_radius=trust_radius)
+        red = solve_reduced(problem, design, limits, settings=rs, log=say, start_verification=ver0)
         for sol in red.solves:
             cands.append(sol.pop("verification"))
             solves.append(sol)
@@ -304,3 +310,98 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
 
 def _fmt(d: dict) -> str:
     return ", ".join(f"{k} = {v:.6g}" for k, v in d.items())
+
+
+def restart_from_neighbours(problem: DesignProblem, res: DesignResult, log=None) -> tuple:
+    """Check the optimum's neighbours and start the NLP again from a better one.
+
+    The neighbour check (:func:`~wm_casadi.design.verification.neighbour_check`, step
+    ``settings.neighbour_check``) verifies the designs one step from ``res`` along each free
+    parameter. Where one verifies lower (or only a lower bound of its max is lower), the
+    optimum is not a local one of the verified objective: a jump *down* of the max lies next
+    to it (a stick/slip tongue that detaches), which the NLP's peaks cannot see. The NLP is then
+    run again, its trust region at the check's step, from the lowest such neighbour (one whose
+    max is known before one bounded below), or from just past the jump between the optimum and
+    it where the max jumps down there (bracketed to 1e-3 of the box by
+    :func:`~wm_casadi.design.edges.locate_jump`: a verified value next to the jump, where the
+    neighbour's may be only a bound). At most ``settings.neighbour_restarts`` times, while a run
+    improves the best verified design by more than 1e-4. Measured on opt_2d_friction_loads
+    (H = 3): the optimum 601.48 N at muN 198.98 (the heavy case's 161-rpm tongue attached), the
+    neighbour muN + 5.8 N a lower bound of 580.68 N, the jump between at muN 201.88-202.07, and
+    the NLP from its far side ends there at 576.01 N, every neighbour worse.
+
+    Returns
+    -------
+    (DesignResult, dict or None, list)
+        The best result (solves, evaluations and wall time of all runs, the checks that led to
+        a restart counted as ``neighbour_check`` evaluations), the last neighbour check (None if
+        not done: check disabled, or the optimum infeasible or not verified over the range) and
+        one record per restart.
+    """
+    from .edges import locate_jump
+    from .verification import neighbour_check
+    s = problem.settings
+    say = log or (lambda msg: None)
+    restarts = []
+    nb = None
+    limits = res.limits
+    while s.neighbour_check > 0 and res.verified.complete and res.verified.feasible:
+        e0, t0 = problem.evaluations, time.perf_counter()
+        vers = []
+        nb = neighbour_check(problem, res.verified, limits, s.neighbour_check, keep=vers)
+        e_nb, t_nb = problem.evaluations - e0, time.perf_counter() - t0
+        ch = [r["change_N"] for r in nb["neighbours"]]
+        if nb["local_optimum"]:
+            say(f"neighbour check (+-{s.neighbour_check:g} of the box per parameter, {len(ch)} designs): every "
+                f"one verifies worse" + (f" (by {min(ch):+.4g} to {max(ch):+.4g} N)" if ch else ""))
+            break
+        lower = nb["better"] + nb["maybe_better"]
+        say(f"neighbour check (+-{s.neighbour_check:g} of the box per parameter): NOT a local optimum: " + ", ".join(
+            f"{r['parameter']} {'+' if r['direction'] > 0 else '-'} -> {r['max_total_force_N']:.5g} N"
+            + (" (a lower bound: a gap near its max)" if r["gap_near_max"] else "") for r in lower))
+        if len(restarts) >= s.neighbour_restarts:
+            break
+        # a neighbour whose max is known beats one whose max is only bounded below
+        pick = min(lower, key=lambda r: (r["gap_near_max"], r["max_total_force_N"]))
+        i_pick = nb["neighbours"].index(pick)
+        start, v_start = pick["design"], vers[i_pick]
+        what = f"{pick['parameter']} {'+' if pick['direction'] > 0 else '-'}"
+        # the jump down lies between the optimum and that neighbour: start just past it (a verified
+        # value there, where the neighbour's may be a lower bound, and the NLP then slides along it)
+        found, n_j = locate_jump(problem, limits, problem.to_u(res.verified.design), res.verified,
+                                 problem.to_u(pick["design"]), v_start,
+                                 min(s.neighbour_check, 1e-3), 0.02)
+        e_nb, t_nb = problem.evaluations - e0, time.perf_counter() - t0
+        if found is not None and found[3].max_total_force_N < res.verified.max_total_force_N \
+                and found[3].feasible and not found[3].gap_near_max:
+            start, v_start = dict(found[3].design), found[3]
+            what += f", past the jump down ({n_j} verifications)"
+        say(f"restart {len(restarts) + 1} of at most {s.neighbour_restarts}: the NLP from {what} "
+            f"({pick['max_total_force_N']:.6g} N), trust region {s.neighbour_check:g} of the box")
+        new = optimize(problem, start=start, limits=limits, log=log, trust_radius=s.neighbour_check,
+                       start_verification=v_start)
+        best = _best([res.verified, new.verified], limits)
+        # (a restart that comes back to the same optimum is no improvement)
+        improved = (best is new.verified
+                    and new.verified.max_total_force_N < res.verified.max_total_force_N * (1 - 1e-4))
+        restarts.append({"from": {k: pick[k] for k in ("parameter", "direction", "design", "max_total_force_N",
+                                                       "gap_near_max")}, "start": dict(start),
+                         "max_total_force_N": new.verified.max_total_force_N, "feasible": bool(new.verified.feasible),
+                         "improved": bool(improved), "success": bool(new.success), "message": new.message,
+                         "model_evaluations": new.evaluations["total"], "neighbour_check_evaluations": e_nb})
+        say(f"restart {len(restarts)}: {new.verified.max_total_force_N:.6g} N "
+            + ("(better: kept)" if improved else f"(not better than {res.verified.max_total_force_N:.6g} N)"))
+        ev = {k: res.evaluations.get(k, 0) + new.evaluations.get(k, 0)
+              for k in set(res.evaluations) | set(new.evaluations)}
+        ev["neighbour_check"] = ev.get("neighbour_check", 0) + e_nb
+        ev["total"] += e_nb
+        keep = new if improved else res
+        msg = (new.message + f"; the NLP started again from the neighbour {pick['parameter']} "
+               f"{'+' if pick['direction'] > 0 else '-'} of the first optimum ({res.verified.max_total_force_N:.6g} N)"
+               if improved else res.message + f"; a restart from its neighbour {pick['parameter']} "
+               f"{'+' if pick['direction'] > 0 else '-'} ended at {new.verified.max_total_force_N:.6g} N (not better)")
+        res = DesignResult(keep.success, msg, dict(keep.design), keep.verified, res.start, res.solves + new.solves,
+                           ev, res.wall_time + t_nb + new.wall_time, limits, res.formulation, keep.kkt)
+        if not improved:
+            break
+    return res, nb, restarts

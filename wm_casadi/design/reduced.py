@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -415,6 +415,14 @@ def _track(problem, ver, limits, force_rel: float, limit_rel: dict) -> list:
     return out
 
 
+def reduced_settings(problem, **changes) -> ReducedSettings:
+    """The reduced NLP's settings from the problem's ``[design]`` (solves, iterations, tolerance),
+    with ``changes`` (field -> value, e.g. ``trust_radius``) applied."""
+    ds = problem.settings
+    return replace(ReducedSettings(max_outer=max(ds.max_refinements + 1, 8), max_iter=min(ds.max_iter, 100),
+                                   verify_tol=min(ds.verify_tol, 1e-3)), **changes)
+
+
 def solve_reduced(problem, start: dict, limits: dict | None = None, settings: ReducedSettings | None = None,
                   log=None, trace=None, start_verification=None) -> ReducedResult:
     """Minimise the verified max F_total over the design by IPOPT in the design variables only.
@@ -435,8 +443,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         The start design's verification, if already computed.
     """
     ds = problem.settings
-    s = settings or ReducedSettings(max_outer=max(ds.max_refinements + 1, 8), max_iter=min(ds.max_iter, 100),
-                                    verify_tol=min(ds.verify_tol, 1e-3))
+    s = settings or reduced_settings(problem)
     limits = problem.settings.limits if limits is None else limits
     log = log or (lambda msg: None)
     t0 = time.perf_counter()

@@ -8,11 +8,11 @@ from pathlib import Path
 from ..config import RunConfig, apply_overrides, from_dict, read_toml
 from .evolution import baseline
 from .front import pareto
-from .optimization import DesignResult, optimize
+from .optimization import DesignResult, optimize, restart_from_neighbours
 from .problem import DesignProblem
 from .report import designer_summary, plot_cases, plot_design, plot_pareto
 from .starts import multistart
-from .verification import converged_verification, neighbour_check
+from .verification import converged_verification
 
 
 def load_design_config(path, overrides=()) -> RunConfig:
@@ -35,7 +35,14 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
     s = prob.settings
     t0 = time.perf_counter()
     res = optimize(prob, log=log)
+    # the label "optimum" checked by the exact model next to it, and the NLP started again
+    # from a neighbour that verifies better
+    res, nb, restarts = restart_from_neighbours(prob, res, log=log)
     doc = res.to_dict()
+    if nb is not None:
+        doc["neighbour_check"] = nb
+    if restarts:
+        doc["neighbour_restarts"] = restarts
     if starts > 1:
         pick, runs = multistart(prob, starts)
         doc["multistart"] = [{"start": r["start_design"], "design": r["design"], "success": r["success"],
@@ -71,18 +78,6 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
                 + (" (window {:.0f}-{:.0f} rpm)".format(*lv["window_rpm"]) if "window_rpm" in lv else "")
                 + f": {lv['max_total_force_N']:.5g} N" for lv in o.levels)
                 + ("" if o.converged else " (NOT converged within the limits)"))
-    if s.neighbour_check > 0 and res.verified.complete and res.verified.feasible:
-        nb = neighbour_check(prob, res.verified, s.limits, s.neighbour_check)
-        doc["neighbour_check"] = nb
-        if log:
-            ch = [r["change_N"] for r in nb["neighbours"]]
-            log(f"neighbour check (+-{s.neighbour_check:g} of the box per parameter, {len(ch)} designs): "
-                + ("every one verifies worse" + (f" (by {min(ch):+.4g} to {max(ch):+.4g} N)" if ch else "")
-                   if nb["local_optimum"] else
-                   "NOT a local optimum: " + ", ".join(
-                       f"{r['parameter']} {'+' if r['direction'] > 0 else '-'} -> {r['max_total_force_N']:.5g} N"
-                       + (" (a lower bound: a gap near its max)" if r["gap_near_max"] else "")
-                       for r in nb["better"] + nb["maybe_better"])))
     if with_baseline:
         b = baseline(prob)
         doc["baseline"] = b.to_dict(s.limits)

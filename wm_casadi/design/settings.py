@@ -40,6 +40,12 @@ class DesignSettings:
         that stay in it) and verify each design; design.json lists them and says whether one
         is better (0: no check). A check of the optimum's label, not part of the search: the
         NLP's peaks cannot see a jump *down* of the verified max next to it.
+    neighbour_restarts : int
+        When the neighbour check finds a lower verified max (or a lower bound of one) next to
+        the optimum, the NLP is started again from the lowest such neighbour with its trust
+        region at the check's step, at most this many times (0: report only). The best verified
+        design of all runs is returned; the checks that led to a restart count in the
+        evaluations (they are part of the search), the last one does not.
     converged_window_harmonics, converged_window_points : int
         Beyond those, largest H and N of levels that follow only the stretch of the branch
         where F_total is within 10 % of the max (from the last full level's solution lifted to
@@ -163,6 +169,7 @@ class DesignSettings:
     converged_window_harmonics: int = 0
     converged_window_points: int = 0
     neighbour_check: float = 0.02
+    neighbour_restarts: int = 2
     grid_points: int = 30
     peak_points: int = 9
     peak_width: float = 0.08
@@ -200,7 +207,8 @@ class DesignSettings:
 _SCALARS = {
     "omega_min": float, "omega_max": float, "formulation": str, "converged_check": bool,
     "converged_tol": float, "converged_max_harmonics": int, "converged_max_points": int,
-    "converged_window_harmonics": int, "converged_window_points": int, "neighbour_check": float, "grid_points": int, "peak_points": int, "peak_width": float,
+    "converged_window_harmonics": int, "converged_window_points": int, "neighbour_check": float, "neighbour_restarts": int,
+    "grid_points": int, "peak_points": int, "peak_width": float,
     "resonance_width": float, "surrogate": str, "surrogate_points": int, "exact_final": bool,
     "nlp_harmonics": int, "nlp_points": int,
     "refine_peaks": bool, "polish": int, "fold_sections": int, "fold_window": float,
@@ -366,6 +374,9 @@ def _check_settings(s: DesignSettings, model) -> None:
     if not 0 <= s.neighbour_check <= 0.25:
         raise ConfigError(f"design.neighbour_check = {s.neighbour_check:g}: must be in [0, 0.25] "
                           "(fraction of the box; 0: no check)")
+    if not 0 <= s.neighbour_restarts <= 10:
+        raise ConfigError(f"design.neighbour_restarts = {s.neighbour_restarts}: must be in [0, 10] "
+                          "(NLP runs started again from a better neighbour; 0: none)")
     if s.converged_max_harmonics < 1 or s.converged_max_points < 8:
         raise ConfigError(f"design.converged_max_harmonics = {s.converged_max_harmonics}, "
                           f"design.converged_max_points = {s.converged_max_points}: need >= 1 and >= 8")

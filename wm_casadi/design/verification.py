@@ -458,7 +458,7 @@ def converged_verification(problem, design: dict, limits: dict | None = None, re
 
 
 def neighbour_check(problem, v_opt: Verification, limits: dict | None = None, step: float = 0.02,
-                    rel: float = 1e-3) -> dict:
+                    rel: float = 1e-3, keep: list | None = None) -> dict:
     """Verify the designs one step from ``v_opt`` along each free parameter.
 
     Each free parameter in turn is moved by +``step`` and -``step`` (fraction of its box; moves
@@ -473,7 +473,8 @@ def neighbour_check(problem, v_opt: Verification, limits: dict | None = None, st
         ``step``; ``neighbours``: per move the parameter, the direction (+1 / -1), the design,
         its verified max F_total, feasibility and ``gap_near_max``; ``better``: the moves that
         are feasible and verify better; ``maybe_better``: those whose max is lower but only a
-        lower bound (``gap_near_max``); ``local_optimum``: neither kind exists.
+        lower bound (``gap_near_max``); ``local_optimum``: neither kind exists. ``keep``, if
+        given, gets the neighbours' Verifications appended (in the order of ``neighbours``).
     """
     limits = problem.settings.limits if limits is None else limits
     u = problem.to_u(v_opt.design)
@@ -485,6 +486,8 @@ def neighbour_check(problem, v_opt: Verification, limits: dict | None = None, st
             if ui[i] < 0.0 or ui[i] > 1.0:
                 continue
             v = problem.verify(problem.from_u(ui), limits)
+            if keep is not None:
+                keep.append(v)
             rows.append({"parameter": name, "direction": sign, "design": dict(v.design),
                          "max_total_force_N": v.max_total_force_N, "change_N": v.max_total_force_N
                          - v_opt.max_total_force_N, "feasible": bool(v.feasible), "gap_near_max": bool(v.gap_near_max),

@@ -305,3 +305,29 @@ def test_restart_from_a_better_neighbour_reaches_the_closed_form_optimum():
     assert res.evaluations["total"] == (stuck.evaluations["total"] + restarts[0]["model_evaluations"]
                                         + res.evaluations["neighbour_check"])
     assert "started again from the neighbour c -" in res.message
+
+
+def test_a_restart_whose_gain_does_not_survive_convergence_is_flagged(tmp_path, monkeypatch):
+    """run_design judges the design a restart replaced at the converged discretisation too, and
+    warns when it is better there. Wired with a stand-in restart that 'replaced' the closed-form
+    optimum of the linear viscous drum (c* = 145.4, F_total = the closed form) by c = 300: the
+    converged value of the replaced design is the closed form, below the kept one's."""
+    import wm_casadi.design.runner as runner
+    from wm_casadi.design.optimization import DesignResult
+    from wm_casadi.design.runner import run_design
+
+    def fake(prob, res, log=None):
+        v = prob.verify({"k": 6000.0, "c": 300.0})
+        bad = DesignResult(True, "stand-in", dict(v.design), v, res.start, res.solves, res.evaluations,
+                           res.wall_time, res.limits, res.formulation)
+        return bad, None, [{"improved": True, "previous": {"design": dict(res.design),
+                                                           "max_total_force_N": res.verified.max_total_force_N}}]
+
+    monkeypatch.setattr(runner, "restart_from_neighbours", fake)
+    doc = run_design(load_design_config(LIN), tmp_path / "out", plots=False)
+    conv = doc["converged_verification"]
+    assert doc["design"]["c"] == 300.0
+    assert conv["before_restart_1"]["max_total_force_N"] == pytest.approx(_closed_form_max(145.40), rel=2e-3)
+    assert conv["optimum"]["max_total_force_N"] == pytest.approx(_closed_form_max(300.0), rel=2e-3)
+    assert "before_restart_1" in doc["converged_warning"] and "design at a higher H" in doc["converged_warning"]
+    assert json.loads((tmp_path / "out" / "design.json").read_text())["converged_warning"] == doc["converged_warning"]

@@ -386,6 +386,7 @@ def restart_from_neighbours(problem: DesignProblem, res: DesignResult, log=None)
                     and new.verified.max_total_force_N < res.verified.max_total_force_N * (1 - 1e-4))
         restarts.append({"from": {k: pick[k] for k in ("parameter", "direction", "design", "max_total_force_N",
                                                        "gap_near_max")}, "start": dict(start),
+                         "previous": {"design": dict(res.design), "max_total_force_N": res.verified.max_total_force_N},
                          "max_total_force_N": new.verified.max_total_force_N, "feasible": bool(new.verified.feasible),
                          "improved": bool(improved), "success": bool(new.success), "message": new.message,
                          "model_evaluations": new.evaluations["total"], "neighbour_check_evaluations": e_nb})

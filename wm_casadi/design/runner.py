@@ -68,6 +68,12 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
                                           window_points=s.converged_window_points)
 
         conv = {"optimum": converged(res.design, res.verified)}
+        # a restart's gain judged at the config's H / N only could be a feature of that
+        # discretisation (a stick/slip tongue that a higher H does not have): the design it
+        # replaced is judged at the converged discretisation too
+        for k, r in enumerate(restarts):
+            if r["improved"]:
+                conv[f"before_restart_{k + 1}"] = converged(r["previous"]["design"], None)
         if thesis is not None and thesis.complete:
             conv["thesis_design"] = converged(s.thesis, thesis)
         doc["converged_verification"] = {k: c.to_dict() for k, c in conv.items()}
@@ -78,6 +84,16 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
                 + (" (window {:.0f}-{:.0f} rpm)".format(*lv["window_rpm"]) if "window_rpm" in lv else "")
                 + f": {lv['max_total_force_N']:.5g} N" for lv in o.levels)
                 + ("" if o.converged else " (NOT converged within the limits)"))
+        worse = {k: c.max_total_force_N for k, c in conv.items() if k.startswith("before_restart")
+                 and c.converged and c.max_total_force_N < o.max_total_force_N * (1 - s.converged_tol)}
+        if worse:
+            doc["converged_warning"] = (
+                "at the converged discretisation the design that a restart replaced is better ("
+                + ", ".join(f"{k}: {v:.5g} N" for k, v in worse.items())
+                + f" against {o.max_total_force_N:.5g} N): the gain at the config's H = {config.hb.harmonics} / "
+                f"N = {config.hb.points} is a feature of that discretisation; design at a higher H")
+            if log:
+                log("WARNING: " + doc["converged_warning"])
     if with_baseline:
         b = baseline(prob)
         doc["baseline"] = b.to_dict(s.limits)

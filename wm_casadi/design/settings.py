@@ -38,8 +38,9 @@ class DesignSettings:
     neighbour_check : float
         After the optimum, move each free parameter by +- this fraction of the box (the moves
         that stay in it) and verify each design; design.json lists them and says whether one
-        is better (0: no check). A check of the optimum's label, not part of the search: the
-        NLP's peaks cannot see a jump *down* of the verified max next to it.
+        is better (0: no check). A check of the optimum's label by the exact model: the NLP's
+        peaks cannot see a jump *down* of the verified max next to it (what a better neighbour
+        leads to: ``neighbour_restarts``).
     neighbour_restarts : int
         When the neighbour check finds a lower verified max (or a lower bound of one) next to
         the optimum, the NLP is started again from the lowest such neighbour with its trust

@@ -349,7 +349,6 @@ def restart_from_neighbours(problem: DesignProblem, res: DesignResult, log=None)
         e0, t0 = problem.evaluations, time.perf_counter()
         vers = []
         nb = neighbour_check(problem, res.verified, limits, s.neighbour_check, keep=vers)
-        e_nb, t_nb = problem.evaluations - e0, time.perf_counter() - t0
         ch = [r["change_N"] for r in nb["neighbours"]]
         if nb["local_optimum"]:
             say(f"neighbour check (+-{s.neighbour_check:g} of the box per parameter, {len(ch)} designs): every "
@@ -371,6 +370,7 @@ def restart_from_neighbours(problem: DesignProblem, res: DesignResult, log=None)
         found, n_j = locate_jump(problem, limits, problem.to_u(res.verified.design), res.verified,
                                  problem.to_u(pick["design"]), v_start,
                                  min(s.neighbour_check, 1e-3), 0.02)
+        # (the check and the bracket: part of the search now)
         e_nb, t_nb = problem.evaluations - e0, time.perf_counter() - t0
         if found is not None and found[3].max_total_force_N < res.verified.max_total_force_N \
                 and found[3].feasible and not found[3].gap_near_max:

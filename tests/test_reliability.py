@@ -549,3 +549,16 @@ def test_override_errors_in_files_name_the_file_key_not_the_flag(tmp_path, capsy
     err = capsys.readouterr().err
     one_line_error(err, "case 'a'")
     assert "--set" not in err
+
+
+def test_a_mechanism_without_a_start_says_why_and_what_has_one(tmp_path, capsys):
+    """configs/3d_friction.toml as shipped (gravity off, exact geometry: a mechanism, MODEL.md
+    section 1) has no solution from rest at omega_min. The run fails with exit 1, keeps the
+    (empty) branch, and says that the suspension is a mechanism and which inputs have a branch."""
+    rc = main(["run", str(ROOT / "configs" / "3d_friction.toml"), "--out", str(tmp_path / "o"), "--no-plots"])
+    out = capsys.readouterr()
+    assert rc == 1
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    hint = [w for w in summary["warnings"] if "mechanism" in w]
+    assert hint and "model.gravity = true" in hint[0] and "3d-linear" in hint[0]
+    assert "no solution at omega_min" in out.out + out.err

@@ -202,6 +202,12 @@ class SymbolicModel:
         return len(self.dofs)
 
     @property
+    def mechanism(self) -> bool:
+        """Whether the instance has zero-stiffness directions (its ``info`` warning says so: the
+        gravity-free nonlinear drums, MODEL.md section 1), so that nothing holds its mean."""
+        return "mechanism" in str(self.info.get("warning", ""))
+
+    @property
     def n_hyst(self) -> int:
         return int(self.fh.numel())
 

@@ -141,10 +141,9 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
                         "mean drift (offered only for comparison with the thesis)")
     if not fr.success:
         warnings.append(fr.message)
-        why = str(model.info.get("warning", ""))
-        if "mechanism" in why and not len(fr):
+        if model.mechanism and not len(fr):
             # no start at all: nothing holds the mean of a mechanism, say so rather than only the solver's words
-            warnings.append(f"{why}: a branch may not exist from rest at omega_min; model.gravity = true (the "
+            warnings.append(f"{model.info['warning']}: a branch may not exist from rest at omega_min; model.gravity = true (the "
                             "preloaded suspension) or the linearised model kind (2d-linear / 3d-linear) has one")
     for g in branch.gaps:
         if g.backfilled:

@@ -364,7 +364,8 @@ def restart_from_neighbours(problem: DesignProblem, res: DesignResult, log=None)
         pick = min(lower, key=lambda r: (r["gap_near_max"], r["max_total_force_N"]))
         i_pick = nb["neighbours"].index(pick)
         start, v_start = pick["design"], vers[i_pick]
-        what = f"{pick['parameter']} {'+' if pick['direction'] > 0 else '-'}"
+        move = f"{pick['parameter']} {'+' if pick['direction'] > 0 else '-'}"
+        what = move
         # the jump down lies between the optimum and that neighbour: start just past it (a verified
         # value there, where the neighbour's may be a lower bound, and the NLP then slides along it)
         found, n_j = locate_jump(problem, limits, problem.to_u(res.verified.design), res.verified,
@@ -397,10 +398,10 @@ def restart_from_neighbours(problem: DesignProblem, res: DesignResult, log=None)
         ev["neighbour_check"] = ev.get("neighbour_check", 0) + e_nb
         ev["total"] += e_nb
         keep = new if improved else res
-        msg = (new.message + f"; the NLP started again from the neighbour {pick['parameter']} "
-               f"{'+' if pick['direction'] > 0 else '-'} of the first optimum ({res.verified.max_total_force_N:.6g} N)"
-               if improved else res.message + f"; a restart from its neighbour {pick['parameter']} "
-               f"{'+' if pick['direction'] > 0 else '-'} ended at {new.verified.max_total_force_N:.6g} N (not better)")
+        msg = (new.message + f"; the NLP started again from the neighbour {move} of the first optimum "
+               f"({res.verified.max_total_force_N:.6g} N)" if improved else
+               res.message + f"; a restart from its neighbour {move} ended at {new.verified.max_total_force_N:.6g} N "
+               "(not better)")
         res = DesignResult(keep.success, msg, dict(keep.design), keep.verified, res.start, res.solves + new.solves,
                            ev, res.wall_time + t_nb + new.wall_time, limits, res.formulation, keep.kkt)
         if not improved:

@@ -64,7 +64,7 @@ class DesignProblem:
                                             "omega_max": s.omega_max,
                                             "max_points": min(config.continuation.max_points,
                                                               max(s.verify_max_points, 2))})
-        self.mechanism = "mechanism" in str(self.model.info.get("warning", ""))
+        self.mechanism = self.model.mechanism
         h = self.hb_nlp
         self.n_s = s.surrogate_points or (h.N if h.settings.quadrature == "uniform" else 64 * h.H)
         self.fine = config.output.fine_points

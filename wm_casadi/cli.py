@@ -72,9 +72,14 @@ def cmd_run(args) -> int:
     check_hb(cfg)
     folder = _folder(args, _default_out(args.config), "run")
     out = folder.folder
-    with folder as stage:
-        result = run(cfg, progress=args.progress)
-        write_run(result, stage, plots=False if args.no_plots else None)
+    plots = cfg.output.plots and not args.no_plots
+    # the figures are drawn by a second process while this one computes (about 1 s of wall time
+    # on the main job); a lost worker only means they are drawn here
+    from .plot_worker import PlotWorker
+
+    with PlotWorker(start=plots) as figures, folder as stage:
+        result = run(cfg, progress=args.progress, figures=figures)
+        write_run(result, stage, plots=plots, figures=figures)
     s = result.summary
     print(f"{len(result.response)} points, {len(s['folds'])} folds, "
           f"{s['solver']['wall_time_s']:.2f} s continuation -> {out}")

@@ -109,13 +109,18 @@ def worker_init() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
-def stop_pool(executor) -> None:
+def stop_pool(executor, join: float | None = None) -> None:
     """Stop a ``concurrent.futures.ProcessPoolExecutor`` now: terminate its workers, drop queued tasks.
 
     ``with ProcessPoolExecutor() as ex:`` waits on exit for the running tasks, which after
     an interrupt can be minutes; call this from an ``except BaseException:`` before re-raising.
+    ``join``: wait up to this many seconds per worker for it to be gone.
     """
-    for proc in list((getattr(executor, "_processes", None) or {}).values()):
+    procs = list((getattr(executor, "_processes", None) or {}).values())
+    for proc in procs:
         if proc.is_alive():
             proc.terminate()
     executor.shutdown(wait=False, cancel_futures=True)
+    if join is not None:
+        for proc in procs:
+            proc.join(join)

@@ -125,9 +125,14 @@ def save_figure(fig, path, crop: bool = True) -> Path:
     figure out once more before it is drawn; False for figures already laid out to their size
     (``tight_layout``).
     """
+    return atomic_write_bytes(path, figure_png(fig, crop))
+
+
+def figure_png(fig, crop: bool = True) -> bytes:
+    """A matplotlib figure rendered to PNG bytes (120 dpi; ``crop`` as in :func:`save_figure`)."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight" if crop else None)
-    return atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
 
 
 # ------------------------------------------------------------------ result folders

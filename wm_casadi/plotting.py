@@ -13,7 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .io import save_figure  # noqa: E402
+from .io import atomic_write_bytes, figure_png, save_figure  # noqa: E402
 
 UNIT = {"m": "m", "rad": "rad"}
 
@@ -394,6 +394,24 @@ def plot_force(cols: dict, folds=(), title="", stable=None, bifurcations=(), nat
     return fig
 
 
+def render_response_plots(cols, dofs, units, force_components=(), folds=(), title="", stable=None, note=None,
+                          bifurcations=(), natural=None) -> dict:
+    """The figures of :func:`save_response_plots` as PNG bytes: ``{"response.png": ..., "force.png": ...}``.
+
+    Nothing is written, so a background process can draw them (:mod:`wm_casadi.plot_worker`).
+    """
+    out = {}
+    # both figures are laid out by _tight_layout: rendered uncropped, without another layout pass
+    fig = plot_response(cols, dofs, units, force_components, folds, title, stable, note, bifurcations, natural)
+    out["response.png"] = figure_png(fig, crop=False)
+    plt.close(fig)
+    if force_components:
+        fig = plot_force(cols, folds, title, stable, bifurcations, natural)
+        out["force.png"] = figure_png(fig, crop=False)
+        plt.close(fig)
+    return out
+
+
 def save_response_plots(out_dir, cols, dofs, units, force_components=(), folds=(), title="",
                         stable=None, note=None, bifurcations=(), natural=None):
     """Write ``response.png`` (and ``force.png`` for drum models) into ``out_dir``.
@@ -402,13 +420,6 @@ def save_response_plots(out_dir, cols, dofs, units, force_components=(), folds=(
     or the dict of :func:`wm_casadi.eom.natural_frequencies`); with them the
     figures get a resonance panel.
     """
-    paths = []
-    # both figures are laid out by _tight_layout: saved uncropped, without another layout pass
-    fig = plot_response(cols, dofs, units, force_components, folds, title, stable, note, bifurcations, natural)
-    paths.append(save_figure(fig, f"{out_dir}/response.png", crop=False))
-    plt.close(fig)
-    if force_components:
-        fig = plot_force(cols, folds, title, stable, bifurcations, natural)
-        paths.append(save_figure(fig, f"{out_dir}/force.png", crop=False))
-        plt.close(fig)
-    return paths
+    pngs = render_response_plots(cols, dofs, units, force_components, folds, title, stable, note,
+                                 bifurcations, natural)
+    return [atomic_write_bytes(f"{out_dir}/{name}", data) for name, data in pngs.items()]

@@ -64,7 +64,7 @@ def drift_warnings(table: dict, dofs, units, clearance: float, max_angle: float,
     return out
 
 
-def run(config: RunConfig, progress: bool | None = None, stability: bool = True) -> RunResult:
+def run(config: RunConfig, progress: bool | None = None, stability: bool = True, figures=None) -> RunResult:
     """Compute the frequency response described by ``config``.
 
     Parameters
@@ -76,6 +76,9 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     stability : bool
         Stability of every point (the ``stable`` column: 1 stable, 0 unstable, 2 neutral)
         and the stability changes located between points; False skips it.
+    figures : wm_casadi.plot_worker.PlotWorker, optional
+        A background process that draws the response figures (if the config wants plots)
+        while this process locates the maxima; :func:`write_run` collects them.
     """
     t0 = time.perf_counter()
     definition, model = config.build()
@@ -155,6 +158,18 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
         else:
             warnings.append(f"gap in the branch from {g.omega_from:.5g} to {g.omega_to:.5g} rad/s "
                             f"({g.omega_from * RPM:.1f}-{g.omega_to * RPM:.1f} rpm): {g.reason}")
+    try:  # the resonance the plots zoom into: the linearised model's natural frequencies
+        from .eom import natural_frequencies
+
+        natural = natural_frequencies(model)
+    except Exception as exc:  # noqa: BLE001 - a plot aid; the run stands without it
+        natural = {}
+        warnings.append(f"natural frequencies of the linearised model not available: {exc}")
+    folds = [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in branch.folds]
+    bifurcations = [b.to_dict() for b in stab.bifurcations] if stab is not None else None
+    if figures is not None and config.output.plots and len(branch):
+        # drawn in the background while the maxima are located below (write_run collects them)
+        figures.submit(**plot_arguments(config, hb, table, folds, warnings, bifurcations, natural))
     summary = {
         "model": model.name,
         "kind": config.kind,
@@ -165,7 +180,7 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
         # continuation stepped; ``table_value`` is the largest row)
         "peaks": {k: v.to_dict() for k, v in locate_maxima(branch, table, quantities,
                                                            config.output.fine_points).items()},
-        "folds": [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in branch.folds],
+        "folds": folds,
         "gaps": [{"index": g.index, "omega_from": g.omega_from, "omega_to": g.omega_to,
                   "rpm_from": g.omega_from * RPM, "rpm_to": g.omega_to * RPM, "reason": g.reason,
                   "backfilled": bool(g.backfilled), "closed": bool(g.closed)} for g in branch.gaps],
@@ -180,15 +195,9 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     }
     if model.n_force:
         summary["F_total_local_maxima"] = local_maxima(table, "F_total")
-    try:  # the resonance the plots zoom into: the linearised model's natural frequencies
-        from .eom import natural_frequencies
-
-        summary["natural_frequencies_rad_s"] = natural_frequencies(model)
-    except Exception as exc:  # noqa: BLE001 - a plot aid; the run stands without it
-        summary["natural_frequencies_rad_s"] = {}
-        warnings.append(f"natural frequencies of the linearised model not available: {exc}")
+    summary["natural_frequencies_rad_s"] = natural
     if stab is not None:
-        summary["bifurcations"] = [b.to_dict() for b in stab.bifurcations]
+        summary["bifurcations"] = bifurcations
         summary["stability"] = stab.summary()
     extra = {}
     if config.output.backbone or config.output.damping_amplitude:
@@ -204,31 +213,49 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True)
     return RunResult(config, branch, table, summary, bool(fr.success), extra)
 
 
-def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
-    """Write frf.csv, summary.json and plots into ``out_dir`` (each file atomically)."""
+def plot_arguments(config: RunConfig, hb, table: dict, folds, warnings, bifurcations, natural) -> dict:
+    """Keyword arguments of :func:`wm_casadi.plotting.render_response_plots` for a run's figures."""
+    m = hb.model
+    title = (f"{config.kind} {config.options.get('damper', '')} "
+             f"(H = {config.hb.harmonics}, N = {hb.N}, {config.hb.quadrature}"
+             + (f", gravity {'on' if config.options.get('gravity', True) else 'off'}" if m.n_force else "") + ")")
+    if "stable" in table:
+        title += "\nline: solid stable, dashed unstable, dotted neutral (multipliers on the unit circle)"
+    note = "; ".join(w.split(":")[0] for w in warnings) if warnings else None
+    return dict(cols=table, dofs=m.dofs, units=m.dof_units, force_components=m.force_components, folds=folds,
+                title=title, stable=table.get("stable"), note=note,
+                bifurcations=[b for b in bifurcations or () if b.get("kind") != "neutral-boundary"],
+                natural=natural)
+
+
+def _title(result: RunResult) -> str:
+    return plot_arguments(result.config, result.response.hb, result.table, (), (), None, None)["title"]
+
+
+def write_run(result: RunResult, out_dir, plots: bool | None = None, figures=None) -> list:
+    """Write frf.csv, summary.json and plots into ``out_dir`` (each file atomically).
+
+    ``figures``: the :class:`~wm_casadi.plot_worker.PlotWorker` given to :func:`run`; its PNGs
+    are written if it drew them, else (no worker, or the worker was lost) they are drawn here.
+    """
+    from .io import atomic_write_bytes
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    m = result.response.hb.model
     paths = [write_csv(out / "frf.csv", result.table)]
     do_plots = result.config.output.plots if plots is None else plots
-    cfg = result.config
-    title = ""
+    s = result.summary
     if do_plots and len(result.response):
-        from .plotting import save_response_plots
+        pngs = figures.result() if figures is not None else None
+        if pngs is None:
+            from .plotting import render_response_plots
 
-        title = (f"{cfg.kind} {cfg.options.get('damper', '')} "
-                 f"(H = {cfg.hb.harmonics}, N = {result.response.hb.N}, {cfg.hb.quadrature}"
-                 + (f", gravity {'on' if cfg.options.get('gravity', True) else 'off'}" if m.n_force else "") + ")")
-        if "stable" in result.table:
-            title += "\nline: solid stable, dashed unstable, dotted neutral (multipliers on the unit circle)"
-        note = None
-        if result.summary["warnings"]:
-            note = "; ".join(w.split(":")[0] for w in result.summary["warnings"])
-        paths += save_response_plots(out, result.table, m.dofs, m.dof_units, m.force_components,
-                                     result.summary["folds"], title, result.table.get("stable"), note,
-                                     bifurcations=[b for b in result.summary.get("bifurcations", ())
-                                                   if b.get("kind") != "neutral-boundary"],
-                                     natural=result.summary.get("natural_frequencies_rad_s"))
+            if figures is not None and figures.lost:
+                print(f"wm-casadi: plot worker {figures.lost}; drawing the figures here", file=sys.stderr)
+            pngs = render_response_plots(**plot_arguments(
+                result.config, result.response.hb, result.table, s["folds"], s["warnings"],
+                s.get("bifurcations"), s.get("natural_frequencies_rad_s")))
+        paths += [atomic_write_bytes(out / name, data) for name, data in pngs.items()]
     nm = result.extra.get("modes")
     if nm is not None:
         paths.append(write_csv(out / "backbone.csv", nm.table()))
@@ -238,7 +265,7 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None) -> list:
             from .io import save_figure
             from .modes import plot_backbones
 
-            fig = plot_backbones(result.table, nm, result.summary.get("nonlinear_modes", []), title)
+            fig = plot_backbones(result.table, nm, result.summary.get("nonlinear_modes", []), _title(result))
             paths.append(save_figure(fig, out / "backbone.png"))
             plt.close(fig)
     paths.append(write_json(out / "summary.json", result.summary))

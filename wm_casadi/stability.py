@@ -97,7 +97,6 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 import scipy.linalg
-import scipy.optimize
 
 from .compiled import compiled
 from .continuation import RPM, FrequencyResponse, newton
@@ -450,6 +449,14 @@ class _HillMatrices:
         D1 = self._assemble(B @ self._Z0 + (2.0 * omega) * (C @ self._Z1))
         D2 = self._assemble(C @ self._Z0)
         return D0, D1, D2
+
+
+def _brentq(*args, **kw):
+    # scipy.optimize costs ~0.15 s to import and is needed only where a stick instant or a slip
+    # onset falls back to a scalar root search
+    from scipy.optimize import brentq
+
+    return brentq(*args, **kw)
 
 
 def _hill_function(hb: HarmonicBalance) -> _HillMatrices:
@@ -1230,7 +1237,7 @@ class JenkinsMonodromy:
                     def g(t, sig=mode):
                         return sig * ev1(t)[1][i]
 
-                    t_s = a if g(a) <= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-11, rtol=1e-15)
+                    t_s = a if g(a) <= 0 else _brentq(g, a, b, xtol=1e-11, rtol=1e-15)
                     s_s = float(ev1(t_s)[0][i])
                 else:
                     t_s, s_s = r[0] + (k // grid) * 2.0 * math.pi, r[1]
@@ -1260,7 +1267,7 @@ class JenkinsMonodromy:
         def g(t):
             return sig * (fr + kd * (ev1(t)[0][i] - sr)) - mu
 
-        return a if g(a) >= 0 else scipy.optimize.brentq(g, a, b, xtol=1e-11, rtol=1e-15)
+        return a if g(a) >= 0 else _brentq(g, a, b, xtol=1e-11, rtol=1e-15)
 
     def _scalar_elements(self, Xm, omega, p):
         """tau -> (s_h, ds_h/dt) at one phase, through a zero-copy buffer (~10 us per call)."""

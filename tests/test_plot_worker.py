@@ -88,3 +88,20 @@ def test_inert_worker_when_no_figures_are_wanted():
         assert not _workers()
         assert not w.submit(cols={}, dofs=[], units={})
         assert w.result() is None
+
+
+def test_console_entry_flushes_its_output(tmp_path):
+    # the console entry skips the interpreter's teardown (cli.entry): stdout, piped and so block
+    # buffered, must still arrive whole, with the figures drawn by the worker
+    import subprocess
+    import sys
+
+    out = tmp_path / "o"
+    p = subprocess.run([sys.executable, "-m", "wm_casadi", "run", str(DRUM), "--out", str(out), "--no-progress",
+                        *[a for kv in SMALL for a in ("--set", kv)]], capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert lines[0].endswith(str(out)) and any(ln.strip().startswith("max F_total") for ln in lines)
+    assert set(_pngs(out)) == {"response.png", "force.png"}
+    assert "plot worker" not in p.stderr

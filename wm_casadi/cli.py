@@ -575,6 +575,30 @@ def main(argv=None) -> int:
             raise
 
 
+def entry() -> None:
+    """Console-script entry: :func:`main`, then exit with its status.
+
+    The interpreter's teardown (freeing CasADi's graphs, matplotlib and the modules) takes
+    ~0.12 s, 5 % of the main job's wall time. Once the output is flushed and no child
+    process or non-daemon thread is left that the teardown would wait for, it is skipped.
+    """
+    import os
+    import threading
+
+    rc = main()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed or broken stream: let the normal exit report it
+        sys.exit(rc)
+    import multiprocessing
+
+    others = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon]
+    if not others and not multiprocessing.active_children():
+        os._exit(rc)
+    sys.exit(rc)
+
+
 def _interrupted(interrupt, args) -> int:
     import signal
 

@@ -73,11 +73,12 @@ def cmd_run(args) -> int:
     folder = _folder(args, _default_out(args.config), "run")
     out = folder.folder
     plots = cfg.output.plots and not args.no_plots
-    # the figures are drawn by a second process while this one computes (about 1 s of wall time
-    # on the main job); a lost worker only means they are drawn here
-    from .plot_worker import PlotWorker
+    # a second process builds the model too, analyses half of the stability batches and draws
+    # the figures while this one computes; a lost worker only means that all is done here
+    from .worker import RunWorker
 
-    with PlotWorker(start=plots) as figures, folder as stage:
+    with RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" else None) as figures, \
+            folder as stage:
         result = run(cfg, progress=args.progress, figures=figures)
         write_run(result, stage, plots=plots, figures=figures)
     s = result.summary

@@ -47,8 +47,12 @@ def amplitude(a: np.ndarray, mean: np.ndarray | None = None) -> np.ndarray:
     return refined_max(np.abs(a - m[..., None]))
 
 
-def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
+def response_table(fr: FrequencyResponse, fine_points: int = 512, columns=None) -> dict:
     """Per-point output columns of a frequency response.
+
+    ``columns``: ``columns(xs, omegas, p, fine_points) -> dict`` in place of this module's
+    sampling of the signal columns, with the same rows (e.g. half of them sampled in a second
+    process, :meth:`wm_casadi.worker.RunWorker.split_columns`).
 
     Returns
     -------
@@ -73,7 +77,10 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
         cols["newton_iters"] = np.zeros(0, int)
         cols["segment"] = np.zeros(0, int)
         return cols
-    cols.update(_output_columns(hb, fine_points, fr.x, fr.omega, fr.p))
+    if columns is None:
+        cols.update(output_columns(hb, fine_points, fr.x, fr.omega, fr.p))
+    else:
+        cols.update(columns(fr.x, fr.omega, fr.p, fine_points))
     cols["residual"] = fr.residual.copy()
     cols["newton_iters"] = fr.newton_iters.copy()
     cols["segment"] = (np.zeros(n, int) if fr.segment is None or len(fr.segment) != n
@@ -82,13 +89,13 @@ def response_table(fr: FrequencyResponse, fine_points: int = 512) -> dict:
 
 
 #: points per output-sampler call (the table's rows are evaluated in chunks of this many)
-_CHUNK = 32
+ROWS_PER_CALL = 32
 
 
-def _output_columns(hb, fine_points: int, xs, omegas, p) -> dict:
+def output_columns(hb, fine_points: int, xs, omegas, p) -> dict:
     """The signal columns of :func:`response_table` for solutions ``xs`` (n, n_x) at ``omegas`` (rad/s).
 
-    The sampler runs on chunks of ``_CHUNK`` points (or one point); each chunk's columns are
+    The sampler runs on chunks of ``ROWS_PER_CALL`` points (or one point); each chunk's columns are
     reduced from its samples at once, so the samples of the whole branch are never held.
 
     Returns
@@ -100,7 +107,7 @@ def _output_columns(hb, fine_points: int, xs, omegas, p) -> dict:
     xs = np.atleast_2d(np.asarray(xs, float))
     om = np.atleast_1d(np.asarray(omegas, float))
     n, fine_points = len(om), int(fine_points)
-    buf = _sampler_buffer(hb, fine_points, 1 if n == 1 else _CHUNK)
+    buf = _sampler_buffer(hb, fine_points, 1 if n == 1 else ROWS_PER_CALL)
     cols = {}
     for c0 in range(0, n, buf.L):
         c1 = min(n, c0 + buf.L)
@@ -183,7 +190,7 @@ def local_maxima(cols: dict, name: str, min_rel: float = 0.02) -> list:
 
 def point_columns(hb, x, omega: float, p, fine_points: int = 512) -> dict:
     """The output columns of :func:`response_table` for one solution ``x`` at ``omega`` (rad/s)."""
-    cols = _output_columns(hb, fine_points, np.asarray(x, float).ravel()[None, :], [float(omega)], p)
+    cols = output_columns(hb, fine_points, np.asarray(x, float).ravel()[None, :], [float(omega)], p)
     return {k: float(v[0]) for k, v in cols.items()}
 
 

@@ -76,9 +76,10 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
     stability : bool
         Stability of every point (the ``stable`` column: 1 stable, 0 unstable, 2 neutral)
         and the stability changes located between points; False skips it.
-    figures : wm_casadi.plot_worker.PlotWorker, optional
-        A background process that draws the response figures (if the config wants plots)
-        while this process locates the maxima; :func:`write_run` collects them.
+    figures : wm_casadi.worker.RunWorker, optional
+        The run's second process: it analyses half of the stability batches (once it has
+        built the model) and draws the response figures (if the config wants plots) while
+        this process locates the maxima; :func:`write_run` collects them.
     """
     t0 = time.perf_counter()
     definition, model = config.build()
@@ -118,15 +119,19 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
     # models, Hill's method for smooth ones; long steps scanned and every stability change
     # located by bisection and added to the branch (the table then has more rows than the
     # continuation had points; the ``inserted`` column marks them)
-    from .stability import StabilitySettings, branch_stability
+    from .stability import StabilitySettings, branch_stability, make_analyser
 
     mode = config.output.stability
     stab = None
     branch = fr
     if stability and mode != "off" and len(fr):
-        stab = branch_stability(fr, StabilitySettings())
+        settings = StabilitySettings()
+        analyser = make_analyser(hb, settings)
+        stab = branch_stability(fr, settings, hill=analyser,
+                                many=figures.split(analyser) if figures is not None else None)
         branch = stab.response
-    table = response_table(branch, config.output.fine_points)
+    table = response_table(branch, config.output.fine_points,
+                           columns=None if figures is None else figures.split_columns(hb))
     if stab is not None:
         table["stable"] = stab.refined_stable
         table["floquet_growth"] = stab.refined_growth
@@ -169,7 +174,7 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
     bifurcations = [b.to_dict() for b in stab.bifurcations] if stab is not None else None
     if figures is not None and config.output.plots and len(branch):
         # drawn in the background while the maxima are located below (write_run collects them)
-        figures.submit(**plot_arguments(config, hb, table, folds, warnings, bifurcations, natural))
+        figures.submit_figures(**plot_arguments(config, hb, table, folds, warnings, bifurcations, natural))
     summary = {
         "model": model.name,
         "kind": config.kind,
@@ -189,7 +194,10 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
                    "continuation_points": len(fr), "branch_points": len(branch),
                    "build_time_s": t_build, "postprocess_time_s": t_post,
                    "harmonics": hb.H, "collocation_points": hb.N, "quadrature": config.hb.quadrature,
-                   "unknowns": hb.n_x, "graph": hb.graph, "compiled": compiled_status()},
+                   "unknowns": hb.n_x, "graph": hb.graph, "compiled": compiled_status(),
+                   # the second process (wm_casadi.worker): orbits it analysed, why it was lost
+                   "worker": None if figures is None else {"analysed": figures.analysed, "sampled": figures.sampled,
+                                                      "lost": figures.lost}},
         "model_info": model.info,
         "config": config.resolved(),
     }
@@ -235,7 +243,7 @@ def _title(result: RunResult) -> str:
 def write_run(result: RunResult, out_dir, plots: bool | None = None, figures=None) -> list:
     """Write frf.csv, summary.json and plots into ``out_dir`` (each file atomically).
 
-    ``figures``: the :class:`~wm_casadi.plot_worker.PlotWorker` given to :func:`run`; its PNGs
+    ``figures``: the :class:`~wm_casadi.worker.RunWorker` given to :func:`run`; its PNGs
     are written if it drew them, else (no worker, or the worker was lost) they are drawn here.
     """
     from .io import atomic_write_bytes
@@ -246,12 +254,12 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None, figures=Non
     do_plots = result.config.output.plots if plots is None else plots
     s = result.summary
     if do_plots and len(result.response):
-        pngs = figures.result() if figures is not None else None
+        pngs = figures.figures() if figures is not None else None
         if pngs is None:
             from .plotting import render_response_plots
 
             if figures is not None and figures.lost:
-                print(f"wm-casadi: plot worker {figures.lost}; drawing the figures here", file=sys.stderr)
+                print(f"wm-casadi: worker {figures.lost}; drawing the figures here", file=sys.stderr)
             pngs = render_response_plots(**plot_arguments(
                 result.config, result.response.hb, result.table, s["folds"], s["warnings"],
                 s.get("bifurcations"), s.get("natural_frequencies_rad_s")))

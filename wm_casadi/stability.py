@@ -1810,7 +1810,7 @@ class _Pt:
 
 
 def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None = None,
-                     hill=None) -> BranchStability:
+                     hill=None, many=None) -> BranchStability:
     """Stability of every point of a branch, stability changes located between points.
 
     1. every continuation point is analysed (:func:`make_analyser`);
@@ -1829,6 +1829,9 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     settings : StabilitySettings, optional
     hill : HillStability or JenkinsMonodromy, optional
         Reuse a built analyser.
+    many : callable, optional
+        ``many(xs, omegas, p) -> list`` in place of the analyser's ``analyse_many``, with the
+        same results (e.g. :meth:`wm_casadi.worker.RunWorker.split`, half in a second process).
 
     Returns
     -------
@@ -1843,7 +1846,8 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     n = len(fr)
     seg = np.zeros(n, int) if fr.segment is None or len(fr.segment) != n else np.asarray(fr.segment, int)
     t0 = time.perf_counter()
-    many = getattr(an, "analyse_many", None) or (lambda xs, oms, p: [an.analyse(x, o, p) for x, o in zip(xs, oms)])
+    many = many or getattr(an, "analyse_many", None) or (
+        lambda xs, oms, p: [an.analyse(x, o, p) for x, o in zip(xs, oms)])
     res = many(fr.x, fr.omega, fr.p) if n else []
     pts = [_Pt(fr.x[i].copy(), float(fr.omega[i]), int(seg[i]), res[i], i,
                float(fr.residual[i]), int(fr.newton_iters[i])) for i in range(n)]

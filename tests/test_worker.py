@@ -1,0 +1,176 @@
+"""The second process of ``wm-casadi run`` (wm_casadi.worker): the same figures, stability results
+and table rows as computed in-process, and a defined outcome when the worker is lost or gets a Ctrl-C."""
+import multiprocessing
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from wm_casadi.config import load_config
+from wm_casadi.worker import RunWorker
+from wm_casadi.run import run, write_run
+
+ROOT = Path(__file__).resolve().parents[1]
+# a drum model (both figures, stability styles) that runs in about a second
+DRUM = ROOT / "configs" / "2d_linear_friction.toml"
+SMALL = ["hb.harmonics=1", "hb.points=32", "continuation.omega_max=40"]
+
+
+@pytest.fixture(scope="module")
+def drum_result():
+    cfg = load_config(DRUM, SMALL)
+    return run(cfg, progress=False)
+
+
+def _pngs(folder):
+    return {p.name: p.read_bytes() for p in sorted(Path(folder).glob("*.png"))}
+
+
+def _workers():
+    return [p for p in multiprocessing.active_children() if p.is_alive()]
+
+
+def test_worker_draws_the_same_figures_as_the_main_process(drum_result, tmp_path):
+    write_run(drum_result, tmp_path / "here")
+    with RunWorker() as w:
+        cfg = load_config(DRUM, SMALL)
+        res = run(cfg, progress=False, figures=w)
+        assert w._future is not None  # the job went to the worker
+        write_run(res, tmp_path / "worker", figures=w)
+        assert w.lost is None
+    here, there = _pngs(tmp_path / "here"), _pngs(tmp_path / "worker")
+    assert set(here) == {"response.png", "force.png"}
+    assert here == there  # byte for byte
+    assert not _workers()  # closed with the context
+
+
+def test_lost_worker_means_the_figures_are_drawn_here(drum_result, tmp_path, capsys):
+    with RunWorker() as w:
+        for p in _workers():
+            p.kill()
+            p.join(10)
+        cfg = load_config(DRUM, SMALL)
+        res = run(cfg, progress=False, figures=w)
+        write_run(res, tmp_path / "lost", figures=w)
+        assert w.lost is not None
+    assert "wm-casadi: worker" in capsys.readouterr().err
+    write_run(drum_result, tmp_path / "here")
+    assert _pngs(tmp_path / "lost") == _pngs(tmp_path / "here")
+
+
+def test_worker_ignores_ctrl_c_from_its_first_moment(drum_result, tmp_path):
+    # a Ctrl-C reaches the whole process group; the parent decides, the worker keeps quiet
+    with RunWorker() as w:
+        (p,) = _workers()
+        os.kill(p.pid, signal.SIGINT)  # right after the start, while the interpreter boots
+        time.sleep(1.0)
+        os.kill(p.pid, signal.SIGINT)
+        time.sleep(0.2)
+        assert p.is_alive()
+        cfg = load_config(DRUM, SMALL)
+        res = run(cfg, progress=False, figures=w)
+        write_run(res, tmp_path / "after", figures=w)
+        assert w.lost is None
+    assert set(_pngs(tmp_path / "after")) == {"response.png", "force.png"}
+
+
+def test_plotting_error_is_raised_in_the_main_process():
+    with RunWorker() as w:
+        assert w.submit_figures(cols={"omega": [1.0, 2.0]}, dofs=["x"], units={"x": "m"})
+        with pytest.raises(KeyError, match="amp_x"):
+            w.figures()
+
+
+def test_inert_worker_when_no_figures_are_wanted():
+    with RunWorker(figures=False) as w:
+        assert not _workers()
+        assert not w.submit_figures(cols={}, dofs=[], units={})
+        assert w.figures() is None
+
+
+def test_console_entry_flushes_its_output(tmp_path):
+    # the console entry skips the interpreter's teardown (cli.entry): stdout, piped and so block
+    # buffered, must still arrive whole, with the figures drawn by the worker
+    import subprocess
+    import sys
+
+    out = tmp_path / "o"
+    p = subprocess.run([sys.executable, "-m", "wm_casadi", "run", str(DRUM), "--out", str(out), "--no-progress",
+                        *[a for kv in SMALL for a in ("--set", kv)]], capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert lines[0].endswith(str(out)) and any(ln.strip().startswith("max F_total") for ln in lines)
+    assert set(_pngs(out)) == {"response.png", "force.png"}
+    assert "worker" not in p.stderr
+
+
+def _wait_ready(w, timeout=120.0):
+    t0 = time.monotonic()
+    while not w.ready():
+        assert time.monotonic() - t0 < timeout, w.lost
+        time.sleep(0.05)
+
+
+def test_split_stability_and_table_rows_equal_the_main_process(drum_result):
+    import numpy as np
+
+    from wm_casadi.postprocess import output_columns
+    from wm_casadi.stability import StabilitySettings, make_analyser
+
+    fr = drum_result.response
+    hb = fr.hb
+    an = make_analyser(hb, StabilitySettings())
+    xs, om = list(fr.x[:80]), fr.omega[:80]
+    here = an.analyse_many(xs, om, fr.p)
+    cols_here = output_columns(hb, 512, fr.x, fr.omega, fr.p)
+    with RunWorker(figures=False, config=drum_result.config) as w:
+        _wait_ready(w)
+        there = w.split(an)(xs, om, fr.p)
+        cols = w.split_columns(hb)(fr.x, fr.omega, fr.p, 512)
+        assert w.analysed == 40 and w.sampled > 0 and w.lost is None
+    assert [r.label for r in there] == [r.label for r in here]
+    for a, b in zip(here, there):
+        # a batch's vectorised root searches iterate until its last orbit converges, so the
+        # orbits of another batch may differ by round-off
+        np.testing.assert_allclose(np.abs(b.multipliers), np.abs(a.multipliers), rtol=1e-9, atol=1e-12)
+    assert set(cols) == set(cols_here)
+    for k, v in cols_here.items():
+        np.testing.assert_array_equal(cols[k], v)  # the same compiled sampler on the same chunks
+
+
+def test_worker_lost_before_a_split_means_it_is_done_here(drum_result):
+    from wm_casadi.stability import StabilitySettings, make_analyser
+
+    fr = drum_result.response
+    an = make_analyser(fr.hb, StabilitySettings())
+    xs, om = list(fr.x[:40]), fr.omega[:40]
+    here = an.analyse_many(xs, om, fr.p)
+    with RunWorker(figures=False, config=drum_result.config) as w:
+        _wait_ready(w)
+        for p in _workers():
+            p.kill()
+            p.join(10)
+        there = w.split(an)(xs, om, fr.p)
+        assert w.lost is not None and w.analysed == 0
+    assert [r.label for r in there] == [r.label for r in here]
+
+
+def test_run_with_the_worker_gives_the_run_without_it(drum_result, tmp_path):
+    import numpy as np
+
+    cfg = load_config(DRUM, SMALL)
+    with RunWorker(config=cfg) as w:
+        _wait_ready(w)  # so that it takes its share (in a real run it may not be ready in time)
+        res = run(cfg, progress=False, figures=w)
+        write_run(res, tmp_path / "w", figures=w)
+    assert res.summary["solver"]["worker"]["analysed"] > 0
+    assert res.summary["solver"]["worker"]["sampled"] > 0
+    a, b = drum_result.table, res.table
+    assert len(a["omega"]) == len(b["omega"])
+    np.testing.assert_array_equal(a["stable"], b["stable"])
+    for k in ("omega", "F_total", "amp_x", "mean_y"):
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-9, atol=1e-12)
+    assert res.summary["stability"]["stable_points"] == drum_result.summary["stability"]["stable_points"]

@@ -404,3 +404,12 @@ def test_friction_ipopt_alone_reaches_the_scanned_optimum(friction_result):
     assert F <= ref.fun * 1.005, (F, ref.fun, ref.x)
     # the NLP's objective is the verified one at its solution
     assert last["t"] == pytest.approx(F, rel=1e-3)
+
+
+def test_cli_prints_the_converged_value_of_the_optimum(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["optimize", str(LIN), "--out", str(out), "--no-plots"]) == 0
+    text = capsys.readouterr().out
+    conv = json.loads((out / "design.json").read_text())["converged_verification"]["optimum"]
+    line = [ln for ln in text.splitlines() if ln.strip().startswith("converged:")]
+    assert line == [f"  converged: {conv['max_total_force_N']:.6g} N at H = {conv['harmonics']} / N = {conv['points']}"]

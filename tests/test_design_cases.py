@@ -331,3 +331,9 @@ def test_a_restart_whose_gain_does_not_survive_convergence_is_flagged(tmp_path, 
     assert conv["optimum"]["max_total_force_N"] == pytest.approx(_closed_form_max(300.0), rel=2e-3)
     assert "before_restart_1" in doc["converged_warning"] and "design at a higher H" in doc["converged_warning"]
     assert json.loads((tmp_path / "out" / "design.json").read_text())["converged_warning"] == doc["converged_warning"]
+    # the design to take at the converged discretisation: the replaced one, with its converged value
+    best = doc["converged_best"]
+    assert best["from"] == "before_restart_1" and best["design"]["c"] == pytest.approx(145.40, rel=2e-3)
+    assert best["max_total_force_N"] == conv["before_restart_1"]["max_total_force_N"]
+    assert (best["harmonics"], best["points"]) == (conv["before_restart_1"]["harmonics"],
+                                                   conv["before_restart_1"]["points"])

@@ -367,8 +367,18 @@ def cmd_optimize(args) -> int:
         b = doc["baseline"]
         print(f"  differential evolution: {b['max_total_force_N']:.6g} N, {b['model_evaluations']} model "
               f"evaluations, {b['wall_time_s']:.1f} s")
-    if doc.get("warning"):
-        print(f"  warning: {doc['warning']}")
+    conv = (doc.get("converged_verification") or {}).get("optimum")
+    if conv:
+        print(f"  converged: {conv['max_total_force_N']:.6g} N at H = {conv['harmonics']} / N = {conv['points']}"
+              + ("" if conv["converged"] else " (NOT converged within the limits)"))
+    best = doc.get("converged_best")
+    if best:
+        print(f"  converged best: {', '.join(f'{k} = {v:.6g}' for k, v in best['design'].items())}: "
+              f"{best['max_total_force_N']:.6g} N at H = {best['harmonics']} / N = {best['points']} "
+              f"(the design a restart replaced)")
+    for key in ("warning", "converged_warning"):
+        if doc.get(key):
+            print(f"  warning: {doc[key]}")
     if not doc["success"]:
         print(f"wm-casadi: optimize: {doc['message']}", file=sys.stderr)
         return 1

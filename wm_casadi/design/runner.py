@@ -71,9 +71,9 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
         # a restart's gain judged at the config's H / N only could be a feature of that
         # discretisation (a stick/slip tongue that a higher H does not have): the design it
         # replaced is judged at the converged discretisation too
-        for k, r in enumerate(restarts):
-            if r["improved"]:
-                conv[f"before_restart_{k + 1}"] = converged(r["previous"]["design"], None)
+        replaced = {f"before_restart_{k + 1}": r["previous"]["design"] for k, r in enumerate(restarts) if r["improved"]}
+        for k, d in replaced.items():
+            conv[k] = converged(d, None)
         if thesis is not None and thesis.complete:
             conv["thesis_design"] = converged(s.thesis, thesis)
         doc["converged_verification"] = {k: c.to_dict() for k, c in conv.items()}
@@ -87,11 +87,19 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
         worse = {k: c.max_total_force_N for k, c in conv.items() if k.startswith("before_restart")
                  and c.converged and c.max_total_force_N < o.max_total_force_N * (1 - s.converged_tol)}
         if worse:
+            best = min(worse, key=worse.get)
+            c = conv[best]
+            # the design a designer should take at the converged discretisation, named beside
+            # the optimum at the config's H / N (which stays what the NLP and its checks are about)
+            doc["converged_best"] = {"from": best, "design": dict(replaced[best]), "max_total_force_N": c.max_total_force_N,
+                                     "harmonics": c.harmonics, "points": c.points,
+                                     "optimum_max_total_force_N": o.max_total_force_N}
             doc["converged_warning"] = (
                 "at the converged discretisation the design that a restart replaced is better ("
                 + ", ".join(f"{k}: {v:.5g} N" for k, v in worse.items())
                 + f" against {o.max_total_force_N:.5g} N): the gain at the config's H = {config.hb.harmonics} / "
-                f"N = {config.hb.points} is a feature of that discretisation; design at a higher H")
+                f"N = {config.hb.points} is a feature of that discretisation; design at a higher H, or take "
+                "design.json's converged_best")
             if log:
                 log("WARNING: " + doc["converged_warning"])
     if with_baseline:

@@ -143,7 +143,7 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
     if model.n_force:
         warnings += drift_warnings(table, model.dofs, model.dof_units, config.output.clearance,
                                    config.output.max_mean_angle,
-                                   mechanism=not config.options.get("gravity", True))
+                                   mechanism=model.mechanism)
     if not config.hb.mean:
         warnings.append("hb.mean = false: the zeroth harmonic is dropped; this is NON-PHYSICAL and hides "
                         "mean drift (offered only for comparison with the thesis)")

@@ -174,3 +174,23 @@ def test_run_with_the_worker_gives_the_run_without_it(drum_result, tmp_path):
     for k in ("omega", "F_total", "amp_x", "mean_y"):
         np.testing.assert_allclose(b[k], a[k], rtol=1e-9, atol=1e-12)
     assert res.summary["stability"]["stable_points"] == drum_result.summary["stability"]["stable_points"]
+
+
+def test_worker_builds_the_model_only_if_two_builds_fit(tmp_path, monkeypatch):
+    import json
+
+    from wm_casadi.cli import main
+    from wm_casadi.resources import check_hb
+
+    est = check_hb(load_config(DRUM, SMALL))
+    args = ["run", str(DRUM), "--out", None, "--no-progress", *[a for kv in SMALL for a in ("--set", kv)]]
+    for limit, model in ((1.5 * est, False), (2.5 * est, True)):
+        monkeypatch.setenv("WM_CASADI_MEMORY_LIMIT_GB", str(limit / 1e9))
+        out = tmp_path / f"o{model}"
+        args[3] = str(out)
+        assert main(args) == 0
+        w = json.loads((out / "summary.json").read_text())["solver"]["worker"]
+        assert w["model"] is model and w["lost"] is None
+        if not model:
+            assert w["analysed"] == w["sampled"] == 0
+        assert set(_pngs(out)) == {"response.png", "force.png"}

@@ -69,15 +69,18 @@ def cmd_run(args) -> int:
     from .resources import check_hb
 
     cfg = load_config(args.config, args.set, check_design=True)
-    check_hb(cfg)
+    est = check_hb(cfg)
     folder = _folder(args, _default_out(args.config), "run")
     out = folder.folder
     plots = cfg.output.plots and not args.no_plots
-    # a second process builds the model too, analyses half of the stability batches and draws
-    # the figures while this one computes; a lost worker only means that all is done here
+    # a second process builds the model too (if two builds fit in memory), analyses half of the
+    # stability batches and draws the figures while this one computes; a lost worker only means
+    # that all is done here
+    from .resources import available_memory
     from .worker import RunWorker
 
-    with RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" else None) as figures, \
+    twice = 2.0 * est <= available_memory()
+    with RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" and twice else None) as figures, \
             folder as stage:
         result = run(cfg, progress=args.progress, figures=figures)
         write_run(result, stage, plots=plots, figures=figures)

@@ -196,8 +196,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
                    "harmonics": hb.H, "collocation_points": hb.N, "quadrature": config.hb.quadrature,
                    "unknowns": hb.n_x, "graph": hb.graph, "compiled": compiled_status(),
                    # the second process (wm_casadi.worker): orbits it analysed, why it was lost
-                   "worker": None if figures is None else {"analysed": figures.analysed, "sampled": figures.sampled,
-                                                      "lost": figures.lost}},
+                   "worker": None if figures is None else {"model": figures.model, "analysed": figures.analysed,
+                                                      "sampled": figures.sampled, "lost": figures.lost}},
         "model_info": model.info,
         "config": config.resolved(),
     }

@@ -114,6 +114,7 @@ class RunWorker:
         self.lost = None          # why the worker was lost, when it was
         self.analysed = 0         # orbits the worker analysed
         self.sampled = 0          # table rows the worker sampled
+        self.model = config is not None  # whether it builds the model (to take stability batches and rows)
         if not figures and config is None:
             return
         try:

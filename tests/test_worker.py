@@ -194,3 +194,20 @@ def test_worker_builds_the_model_only_if_two_builds_fit(tmp_path, monkeypatch):
         if not model:
             assert w["analysed"] == w["sampled"] == 0
         assert set(_pngs(out)) == {"response.png", "force.png"}
+
+
+def test_no_worker_on_request_and_bad_setting_named(tmp_path, monkeypatch, capsys):
+    import json
+
+    from wm_casadi.cli import main
+
+    args = ["run", str(DRUM), "--no-progress", *[a for kv in SMALL for a in ("--set", kv)]]
+    monkeypatch.setenv("WM_CASADI_WORKER", "0")
+    assert main([*args, "--out", str(tmp_path / "o")]) == 0
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["solver"]["worker"] is None
+    assert set(_pngs(tmp_path / "o")) == {"response.png", "force.png"}  # drawn here
+    monkeypatch.setenv("WM_CASADI_WORKER", "yes")
+    assert main([*args, "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["wm-casadi: error: WM_CASADI_WORKER = 'yes': must be 0 (no second process) or 1 (the default)"]
+    assert not (tmp_path / "b").exists()

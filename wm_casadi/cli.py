@@ -79,9 +79,12 @@ def cmd_run(args) -> int:
     from .resources import available_memory
     from .worker import RunWorker
 
+    import contextlib
+
     twice = 2.0 * est <= available_memory()
-    with RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" and twice else None) as figures, \
-            folder as stage:
+    worker = (RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" and twice else None)
+              if _worker_wanted() else contextlib.nullcontext())
+    with worker as figures, folder as stage:
         result = run(cfg, progress=args.progress, figures=figures)
         write_run(result, stage, plots=plots, figures=figures)
     s = result.summary
@@ -97,6 +100,21 @@ def cmd_run(args) -> int:
         print(f"wm-casadi: {result.response.message} (partial branch written)", file=sys.stderr)
         return 1
     return 0
+
+
+def _worker_wanted() -> bool:
+    """Whether ``run`` starts its second process: two usable CPUs, and ``WM_CASADI_WORKER`` not 0."""
+    import os
+
+    env = os.environ.get("WM_CASADI_WORKER", "1").strip()
+    if env not in ("0", "1"):
+        raise ConfigError(f"WM_CASADI_WORKER = {env!r}: must be 0 (no second process) or 1 (the default)")
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        cpus = os.cpu_count() or 1
+    # on one CPU the worker's imports and drawing only take time from the run
+    return env == "1" and cpus >= 2
 
 
 def cmd_eom(args) -> int:

@@ -211,3 +211,13 @@ def test_no_worker_on_request_and_bad_setting_named(tmp_path, monkeypatch, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["wm-casadi: error: WM_CASADI_WORKER = 'yes': must be 0 (no second process) or 1 (the default)"]
     assert not (tmp_path / "b").exists()
+
+
+def test_a_worker_without_figures_is_not_asked_to_draw(drum_result):
+    # `run --no-plots` on a config with plots on: the worker builds the model only, and the
+    # run's submission of the figures must not make it draw (nor keep it busy for the splits)
+    with RunWorker(figures=False, config=drum_result.config) as w:
+        _wait_ready(w)
+        res = run(load_config(DRUM, SMALL), progress=False, figures=w)
+        assert w.ready() and w.figures() is None
+    assert res.summary["solver"]["worker"]["analysed"] > 0

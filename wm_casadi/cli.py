@@ -76,10 +76,10 @@ def cmd_run(args) -> int:
     # a second process builds the model too (if two builds fit in memory), analyses half of the
     # stability batches and draws the figures while this one computes; a lost worker only means
     # that all is done here
+    import contextlib
+
     from .resources import available_memory
     from .worker import RunWorker
-
-    import contextlib
 
     twice = 2.0 * est <= available_memory()
     worker = (RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" and twice else None)

@@ -115,6 +115,7 @@ class RunWorker:
         self.analysed = 0         # orbits the worker analysed
         self.sampled = 0          # table rows the worker sampled
         self.model = config is not None  # whether it builds the model (to take stability batches and rows)
+        self.draws = bool(figures)         # whether it draws the figures
         if not figures and config is None:
             return
         try:
@@ -225,8 +226,9 @@ class RunWorker:
 
     # ---------------------------------------------------------------- figures
     def submit_figures(self, **kwargs) -> bool:
-        """Hand the figures' arguments (those of ``render_response_plots``) to the worker; False if lost."""
-        if self._pool is None:
+        """Hand the figures' arguments (those of ``render_response_plots``) to the worker; False if it
+        was started without ``figures`` or is lost."""
+        if self._pool is None or not self.draws:
             return False
         try:
             self._future = self._pool.submit(_render, kwargs)

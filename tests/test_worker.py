@@ -221,3 +221,48 @@ def test_a_worker_without_figures_is_not_asked_to_draw(drum_result):
         res = run(load_config(DRUM, SMALL), progress=False, figures=w)
         assert w.ready() and w.figures() is None
     assert res.summary["solver"]["worker"]["analysed"] > 0
+
+
+def _children(pid):
+    import glob
+
+    out = []
+    for f in glob.glob(f"/proc/{pid}/task/*/children"):
+        out += [int(c) for c in open(f).read().split()]
+    return out
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs /proc (Linux)")
+def test_worker_ends_when_its_parent_is_killed(tmp_path):
+    # SIGKILL leaves the parent no way to stop its worker; the worker must not live on as an orphan
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "wm_casadi", "run", str(DRUM), "--out", str(tmp_path / "o"),
+                          "--no-progress", *[a for kv in SMALL for a in ("--set", kv)]],
+                         cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        kids = []
+        while not kids and time.monotonic() - t0 < 60:
+            time.sleep(0.05)
+            kids = [c for c in _children(p.pid) if "spawn_main" in open(f"/proc/{c}/cmdline").read()]
+        assert kids, "the run started no worker"
+        p.kill()
+        p.wait(10)
+        t1 = time.monotonic()
+        while any(_alive(c) for c in kids) and time.monotonic() - t1 < 10:
+            time.sleep(0.05)
+        assert not any(_alive(c) for c in kids), f"orphaned worker(s) {kids}"
+    finally:
+        if p.poll() is None:
+            p.kill()

@@ -20,7 +20,7 @@ the model costs only time: its batches are analysed here, :meth:`RunWorker.figur
 None and the caller draws in-process; ``lost`` says why. An error raised by the plotting code
 itself is raised again in the main process, as if drawn there. The worker ignores SIGINT (a
 Ctrl-C reaches the whole process group); the main process stops it (:meth:`RunWorker.close`)
-on every way out.
+on every way out, and a worker whose parent was killed ends by itself within 0.2 s.
 """
 from __future__ import annotations
 
@@ -47,13 +47,27 @@ MIN_SPLIT = 32
 _STATE: dict = {}
 
 
-def _init() -> None:
+def _init(parent: int) -> None:
+    import os
+    import threading
+    import time
+
     from . import interrupt
 
     interrupt.worker_init()
     # blocked by the parent while it started this process (a Ctrl-C then would have printed a
     # traceback from the bootstrap): now ignored (SIGINT) or fatal (SIGTERM: the parent stops us)
     _sigmask(signal.SIG_UNBLOCK)
+
+    def watch():
+        # a parent that is killed (SIGKILL, a second Ctrl-C's os._exit) cannot stop us, and the
+        # executor's queue never reports it (this process holds both ends of its pipe): once
+        # reparented, end
+        while os.getppid() == parent:
+            time.sleep(0.2)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="wm-casadi-parent-watch", daemon=True).start()
 
 
 def _import_plotting() -> bool:
@@ -121,7 +135,10 @@ class RunWorker:
         try:
             # spawn, not fork: the caller may run threads (a test runner, tqdm), and the worker
             # needs none of the parent's state
-            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_init)
+            import os
+
+            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_init,
+                                             initargs=(os.getpid(),))
             # starts the process now, so that its imports overlap the run; with the signals
             # blocked, which the process inherits until its initializer has taken them over
             mask = _sigmask(signal.SIG_BLOCK)

@@ -98,15 +98,31 @@ def handlers(signals=(signal.SIGINT, signal.SIGTERM)):
             signal.signal(s, h)
 
 
-def worker_init() -> None:
-    """Initializer for worker pools: leave Ctrl-C and SIGTERM to the main process.
+def worker_init(parent: int | None = None) -> None:
+    """Initializer for worker pools: leave Ctrl-C and SIGTERM to the main process, end with it.
 
     A Ctrl-C in a terminal reaches the whole process group; a worker that handled it
     would print a ``KeyboardInterrupt`` traceback per running task. Forked workers would
-    also inherit :func:`_handler`. The main process stops the workers (:func:`stop_pool`).
+    also inherit :func:`_handler`. The main process stops the workers (:func:`stop_pool`);
+    a main process that is killed (SIGKILL, or :func:`_handler`'s ``os._exit`` on a second
+    signal) cannot, and a pool's worker never learns it from its task queue (it holds both
+    ends of the queue's pipe), so it would wait for a task forever. A daemon thread ends the
+    worker within 0.2 s of being reparented. ``parent``: the main process's pid, passed by it
+    (``initargs=(os.getpid(),)``), since a worker whose parent died while it booted would
+    otherwise take its new parent for it; default: the parent now.
     """
+    import time
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    parent = os.getppid() if parent is None else int(parent)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.2)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="wm-casadi-parent-watch", daemon=True).start()
 
 
 def stop_pool(executor, join: float | None = None) -> None:

@@ -251,7 +251,7 @@ def run_study(study: Study, workers: int | None = None, progress: bool | None = 
     else:
         from . import interrupt
 
-        ex = ProcessPoolExecutor(max_workers=n, initializer=interrupt.worker_init)
+        ex = ProcessPoolExecutor(max_workers=n, initializer=interrupt.worker_init, initargs=(os.getpid(),))
         try:
             results = list(tqdm(ex.map(_run_job, args), total=len(args), desc="study",
                                 disable=None if progress is None else not progress, leave=False))

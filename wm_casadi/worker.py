@@ -48,26 +48,13 @@ _STATE: dict = {}
 
 
 def _init(parent: int) -> None:
-    import os
-    import threading
-    import time
-
     from . import interrupt
 
-    interrupt.worker_init()
+    # SIGINT ignored, SIGTERM fatal, and an end of our own if the parent is killed
+    interrupt.worker_init(parent)
     # blocked by the parent while it started this process (a Ctrl-C then would have printed a
-    # traceback from the bootstrap): now ignored (SIGINT) or fatal (SIGTERM: the parent stops us)
+    # traceback from the bootstrap): now they act as worker_init set them
     _sigmask(signal.SIG_UNBLOCK)
-
-    def watch():
-        # a parent that is killed (SIGKILL, a second Ctrl-C's os._exit) cannot stop us, and the
-        # executor's queue never reports it (this process holds both ends of its pipe): once
-        # reparented, end
-        while os.getppid() == parent:
-            time.sleep(0.2)
-        os._exit(0)
-
-    threading.Thread(target=watch, name="wm-casadi-parent-watch", daemon=True).start()
 
 
 def _import_plotting() -> bool:

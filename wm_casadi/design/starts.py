@@ -42,7 +42,8 @@ def multistart(problem: DesignProblem, n: int, workers: int | None = None, limit
     workers = max(1, min(len(pts), workers or os.cpu_count() or 1))
     doc, src = problem.config.raw, problem.config.source
     lim = problem.settings.limits if limits is None else limits
-    ex = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=interrupt.worker_init)
+    ex = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=interrupt.worker_init,
+                             initargs=(os.getpid(),))
     try:
         runs = list(ex.map(_worker, [doc] * len(pts), [src] * len(pts), pts, [lim] * len(pts)))
     except BaseException:

@@ -398,7 +398,7 @@ def render_response_plots(cols, dofs, units, force_components=(), folds=(), titl
                           bifurcations=(), natural=None) -> dict:
     """The figures of :func:`save_response_plots` as PNG bytes: ``{"response.png": ..., "force.png": ...}``.
 
-    Nothing is written, so a background process can draw them (:mod:`wm_casadi.plot_worker`).
+    Nothing is written, so a background process can draw them (:mod:`wm_casadi.worker`).
     """
     out = {}
     # both figures are laid out by _tight_layout: rendered uncropped, without another layout pass

@@ -164,16 +164,21 @@ class RunWorker:
             return False
         return True
 
+    def _submit(self, job, *args):
+        """The future of ``job(*args)`` in the worker, or None (and ``lost`` set) if it is gone."""
+        try:
+            return self._pool.submit(job, *args)
+        except (BrokenProcessPool, RuntimeError) as exc:
+            self.lost = f"{type(exc).__name__}: {exc}"
+            return None
+
     def _beside(self, job, args, here, instead):
         """``job(*args)`` in the worker while ``here()`` runs in this process.
 
         Returns (``here()``, the worker's answer, True), or (``here()``, ``instead()``, False)
         when the worker was lost before or during the job.
         """
-        try:
-            fut = self._pool.submit(job, *args)
-        except (BrokenProcessPool, RuntimeError) as exc:
-            self.lost, fut = f"{type(exc).__name__}: {exc}", None
+        fut = self._submit(job, *args)
         mine = here()
         if fut is not None:
             try:
@@ -234,11 +239,7 @@ class RunWorker:
         was started without ``figures`` or is lost."""
         if self._pool is None or not self.draws:
             return False
-        try:
-            self._future = self._pool.submit(_render, kwargs)
-        except (BrokenProcessPool, RuntimeError) as exc:
-            self.lost = f"{type(exc).__name__}: {exc}"
-            self._future = None
+        self._future = self._submit(_render, kwargs)
         return self._future is not None
 
     def figures(self) -> dict | None:

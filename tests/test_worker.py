@@ -36,9 +36,9 @@ def test_worker_draws_the_same_figures_as_the_main_process(drum_result, tmp_path
     write_run(drum_result, tmp_path / "here")
     with RunWorker() as w:
         cfg = load_config(DRUM, SMALL)
-        res = run(cfg, progress=False, figures=w)
+        res = run(cfg, progress=False, worker=w)
         assert w._future is not None  # the job went to the worker
-        write_run(res, tmp_path / "worker", figures=w)
+        write_run(res, tmp_path / "worker", worker=w)
         assert w.lost is None
     here, there = _pngs(tmp_path / "here"), _pngs(tmp_path / "worker")
     assert set(here) == {"response.png", "force.png"}
@@ -52,8 +52,8 @@ def test_lost_worker_means_the_figures_are_drawn_here(drum_result, tmp_path, cap
             p.kill()
             p.join(10)
         cfg = load_config(DRUM, SMALL)
-        res = run(cfg, progress=False, figures=w)
-        write_run(res, tmp_path / "lost", figures=w)
+        res = run(cfg, progress=False, worker=w)
+        write_run(res, tmp_path / "lost", worker=w)
         assert w.lost is not None
     assert "wm-casadi: worker" in capsys.readouterr().err
     write_run(drum_result, tmp_path / "here")
@@ -70,8 +70,8 @@ def test_worker_ignores_ctrl_c_from_its_first_moment(drum_result, tmp_path):
         time.sleep(0.2)
         assert p.is_alive()
         cfg = load_config(DRUM, SMALL)
-        res = run(cfg, progress=False, figures=w)
-        write_run(res, tmp_path / "after", figures=w)
+        res = run(cfg, progress=False, worker=w)
+        write_run(res, tmp_path / "after", worker=w)
         assert w.lost is None
     assert set(_pngs(tmp_path / "after")) == {"response.png", "force.png"}
 
@@ -164,8 +164,8 @@ def test_run_with_the_worker_gives_the_run_without_it(drum_result, tmp_path):
     cfg = load_config(DRUM, SMALL)
     with RunWorker(config=cfg) as w:
         _wait_ready(w)  # so that it takes its share (in a real run it may not be ready in time)
-        res = run(cfg, progress=False, figures=w)
-        write_run(res, tmp_path / "w", figures=w)
+        res = run(cfg, progress=False, worker=w)
+        write_run(res, tmp_path / "w", worker=w)
     assert res.summary["solver"]["worker"]["analysed"] > 0
     assert res.summary["solver"]["worker"]["sampled"] > 0
     a, b = drum_result.table, res.table
@@ -218,7 +218,7 @@ def test_a_worker_without_figures_is_not_asked_to_draw(drum_result):
     # run's submission of the figures must not make it draw (nor keep it busy for the splits)
     with RunWorker(figures=False, config=drum_result.config) as w:
         _wait_ready(w)
-        res = run(load_config(DRUM, SMALL), progress=False, figures=w)
+        res = run(load_config(DRUM, SMALL), progress=False, worker=w)
         assert w.ready() and w.figures() is None
     assert res.summary["solver"]["worker"]["analysed"] > 0
 

@@ -84,9 +84,9 @@ def cmd_run(args) -> int:
     twice = 2.0 * est <= available_memory()
     worker = (RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" and twice else None)
               if _worker_wanted() else contextlib.nullcontext())
-    with worker as figures, folder as stage:
-        result = run(cfg, progress=args.progress, figures=figures)
-        write_run(result, stage, plots=plots, figures=figures)
+    with worker as helper, folder as stage:
+        result = run(cfg, progress=args.progress, worker=helper)
+        write_run(result, stage, plots=plots, worker=helper)
     s = result.summary
     print(f"{len(result.response)} points, {len(s['folds'])} folds, "
           f"{s['solver']['wall_time_s']:.2f} s continuation -> {out}")

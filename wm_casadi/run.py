@@ -64,7 +64,7 @@ def drift_warnings(table: dict, dofs, units, clearance: float, max_angle: float,
     return out
 
 
-def run(config: RunConfig, progress: bool | None = None, stability: bool = True, figures=None) -> RunResult:
+def run(config: RunConfig, progress: bool | None = None, stability: bool = True, worker=None) -> RunResult:
     """Compute the frequency response described by ``config``.
 
     Parameters
@@ -76,7 +76,7 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
     stability : bool
         Stability of every point (the ``stable`` column: 1 stable, 0 unstable, 2 neutral)
         and the stability changes located between points; False skips it.
-    figures : wm_casadi.worker.RunWorker, optional
+    worker : wm_casadi.worker.RunWorker, optional
         The run's second process: it analyses half of the stability batches (once it has
         built the model) and draws the response figures (if the config wants plots) while
         this process locates the maxima; :func:`write_run` collects them.
@@ -128,10 +128,10 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
         settings = StabilitySettings()
         analyser = make_analyser(hb, settings)
         stab = branch_stability(fr, settings, hill=analyser,
-                                many=figures.split(analyser) if figures is not None else None)
+                                many=worker.split(analyser) if worker is not None else None)
         branch = stab.response
     table = response_table(branch, config.output.fine_points,
-                           columns=None if figures is None else figures.split_columns(hb))
+                           columns=None if worker is None else worker.split_columns(hb))
     if stab is not None:
         table["stable"] = stab.refined_stable
         table["floquet_growth"] = stab.refined_growth
@@ -172,9 +172,9 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
         warnings.append(f"natural frequencies of the linearised model not available: {exc}")
     folds = [{"index": f.index, "omega": f.omega, "rpm": f.rpm, "kind": f.kind} for f in branch.folds]
     bifurcations = [b.to_dict() for b in stab.bifurcations] if stab is not None else None
-    if figures is not None and config.output.plots and len(branch):
+    if worker is not None and config.output.plots and len(branch):
         # drawn in the background while the maxima are located below (write_run collects them)
-        figures.submit_figures(**plot_arguments(config, hb, table, folds, warnings, bifurcations, natural))
+        worker.submit_figures(**plot_arguments(config, hb, table, folds, warnings, bifurcations, natural))
     summary = {
         "model": model.name,
         "kind": config.kind,
@@ -196,8 +196,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
                    "harmonics": hb.H, "collocation_points": hb.N, "quadrature": config.hb.quadrature,
                    "unknowns": hb.n_x, "graph": hb.graph, "compiled": compiled_status(),
                    # the second process (wm_casadi.worker): orbits it analysed, why it was lost
-                   "worker": None if figures is None else {"model": figures.model, "analysed": figures.analysed,
-                                                      "sampled": figures.sampled, "lost": figures.lost}},
+                   "worker": None if worker is None else {"model": worker.model, "analysed": worker.analysed,
+                                                      "sampled": worker.sampled, "lost": worker.lost}},
         "model_info": model.info,
         "config": config.resolved(),
     }
@@ -224,11 +224,7 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
 def plot_arguments(config: RunConfig, hb, table: dict, folds, warnings, bifurcations, natural) -> dict:
     """Keyword arguments of :func:`wm_casadi.plotting.render_response_plots` for a run's figures."""
     m = hb.model
-    title = (f"{config.kind} {config.options.get('damper', '')} "
-             f"(H = {config.hb.harmonics}, N = {hb.N}, {config.hb.quadrature}"
-             + (f", gravity {'on' if config.options.get('gravity', True) else 'off'}" if m.n_force else "") + ")")
-    if "stable" in table:
-        title += "\nline: solid stable, dashed unstable, dotted neutral (multipliers on the unit circle)"
+    title = _plot_title(config, hb, table)
     note = "; ".join(w.split(":")[0] for w in warnings) if warnings else None
     return dict(cols=table, dofs=m.dofs, units=m.dof_units, force_components=m.force_components, folds=folds,
                 title=title, stable=table.get("stable"), note=note,
@@ -236,14 +232,19 @@ def plot_arguments(config: RunConfig, hb, table: dict, folds, warnings, bifurcat
                 natural=natural)
 
 
-def _title(result: RunResult) -> str:
-    return plot_arguments(result.config, result.response.hb, result.table, (), (), None, None)["title"]
+def _plot_title(config: RunConfig, hb, table: dict) -> str:
+    title = (f"{config.kind} {config.options.get('damper', '')} "
+             f"(H = {config.hb.harmonics}, N = {hb.N}, {config.hb.quadrature}"
+             + (f", gravity {'on' if config.options.get('gravity', True) else 'off'}" if hb.model.n_force else "") + ")")
+    if "stable" in table:
+        title += "\nline: solid stable, dashed unstable, dotted neutral (multipliers on the unit circle)"
+    return title
 
 
-def write_run(result: RunResult, out_dir, plots: bool | None = None, figures=None) -> list:
+def write_run(result: RunResult, out_dir, plots: bool | None = None, worker=None) -> list:
     """Write frf.csv, summary.json and plots into ``out_dir`` (each file atomically).
 
-    ``figures``: the :class:`~wm_casadi.worker.RunWorker` given to :func:`run`; its PNGs
+    ``worker``: the :class:`~wm_casadi.worker.RunWorker` given to :func:`run`; its PNGs
     are written if it drew them, else (no worker, or the worker was lost) they are drawn here.
     """
     from .io import atomic_write_bytes
@@ -254,12 +255,12 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None, figures=Non
     do_plots = result.config.output.plots if plots is None else plots
     s = result.summary
     if do_plots and len(result.response):
-        pngs = figures.figures() if figures is not None else None
+        pngs = worker.figures() if worker is not None else None
         if pngs is None:
             from .plotting import render_response_plots
 
-            if figures is not None and figures.lost:
-                print(f"wm-casadi: worker {figures.lost}; drawing the figures here", file=sys.stderr)
+            if worker is not None and worker.lost:
+                print(f"wm-casadi: worker {worker.lost}; drawing the figures here", file=sys.stderr)
             pngs = render_response_plots(**plot_arguments(
                 result.config, result.response.hb, result.table, s["folds"], s["warnings"],
                 s.get("bifurcations"), s.get("natural_frequencies_rad_s")))
@@ -273,7 +274,8 @@ def write_run(result: RunResult, out_dir, plots: bool | None = None, figures=Non
             from .io import save_figure
             from .modes import plot_backbones
 
-            fig = plot_backbones(result.table, nm, result.summary.get("nonlinear_modes", []), _title(result))
+            fig = plot_backbones(result.table, nm, result.summary.get("nonlinear_modes", []),
+                                 _plot_title(result.config, result.response.hb, result.table))
             paths.append(save_figure(fig, out / "backbone.png"))
             plt.close(fig)
     paths.append(write_json(out / "summary.json", result.summary))

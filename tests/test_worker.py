@@ -266,3 +266,84 @@ def test_worker_ends_when_its_parent_is_killed(tmp_path):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+def _hand_over(w, fr):
+    take = w.on_point(fr.p, 512)
+    for x, om in zip(fr.x, fr.omega):
+        take(x, float(om))
+    w.end_of_branch()
+
+
+def test_continuation_reports_every_accepted_point_to_the_bit():
+    from wm_casadi.continuation import frequency_response
+    from wm_casadi.hb import HarmonicBalance
+
+    cfg = load_config(DRUM, SMALL)
+    _, model = cfg.build()
+    seen = []
+    fr = frequency_response(HarmonicBalance(model, cfg.hb), cfg.continuation,
+                            on_point=lambda x, om: seen.append((x.copy(), om)))
+    assert fr.retraces == 0 and len(seen) == len(fr) > 50
+    assert all(x.tobytes() == fr.x[i].tobytes() and om == fr.omega[i] for i, (x, om) in enumerate(seen))
+
+
+def test_points_handed_over_ahead_give_the_results_of_the_main_process(drum_result):
+    import numpy as np
+
+    from wm_casadi.postprocess import output_columns
+    from wm_casadi.stability import StabilitySettings, make_analyser
+
+    fr = drum_result.response
+    an = make_analyser(fr.hb, StabilitySettings())
+    here = an.analyse_many(list(fr.x), fr.omega, fr.p)
+    cols_here = output_columns(fr.hb, 512, fr.x, fr.omega, fr.p)
+    with RunWorker(figures=False, config=drum_result.config) as w:
+        _wait_ready(w)
+        _hand_over(w, fr)
+        _wait_ready(w)  # every batch analysed: nothing is taken back
+        there = w.split(an)(list(fr.x), fr.omega, fr.p)
+        # the table adds rows between (as the stability's inserted points): those are sampled here
+        xs = np.vstack([fr.x, 0.5 * (fr.x[:-1] + fr.x[1:])])
+        om = np.concatenate([fr.omega, 0.5 * (fr.omega[:-1] + fr.omega[1:])])
+        cols = w.split_columns(fr.hb)(xs, om, fr.p, 512)
+        assert w.analysed == len(fr) and w.sampled >= len(fr) and w.lost is None
+    assert [r.label for r in there] == [r.label for r in here]
+    for a, b in zip(here, there):
+        np.testing.assert_allclose(np.abs(b.multipliers), np.abs(a.multipliers), rtol=1e-9, atol=1e-12)
+    cols_mid = output_columns(fr.hb, 512, xs[len(fr):], om[len(fr):], fr.p)
+    for k, v in cols_here.items():
+        np.testing.assert_array_equal(cols[k][:len(fr)], v)  # the sampler maps over rows: to the bit
+        np.testing.assert_array_equal(cols[k][len(fr):], cols_mid[k])
+
+
+def test_points_handed_over_to_a_busy_or_lost_worker_are_done_here(drum_result):
+    import numpy as np
+
+    from wm_casadi.postprocess import output_columns
+    from wm_casadi.stability import StabilitySettings, make_analyser
+
+    fr = drum_result.response
+    an = make_analyser(fr.hb, StabilitySettings())
+    here = [r.label for r in an.analyse_many(list(fr.x), fr.omega, fr.p)]
+    cols_here = output_columns(fr.hb, 512, fr.x, fr.omega, fr.p)
+    # handed over before the worker has built its model: the batches not started are taken back
+    with RunWorker(figures=False, config=drum_result.config) as w:
+        _hand_over(w, fr)
+        assert [r.label for r in w.split(an)(list(fr.x), fr.omega, fr.p)] == here
+        cols = w.split_columns(fr.hb)(fr.x, fr.omega, fr.p, 512)
+        assert w.analysed <= len(fr) and w.lost is None
+    for k, v in cols_here.items():
+        np.testing.assert_array_equal(cols[k], v)
+    # the worker killed with the points handed over: all of them done here, the loss recorded
+    with RunWorker(figures=False, config=drum_result.config) as w:
+        _wait_ready(w)
+        _hand_over(w, fr)
+        for p in _workers():
+            p.kill()
+            p.join(10)
+        assert [r.label for r in w.split(an)(list(fr.x), fr.omega, fr.p)] == here
+        cols = w.split_columns(fr.hb)(fr.x, fr.omega, fr.p, 512)
+        assert w.lost is not None
+    for k, v in cols_here.items():
+        np.testing.assert_array_equal(cols[k], v)

@@ -664,7 +664,8 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
 
 
 def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=None, x0=None,
-                       progress: Callable[[float], None] | None = None) -> FrequencyResponse:
+                       progress: Callable[[float], None] | None = None,
+                       on_point: Callable[[np.ndarray, float], None] | None = None) -> FrequencyResponse:
     """Follow the HB branch from ``omega_min`` to ``omega_max`` by arc-length continuation.
 
     Parameters
@@ -679,6 +680,11 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
         Start guess at omega_min (zeros: Newton's first step is the linear solution).
     progress : callable, optional
         Called with the current speed (rad/s) after each accepted point.
+    on_point : callable, optional
+        Called with ``(x, omega)`` of each accepted point: its scaled coefficients (a read-only
+        view of the stored copy) and speed (rad/s), equal to the bit to that row of the result
+        (e.g. to analyse the points while the branch is traced, :meth:`wm_casadi.worker.RunWorker.on_point`).
+        A point that a retrace later removes was reported too.
 
     Returns
     -------
@@ -688,7 +694,7 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
         speed reached and the gap is listed; ``success`` is False, with a
         message naming the speed reached, when that fails too.
     """
-    return _Tracer(hb, settings, p, progress).run(x0)
+    return _Tracer(hb, settings, p, progress, on_point).run(x0)
 
 
 def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> FrequencyResponse | None:
@@ -799,7 +805,7 @@ class _Tracer:
       failure at ``step_min`` or a branch turning back below ``omega_min``; a gap each).
     """
 
-    def __init__(self, hb: HarmonicBalance, settings: ContinuationSettings, p, progress):
+    def __init__(self, hb: HarmonicBalance, settings: ContinuationSettings, p, progress, on_point=None):
         s = self.s = settings
         self.hb = hb
         self.p = np.asarray(hb.model.param_values if p is None else p, dtype=float)
@@ -809,6 +815,7 @@ class _Tracer:
         self.n = hb.n_x
         self.e_w = np.append(np.zeros(self.n), 1.0)
         self.progress = progress
+        self.on_point = on_point
         self.pts, self.res, self.its, self.tw, self.seg = [], [], [], [], []
         self.folds: list = []
         self.gaps: list = []
@@ -844,6 +851,11 @@ class _Tracer:
         self.pts.append(np.array(y)); self.res.append(r.residual); self.its.append(r.iterations)
         self.tw.append(t[-1]); self.seg.append(len(self.gaps)); self.tan.append(np.array(t))
         self.stats["lm"] += r.lm_steps > 0
+        if self.on_point is not None:
+            y = self.pts[-1]
+            x = y[:-1]
+            x.flags.writeable = False
+            self.on_point(x, float(y[-1] * self.oscale))
         if self.progress:
             self.progress(y[-1] * self.oscale)
 

@@ -109,11 +109,17 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
         bar = tqdm(total=round(c.omega_max - c.omega_min, 3), unit="rad/s", desc="continuation",
                    disable=None if progress is None else not progress, file=sys.stderr, leave=False,
                    bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} rad/s [{elapsed}<{remaining}]")
+    mode = config.output.stability
+    analyse = stability and mode != "off"
+    # the worker analyses the points' stability and samples their table rows while the branch is traced
+    ahead = worker.on_point(model.param_values, config.output.fine_points) if worker is not None and analyse else None
     try:
-        fr = frequency_response(hb, c, progress=cb)
+        fr = frequency_response(hb, c, progress=cb, on_point=ahead)
     finally:
         if bar is not None:
             bar.close()
+        if worker is not None:
+            worker.end_of_branch()
     t_cont = time.perf_counter() - t0 - t_build
     # stability of every point (MODEL.md section 8): the Jenkins monodromy for friction
     # models, Hill's method for smooth ones; long steps scanned and every stability change
@@ -121,10 +127,9 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
     # continuation had points; the ``inserted`` column marks them)
     from .stability import StabilitySettings, branch_stability, make_analyser
 
-    mode = config.output.stability
     stab = None
     branch = fr
-    if stability and mode != "off" and len(fr):
+    if analyse and len(fr):
         settings = StabilitySettings()
         analyser = make_analyser(hb, settings)
         stab = branch_stability(fr, settings, hill=analyser,

@@ -2,11 +2,16 @@
 
 This machine class has two cores and a run uses one. ``wm-casadi run`` therefore starts a
 :class:`RunWorker` before it builds the model. While the continuation runs, the worker
-imports :mod:`wm_casadi.plotting` (matplotlib, ~0.5 s) and builds the same model, HB and
-stability analyser from the config. Then
+builds the same model, HB and stability analyser from the config and imports
+:mod:`wm_casadi.plotting` (matplotlib, ~0.5 s; after the branch's points when it builds the
+model, as the points are wanted first). Then
 
+* the continuation hands its points to the worker as it accepts them, in batches of
+  :data:`PREFETCH` (:meth:`RunWorker.on_point`): the worker analyses their stability while
+  the branch is still traced, and the analysis of the branch's points then takes those
+  results;
 * the stability analysis of a branch (:func:`wm_casadi.stability.branch_stability`) hands
-  half of every large batch of orbits to the worker (:meth:`RunWorker.split`), once the
+  half of every later large batch of orbits to the worker (:meth:`RunWorker.split`), once the
   worker is ready (the same code on the same numbers: the same labels, values to round-off,
   as a batch's vectorised root searches iterate until its slowest orbit converges); the
   table's rows likewise (:meth:`RunWorker.split_columns`, the same values to the bit);
@@ -26,6 +31,7 @@ from __future__ import annotations
 
 import multiprocessing
 import signal
+import struct
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -42,6 +48,9 @@ def _sigmask(how, mask=_SIGNALS):
 
 #: a batch of orbits smaller than this is analysed here (the hand-over costs ~1 ms)
 MIN_SPLIT = 32
+
+#: continuation points handed over per batch while the branch is traced (:meth:`RunWorker.on_point`)
+PREFETCH = 64
 
 #: what the worker process built (its analyser)
 _STATE: dict = {}
@@ -79,10 +88,23 @@ def _columns(xs, omegas, p, fine_points) -> dict:
     return output_columns(_STATE["hb"], fine_points, xs, omegas, p)
 
 
+def _ahead(xs, omegas, p, settings, fine_points):
+    """A batch of continuation points handed over while the branch is traced: their stability
+    results and (with ``fine_points``) their table columns."""
+    return _analyse(xs, omegas, p, settings), None if fine_points is None else _columns(xs, omegas, p, fine_points)
+
+
 def _analyse(xs, omegas, p, settings) -> list:
     an = _STATE["analyser"]
     an.settings = settings
     return an.analyse_many(xs, omegas, p)
+
+
+def _key(x, omega) -> bytes:
+    """A point's identity: its coefficients and speed, to the bit."""
+    import numpy as np
+
+    return np.ascontiguousarray(x, dtype=float).tobytes() + struct.pack("d", float(omega))
 
 
 def _render(kwargs: dict) -> dict:
@@ -117,6 +139,13 @@ class RunWorker:
         self.sampled = 0          # table rows the worker sampled
         self.model = config is not None  # whether it builds the model (to take stability batches and rows)
         self.draws = bool(figures)         # whether it draws the figures
+        self._settings = None              # the analyser's settings in the worker
+        self._pending = []                 # continuation points not yet handed over: (x, omega)
+        self._ahead = {}                   # point key -> (future, row) of the points handed over
+        self._ahead_p = None               # their parameters
+        self._ahead_fine = None            # their table's fine_points (None: stability only)
+        self._inflight = []                # the futures of the batches handed over
+        self._plotting_deferred = False    # matplotlib is imported after the branch's points
         if not figures and config is None:
             return
         try:
@@ -130,13 +159,16 @@ class RunWorker:
             # blocked, which the process inherits until its initializer has taken them over
             mask = _sigmask(signal.SIG_BLOCK)
             try:
-                if figures:
-                    self._startup.append(self._pool.submit(_import_plotting))
                 if config is not None:
                     from .stability import StabilitySettings
 
-                    self._prepared = self._pool.submit(_prepare, config, stability or StabilitySettings())
+                    self._settings = stability or StabilitySettings()
+                    self._prepared = self._pool.submit(_prepare, config, self._settings)
                     self._startup.append(self._prepared)
+                    # the points' analyses are wanted before the figures: matplotlib after them
+                    self._plotting_deferred = bool(figures)
+                elif figures:
+                    self._startup.append(self._pool.submit(_import_plotting))
             finally:
                 _sigmask(signal.SIG_SETMASK, mask)
         except (OSError, RuntimeError) as exc:  # no processes on this platform / limits reached
@@ -156,6 +188,8 @@ class RunWorker:
         if self._pool is None or self._prepared is None or self._future is not None:
             return False
         if not all(f.done() for f in self._startup):
+            return False
+        if any(not f.done() for f in self._inflight):
             return False
         exc = self._prepared.exception()
         if exc is not None:
@@ -187,15 +221,137 @@ class RunWorker:
                 self.lost = f"worker died: {exc}"
         return mine, instead(), False
 
+    def on_point(self, p, fine_points: int | None = None):
+        """A callback ``(x, omega)`` for :func:`wm_casadi.continuation.frequency_response`'s
+        ``on_point``: the points are handed to the worker in batches of :data:`PREFETCH`, whose
+        stability (and, with ``fine_points``, table columns) it computes while the branch is
+        traced. None if the worker builds no model.
+
+        The analyses are those of the worker's stability settings at parameters ``p``; a batch
+        of :meth:`split` (or rows of :meth:`split_columns`) with the same points, settings and
+        parameters takes them. Call :meth:`end_of_branch` when the continuation has returned.
+        """
+        import numpy as np
+
+        if self._pool is None or self._prepared is None:
+            return None
+        self._ahead_p = np.array(p, float)
+        self._ahead_fine = None if fine_points is None else int(fine_points)
+
+        def take(x, omega):
+            self._pending.append((x, omega))
+            if len(self._pending) >= PREFETCH:
+                self._hand_over()
+
+        return take
+
+    def _hand_over(self):
+        import numpy as np
+
+        pts, self._pending = self._pending, []
+        if not pts or self._prepared is None or self.lost is not None:
+            return
+        fut = self._submit(_ahead, np.array([x for x, _ in pts]), np.array([o for _, o in pts]), self._ahead_p,
+                           self._settings, self._ahead_fine)
+        if fut is not None:
+            self._inflight.append(fut)
+            for i, (x, om) in enumerate(pts):
+                self._ahead[_key(x, om)] = (fut, i)
+
+    def end_of_branch(self) -> None:
+        """The continuation has returned: hand over its last points, then import matplotlib."""
+        self._hand_over()
+        if self._plotting_deferred and self._pool is not None:
+            self._plotting_deferred = False
+            fut = self._submit(_import_plotting)
+            if fut is not None:
+                self._startup.append(fut)
+
+    def _same_ahead(self, p) -> bool:
+        import numpy as np
+
+        return self._ahead_p is not None and np.array_equal(np.asarray(p, float), self._ahead_p)
+
+    def _take_ahead(self, xs, omegas, p, settings, here):
+        """The stability results of a batch's points that were handed over ahead, the rest analysed by
+        ``here(indices)`` (a list of results): ``{index: result}``, or None if none was handed over.
+
+        Batches not yet started are taken back first (they are analysed here); those the worker
+        has started are waited for, unless the worker has not even built its model.
+        """
+        for fut in {f for f, _ in self._ahead.values()}:
+            fut.cancel()
+        try:
+            return self._take_ahead_results(xs, omegas, p, settings, here)
+        finally:
+            if self._ahead_fine is None:
+                self._ahead = {}           # no table rows to come from them
+
+    def _take_ahead_results(self, xs, omegas, p, settings, here):
+        if settings != self._settings or not self._same_ahead(p):
+            return None
+        got = {}
+        for j in range(len(omegas)):
+            hit = self._ahead.get(_key(xs[j], omegas[j]))
+            if hit is not None and not hit[0].cancelled():
+                got[j] = hit
+        if not got:
+            return None
+        rest = [j for j in range(len(omegas)) if j not in got]
+        out = dict(zip(rest, here(rest))) if rest else {}
+        late = []
+        if not self._prepared.done():
+            late, got = list(got), {}
+        for j, (fut, i) in got.items():
+            try:
+                out[j] = fut.result()[0][i]
+                self.analysed += 1
+            except BrokenProcessPool as exc:
+                self.lost = f"worker died: {exc}"
+                late.append(j)
+            except Exception:  # noqa: BLE001 - e.g. its model failed to build; here it raises if it must
+                late.append(j)
+        if late:
+            out.update(zip(late, here(late)))
+        return out
+
+    def _take_ahead_columns(self, xs, omegas, p, fine_points):
+        """``[(rows, batch rows, columns)]`` of the rows whose columns the worker computed ahead
+        (finished batches only), or None; every handed-over point is then forgotten."""
+        ahead, self._ahead = self._ahead, {}
+        if self._ahead_fine is None or int(fine_points) != self._ahead_fine or not self._same_ahead(p):
+            return None
+        by_batch = {}
+        for j in range(len(omegas)):
+            hit = ahead.get(_key(xs[j], omegas[j]))
+            if hit is None or not hit[0].done() or hit[0].cancelled() or hit[0].exception() is not None:
+                continue
+            by_batch.setdefault(hit[0], ([], []))
+            by_batch[hit[0]][0].append(j)
+            by_batch[hit[0]][1].append(hit[1])
+        return [(rows, at, fut.result()[1]) for fut, (rows, at) in by_batch.items()] or None
+
     def split(self, analyser):
         """``analyse_many(xs, omegas, p)`` of ``analyser``, with half of every large batch done by the worker.
 
-        A batch smaller than :data:`MIN_SPLIT`, or one that arrives while the worker is not
-        :meth:`ready`, is analysed here whole; so is the worker's half if the worker dies.
+        Points handed over ahead (:meth:`on_point`) come from the worker. A batch smaller than
+        :data:`MIN_SPLIT`, or one that arrives while the worker is not :meth:`ready`, is
+        analysed here whole; so is the worker's half if the worker dies.
         """
         import numpy as np
 
         def many(xs, omegas, p):
+            if self._ahead:
+                def here(idx):
+                    # here whole: the worker is busy with the points handed over
+                    return analyser.analyse_many([xs[j] for j in idx], [omegas[j] for j in idx], p)
+
+                out = self._take_ahead(xs, omegas, p, analyser.settings, here)
+                if out is not None:
+                    return [out[j] for j in range(len(omegas))]
+            return halves(xs, omegas, p)
+
+        def halves(xs, omegas, p):
             P = len(omegas)
             if P < MIN_SPLIT or not self.ready():
                 return analyser.analyse_many(xs, omegas, p)
@@ -210,8 +366,10 @@ class RunWorker:
 
     def split_columns(self, hb):
         """:func:`wm_casadi.postprocess.output_columns` of ``hb`` (the signal columns of a table's
-        rows) as ``cols(xs, omegas, p, fine_points)``, with the last rows done by the worker; split
-        at a multiple of the rows sampled per call, so that every row comes out as it would here."""
+        rows) as ``cols(xs, omegas, p, fine_points)``. Rows computed ahead (:meth:`on_point`) come
+        from the worker; of the rest, the last ones are done by the worker, split at a multiple of
+        the rows sampled per call. Every row comes out as it would here (the sampler maps over the
+        rows)."""
         import numpy as np
 
         from .postprocess import ROWS_PER_CALL as chunk
@@ -221,6 +379,23 @@ class RunWorker:
             return output_columns(hb, fine_points, xs, omegas, p)
 
         def cols(xs, omegas, p, fine_points):
+            got = self._take_ahead_columns(xs, omegas, p, fine_points) if self._ahead else None
+            if not got:
+                return halves(xs, omegas, p, fine_points)
+            out = {name: np.empty(len(omegas)) for name in got[0][2]}
+            rest = np.ones(len(omegas), bool)
+            for rows, at, their in got:
+                for name, v in their.items():
+                    out[name][rows] = v[at]
+                rest[rows] = False
+                self.sampled += len(rows)
+            if rest.any():
+                for name, v in halves(np.asarray(xs, float)[rest], np.asarray(omegas, float)[rest], p,
+                                      fine_points).items():
+                    out[name][rest] = v
+            return out
+
+        def halves(xs, omegas, p, fine_points):
             n = len(omegas)
             k = -(-((n + 1) // 2) // chunk) * chunk
             if n < 2 * chunk or k >= n or not self.ready():
@@ -256,6 +431,7 @@ class RunWorker:
 
     def close(self) -> None:
         """Stop the worker now (it is idle or its work is no longer wanted)."""
+        self._ahead, self._pending, self._inflight = {}, [], []
         if self._pool is not None:
             from .interrupt import stop_pool
 

@@ -276,41 +276,54 @@ class RunWorker:
         """The stability results of a batch's points that were handed over ahead, the rest analysed by
         ``here(indices)`` (a list of results): ``{index: result}``, or None if none was handed over.
 
-        Batches not yet started are taken back first (they are analysed here); those the worker
-        has started are waited for, unless the worker has not even built its model.
+        The two processes share what is left from both ends: the worker goes on through its
+        batches in the order they were handed over, while this process takes back the last one
+        the worker has not started, analyses it, and so on. Then it waits for the worker's
+        (or, if the worker has not even built its model by then, analyses those here too).
         """
-        for fut in {f for f, _ in self._ahead.values()}:
-            fut.cancel()
         try:
             return self._take_ahead_results(xs, omegas, p, settings, here)
         finally:
+            for fut in self._inflight:
+                fut.cancel()               # batches of no use here (e.g. of retraced points)
             if self._ahead_fine is None:
                 self._ahead = {}           # no table rows to come from them
 
     def _take_ahead_results(self, xs, omegas, p, settings, here):
         if settings != self._settings or not self._same_ahead(p):
             return None
-        got = {}
+        hits = {}                          # future -> [(index in this batch, row in its batch)]
         for j in range(len(omegas)):
             hit = self._ahead.get(_key(xs[j], omegas[j]))
             if hit is not None and not hit[0].cancelled():
-                got[j] = hit
-        if not got:
+                hits.setdefault(hit[0], []).append((j, hit[1]))
+        if not hits:
             return None
-        rest = [j for j in range(len(omegas)) if j not in got]
+        for fut in self._inflight:
+            if fut not in hits:
+                fut.cancel()               # not to hold up the worker's queue
+        taken = {j for pairs in hits.values() for j, _ in pairs}
+        rest = [j for j in range(len(omegas)) if j not in taken]
         out = dict(zip(rest, here(rest))) if rest else {}
+        order = [f for f in self._inflight if f in hits]      # the order handed over (the worker's)
+        while order and order[-1].cancel():
+            idx = [j for j, _ in hits.pop(order.pop())]
+            out.update(zip(idx, here(idx)))
         late = []
         if not self._prepared.done():
-            late, got = list(got), {}
-        for j, (fut, i) in got.items():
+            late, hits = [j for pairs in hits.values() for j, _ in pairs], {}
+        for fut, pairs in hits.items():
             try:
-                out[j] = fut.result()[0][i]
-                self.analysed += 1
+                res = fut.result()[0]
             except BrokenProcessPool as exc:
                 self.lost = f"worker died: {exc}"
-                late.append(j)
+                late += [j for j, _ in pairs]
+                continue
             except Exception:  # noqa: BLE001 - e.g. its model failed to build; here it raises if it must
-                late.append(j)
+                late += [j for j, _ in pairs]
+                continue
+            out.update((j, res[i]) for j, i in pairs)
+            self.analysed += len(pairs)
         if late:
             out.update(zip(late, here(late)))
         return out

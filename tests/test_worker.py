@@ -347,3 +347,25 @@ def test_points_handed_over_to_a_busy_or_lost_worker_are_done_here(drum_result):
         assert w.lost is not None
     for k, v in cols_here.items():
         np.testing.assert_array_equal(cols[k], v)
+
+
+def test_a_worker_that_cannot_build_its_model_leaves_the_points_to_this_process(drum_result):
+    import dataclasses
+
+    from wm_casadi.stability import StabilitySettings, make_analyser
+
+    fr = drum_result.response
+    an = make_analyser(fr.hb, StabilitySettings())
+    here = [r.label for r in an.analyse_many(list(fr.x), fr.omega, fr.p)]
+    broken = dataclasses.replace(drum_result.config, kind="no-such-kind")
+    with RunWorker(figures=False, config=broken) as w:
+        _hand_over(w, fr)
+        t0 = time.monotonic()
+        while not w._prepared.done():  # its build fails; the batches behind it then fail too
+            assert time.monotonic() - t0 < 120
+            time.sleep(0.05)
+        assert [r.label for r in w.split(an)(list(fr.x), fr.omega, fr.p)] == here
+        assert w.analysed == 0
+        assert not w.ready() and w.lost.startswith("could not build the model")
+        cols = w.split_columns(fr.hb)(fr.x, fr.omega, fr.p, 512)
+        assert w.sampled == 0 and len(cols["F_total"]) == len(fr)

@@ -118,8 +118,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
     finally:
         if bar is not None:
             bar.close()
-        if worker is not None:
-            worker.end_of_branch()
+    if worker is not None:
+        worker.end_of_branch()
     t_cont = time.perf_counter() - t0 - t_build
     # stability of every point (MODEL.md section 8): the Jenkins monodromy for friction
     # models, Hill's method for smooth ones; long steps scanned and every stability change

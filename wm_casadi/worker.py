@@ -310,7 +310,7 @@ class RunWorker:
             idx = [j for j, _ in hits.pop(order.pop())]
             out.update(zip(idx, here(idx)))
         late = []
-        if not self._prepared.done():
+        if self._prepared is None or not self._prepared.done():
             late, hits = [j for pairs in hits.values() for j, _ in pairs], {}
         for fut, pairs in hits.items():
             try:

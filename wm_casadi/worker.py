@@ -114,14 +114,16 @@ def _render(kwargs: dict) -> dict:
 
 
 class RunWorker:
-    """One spawned process that helps a run: stability batches and figures.
+    """One spawned process that helps a run: the branch's points, stability batches, table rows and figures.
 
     Parameters
     ----------
     figures : bool
-        Import matplotlib now, to draw the figures later (:meth:`submit_figures`).
+        Import matplotlib (now, or after the branch's points with ``config``), to draw the
+        figures later (:meth:`submit_figures`).
     config : RunConfig, optional
-        Build this config's model and stability analyser now (:meth:`split`).
+        Build this config's model and stability analyser now (:meth:`on_point`, :meth:`split`,
+        :meth:`split_columns`).
     stability : StabilitySettings, optional
         The analyser's settings (default ``StabilitySettings()``).
 

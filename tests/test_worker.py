@@ -107,6 +107,25 @@ def test_console_entry_flushes_its_output(tmp_path):
     assert "worker" not in p.stderr
 
 
+def test_fast_exit_leaves_no_semaphore_to_the_resource_tracker(tmp_path):
+    # Before cli.entry collected the garbage ahead of its fast exit, 8 of 28 runs of this short
+    # case (the worker stopped while it builds) ended with the resource tracker's "There appear to
+    # be N leaked semaphore objects" on stderr; with it, none of 38. A cycle holding a semaphore
+    # (the pool's queues) was left to a collection the fast exit skips. Not deterministic: four runs,
+    # each of which showed it with probability ~0.3 (so this fails ~3 times in 4 without the fix).
+    import subprocess
+    import sys
+
+    for k in range(4):
+        p = subprocess.run([sys.executable, "-m", "wm_casadi", "run", str(ROOT / "configs" / "duffing.toml"),
+                            "--set", "hb.harmonics=40", "--set", "hb.points=0", "--set", "continuation.omega_max=1.0",
+                            "--out", str(tmp_path / f"o{k}"), "--no-progress", "--no-plots"],
+                           capture_output=True, text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                           timeout=300)
+        assert p.returncode == 0, p.stderr
+        assert "resource_tracker" not in p.stderr and "leaked" not in p.stderr, p.stderr
+
+
 def _wait_ready(w, timeout=120.0):
     t0 = time.monotonic()
     while not w.ready():
@@ -180,9 +199,9 @@ def test_worker_builds_the_model_only_if_two_builds_fit(tmp_path, monkeypatch):
     import json
 
     from wm_casadi.cli import main
-    from wm_casadi.resources import check_hb
+    from wm_casadi.resources import run_memory_estimate
 
-    est = check_hb(load_config(DRUM, SMALL))
+    est = run_memory_estimate(load_config(DRUM, SMALL))
     args = ["run", str(DRUM), "--out", None, "--no-progress", *[a for kv in SMALL for a in ("--set", kv)]]
     for limit, model in ((1.5 * est, False), (2.5 * est, True)):
         monkeypatch.setenv("WM_CASADI_MEMORY_LIMIT_GB", str(limit / 1e9))
@@ -194,6 +213,34 @@ def test_worker_builds_the_model_only_if_two_builds_fit(tmp_path, monkeypatch):
         if not model:
             assert w["analysed"] == w["sampled"] == 0
         assert set(_pngs(out)) == {"response.png", "force.png"}
+
+
+@pytest.mark.skipif(not Path("/proc/self").exists(), reason="ru_maxrss in KiB (Linux)")
+def test_run_memory_estimate_bounds_a_measured_run(tmp_path):
+    # the estimate that decides whether the worker builds the model too: below the refusal's
+    # bound, and above the peak memory of a real run on the default (chain-rule) path
+    import subprocess
+    import sys
+
+    from wm_casadi.resources import check_hb, hb_memory_estimate, run_memory_estimate
+
+    duffing = ROOT / "configs" / "duffing.toml"
+    sets = ["hb.harmonics=40", "hb.points=0", "continuation.omega_max=1.0"]
+    cfg = load_config(duffing, sets)
+    est = run_memory_estimate(cfg)
+    assert est < check_hb(cfg) / 4
+    # one DOF below H = 4: the whole-graph AD Jacobian, the refusal's own estimate
+    small = load_config(duffing, ["hb.harmonics=3"])
+    assert run_memory_estimate(small) == hb_memory_estimate(1, 3, small.hb.n_points)
+    code = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, capture_output=True); "
+            "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
+    cmd = [sys.executable, "-m", "wm_casadi", "run", str(duffing), "--no-progress", "--no-plots",
+           "--out", str(tmp_path / "o"),
+           *[a for kv in sets for a in ("--set", kv)]]
+    p = subprocess.run([sys.executable, "-c", code, *cmd], capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300, check=True)
+    peak = int(p.stdout.split()[-1]) * 1024  # ru_maxrss in KiB on Linux
+    assert 50e6 < peak < est, (peak, est)
 
 
 def test_no_worker_on_request_and_bad_setting_named(tmp_path, monkeypatch, capsys):

@@ -69,19 +69,19 @@ def cmd_run(args) -> int:
     from .resources import check_hb
 
     cfg = load_config(args.config, args.set, check_design=True)
-    est = check_hb(cfg)
+    check_hb(cfg)
     folder = _folder(args, _default_out(args.config), "run")
     out = folder.folder
     plots = cfg.output.plots and not args.no_plots
-    # a second process builds the model too (if two builds fit in memory), analyses half of the
+    # a second process builds the model too (if two runs fit in memory), analyses half of the
     # stability batches and draws the figures while this one computes; a lost worker only means
     # that all is done here
     import contextlib
 
-    from .resources import available_memory
+    from .resources import available_memory, run_memory_estimate
     from .worker import RunWorker
 
-    twice = 2.0 * est <= available_memory()
+    twice = 2.0 * run_memory_estimate(cfg) <= available_memory()
     worker = (RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" and twice else None)
               if _worker_wanted() else contextlib.nullcontext())
     with worker as helper, folder as stage:
@@ -612,7 +612,8 @@ def entry() -> None:
 
     The interpreter's teardown (freeing CasADi's graphs, matplotlib and the modules) takes
     ~0.12 s, 5 % of the main job's wall time. Once the output is flushed and no child
-    process or non-daemon thread is left that the teardown would wait for, it is skipped.
+    process or non-daemon thread is left that the teardown would wait for, it is skipped
+    (after one garbage collection, ~0.05 s).
     """
     import os
     import threading
@@ -627,6 +628,12 @@ def entry() -> None:
 
     others = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon]
     if not others and not multiprocessing.active_children():
+        import gc
+
+        # a worker pool's queues sit in reference cycles with semaphores registered with
+        # multiprocessing's resource tracker; left to the teardown that is skipped here, they made
+        # the tracker warn of "leaked semaphore objects" after ~3 in 10 short runs (0.05 s on the main job)
+        gc.collect()
         os._exit(rc)
     sys.exit(rc)
 

@@ -9,6 +9,16 @@ N n_x**2``; :func:`hb_memory_estimate` uses 900 B per entry, an upper bound. Wit
 H = 1000 (N = 8004, one DOF) that is 29 TB, which is refused at once instead of
 dying with MemoryError after a minute.
 
+With the chain-rule Jacobian (``hb.jacobian = "chain"``, the default beyond one DOF or from
+H = 4) the whole-graph AD Jacobian is not built, and the same runs measure much less
+(2026-12-24): Duffing H = 40 / N = 324 225 MB and H = 60 / N = 484 503 MB (~57 B per entry of
+``N n_x**2`` above ~100 MB), the 2D friction drum at H = 12 / N = 512 145 MB (~15 B), the 3D
+drum with gravity at H = 12 / N = 512, a whole run, 342 MB (~12 B). :func:`run_memory_estimate`
+uses 120 B per entry for that path. The refusal (:func:`check_hb`) keeps the 900 B bound,
+which covers every path (AD Jacobians, Hill's matrices of located transitions); the smaller
+estimate only decides whether the run's second process may build the model too
+(:mod:`wm_casadi.worker`), where an overestimate costs time, not a run.
+
 The limit is the memory available on this machine (``MemAvailable`` of
 ``/proc/meminfo``, else the physical memory) times :data:`MEMORY_FRACTION`; the
 environment variable ``WM_CASADI_MEMORY_LIMIT_GB`` replaces it.
@@ -22,6 +32,8 @@ from .errors import ConfigError
 
 #: bytes per entry of N n_x**2 (measured 600..850, see the module docstring)
 BYTES_PER_ENTRY = 900.0
+#: bytes per entry of N n_x**2 with the chain-rule Jacobian (measured 12..57, see the module docstring)
+CHAIN_BYTES_PER_ENTRY = 120.0
 #: fixed part: Python, CasADi, numpy, matplotlib
 BASE_BYTES = 200e6
 #: share of the available memory one command may plan to use
@@ -71,6 +83,19 @@ def hb_memory_estimate(n_dof: int, harmonics: int, points: int, mean: bool = Tru
     """
     n_x = n_dof * (2 * harmonics + 1 - (0 if mean else 1))
     return BASE_BYTES + BYTES_PER_ENTRY * float(points) * float(n_x) ** 2
+
+
+def run_memory_estimate(cfg) -> float:
+    """Estimate of the peak memory (bytes) of ``wm-casadi run`` on ``cfg`` as it is run by default
+    (the chain-rule Jacobian where :class:`~wm_casadi.hb.HarmonicBalance` picks it), not a bound
+    for every path: for that, :func:`check_hb`."""
+    s = cfg.hb
+    n = _n_dof(cfg)
+    chain = s.jacobian == "chain" or (s.jacobian == "auto" and (n > 1 or s.harmonics >= 4))
+    if not chain:
+        return hb_memory_estimate(n, s.harmonics, s.n_points, s.mean)
+    n_x = n * (2 * s.harmonics + 1 - (0 if s.mean else 1))
+    return BASE_BYTES + CHAIN_BYTES_PER_ENTRY * float(s.n_points) * float(n_x) ** 2
 
 
 def _n_dof(cfg) -> int:

@@ -450,9 +450,8 @@ class RunWorker:
         if self._pool is not None:
             from .interrupt import stop_pool
 
+            # stop_pool's shutdown(wait=False) also drops the executor's references to its
+            # manager thread and queues (a later shutdown(wait=True) joins nothing); the queues
+            # are left in reference cycles, which cli.entry collects before its fast exit
             stop_pool(self._pool, join=5.0)
-            # and join its manager thread, which then lets go of the queues: their semaphores
-            # are unregistered from multiprocessing's resource tracker now, not at a teardown
-            # that the console entry may skip (the tracker would warn of leaked semaphores)
-            self._pool.shutdown(wait=True)
             self._pool = None

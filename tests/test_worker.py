@@ -108,11 +108,11 @@ def test_console_entry_flushes_its_output(tmp_path):
 
 
 def test_fast_exit_leaves_no_semaphore_to_the_resource_tracker(tmp_path):
-    # Before cli.entry collected the garbage ahead of its fast exit, 8 of 28 runs of this short
+    # Before cli.entry collected the garbage ahead of its fast exit, 8 of 24 runs of this short
     # case (the worker stopped while it builds) ended with the resource tracker's "There appear to
-    # be N leaked semaphore objects" on stderr; with it, none of 38. A cycle holding a semaphore
+    # be N leaked semaphore objects" on stderr; with it, none of 30. A cycle holding a semaphore
     # (the pool's queues) was left to a collection the fast exit skips. Not deterministic: four runs,
-    # each of which showed it with probability ~0.3 (so this fails ~3 times in 4 without the fix).
+    # each of which showed it with probability ~1/3 (so this fails ~4 times in 5 without the fix).
     import subprocess
     import sys
 

@@ -124,6 +124,15 @@ class HBSettings:
     def n_points(self) -> int:
         return self.points or max(64, 4 * (2 * self.harmonics + 1))
 
+    def jacobian_mode(self, n_dof: int) -> str:
+        """The Jacobian ``jacobian`` stands for with ``n_dof`` DOFs: "chain" or "ad"."""
+        if self.jacobian != "auto":
+            return self.jacobian
+        # the chain rule saves (2H+1)-fold directional derivatives but adds numpy work that pays
+        # off beyond one DOF, and for one DOF from H = 4 (Duffing N = 64: H = 1 18 vs 35 us,
+        # H = 3 35 vs 35 us, H = 7 93 vs 56 us; Jenkins N = 256: H = 3 231 vs 233, H = 5 393 vs 335)
+        return "chain" if n_dof > 1 or self.harmonics >= 4 else "ad"
+
     def to_dict(self):
         return asdict(self)
 
@@ -410,12 +419,7 @@ class HarmonicBalance:
         self._sig_mx = sig
         self._sym = (x, om, p)
         self._buf_r = Buffered(f_R, [self.n_x, 1, self.n_p], [(self.n_x,)])
-        mode = self.settings.jacobian
-        # the chain rule saves (2H+1)-fold directional derivatives but adds numpy work that pays
-        # off beyond one DOF, and for one DOF from H = 4 (Duffing N = 64: H = 1 18 vs 35 us,
-        # H = 3 35 vs 35 us, H = 7 93 vs 56 us; Jenkins N = 256: H = 3 231 vs 233, H = 5 393 vs 335)
-        auto = "chain" if self.n_dof > 1 or self.H >= 4 else "ad"
-        self.jacobian_mode = auto if mode == "auto" else mode
+        self.jacobian_mode = self.settings.jacobian_mode(self.n_dof)
         if self.jacobian_mode == "chain":
             self._build_chain()
 

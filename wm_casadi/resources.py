@@ -67,7 +67,8 @@ def available_memory() -> float:
         return 8e9
 
 
-def hb_memory_estimate(n_dof: int, harmonics: int, points: int, mean: bool = True) -> float:
+def hb_memory_estimate(n_dof: int, harmonics: int, points: int, mean: bool = True,
+                       bytes_per_entry: float = BYTES_PER_ENTRY) -> float:
     """Upper estimate of the peak memory (bytes) of building and running one HB discretisation.
 
     Parameters
@@ -80,9 +81,11 @@ def hb_memory_estimate(n_dof: int, harmonics: int, points: int, mean: bool = Tru
         Collocation points N per period (as used, i.e. after the automatic choice).
     mean : bool
         Whether the zeroth harmonic is balanced.
+    bytes_per_entry : float
+        Bytes per entry of ``N n_x**2`` (:data:`BYTES_PER_ENTRY`, or :data:`CHAIN_BYTES_PER_ENTRY`).
     """
     n_x = n_dof * (2 * harmonics + 1 - (0 if mean else 1))
-    return BASE_BYTES + BYTES_PER_ENTRY * float(points) * float(n_x) ** 2
+    return BASE_BYTES + bytes_per_entry * float(points) * float(n_x) ** 2
 
 
 def run_memory_estimate(cfg) -> float:
@@ -91,11 +94,8 @@ def run_memory_estimate(cfg) -> float:
     for every path: for that, :func:`check_hb`."""
     s = cfg.hb
     n = _n_dof(cfg)
-    chain = s.jacobian == "chain" or (s.jacobian == "auto" and (n > 1 or s.harmonics >= 4))
-    if not chain:
-        return hb_memory_estimate(n, s.harmonics, s.n_points, s.mean)
-    n_x = n * (2 * s.harmonics + 1 - (0 if s.mean else 1))
-    return BASE_BYTES + CHAIN_BYTES_PER_ENTRY * float(s.n_points) * float(n_x) ** 2
+    per = CHAIN_BYTES_PER_ENTRY if s.jacobian_mode(n) == "chain" else BYTES_PER_ENTRY
+    return hb_memory_estimate(n, s.harmonics, s.n_points, s.mean, per)
 
 
 def _n_dof(cfg) -> int:

@@ -210,3 +210,52 @@ def test_ipopt_alone_on_the_2d_gravity_problem_at_h1_reaches_the_scanned_optimum
     assert res.verification.max_total_force_N <= ref.fun * (1 + 5e-3)
     assert res.verification.max_total_force_N >= ref.fun * (1 - 1e-3)
     assert res.design["muN"] == pytest.approx(ref.x, abs=0.3)
+
+
+class _PlainTracker(PeakTracker):
+    """The tracker without its two shortcuts: every tangent and gradient evaluates its Jacobian
+    again, and a search runs to its end whatever the jump test will say of it."""
+
+    def _jac_at(self, pk, y, p):
+        return self._jac_y(y, p)[1]
+
+    def locate(self, pk, p, recentre=6, max_trials=40, reject=None):
+        return super().locate(pk, p, recentre, max_trials, None)
+
+
+@pytest.mark.parametrize("factor", [0.8, 1.3])
+def test_the_walks_shortcuts_change_nothing_but_the_cost(factor):
+    """A walk of every tracked peak of the 2D gravity start design to muN x factor, with the jump
+    test on (1.3: one peak is lost on the way, its searches rejected): the Jacobian reused from the
+    last section solve and the search given up at its first rejected value give the same walk, to
+    the bit (success, value, solution, gradient), for fewer HB evaluations."""
+    prob = DesignProblem(load_design_config(CFG / "opt_2d_friction_gravity.toml",
+                                            ["hb.harmonics=1", "hb.points=32", "hb.jenkins='located'",
+                                             "output.fine_points=256"]))
+    design = dict(prob.settings.start)
+    ver = prob.verify(design)
+    found = [q for q in peaks_from_branch(ver.response, ver.table, "F_total", 0.5 * ver.max_total_force_N,
+                                          prob.settings.omega_max, max_count=6) if not q.end]
+    assert len(found) >= 3
+    p0 = prob.p_of(design)
+    p1 = p0.copy()
+    p1[prob.idx[prob.free.index("muN")]] *= factor
+    runs = []
+    for cls in (_PlainTracker, PeakTracker):
+        tr = cls(prob.hb, prob.fine)
+        out = []
+        for q in found:
+            pk = copy.deepcopy(q)
+            assert tr.locate(pk, p0)
+            ok = tr.follow(pk, p0, p1, jump_rel=0.02)
+            out.append((ok, pk.value, pk.y.copy(), tr.gradient(pk, p1) if ok else None))
+        runs.append((out, tr.evaluations))
+    (plain, n_plain), (fast, n_fast) = runs
+    for a, b in zip(plain, fast):
+        assert a[0] == b[0] and a[1] == b[1]
+        assert np.array_equal(a[2], b[2])
+        assert (a[3] is None and b[3] is None) or np.array_equal(a[3], b[3])
+    if factor > 1:
+        assert not all(a[0] for a in plain)  # the case where searches are rejected
+    assert n_fast < n_plain
+

@@ -214,6 +214,10 @@ class TrackedPeak:
         Last solution (branch coordinates).
     case : int or None
         Index of the load case whose branch it is on (None: the problem has no cases).
+    jac : tuple or None
+        ``(p, y, J)``: the HB Jacobian J = dR/dy (n x n+1) that the last section solve of the
+        search ended with at its solution y, parameters p; the tangent and the gradient there
+        reuse it instead of evaluating it again.
     """
 
     column: str
@@ -225,6 +229,7 @@ class TrackedPeak:
     omega: float = float("nan")
     y: np.ndarray | None = None
     case: int | None = None
+    jac: tuple | None = None
 
 
 def value_continues(old: float, new: float, change: float, jump_rel: float) -> bool:
@@ -259,10 +264,16 @@ class PeakTracker:
         self.evaluations += 1
         return np.array(R), np.hstack([Jx, (Jo * OMEGA_SCALE)[:, None]])
 
-    def tangent(self, y, p, ref) -> np.ndarray:
-        """Unit branch tangent at y oriented along ``ref``."""
-        _, J = self._jac_y(y, p)
-        return bordered_tangent(J, ref)
+    def _jac_at(self, pk: TrackedPeak | None, y, p) -> np.ndarray:
+        """dR/dy at (y, p): the one that the last search of ``pk`` ended with at y, if it is there."""
+        c = pk.jac if pk is not None else None
+        if c is not None and c[1] is y and np.array_equal(c[0], p):
+            return c[2]
+        return self._jac_y(y, p)[1]
+
+    def tangent(self, y, p, ref, pk: TrackedPeak | None = None) -> np.ndarray:
+        """Unit branch tangent at y oriented along ``ref`` (``pk``: a peak whose Jacobian at y may be reused)."""
+        return bordered_tangent(self._jac_at(pk, y, p), ref)
 
     def solve_section(self, y_start, p, y0, t0, sigma):
         """Newton on R = 0, t0 . (y - y0) = sigma; returns (y, success, bordered Jacobian at y)."""
@@ -299,15 +310,19 @@ class PeakTracker:
         dy = np.linalg.solve(A, e)
         value, slope = self.out.directional(y[:-1], y[-1] * OMEGA_SCALE, p, pk.column, dy[:-1],
                                             dy[-1] * OMEGA_SCALE)
-        return y, value, slope
+        return y, value, slope, A[:-1]
 
-    def locate(self, pk: TrackedPeak, p, recentre: int = 6, max_trials: int = 40) -> bool:
+    def locate(self, pk: TrackedPeak, p, recentre: int = 6, max_trials: int = 40, reject=None) -> bool:
         """Find the maximum of ``pk.column`` along the branch near ``pk`` at parameters p.
 
         A bracketing search on the slope d value / d sigma (exact, from the AD Jacobian of the
         last Newton step and one reverse sweep of the output), then regula falsi (Illinois) on
         the slope inside the bracket: a smooth maximum is found in a handful of solves, one
         at a kink (a stick/slip corner of the response) by the bracket shrinking onto it.
+
+        ``reject(value) -> bool``: a test, increasing in the value, that the maximum found
+        will be put to (:meth:`follow`'s jump test). The search gives up (False) at the first
+        solved point it rejects: the maximum is at least as high and would be rejected too.
         """
         if pk.end:
             y, ok = self.solve_end(pk.y if pk.y is not None else pk.y0, p, pk.y0[-1] * OMEGA_SCALE)
@@ -328,8 +343,10 @@ class PeakTracker:
                 s0, here = 0.0, self._on_section(pk, p, 0.0, pk.y0)
             if here is None:
                 return False
-            best = (here[1], s0, here[0])
-            a, (ya, _, ga) = s0, here
+            if reject is not None and reject(here[1]):
+                return False
+            best = (here[1], s0, here[0], here[3])
+            a, (ya, _, ga, _) = s0, here
             d = 1.0 if ga > 0 else -1.0
             step = h / 8
             bracket = None
@@ -345,9 +362,11 @@ class PeakTracker:
                     if step < tol:
                         break
                     continue
-                yb, vb, gb = at
+                yb, vb, gb, Jb = at
+                if reject is not None and reject(vb):
+                    return False
                 if vb > best[0]:
-                    best = (vb, b, yb)
+                    best = (vb, b, yb, Jb)
                 if gb * d <= 0:
                     bracket = (a, ga, ya, b, gb, yb)
                 else:
@@ -361,7 +380,7 @@ class PeakTracker:
                     return False
                 recut = True
                 y = best[2]
-                pk.t0 = self.tangent(y, p, pk.t0)
+                pk.t0 = bordered_tangent(best[3], pk.t0)
                 pk.y0 = y.copy()
                 y_guess = y
                 continue
@@ -381,9 +400,11 @@ class PeakTracker:
                         trials += 1
                         if at is None:
                             break
-                    yc, vc, gc = at
+                    yc, vc, gc, Jc = at
+                    if reject is not None and reject(vc):
+                        return False
                     if vc > best[0]:
-                        best = (vc, c, yc)
+                        best = (vc, c, yc, Jc)
                     if gc * ga > 0:
                         a, ga, ya = c, gc, yc
                         if side == -1:
@@ -394,15 +415,17 @@ class PeakTracker:
                         if side == 1:
                             ga *= 0.5
                         side = 1
-            v, sig, y = best
+            v, sig, y, J = best
             if abs(sig) < 0.9 * h:
                 pk.y, pk.value, pk.omega = y, v, y[-1] * OMEGA_SCALE
+                pk.jac = (np.array(p, float), y, J)
                 return True
             # the maximum sits at the edge of the search interval: re-cut the branch there
-            pk.t0 = self.tangent(y, p, pk.t0)
+            pk.t0 = bordered_tangent(J, pk.t0)
             pk.y0 = y.copy()
             y_guess = y
         pk.y, pk.value, pk.omega = y, v, y[-1] * OMEGA_SCALE
+        pk.jac = (np.array(p, float), y, J)
         return True
 
     def follow(self, pk: TrackedPeak, p_from, p_to, min_fraction: float = 1.0 / 64,
@@ -431,7 +454,14 @@ class PeakTracker:
             h = min(h, 1.0 - t)
             trial = copy.copy(cur)
             pt = p_to if t + h >= 1.0 else p_from + (t + h) * (p_to - p_from)
-            ok = self.locate(trial, pt)
+            reject = None
+            if g is not None:
+                old, change = cur.value, float(g @ (pt - p_cur))
+
+                def reject(v, old=old, change=change):
+                    # above the prediction and outside its band: so is every higher value
+                    return v > old + change and not value_continues(old, v, change, jump_rel)
+            ok = self.locate(trial, pt, reject=reject)
             if ok and g is not None:
                 ok = value_continues(cur.value, trial.value, float(g @ (pt - p_cur)), jump_rel)
             if ok:
@@ -439,7 +469,7 @@ class PeakTracker:
                 h *= 2.0
                 if not trial.end:
                     # the next step (or the next call) starts from this peak: cut the branch there
-                    trial.t0 = self.tangent(trial.y, pt, trial.t0)
+                    trial.t0 = self.tangent(trial.y, pt, trial.t0, trial)
                     trial.y0 = trial.y.copy()
                 cur, p_cur = trial, pt
                 if g is not None and t < 1.0:
@@ -457,7 +487,7 @@ class PeakTracker:
         x, om = y[:-1], y[-1] * OMEGA_SCALE
         mz = self.out(x, om, p, pk.column, True)
         my = np.append(mz.grad_x, mz.grad_omega * OMEGA_SCALE)
-        _, J = self._jac_y(y, p)
+        J = self._jac_at(pk, y, p)
         n = self.hb.n_x
         # the cut that parameterises the branch there: the section, or Omega fixed at the range end
         border = np.eye(n + 1)[-1] if pk.end else pk.t0

@@ -259,3 +259,72 @@ def test_the_walks_shortcuts_change_nothing_but_the_cost(factor):
         assert not all(a[0] for a in plain)  # the case where searches are rejected
     assert n_fast < n_plain
 
+
+def _epigraph_solve(F, n, stall_window, is_force, x0, extra=None, max_iter=200):
+    """IPOPT (L-BFGS, as the reduced NLP) on min t s.t. F(w) - t <= 0 (and ``extra`` <= 0)."""
+    import casadi as ca
+    from wm_casadi.design.reduced import _StallMonitor
+
+    w = ca.MX.sym("w", n + 1)
+    g = ca.vertcat(F(w) - w[n], *(extra(w) if extra else []))
+    opts = {"ipopt.hessian_approximation": "limited-memory", "ipopt.print_level": 0, "print_time": False,
+            "ipopt.sb": "yes", "ipopt.max_iter": max_iter}
+    mon = None
+    if stall_window:
+        mon = _StallMonitor(n + 1, np.asarray(is_force, bool), stall_window, 1e-4)
+        opts["iteration_callback"] = mon
+    solver = ca.nlpsol("epigraph", "ipopt", {"x": w, "f": w[n], "g": g}, opts)
+    sol = solver(x0=x0, lbg=-np.inf, ubg=0.0)
+    return solver.stats(), np.asarray(sol["x"]).ravel(), mon
+
+
+def test_a_thrashing_solve_is_stopped_with_its_best_iterate():
+    """A rippled (kinked) objective, the stick/slip peaks' trouble in small: L-BFGS wanders
+    around it until max_iter. The monitor stops the solve once 10 iterations have not
+    improved the best objective, and keeps the best iterate, not the last."""
+    import casadi as ca
+
+    def F(w):
+        return (w[0] - 1) ** 2 + 0.05 * ca.fabs(ca.sin(40 * w[0]))
+
+    def f_num(x):
+        return (x - 1) ** 2 + 0.05 * abs(np.sin(40 * x))
+
+    st, _, _ = _epigraph_solve(F, 1, 0, [True], [3.0, 10.0])
+    assert st["return_status"] == "Maximum_Iterations_Exceeded"  # the thrashing, without the monitor
+    st, last, mon = _epigraph_solve(F, 1, 10, [True], [3.0, 10.0])
+    assert st["return_status"] == "User_Requested_Stop" and mon.stopped
+    assert st["iter_count"] < 60
+    best = mon.best_x[0]
+    assert f_num(best) == pytest.approx(min(mon.objs), rel=1e-12)
+    assert f_num(best) <= f_num(last[0])
+    # the stop came after 10 iterations without an improvement of 1e-4
+    assert mon.best[-1] > mon.best[-11] * (1 - 1e-4)
+
+
+def test_a_converging_solve_is_not_stopped():
+    """A smooth problem with an active bound row: IPOPT converges (Solve_Succeeded) with the
+    monitor's window at 3 iterations; the optimum is the closed form (w0 = 0.5, w1 = -1.5506...)."""
+    def F(w):
+        import casadi as ca
+        return ca.vertcat((w[0] - 1) ** 2 + (w[1] + 2) ** 2 + 0.1, 0.5 * (w[0] + w[1]) ** 2)
+
+    st, x, mon = _epigraph_solve(F, 2, 3, [True, True, False], [3.0, 1.0, 10.0],
+                                 extra=lambda w: [w[0] - 0.5])
+    assert st["return_status"] == "Solve_Succeeded" and not mon.stopped
+    # at w0 = 0.5 the two rows are equal at the optimum: 0.25 + (w1 + 2)^2 + 0.1 = 0.5 (0.5 + w1)^2
+    w1 = x[1]
+    assert 0.25 + (w1 + 2) ** 2 + 0.1 == pytest.approx(0.5 * (0.5 + w1) ** 2, rel=1e-6)
+    assert x[0] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_stall_settings_are_checked():
+    from wm_casadi.config import ConfigError
+    from wm_casadi.design import parse_design
+
+    for sets, msg in ((["design.stall_iterations=1"], r"design.stall_iterations = 1: must be 0 \(off\) or in \[2, "),
+                      (["design.stall_rel=-0.1"], r"design.stall_rel = -0.1: must be in \[0, 1\)")):
+        with pytest.raises(ConfigError, match=msg):
+            parse_design(load_design_config(CFG / "opt_2d_friction.toml", sets))
+    s = parse_design(load_design_config(CFG / "opt_2d_friction.toml", ["design.stall_iterations=15"]))
+    assert s.stall_iterations == 15 and s.stall_rel == 1e-4

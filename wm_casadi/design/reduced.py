@@ -96,6 +96,11 @@ class ReducedSettings:
     edge_offset : float
         Sideways shift of the segments along which the jump is found again for the edge's
         tangent plane, fraction of the box.
+    stall_iterations : int
+        Stop a solve after this many IPOPT iterations without progress (``_StallMonitor``;
+        0: off).
+    stall_rel : float
+        Relative improvement of a solve's best objective that counts as progress.
     """
 
     track_rel: float = 0.15
@@ -111,6 +116,8 @@ class ReducedSettings:
     edges: bool = True
     edge_tol: float = 1e-3
     edge_offset: float = 0.02
+    stall_iterations: int = 0
+    stall_rel: float = 1e-4
 
 
 def reseed(problem, tracker: PeakTracker, pk: TrackedPeak, fr_ref, p, width: float = 0.06):
@@ -326,6 +333,72 @@ class _ValueCallback(ca.Callback):
         return self._jac
 
 
+class _StallMonitor(ca.Callback):
+    """IPOPT's iteration callback: stops a solve whose best objective no longer improves.
+
+    The objective of an iterate is its largest tracked F_total row (value / F_ref; the
+    epigraph variable t is only a bound on it) when every other row (limits, cuts) is
+    within ``viol``; otherwise the iterate does not count. The solve is stopped when the
+    last ``window`` iterations have not lowered the best objective by ``rel`` (relative)
+    while they wander: one of them lies more than ``rel`` from the best or does not count.
+    A solve whose iterates have settled within ``rel`` of its best is converging, and IPOPT
+    goes on to its own test. The best iterate is kept in ``best_x``.
+    """
+
+    def __init__(self, n_x: int, is_force: np.ndarray, window: int, rel: float, viol: float = 1e-3):
+        ca.Callback.__init__(self)
+        self.n_x, self.is_force = n_x, np.asarray(is_force, bool)
+        self.n_g = len(self.is_force)
+        self.window, self.rel, self.viol = int(window), float(rel), float(viol)
+        self.best = []  # best objective after each iteration (inf while none counts)
+        self.objs = []  # objective of each iterate (inf: it does not count)
+        self.best_x = None
+        self.stopped = False
+        self.construct("stall_monitor", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "stop"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.n_x)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.n_g)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        x, t, g = np.asarray(arg[0]).ravel(), float(arg[1]), np.asarray(arg[2]).ravel()
+        other = g[~self.is_force]
+        obj = float(np.max(g[self.is_force])) + t if self.is_force.any() else t
+        counts = np.isfinite(obj) and (other.size == 0 or float(np.max(other)) <= self.viol)
+        self.objs.append(obj if counts else np.inf)
+        prev = self.best[-1] if self.best else np.inf
+        if counts and obj < prev:
+            prev, self.best_x = obj, x.copy()
+        self.best.append(prev)
+        k = len(self.best) - 1 - self.window
+        if k < 0 or not np.isfinite(self.best[k]):
+            return [0]
+        stuck = self.best[-1] > self.best[k] - self.rel * abs(self.best[k])
+        wander = max(abs(v - prev) for v in self.objs[k + 1:]) > self.rel * abs(prev)
+        if stuck and wander:
+            self.stopped = True
+            return [1]
+        return [0]
+
+
 class _JacobianCallback(ca.Callback):
     def __init__(self, name, cons, n, m, opts):
         ca.Callback.__init__(self)
@@ -420,7 +493,8 @@ def reduced_settings(problem, **changes) -> ReducedSettings:
     with ``changes`` (field -> value, e.g. ``trust_radius``) applied."""
     ds = problem.settings
     return replace(ReducedSettings(max_outer=max(ds.max_refinements + 1, 8), max_iter=min(ds.max_iter, 100),
-                                   verify_tol=min(ds.verify_tol, 1e-3)), **changes)
+                                   verify_tol=min(ds.verify_tol, 1e-3), stall_iterations=ds.stall_iterations,
+                                   stall_rel=ds.stall_rel), **changes)
 
 
 def solve_reduced(problem, start: dict, limits: dict | None = None, settings: ReducedSettings | None = None,
@@ -521,6 +595,11 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                 "ipopt.tol": s.tol, "ipopt.acceptable_tol": 1e-5, "ipopt.acceptable_iter": 5,
                 "ipopt.print_level": int(ds.print_level), "print_time": False, "ipopt.sb": "yes",
                 "ipopt.mu_strategy": "adaptive"}
+        stall = None
+        if s.stall_iterations:
+            stall = _StallMonitor(n + 1, np.append(isF, np.zeros(len(edges), bool)), s.stall_iterations,
+                                  s.stall_rel)
+            opts["iteration_callback"] = stall
         solver = ca.nlpsol("reduced_design", "ipopt", nlp, opts)
         t_solve = time.perf_counter()
         ev_solve = tracker.evaluations
@@ -533,6 +612,11 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         status = st.get("return_status", "?")
         iters += int(st.get("iter_count", 0))
         wopt = np.asarray(sol["x"]).ravel()
+        if stall is not None and stall.stopped:
+            # its best iterate, not the last one of its thrashing
+            status = "Stalled"
+            if stall.best_x is not None:
+                wopt = stall.best_x
         design = problem.from_u(wopt[:n])
         vals, _ = cons.evaluate(wopt[:n], False)
         obj = float(np.nanmax(vals[isF])) * F_ref if isF.any() else float("nan")

@@ -129,6 +129,16 @@ class DesignSettings:
         underdamped design would otherwise run to ``continuation.max_points``).
     max_iter : int
         IPOPT iterations per solve.
+    stall_iterations : int
+        Reduced NLP only: a solve is stopped ("Stalled") when this many IPOPT iterations in
+        a row have not lowered its best objective (the largest tracked F_total peak at an
+        iterate within the limits and cuts) by ``stall_rel``; the solve then returns that best
+        iterate, not its last. On friction problems whose tracked peaks switch and jump,
+        L-BFGS can thrash around one value for the rest of ``max_iter`` (0: off, the default:
+        a run whose last solve stalls ends without IPOPT's convergence, so not as a success;
+        BENCHMARKS.md has the six-parameter problem with 15).
+    stall_rel : float
+        Relative improvement of the best objective that counts as progress (-).
     tol : float
         IPOPT tolerance.
     hessian : str
@@ -191,6 +201,8 @@ class DesignSettings:
     max_refinements: int = 4
     verify_max_points: int = 5000
     max_iter: int = 300
+    stall_iterations: int = 0
+    stall_rel: float = 1e-4
     tol: float = 1e-8
     hessian: str = "exact"
     print_level: int = 0
@@ -214,7 +226,8 @@ _SCALARS = {
     "nlp_harmonics": int, "nlp_points": int,
     "refine_peaks": bool, "polish": int, "fold_sections": int, "fold_window": float,
     "fold_margin": float, "verify_tol": float,
-    "feasibility_tol": float, "max_refinements": int, "verify_max_points": int, "max_iter": int, "tol": float, "hessian": str,
+    "feasibility_tol": float, "max_refinements": int, "verify_max_points": int, "max_iter": int,
+    "stall_iterations": int, "stall_rel": float, "tol": float, "hessian": str,
     "print_level": int, "seed": int, "baseline_maxiter": int, "baseline_popsize": int,
     "baseline_max_points": int,
 }
@@ -346,6 +359,10 @@ def _check_settings(s: DesignSettings, model) -> None:
                 "nlp_points", "fold_sections"):
         if getattr(s, key) < 0:
             raise ConfigError(f"design.{key} = {getattr(s, key)}: must be >= 0")
+    if s.stall_iterations and not 2 <= s.stall_iterations <= 10000:
+        raise ConfigError(f"design.stall_iterations = {s.stall_iterations}: must be 0 (off) or in [2, 10000]")
+    if not 0 <= s.stall_rel < 1:
+        raise ConfigError(f"design.stall_rel = {s.stall_rel:g}: must be in [0, 1)")
     if s.surrogate_points and s.surrogate_points < 8:
         raise ConfigError(f"design.surrogate_points = {s.surrogate_points}: must be >= 8 (or 0 for automatic)")
     for key in ("peak_width", "verify_tol", "feasibility_tol", "tol"):

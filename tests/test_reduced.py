@@ -328,3 +328,20 @@ def test_stall_settings_are_checked():
             parse_design(load_design_config(CFG / "opt_2d_friction.toml", sets))
     s = parse_design(load_design_config(CFG / "opt_2d_friction.toml", ["design.stall_iterations=15"]))
     assert s.stall_iterations == 15 and s.stall_rel == 1e-4
+
+
+def test_a_stalled_solve_returns_its_best_iterate_verified():
+    """opt_2d_friction with a stall window of 2 iterations: a solve is stopped early ("Stalled"),
+    the design it returns is its best iterate, whose tracked max is what the verification by a
+    full continuation finds, and the run goes on to a feasible verified design."""
+    prob = DesignProblem(load_design_config(CFG / "opt_2d_friction.toml", ["design.stall_iterations=2"]))
+    res = solve_reduced(prob, dict(prob.settings.start))
+    stalled = [s for s in res.solves if s["status"] == "Stalled"]
+    assert stalled
+    for s in stalled:
+        assert s["t"] == pytest.approx(s["verified_N"], rel=1e-3)
+        # the rows at the returned iterate: its largest tracked F_total peak is the active one
+        top = max((t for t in s["tracked"] if t["column"] == "F_total"), key=lambda t: t["value"])
+        assert top["active"]
+        assert top["value"] == pytest.approx(s["t"], rel=1e-12)
+    assert res.verification.complete and res.verification.feasible

@@ -624,6 +624,11 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         gap = (ver.max_total_force_N - obj) / obj if obj > 0 else np.inf
         lam = np.asarray(sol["lam_g"]).ravel()
         gval = np.asarray(sol["g"]).ravel()
+        if stall is not None and stall.stopped and stall.best_x is not None:
+            # the rows at the returned (best) iterate; the multipliers stay IPOPT's last ones
+            t_best = float(np.nanmax(np.where(isF, vals, -np.inf))) if isF.any() else wopt[n]
+            gval = np.concatenate([np.where(isF, vals - t_best, vals),
+                                   [-float(e.normal @ (wopt[:n] - e.u)) / s.edge_tol for e in edges]])
         tracked = []
         for k, pk in enumerate(cons.peaks):
             a, _ = cons._scale(pk)

@@ -136,7 +136,7 @@ class DesignSettings:
         iterate, not its last. On friction problems whose tracked peaks switch and jump,
         L-BFGS can thrash around one value for the rest of ``max_iter`` (0: off, the default:
         a run whose last solve stalls ends without IPOPT's convergence, so not as a success;
-        BENCHMARKS.md has the six-parameter problem with 15).
+        opt_2d_both_gravity sets 25, BENCHMARKS.md has it with 15, 25 and 40).
     stall_rel : float
         Relative improvement of the best objective that counts as progress (-).
     tol : float

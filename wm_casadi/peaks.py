@@ -458,12 +458,12 @@ class PeakTracker:
             if g is not None:
                 old, change = cur.value, float(g @ (pt - p_cur))
 
-                def reject(v, old=old, change=change):
+                def reject(v):
                     # above the prediction and outside its band: so is every higher value
                     return v > old + change and not value_continues(old, v, change, jump_rel)
             ok = self.locate(trial, pt, reject=reject)
             if ok and g is not None:
-                ok = value_continues(cur.value, trial.value, float(g @ (pt - p_cur)), jump_rel)
+                ok = value_continues(old, trial.value, change, jump_rel)
             if ok:
                 t += h
                 h *= 2.0

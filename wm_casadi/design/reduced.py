@@ -612,7 +612,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         status = st.get("return_status", "?")
         iters += int(st.get("iter_count", 0))
         wopt = np.asarray(sol["x"]).ravel()
-        if stall is not None and stall.stopped:
+        stalled = stall is not None and stall.stopped
+        if stalled:
             # its best iterate, not the last one of its thrashing
             status = "Stalled"
             if stall.best_x is not None:
@@ -624,7 +625,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
         gap = (ver.max_total_force_N - obj) / obj if obj > 0 else np.inf
         lam = np.asarray(sol["lam_g"]).ravel()
         gval = np.asarray(sol["g"]).ravel()
-        if stall is not None and stall.stopped and stall.best_x is not None:
+        if stalled and stall.best_x is not None:
             # the rows at the returned (best) iterate; the multipliers stay IPOPT's last ones
             t_best = float(np.nanmax(np.where(isF, vals, -np.inf))) if isF.any() else wopt[n]
             gval = np.concatenate([np.where(isF, vals - t_best, vals),

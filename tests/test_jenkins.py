@@ -6,8 +6,8 @@ from scipy.integrate import quad
 from scipy.optimize import brentq
 
 from wm_casadi.hb import quadrature
-from wm_casadi.jenkins import (JenkinsDamper, jenkins_energy_per_cycle, jenkins_first_harmonic,
-                               jenkins_force, jenkins_march_function)
+from wm_casadi.jenkins import (JenkinsDamper, jenkins_clip_function, jenkins_energy_per_cycle,
+                               jenkins_first_harmonic, jenkins_force, jenkins_march_function, march)
 
 
 # ------------------------------------------------------------------ exact reference
@@ -269,6 +269,37 @@ def test_casadi_march_equals_numpy(weights):
         f_ca = np.asarray(fun(s, kd, muN)).ravel()
         f_np = jenkins_force(s, kd, muN, weights=None if w is None else np.array(w))
         np.testing.assert_allclose(f_ca, f_np, rtol=0, atol=1e-12 * max(muN, 1))
+
+
+@pytest.mark.parametrize("weights", [False, True])
+def test_march_and_clip_functions_are_the_unrolled_return_map(weights):
+    """The march and its saturation flags, built as a mapaccum of one step, are the return map
+    unrolled sample by sample (MODEL.md eq. 2.31): the same SX operations, so the same bits."""
+    rng = np.random.default_rng(3)
+    n = 61
+    w = tuple(rng.uniform(0.5, 1.5, n)) if weights else None
+    s_sym, kd_sym, mu_sym = ca.SX.sym("s", n), ca.SX.sym("kd"), ca.SX.sym("mu")
+    wn = None if w is None else np.array(w) / np.sum(w)
+    mean = ca.sum1(s_sym) / n if w is None else ca.dot(ca.DM(wn), s_sym)
+    ref = ca.Function("ref", [s_sym, kd_sym, mu_sym],
+                      [ca.vertcat(*march([s_sym[j] for j in range(n)], kd_sym, mu_sym, ca.fmin, ca.fmax, mean))])
+    fun, clip = jenkins_march_function(n, w), jenkins_clip_function(n, w)
+    for kd, muN, amp in [(3.0, 1.0, 1.0), (500.0, 100.0, 0.5), (10.0, 100.0, 1.0)]:
+        s = _random_signal(rng, n, amp)
+        f = np.asarray(fun(s, kd, muN)).ravel()
+        assert np.array_equal(f, np.asarray(ref(s, kd, muN)).ravel())
+        # flags: step t < n of the settling sweep (t = 0 the start value), n + j of the kept one
+        m = float(ca.Function("m", [s_sym], [mean])(s))
+        pre = [kd * (s[0] - m)]
+        g = min(max(pre[0], -muN), muN)
+        for t in range(1, 2 * n):
+            j = t % n
+            pre.append(g + kd * (s[j] - s[j - 1]))
+            g = min(max(pre[-1], -muN), muN)
+        flags = np.asarray(clip(s, kd, muN)).ravel()
+        expect = np.abs(np.array(pre)) > muN
+        assert np.array_equal(flags.astype(bool), expect)
+        assert expect.any() or amp * kd < muN
 
 
 def test_march_ad_derivative_equals_finite_differences():

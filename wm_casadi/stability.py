@@ -451,14 +451,6 @@ class _HillMatrices:
         return D0, D1, D2
 
 
-def _brentq(*args, **kw):
-    # scipy.optimize costs ~0.15 s to import and is needed only where a stick instant or a slip
-    # onset falls back to a scalar root search
-    from scipy.optimize import brentq
-
-    return brentq(*args, **kw)
-
-
 def _hill_function(hb: HarmonicBalance) -> _HillMatrices:
     """The :class:`_HillMatrices` of ``hb``, built once and cached on it."""
     cache = hb.__dict__.get("_hill_fn")
@@ -1128,7 +1120,8 @@ class JenkinsMonodromy:
                     continue
                 if ev1 is None:
                     ev1 = self._scalar_elements(Xms[j_pt], float(om[j_pt]), p)
-                events, mine = self._walk(i, j_pt, S[i, j_pt], SD[i, j_pt], slip, f, kd, mu, t3, grid, ext, ev1)
+                events, mine = self._walk(i, j_pt, S[i, j_pt], SD[i, j_pt], slip, f, kd, mu, t3, grid, ext, ev1,
+                                          lambda *a, j_pt=j_pt: self._root_between(Xms, om, p, j_pt, *a))
                 walks[j_pt][i] = events
                 pending += mine
         if pending:
@@ -1181,8 +1174,11 @@ class JenkinsMonodromy:
             margin = KD[:, None] * (S.max(axis=2) - S.min(axis=2)) / (2.0 * MU[:, None]) - 1.0
         return out, KD, MU, margin
 
-    def _walk(self, i, j_pt, s, sd, slip, f, kd, mu, t3, grid, ext, ev1):
+    def _walk(self, i, j_pt, s, sd, slip, f, kd, mu, t3, grid, ext, ev1, root):
         """The play operator of element ``i`` along orbit ``j_pt``, walked over two periods of samples.
+
+        ``ev1(t)``: the elements' elongations and rates at one phase; ``root(i, a, b, level, deriv)``:
+        :meth:`_root_between` on this orbit.
 
         Returns ``((j0, events), pending)``: ``events`` ``[tau, kind, f_ref, s_ref]`` along the
         walk, with provisional times for the slip onsets listed in ``pending`` (those that can be
@@ -1214,13 +1210,13 @@ class JenkinsMonodromy:
             if same and mine and mine[-1][2] == len(events) - 1:
                 # the previous (slip) event is in this interval: locate it now
                 e = mine.pop()
-                a = events[e[2]][0] = self._scalar_root(ev1, i, e[3], e[4], e[5], e[6], e[7], kd, mu)
+                a = events[e[2]][0] = self._slip_onset(ev1, root, i, e[3], e[4], e[5], e[6], e[7], kd, mu)
             a, b = max(a, t3[k]), t3[k + 1]
             if mode == 0:
                 sig = 1 if fr + kd * (s3[k + 1] - sr) > 0 else -1
                 g_a = sig * (fr + kd * (s3[k] - sr)) - mu
                 if same:
-                    t_s = self._scalar_root(ev1, i, a, b, sig, fr, sr, kd, mu)
+                    t_s = self._slip_onset(ev1, root, i, a, b, sig, fr, sr, kd, mu)
                 elif g_a >= 0:
                     t_s = a
                 else:
@@ -1234,11 +1230,11 @@ class JenkinsMonodromy:
                 if r is None and not same and mode * sd3[k] <= 0:
                     t_s, s_s = a, float(s3[k]) if a == t3[k] else float(ev1(a)[0][i])
                 elif r is None:
-                    def g(t, sig=mode):
-                        return sig * ev1(t)[1][i]
-
-                    t_s = a if g(a) <= 0 else _brentq(g, a, b, xtol=1e-11, rtol=1e-15)
-                    s_s = float(ev1(t_s)[0][i])
+                    # the rate's zero in [a, b], unless the rate has already turned at a
+                    if mode * ev1(a)[1][i] <= 0:
+                        t_s, s_s = a, float(ev1(a)[0][i])
+                    else:
+                        t_s, s_s = root(i, a, b, 0.0, 1)
                 else:
                     t_s, s_s = r[0] + (k // grid) * 2.0 * math.pi, r[1]
                 fr, sr = mode * mu, s_s
@@ -1262,12 +1258,26 @@ class JenkinsMonodromy:
         return f.T.reshape(nh, P, grid)
 
     @staticmethod
-    def _scalar_root(ev1, i, a, b, sig, fr, sr, kd, mu):
-        """Slip onset of element ``i`` in [a, b]: sig (fr + kd (s - sr)) = mu (scalar Brent)."""
-        def g(t):
-            return sig * (fr + kd * (ev1(t)[0][i] - sr)) - mu
+    def _slip_onset(ev1, root, i, a, b, sig, fr, sr, kd, mu):
+        """Slip onset of element ``i`` in [a, b]: sig (fr + kd (s - sr)) = mu, i.e. s = sr + (sig mu - fr) / kd."""
+        if sig * (fr + kd * (ev1(a)[0][i] - sr)) - mu >= 0:
+            return a
+        return root(i, a, b, sr + (sig * mu - fr) / kd, 0)[0]
 
-        return a if g(a) >= 0 else _brentq(g, a, b, xtol=1e-11, rtol=1e-15)
+    def _root_between(self, Xms, om, p, j_pt, i, a, b, level, deriv):
+        """A switch of element ``i`` on orbit ``j_pt`` in [a, b], located on the spot by the same
+        vectorised Newton steps as the others (:meth:`_roots`, one bracket): the zero of
+        ``F - level``, F the elongation (deriv 0) or its rate (1). Returns (tau, elongation there).
+
+        (It used scipy's Brent, whose import costs each process of a run ~0.2 s.)
+        """
+        pt = np.array([j_pt, j_pt])
+        S, SD, SDD, _, _ = self._elements(Xms, om, p, np.array([a, b], float), pt)
+        w = om[j_pt]
+        F, dF = (SD[i], SDD[i] / w) if deriv else (S[i], SD[i] / w)
+        t, s_t = self._roots(Xms, om, p, pt[:1], np.array([i]), [a], [b], level, deriv,
+                             F[:1] - level, F[1:] - level, dF[:1], dF[1:])
+        return float(t[0]), float(s_t[0])
 
     def _scalar_elements(self, Xm, omega, p):
         """tau -> (s_h, ds_h/dt) at one phase, through a zero-copy buffer (~10 us per call)."""

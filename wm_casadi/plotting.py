@@ -275,11 +275,28 @@ def _finish_columns(axes, window, x, xlabel, springs, stuck):
         axes[-1, c].set_xlabel(f"{xlabel} ({what})" if window is not None else xlabel)
 
 
-def _tight_layout(fig):
-    """``fig.tight_layout()``, done once: without the layout engine it leaves behind (a placeholder,
-    matplotlib >= 3.6), ``savefig`` does not draw the whole figure once more before drawing it."""
-    fig.tight_layout()
-    fig.set_layout_engine(None)
+#: margins of the response figures in inches: (left, right with a right-hand axis, right without,
+#: bottom, top with a title, top without, gap between rows, gap between columns). They hold
+#: what ``tight_layout`` chose for every shipped model kind (left 0.67-0.88, right 0.67-0.85 or
+#: 0.15, bottom 0.59, top 0.63-0.68, row gap 0.37-0.56, column gap 0.02-0.03) with room to spare:
+#: ``tight_layout`` measures every tick label by laying the figure out once more, a third of
+#: the drawing's cost (the worker's figures are the end of the main job)
+MARGINS_IN = (0.95, 0.9, 0.2, 0.6, 0.72, 0.3, 0.5, 0.12)
+
+
+def _fixed_layout(fig, right_axis: bool = False, title: bool = True):
+    """Lay out ``fig``'s grid of panels with the fixed margins :data:`MARGINS_IN` (inches)."""
+    left, right_ax, right, bottom, top_t, top, gap_r, gap_c = MARGINS_IN
+    w, h = fig.get_size_inches()
+    gs = fig.axes[0].get_subplotspec().get_gridspec()
+    nrow, ncol = gs.get_geometry()
+    r = right_ax if right_axis else right
+    t = top_t if title else top
+    ax_w = (w - left - r - (ncol - 1) * gap_c) / ncol
+    ax_h = (h - bottom - t - (nrow - 1) * gap_r) / nrow
+    # (wspace and hspace are fractions of the mean panel width and height)
+    fig.subplots_adjust(left=left / w, right=1.0 - r / w, bottom=bottom / h, top=1.0 - t / h,
+                        wspace=gap_c / ax_w if ncol > 1 else 0.2, hspace=gap_r / ax_h if nrow > 1 else 0.2)
 
 
 def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title="", stable=None,
@@ -360,7 +377,7 @@ def plot_response(cols: dict, dofs, units, force_components=(), folds=(), title=
         axes[2, 0].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
-    _tight_layout(fig)
+    _fixed_layout(fig, right_axis=bool(twins), title=bool(title))
     if note:
         # wrapped to the figure's width (a one-line list of warnings would widen the saved PNG)
         import textwrap
@@ -389,7 +406,7 @@ def plot_force(cols: dict, folds=(), title="", stable=None, bifurcations=(), nat
     axes[0, 0].legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=9)
-    _tight_layout(fig)
+    _fixed_layout(fig, title=bool(title))
     fig.resonance_window = window
     return fig
 
@@ -401,7 +418,7 @@ def render_response_plots(cols, dofs, units, force_components=(), folds=(), titl
     Nothing is written, so a background process can draw them (:mod:`wm_casadi.worker`).
     """
     out = {}
-    # both figures are laid out by _tight_layout: rendered uncropped, without another layout pass
+    # both figures are laid out by _fixed_layout: rendered uncropped, without another layout pass
     fig = plot_response(cols, dofs, units, force_components, folds, title, stable, note, bifurcations, natural)
     out["response.png"] = figure_png(fig, crop=False)
     plt.close(fig)

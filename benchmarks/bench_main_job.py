@@ -6,7 +6,9 @@ in-process wall times) and the rest (imports, HB build, located maxima, plots, w
 ``--tree A --tree B`` the source trees are run alternately, side by side (e.g. an export of an
 older commit, ``git archive <commit> | tar -x -C /tmp/old``); the minimum over ``--repeat`` runs
 is reported for each, with the child process's CPU time (user + system), which a loaded machine
-inflates less than the wall time.
+inflates less than the wall time. Each tree's package is byte-compiled first (``compileall``), as a
+user's second run finds it: this environment sets ``PYTHONDONTWRITEBYTECODE``, under which every
+run would compile the package's sources again (~0.06 s per process); ``--no-compile`` skips it.
 
 Run: ``python benchmarks/bench_main_job.py [--tree PATH ...] [--repeat 3] [--config configs/2d_friction.toml]``
 """
@@ -49,8 +51,13 @@ def main():
     ap.add_argument("--tree", action="append", default=None, help="source tree (default: this one)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--config", default="configs/2d_friction.toml")
+    ap.add_argument("--no-compile", action="store_true", help="do not byte-compile the trees first")
     a = ap.parse_args()
     trees = a.tree or [ROOT]
+    if not a.no_compile:
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        for t in trees:
+            subprocess.run([sys.executable, "-m", "compileall", "-q", os.path.join(t, "wm_casadi")], env=env, check=True)
     print(f"load average at start: {os.getloadavg()}", flush=True)
     res = {t: [] for t in trees}
     with tempfile.TemporaryDirectory() as d:

@@ -302,7 +302,8 @@ def test_worker_ends_when_its_parent_is_killed(tmp_path):
         kids = []
         while not kids and time.monotonic() - t0 < 60:
             time.sleep(0.05)
-            kids = [c for c in _children(p.pid) if "spawn_main" in open(f"/proc/{c}/cmdline").read()]
+            # the worker: forked (the run's own command line) or spawned; not the resource tracker
+            kids = [c for c in _children(p.pid) if "resource_tracker" not in open(f"/proc/{c}/cmdline").read()]
         assert kids, "the run started no worker"
         p.kill()
         p.wait(10)
@@ -416,3 +417,76 @@ def test_a_worker_that_cannot_build_its_model_leaves_the_points_to_this_process(
         assert not w.ready() and w.lost.startswith("could not build the model")
         cols = w.split_columns(fr.hb)(fr.x, fr.omega, fr.p, 512)
         assert w.sampled == 0 and len(cols["F_total"]) == len(fr)
+
+
+def test_a_forked_worker_takes_the_points_with_the_runs_own_model(drum_result, tmp_path):
+    """``fork=True`` (as ``wm-casadi run`` makes it): the process starts when run() has built the
+    model, forked with that HB, and gives the results of a run without a worker."""
+    import numpy as np
+
+    cfg = load_config(DRUM, SMALL)
+    with RunWorker(config=cfg, fork=True) as w:
+        assert w._pool is None and w.start_method is None  # nothing started before the build
+        res = run(cfg, progress=False, worker=w)
+        write_run(res, tmp_path / "f", worker=w)
+        assert w.start_method == "fork" and w.lost is None
+    assert not _workers()
+    info = res.summary["solver"]["worker"]
+    assert info["start"] == "fork" and info["analysed"] > 0 and info["sampled"] > 0
+    a, b = drum_result.table, res.table
+    np.testing.assert_array_equal(a["stable"], b["stable"])
+    for k in ("omega", "F_total", "amp_x", "mean_y"):
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-9, atol=1e-12)
+    write_run(drum_result, tmp_path / "here")
+    assert _pngs(tmp_path / "f") == _pngs(tmp_path / "here")  # the figures byte for byte
+
+
+def test_a_forked_worker_is_spawned_when_a_thread_runs(drum_result):
+    # a fork copies only the calling thread: with another one running, the worker is spawned
+    import threading
+
+    cfg = load_config(DRUM, SMALL)
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        with RunWorker(figures=False, config=cfg, fork=True) as w:
+            assert w.start_method == "spawn"  # decided when made: a thread was running
+            res = run(cfg, progress=False, worker=w)
+    finally:
+        stop.set()
+        t.join()
+    assert res.summary["solver"]["worker"]["start"] == "spawn"
+    assert res.summary["stability"]["stable_points"] == drum_result.summary["stability"]["stable_points"]
+
+
+@pytest.mark.skipif(not hasattr(os, "register_at_fork"), reason="needs os.register_at_fork")
+def test_a_forked_child_does_not_keep_a_dead_owners_folder_lock(tmp_path):
+    # the owner killed while its forked worker lives on (for up to 0.2 s): the lock must be free at once
+    import subprocess
+    import sys
+
+    from wm_casadi.io import FolderLock
+
+    folder = tmp_path / "out"
+    code = f"""
+import multiprocessing, os, signal, sys, time
+from wm_casadi.io import FolderLock
+lock = FolderLock({str(folder)!r}).acquire()
+child = multiprocessing.get_context("fork").Process(target=time.sleep, args=(30,))
+child.start()
+print(child.pid, flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+    # (the child holds the pipe: read its line, do not wait for the end of the output)
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    child = int(p.stdout.readline())
+    p.wait(60)
+    try:
+        assert _alive(child)
+        lock = FolderLock(folder).acquire()  # raises "being written by another wm-casadi process" if held
+        assert lock.stale is not None        # the dead owner's lock, taken over
+        lock.release()
+    finally:
+        os.kill(child, signal.SIGKILL)

@@ -82,7 +82,8 @@ def cmd_run(args) -> int:
     from .worker import RunWorker
 
     twice = 2.0 * run_memory_estimate(cfg) <= available_memory()
-    worker = (RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" and twice else None)
+    # (forked once run() has built the model: ready at once, with no imports or build of its own)
+    worker = (RunWorker(figures=plots, config=cfg if cfg.output.stability != "off" and twice else None, fork=True)
               if _worker_wanted() else contextlib.nullcontext())
     with worker as helper, folder as stage:
         result = run(cfg, progress=args.progress, worker=helper)

@@ -140,3 +140,21 @@ def stop_pool(executor, join: float | None = None) -> None:
     if join is not None:
         for proc in procs:
             proc.join(join)
+        # the executor's own thread may have reaped a worker just before the join looked: then
+        # that thread sets its exit code a moment later, and until it has, is_alive() says True
+        import time
+
+        for proc in procs:
+            t_end = time.monotonic() + 1.0
+            while proc.exitcode is None and not _pid_exists(proc.pid) and time.monotonic() < t_end:
+                time.sleep(0.002)
+
+
+def _pid_exists(pid) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # pragma: no cover - someone else's process now
+        return True
+    return True

@@ -224,6 +224,25 @@ def _alive(pid: int, start: str | None) -> bool:
     return start is None or now is None or now == start
 
 
+#: the lock files' descriptors this process holds (a forked child closes its copies)
+_HELD_LOCKS: set = set()
+
+
+def _close_held_locks_in_child() -> None:
+    # a forked process (the run's worker) must not keep a folder's lock alive after its owner
+    # has released it or died: the flock belongs to the open file, which the copy shares
+    for fd in list(_HELD_LOCKS):
+        try:
+            os.close(fd)
+        except OSError:  # pragma: no cover
+            pass
+    _HELD_LOCKS.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_close_held_locks_in_child)
+
+
 class FolderLock:
     """Exclusive lock of a result folder: ``.<name>.lock`` beside it with the owner's pid.
 
@@ -284,6 +303,7 @@ class FolderLock:
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()} {_proc_start(os.getpid()) or '-'}\n".encode(), 0)
             self.fd = fd
+            _HELD_LOCKS.add(fd)
             return self
         raise ConfigError(f"{self.what} {self.folder}: could not take the lock {self.path}")  # pragma: no cover
 
@@ -294,6 +314,7 @@ class FolderLock:
             os.unlink(self.path)
         except FileNotFoundError:  # pragma: no cover
             pass
+        _HELD_LOCKS.discard(self.fd)
         os.close(self.fd)
         self.fd = None
 

@@ -78,8 +78,9 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
         and the stability changes located between points; False skips it.
     worker : wm_casadi.worker.RunWorker, optional
         The run's second process: it analyses half of the stability batches (once it has
-        built the model) and draws the response figures (if the config wants plots) while
-        this process locates the maxima; :func:`write_run` collects them.
+        built the model, or as soon as it has been forked from this process's model:
+        :meth:`~wm_casadi.worker.RunWorker.adopt`) and draws the response figures (if the
+        config wants plots) while this process locates the maxima; :func:`write_run` collects them.
     """
     t0 = time.perf_counter()
     definition, model = config.build()
@@ -88,6 +89,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
 
         check_mode_selector(model, config.output.damping_mode)  # a bad mode name fails before the run
     hb = HarmonicBalance(model, config.hb)
+    if worker is not None:
+        worker.adopt(hb)  # a worker waiting for the built model starts now, with it
     t_build = time.perf_counter() - t0
     c = config.continuation
     from . import interrupt
@@ -202,7 +205,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
                    "unknowns": hb.n_x, "graph": hb.graph, "compiled": compiled_status(),
                    # the second process (wm_casadi.worker): orbits it analysed, why it was lost
                    "worker": None if worker is None else {"model": worker.model, "analysed": worker.analysed,
-                                                      "sampled": worker.sampled, "lost": worker.lost}},
+                                                      "sampled": worker.sampled, "lost": worker.lost,
+                                                      "start": worker.start_method}},
         "model_info": model.info,
         "config": config.resolved(),
     }

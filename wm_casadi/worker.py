@@ -1,10 +1,13 @@
 """The run's second process: it draws the figures and analyses stability beside the run (issue 17).
 
-This machine class has two cores and a run uses one. ``wm-casadi run`` therefore starts a
-:class:`RunWorker` before it builds the model. While the continuation runs, the worker
-builds the same model, HB and stability analyser from the config and imports
-:mod:`wm_casadi.plotting` (matplotlib, ~0.5 s; after the branch's points when it builds the
-model, as the points are wanted first). Then
+This machine class has two cores and a run uses one. ``wm-casadi run`` therefore makes a
+:class:`RunWorker` (``fork=True``) before it builds the model, and :func:`wm_casadi.run.run`
+starts it as soon as the model and its HB are built (:meth:`RunWorker.adopt`): forked, with
+that HB in its memory, it needs no imports or build of its own (0.4-0.7 s for a spawned
+process) and imports :mod:`wm_casadi.plotting` (matplotlib, ~0.4 s) before the continuation's
+first batch of points arrives. Where a fork is not safe (not Linux, or another thread is
+running) it is spawned and builds the same model, HB and stability analyser from the config,
+then imports matplotlib after the branch's points. Then
 
 * the continuation hands its points to the worker as it accepts them, in batches of
   :data:`PREFETCH` (:meth:`RunWorker.on_point`): the worker analyses their stability while
@@ -73,13 +76,25 @@ def _import_plotting() -> bool:
 
 
 def _prepare(config, settings) -> bool:
-    from .hb import HarmonicBalance
     from .stability import make_analyser
 
-    _, model = config.build()
-    _STATE["hb"] = HarmonicBalance(model, config.hb)
+    if config is not None:
+        from .hb import HarmonicBalance
+
+        _, model = config.build()
+        _STATE["hb"] = HarmonicBalance(model, config.hb)
+    # (config None: forked from the run's process, with its built HB in _STATE)
     _STATE["analyser"] = make_analyser(_STATE["hb"], settings)
     return True
+
+
+def _can_fork() -> bool:
+    """Whether the worker may be forked from this process now: Linux, and no other Python thread
+    (a fork copies only the calling thread; one holding a lock then would leave it held)."""
+    import sys
+    import threading
+
+    return sys.platform.startswith("linux") and threading.active_count() == 1
 
 
 def _columns(xs, omegas, p, fine_points) -> dict:
@@ -131,7 +146,7 @@ class RunWorker:
     ``config`` no process is started and every method does the work here or nothing.
     """
 
-    def __init__(self, figures: bool = True, config=None, stability=None):
+    def __init__(self, figures: bool = True, config=None, stability=None, fork: bool = False):
         self._future = None
         self._pool = None
         self._startup = []
@@ -148,34 +163,68 @@ class RunWorker:
         self._ahead_fine = None            # their table's fine_points (None: stability only)
         self._inflight = []                # the futures of the batches handed over
         self._plotting_deferred = False    # matplotlib is imported after the branch's points
+        self._waiting = None               # (figures, config): to be forked from the built model (adopt)
+        self.start_method = None           # how the process was started: "spawn" or "fork"
         if not figures and config is None:
             return
+        if config is not None:
+            from .stability import StabilitySettings
+
+            self._settings = stability or StabilitySettings()
+        if fork and config is not None and _can_fork():
+            self._waiting = (figures, config)
+            return
+        self._start(figures, config, "spawn")
+
+    def _start(self, figures, config, method: str, hb=None) -> None:
+        """Start the process: spawned (it imports and builds ``config``'s model itself), or forked
+        with ``hb``, the HB this process has built, in its memory."""
         try:
-            # spawn, not fork: the caller may run threads (a test runner, tqdm), and the worker
-            # needs none of the parent's state
             import os
 
-            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_init,
+            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context(method), initializer=_init,
                                              initargs=(os.getpid(),))
-            # starts the process now, so that its imports overlap the run; with the signals
-            # blocked, which the process inherits until its initializer has taken them over
+            self.start_method = method
+            # the first submission starts the process, so that its imports overlap the run; with
+            # the signals blocked, which the process inherits until its initializer has taken them over
             mask = _sigmask(signal.SIG_BLOCK)
+            if hb is not None:
+                _STATE["hb"] = hb          # the forked process's copy of this process's memory
             try:
+                if config is not None and hb is not None and figures:
+                    # forked, the worker is ready before the continuation's first batch of points
+                    # (~0.2 s on the main job), and the batches then come no faster than it
+                    # analyses them: matplotlib first costs the points nothing, and leaves the
+                    # worker free for the stability's later batches and for the figures
+                    self._startup.append(self._pool.submit(_import_plotting))
                 if config is not None:
-                    from .stability import StabilitySettings
-
-                    self._settings = stability or StabilitySettings()
-                    self._prepared = self._pool.submit(_prepare, config, self._settings)
+                    self._prepared = self._pool.submit(_prepare, None if hb is not None else config,
+                                                       self._settings)
                     self._startup.append(self._prepared)
-                    # the points' analyses are wanted before the figures: matplotlib after them
-                    self._plotting_deferred = bool(figures)
+                    # spawned, the points' analyses are wanted before the figures: matplotlib after them
+                    self._plotting_deferred = bool(figures) and hb is None
                 elif figures:
                     self._startup.append(self._pool.submit(_import_plotting))
             finally:
+                _STATE.clear()
                 _sigmask(signal.SIG_SETMASK, mask)
         except (OSError, RuntimeError) as exc:  # no processes on this platform / limits reached
             self._pool = None
             self.lost = f"not started: {exc}"
+
+    def adopt(self, hb) -> None:
+        """The run has built ``hb`` (its model and HB): a worker made with ``fork=True`` starts now,
+        forked with that HB in its memory, so it is ready within milliseconds instead of after its
+        own imports and build (0.4-0.7 s). Where a fork is not safe any more (a thread has been
+        started meanwhile), it is spawned and builds the model itself, as without ``fork``."""
+        if self._waiting is None:
+            return
+        figures, config = self._waiting
+        self._waiting = None
+        if _can_fork():
+            self._start(figures, config, "fork", hb=hb)
+        else:
+            self._start(figures, config, "spawn")
 
     def __enter__(self):
         return self

@@ -490,3 +490,33 @@ os.kill(os.getpid(), signal.SIGKILL)
         lock.release()
     finally:
         os.kill(child, signal.SIGKILL)
+
+
+def test_label_changes_located_half_in_the_worker_equal_those_located_here(drum_result):
+    import numpy as np
+
+    from wm_casadi.stability import StabilitySettings, branch_stability, make_analyser
+
+    fr = drum_result.response
+    settings = StabilitySettings()
+    an = make_analyser(fr.hb, settings)
+    here = branch_stability(fr, settings, hill=an)
+    assert len(here.bifurcations) >= 4  # brackets to share
+    with RunWorker(figures=False, config=drum_result.config) as w:
+        _wait_ready(w)
+        there = branch_stability(fr, settings, hill=an, many=w.split(an), locate_many=w.split_locate())
+        assert w.located > 0 and w.lost is None
+    np.testing.assert_array_equal(there.refined_stable, here.refined_stable)
+    assert [b.kind for b in there.bifurcations] == [b.kind for b in here.bifurcations]
+    np.testing.assert_allclose([b.omega for b in there.bifurcations], [b.omega for b in here.bifurcations],
+                               rtol=0, atol=1e-9)
+    # the worker lost: every bracket is located here, with the same result
+    with RunWorker(figures=False, config=drum_result.config) as w:
+        _wait_ready(w)
+        for p in _workers():
+            p.kill()
+            p.join(10)
+        lost = branch_stability(fr, settings, hill=an, many=w.split(an), locate_many=w.split_locate())
+        assert w.located == 0 and w.lost is not None
+    np.testing.assert_array_equal(lost.refined_stable, here.refined_stable)
+    assert [b.kind for b in lost.bifurcations] == [b.kind for b in here.bifurcations]

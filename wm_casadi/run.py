@@ -136,7 +136,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
         settings = StabilitySettings()
         analyser = make_analyser(hb, settings)
         stab = branch_stability(fr, settings, hill=analyser,
-                                many=worker.split(analyser) if worker is not None else None)
+                                many=worker.split(analyser) if worker is not None else None,
+                                locate_many=worker.split_locate() if worker is not None else None)
         branch = stab.response
     table = response_table(branch, config.output.fine_points,
                            columns=None if worker is None else worker.split_columns(hb))
@@ -205,8 +206,8 @@ def run(config: RunConfig, progress: bool | None = None, stability: bool = True,
                    "unknowns": hb.n_x, "graph": hb.graph, "compiled": compiled_status(),
                    # the second process (wm_casadi.worker): orbits it analysed, why it was lost
                    "worker": None if worker is None else {"model": worker.model, "analysed": worker.analysed,
-                                                      "sampled": worker.sampled, "lost": worker.lost,
-                                                      "start": worker.start_method}},
+                                                      "sampled": worker.sampled, "located": worker.located,
+                                                      "lost": worker.lost, "start": worker.start_method}},
         "model_info": model.info,
         "config": config.resolved(),
     }

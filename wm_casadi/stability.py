@@ -1819,8 +1819,53 @@ class _Pt:
     iters: int = 0
 
 
+def _y_of(pt, oscale):
+    """A branch point in the continuation's scaled unknowns (coefficients, speed / oscale)."""
+    return np.append(pt.x, pt.omega / oscale)
+
+
+def _unanalysed(rc, segment, oscale):
+    # the residual as the continuation records its points: the bordered system's norm
+    # at the solution (the border row is linear, solved to round-off)
+    return _Pt(rc.x[:-1].copy(), float(rc.x[-1] * oscale), segment, None, -1, float(rc.residual),
+               int(rc.iterations))
+
+
+def locate_changes(hb, p, oscale, tol, pairs, iters, mono, threshold, analyse) -> list:
+    """Brackets of the label changes between the analysed points of each pair ``(a, b)``
+    (:func:`_locate` on their secant), all advancing together: one call of ``analyse(points)``,
+    which sets each point's ``res``, per round of trials.
+
+    Returns ``[(lo_pt, hi_pt)]`` in the order of ``pairs`` (an end that did not move is the
+    pair's own ``a`` or ``b``).
+    """
+    def key(pt):
+        return label_of(pt.res), pt.res.n_unstable
+
+    gens = [_locate(a, b, key(a), key(b), _secant_solver(hb, p, oscale, _y_of(a, oscale), _y_of(b, oscale), tol),
+                    lambda pt: _y_of(pt, oscale), lambda rc, seg=a.segment: _unanalysed(rc, seg, oscale),
+                    iters, mono, threshold) for a, b in pairs]
+    ends = [None] * len(gens)
+    req = {}
+    for j, g in enumerate(gens):
+        try:
+            req[j] = next(g)
+        except StopIteration as e:
+            ends[j] = e.value
+    while req:
+        analyse(list(req.values()))
+        nxt = {}
+        for j, pt in req.items():
+            try:
+                nxt[j] = gens[j].send(pt)
+            except StopIteration as e:
+                ends[j] = e.value
+        req = nxt
+    return ends
+
+
 def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None = None,
-                     hill=None, many=None) -> BranchStability:
+                     hill=None, many=None, locate_many=None) -> BranchStability:
     """Stability of every point of a branch, stability changes located between points.
 
     1. every continuation point is analysed (:func:`make_analyser`);
@@ -1842,6 +1887,11 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     many : callable, optional
         ``many(xs, omegas, p) -> list`` in place of the analyser's ``analyse_many``, with the
         same results (e.g. :meth:`wm_casadi.worker.RunWorker.split`, half in a second process).
+    locate_many : callable, optional
+        ``locate_many(pairs, p, oscale, tol, iters, mono, threshold, settings, here)`` in place
+        of ``here(pairs)`` (:func:`locate_changes` in this process), with the same brackets
+        (e.g. :meth:`wm_casadi.worker.RunWorker.split_locate`, half of the pairs located in a
+        second process).
 
     Returns
     -------
@@ -1867,13 +1917,10 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     tol = cs.tol if cs is not None else 1e-9
 
     def y_of(pt):
-        return np.append(pt.x, pt.omega / oscale)
+        return _y_of(pt, oscale)
 
     def unanalysed(rc, segment):
-        # the residual as the continuation records its points: the bordered system's norm
-        # at the solution (the border row is linear, solved to round-off)
-        return _Pt(rc.x[:-1].copy(), float(rc.x[-1] * oscale), segment, None, -1, float(rc.residual),
-                   int(rc.iterations))
+        return _unanalysed(rc, segment, oscale)
 
     def analyse_all(new):
         for pt, r in zip(new, many([q.x for q in new], [q.omega for q in new], fr.p) if new else []):
@@ -1926,24 +1973,11 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     while todo:
         found = []
         if s.locate:
-            gens = [_locate(a, b, key(a), key(b), _secant_solver(hb, fr.p, oscale, y_of(a), y_of(b), tol), y_of,
-                            lambda rc, seg=a.segment: unanalysed(rc, seg), iters, mono, threshold) for a, b in todo]
-            ends = [None] * len(gens)
-            req = {}
-            for j, g in enumerate(gens):
-                try:
-                    req[j] = next(g)
-                except StopIteration as e:
-                    ends[j] = e.value
-            while req:
-                analyse_all(list(req.values()))
-                nxt = {}
-                for j, pt in req.items():
-                    try:
-                        nxt[j] = gens[j].send(pt)
-                    except StopIteration as e:
-                        ends[j] = e.value
-                req = nxt
+            def here(pairs):
+                return locate_changes(hb, fr.p, oscale, tol, pairs, iters, mono, threshold, analyse_all)
+
+            ends = (locate_many(todo, fr.p, oscale, tol, iters, mono, threshold, s, here) if locate_many is not None
+                    else here(todo))
             found = [(a, b, lo_pt, hi_pt) for (a, b), (lo_pt, hi_pt) in zip(todo, ends)]
         else:
             found = [(a, b, a, b) for a, b in todo]

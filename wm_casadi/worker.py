@@ -115,6 +115,22 @@ def _analyse(xs, omegas, p, settings) -> list:
     return an.analyse_many(xs, omegas, p)
 
 
+def _locate(pairs, p, oscale, tol, iters, mono, threshold, settings) -> list:
+    """:func:`wm_casadi.stability.locate_changes` of these pairs here; an end that did not move is
+    returned as "a" or "b" (the caller holds the originals)."""
+    from .stability import locate_changes
+
+    an = _STATE["analyser"]
+    an.settings = settings
+
+    def analyse(pts):
+        for pt, r in zip(pts, an.analyse_many([q.x for q in pts], [q.omega for q in pts], p)):
+            pt.res = r
+
+    ends = locate_changes(_STATE["hb"], p, oscale, tol, pairs, iters, mono, threshold, analyse)
+    return [("a" if lo is a else lo, "b" if hi is b else hi) for (a, b), (lo, hi) in zip(pairs, ends)]
+
+
 def _key(x, omega) -> bytes:
     """A point's identity: its coefficients and speed, to the bit."""
     import numpy as np
@@ -164,6 +180,8 @@ class RunWorker:
         self._inflight = []                # the futures of the batches handed over
         self._plotting_deferred = False    # matplotlib is imported after the branch's points
         self._waiting = None               # (figures, config): to be forked from the built model (adopt)
+        self._locating = False             # the worker is locating brackets (split_locate)
+        self.located = 0                   # label-change brackets the worker located
         self.start_method = None           # how the process was started: "spawn" or "fork"
         if not figures and config is None:
             return
@@ -236,7 +254,7 @@ class RunWorker:
     # ---------------------------------------------------------------- stability
     def ready(self) -> bool:
         """Whether the worker has built its analyser and is idle (a batch handed over now starts now)."""
-        if self._pool is None or self._prepared is None or self._future is not None:
+        if self._pool is None or self._prepared is None or self._future is not None or self._locating:
             return False
         if not all(f.done() for f in self._startup):
             return False
@@ -427,6 +445,29 @@ class RunWorker:
             return mine + theirs
 
         return many
+
+    def split_locate(self):
+        """``locate_many`` of :func:`wm_casadi.stability.branch_stability`: half of a round's
+        label-change brackets located in the worker (their HB solves and analyses), the other
+        half here at the same time. Fewer than two brackets, a worker not :meth:`ready`, or a
+        worker lost during the job: all of them here."""
+        def locate(pairs, p, oscale, tol, iters, mono, threshold, settings, here):
+            if len(pairs) < 2 or settings != self._settings or not self.ready():
+                return here(pairs)
+            k = (len(pairs) + 1) // 2
+            self._locating = True  # the analyses of this process's half are not handed over meanwhile
+            try:
+                mine, theirs, there = self._beside(_locate, (pairs[k:], p, oscale, tol, iters, mono, threshold, settings),
+                                                   lambda: here(pairs[:k]), lambda: here(pairs[k:]))
+            finally:
+                self._locating = False
+            if there:
+                theirs = [(a if lo == "a" else lo, b if hi == "b" else hi)
+                          for (a, b), (lo, hi) in zip(pairs[k:], theirs)]
+                self.located += len(pairs) - k
+            return mine + theirs
+
+        return locate
 
     def split_columns(self, hb):
         """:func:`wm_casadi.postprocess.output_columns` of ``hb`` (the signal columns of a table's

@@ -186,17 +186,19 @@ def _draw_clustered(ax, pts, marker, color, label, filled=False, ms=7):
     if not len(P):
         return 0
     norm = _axis_fraction(ax, P)
-    biggest, first = 0, True
+    biggest, tops = 0, []
     for cl in cluster_points(norm, CLUSTER_DIST):
         c = P[cl]
         j = int(np.argmax(c[:, 1]))  # the topmost member stands for the cluster
-        ax.plot(c[j, 0], c[j, 1], marker, ls="none", mfc=color if filled else "none", mec=color, ms=ms,
-                mew=1.3, label=label if first else None, zorder=5)
-        first = False
+        tops.append(c[j])
         if len(cl) > 1:
             ax.annotate(f"\u00d7{len(cl)}", (c[j, 0], c[j, 1]), xytext=(5, 4), textcoords="offset points",
                         fontsize=7, color=color, zorder=6)
         biggest = max(biggest, len(cl))
+    # one artist for all of them (an artist each cost ~1 ms: 130 on the main job's figures)
+    T = np.array(tops)
+    ax.plot(T[:, 0], T[:, 1], marker, ls="none", mfc=color if filled else "none", mec=color, ms=ms,
+            mew=1.3, label=label, zorder=5)
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     return biggest

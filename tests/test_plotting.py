@@ -108,9 +108,11 @@ def test_folds_on_one_peak_become_one_marker_with_a_count():
     folds = [{"index": i + k % 2} for k in range(14)] + [{"index": 350}]
     fig = plot_force(cols, folds=folds, natural=[10.0])
     ax = fig.axes[0]  # resonance panel: the 14 folds at the peak and not the one at 1250 rpm
-    crosses = [ln for ln in ax.lines if ln.get_marker() == "x"]
-    assert len(crosses) == 1
+    def crosses(ax):  # markers drawn (one artist holds all of a kind)
+        return sum(len(ln.get_xdata()) for ln in ax.lines if ln.get_marker() == "x")
+
+    assert crosses(ax) == 1
     assert [t.get_text() for t in ax.texts] == ["\u00d714"]
     ax = fig.axes[1]  # full range: the peak's cluster and the single fold far away
-    assert len([ln for ln in ax.lines if ln.get_marker() == "x"]) == 2
+    assert crosses(ax) == 2
     plt.close(fig)

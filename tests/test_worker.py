@@ -421,22 +421,43 @@ def test_a_worker_that_cannot_build_its_model_leaves_the_points_to_this_process(
 
 def test_a_forked_worker_takes_the_points_with_the_runs_own_model(drum_result, tmp_path):
     """``fork=True`` (as ``wm-casadi run`` makes it): the process starts when run() has built the
-    model, forked with that HB, and gives the results of a run without a worker."""
+    model, forked with that HB, and gives the results of a run without a worker. In a fresh
+    interpreter, where no other thread runs (a test runner's may, and then it is spawned)."""
+    import csv
+    import json
+    import subprocess
+    import sys
+
     import numpy as np
 
-    cfg = load_config(DRUM, SMALL)
-    with RunWorker(config=cfg, fork=True) as w:
-        assert w._pool is None and w.start_method is None  # nothing started before the build
-        res = run(cfg, progress=False, worker=w)
-        write_run(res, tmp_path / "f", worker=w)
-        assert w.start_method == "fork" and w.lost is None
-    assert not _workers()
-    info = res.summary["solver"]["worker"]
-    assert info["start"] == "fork" and info["analysed"] > 0 and info["sampled"] > 0
-    a, b = drum_result.table, res.table
-    np.testing.assert_array_equal(a["stable"], b["stable"])
+    code = f"""
+import json
+from wm_casadi.config import load_config
+from wm_casadi.run import run, write_run
+from wm_casadi.worker import RunWorker
+cfg = load_config({str(DRUM)!r}, {SMALL!r})
+with RunWorker(config=cfg, fork=True) as w:
+    before = (w._pool is None, w.start_method)
+    res = run(cfg, progress=False, worker=w)
+    write_run(res, {str(tmp_path / "f")!r}, worker=w)
+    info = dict(before=before, start=w.start_method, lost=w.lost, summary=res.summary["solver"]["worker"])
+import multiprocessing
+info["left"] = len([p for p in multiprocessing.active_children() if p.is_alive()])
+print(json.dumps(info))
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout.splitlines()[-1])
+    assert info["before"] == [True, None]  # nothing started before the model was built
+    assert info["start"] == "fork" and info["lost"] is None and info["left"] == 0
+    assert info["summary"]["start"] == "fork" and info["summary"]["analysed"] > 0 and info["summary"]["sampled"] > 0
+    rows = list(csv.DictReader(open(tmp_path / "f" / "frf.csv")))
+    a = drum_result.table
+    assert len(rows) == len(a["omega"])
+    np.testing.assert_array_equal([int(float(x["stable"])) for x in rows], a["stable"])
     for k in ("omega", "F_total", "amp_x", "mean_y"):
-        np.testing.assert_allclose(b[k], a[k], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose([float(x[k]) for x in rows], a[k], rtol=1e-9, atol=1e-12)
     write_run(drum_result, tmp_path / "here")
     assert _pngs(tmp_path / "f") == _pngs(tmp_path / "here")  # the figures byte for byte
 

@@ -199,7 +199,15 @@ class RunWorker:
         with ``hb``, the HB this process has built, in its memory."""
         try:
             import os
+            import sys
 
+            if method == "fork":
+                # a forked child that flushes its copy of a pending buffer would print it twice
+                for stream in (sys.stdout, sys.stderr):
+                    try:
+                        stream.flush()
+                    except (AttributeError, OSError, ValueError):  # closed or replaced streams
+                        pass
             self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context(method), initializer=_init,
                                              initargs=(os.getpid(),))
             self.start_method = method

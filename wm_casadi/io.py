@@ -128,10 +128,16 @@ def save_figure(fig, path, crop: bool = True) -> Path:
     return atomic_write_bytes(path, figure_png(fig, crop))
 
 
+#: zlib level of the PNGs: 1 instead of PIL's 6 encodes the main job's response figure in a third of
+#: the time (0.10 -> 0.03 s of its 0.38 s) for 8 % more bytes
+PNG_COMPRESS_LEVEL = 1
+
+
 def figure_png(fig, crop: bool = True) -> bytes:
     """A matplotlib figure rendered to PNG bytes (120 dpi; ``crop`` as in :func:`save_figure`)."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight" if crop else None)
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight" if crop else None,
+                pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
     return buf.getvalue()
 
 

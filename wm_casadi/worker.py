@@ -17,7 +17,9 @@ then imports matplotlib after the branch's points. Then
   half of every later large batch of orbits to the worker (:meth:`RunWorker.split`), once the
   worker is ready (the same code on the same numbers: the same labels, values to round-off,
   as a batch's vectorised root searches iterate until its slowest orbit converges); the
-  table's rows likewise (:meth:`RunWorker.split_columns`, the same values to the bit);
+  table's rows likewise (:meth:`RunWorker.split_columns`, the same values to the bit), and
+  half of each pass's label changes to locate, their HB solves included
+  (:meth:`RunWorker.split_locate`);
 * once the table and the stability labels are known, the worker draws the figures
   (:meth:`RunWorker.submit_figures`) while the main process locates the maxima and writes
   the data files. The figures come back as PNG bytes and are written by the main process
@@ -28,7 +30,9 @@ the model costs only time: its batches are analysed here, :meth:`RunWorker.figur
 None and the caller draws in-process; ``lost`` says why. An error raised by the plotting code
 itself is raised again in the main process, as if drawn there. The worker ignores SIGINT (a
 Ctrl-C reaches the whole process group); the main process stops it (:meth:`RunWorker.close`)
-on every way out, and a worker whose parent was killed ends by itself within 0.2 s.
+on every way out, and a worker whose parent was killed ends by itself within 0.2 s. A forked
+worker closes its copies of the result folders' lock files at once (:mod:`wm_casadi.io`), so it
+never holds a folder's lock for its owner.
 """
 from __future__ import annotations
 

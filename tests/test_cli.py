@@ -83,7 +83,10 @@ def test_partial_branch_written_on_failure(tmp_path, capsys):
     out = tmp_path / "partial"
     rc = main(["run", str(DUFFING), "--out", str(out), "--no-progress", "--no-plots",
                "--set", "continuation.max_iters=2", "--set", "continuation.tol=1e-14",
-               "--set", "continuation.step=0.2", "--set", "continuation.step_min=0.1"])
+               "--set", "continuation.step=0.2", "--set", "continuation.step_min=0.1",
+               # (the branch creeps on by kink steps until the point cap: 400, not the default
+               # 20000, which took 160 s to reach the same end)
+               "--set", "continuation.max_points=400"])
     assert rc == 1
     assert "rad/s" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())

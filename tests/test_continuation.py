@@ -76,8 +76,11 @@ def test_arclength_sphere_method_gives_same_curve():
 def test_failure_returns_partial_branch_and_names_the_speed():
     _, model = build_model("oscillator", DUFFING)
     hb = HarmonicBalance(model, HBSettings(harmonics=1, points=16))
-    # one Newton iteration allowed per step: the corrector cannot converge
-    s = ContinuationSettings(omega_min=0.1, omega_max=3.0, max_iters=2, tol=1e-14, step=0.2, step_min=0.1)
+    # one Newton iteration allowed per step: the corrector cannot converge, and the branch
+    # creeps on by kink steps (converged to round-off) until the point cap, here 400 (the
+    # default 20000 took 50-160 s to reach the same end)
+    s = ContinuationSettings(omega_min=0.1, omega_max=3.0, max_iters=2, tol=1e-14, step=0.2, step_min=0.1,
+                             max_points=400)
     fr = frequency_response(hb, s)
     assert not fr.success
     assert "rad/s" in fr.message and "rpm" in fr.message

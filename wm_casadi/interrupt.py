@@ -144,17 +144,9 @@ def stop_pool(executor, join: float | None = None) -> None:
         # that thread sets its exit code a moment later, and until it has, is_alive() says True
         import time
 
+        from .io import process_alive
+
         for proc in procs:
             t_end = time.monotonic() + 1.0
-            while proc.exitcode is None and not _pid_exists(proc.pid) and time.monotonic() < t_end:
+            while proc.exitcode is None and not process_alive(proc.pid) and time.monotonic() < t_end:
                 time.sleep(0.002)
-
-
-def _pid_exists(pid) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # pragma: no cover - someone else's process now
-        return True
-    return True

@@ -218,8 +218,9 @@ def _proc_start(pid: int) -> str | None:
         return None
 
 
-def _alive(pid: int, start: str | None) -> bool:
-    """Whether the process that wrote a lock file still runs (pid reuse detected by start time)."""
+def process_alive(pid: int, start: str | None = None) -> bool:
+    """Whether process ``pid`` exists (a zombie included); with ``start`` (its start time as
+    :func:`_proc_start` gives it), whether it is still that process (pid reuse detected)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

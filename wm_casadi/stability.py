@@ -1231,8 +1231,9 @@ class JenkinsMonodromy:
                     t_s, s_s = a, float(s3[k]) if a == t3[k] else float(ev1(a)[0][i])
                 elif r is None:
                     # the rate's zero in [a, b], unless the rate has already turned at a
-                    if mode * ev1(a)[1][i] <= 0:
-                        t_s, s_s = a, float(ev1(a)[0][i])
+                    s_a, sd_a = ev1(a)
+                    if mode * sd_a[i] <= 0:
+                        t_s, s_s = a, float(s_a[i])
                     else:
                         t_s, s_s = root(i, a, b, 0.0, 1)
                 else:
@@ -1831,6 +1832,11 @@ def _unanalysed(rc, segment, oscale):
                int(rc.iterations))
 
 
+def _label_key(pt):
+    """What a label change between two analysed points is judged by: label and unstable count."""
+    return label_of(pt.res), pt.res.n_unstable
+
+
 def locate_changes(hb, p, oscale, tol, pairs, iters, mono, threshold, analyse) -> list:
     """Brackets of the label changes between the analysed points of each pair ``(a, b)``
     (:func:`_locate` on their secant), all advancing together: one call of ``analyse(points)``,
@@ -1839,10 +1845,8 @@ def locate_changes(hb, p, oscale, tol, pairs, iters, mono, threshold, analyse) -
     Returns ``[(lo_pt, hi_pt)]`` in the order of ``pairs`` (an end that did not move is the
     pair's own ``a`` or ``b``).
     """
-    def key(pt):
-        return label_of(pt.res), pt.res.n_unstable
-
-    gens = [_locate(a, b, key(a), key(b), _secant_solver(hb, p, oscale, _y_of(a, oscale), _y_of(b, oscale), tol),
+    gens = [_locate(a, b, _label_key(a), _label_key(b),
+                    _secant_solver(hb, p, oscale, _y_of(a, oscale), _y_of(b, oscale), tol),
                     lambda pt: _y_of(pt, oscale), lambda rc, seg=a.segment: _unanalysed(rc, seg, oscale),
                     iters, mono, threshold) for a, b in pairs]
     ends = [None] * len(gens)
@@ -1964,18 +1968,16 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
     iters = s.locate_iters or (8 if mono else 12)
     threshold = math.log1p(s.neutral_tol) if mono else s.tol
 
-    def key(pt):
-        return label_of(pt.res), pt.res.n_unstable
-
     located = []
     todo = [(pts[k - 1], pts[k]) for k in range(1, len(pts))
-            if pts[k - 1].segment == pts[k].segment and key(pts[k - 1]) != key(pts[k])]
+            if pts[k - 1].segment == pts[k].segment and _label_key(pts[k - 1]) != _label_key(pts[k])]
+
+    def here(pairs):
+        return locate_changes(hb, fr.p, oscale, tol, pairs, iters, mono, threshold, analyse_all)
+
     while todo:
         found = []
         if s.locate:
-            def here(pairs):
-                return locate_changes(hb, fr.p, oscale, tol, pairs, iters, mono, threshold, analyse_all)
-
             ends = (locate_many(todo, fr.p, oscale, tol, iters, mono, threshold, s, here) if locate_many is not None
                     else here(todo))
             found = [(a, b, lo_pt, hi_pt) for (a, b), (lo_pt, hi_pt) in zip(todo, ends)]
@@ -1986,7 +1988,7 @@ def branch_stability(fr: FrequencyResponse, settings: StabilitySettings | None =
             k = next(i for i in range(len(pts)) if pts[i] is b)
             pts[k:k] = [q for q in (lo_pt, hi_pt) if q is not a and q is not b]
             located.append((lo_pt, hi_pt))
-            if hi_pt is not b and key(hi_pt) != key(b):
+            if hi_pt is not b and _label_key(hi_pt) != _label_key(b):
                 todo.append((hi_pt, b))
     index = {id(pt): k for k, pt in enumerate(pts)}
     bifs = []

@@ -124,11 +124,8 @@ def _locate(pairs, p, oscale, tol, iters, mono, threshold, settings) -> list:
     returned as "a" or "b" (the caller holds the originals)."""
     from .stability import locate_changes
 
-    an = _STATE["analyser"]
-    an.settings = settings
-
     def analyse(pts):
-        for pt, r in zip(pts, an.analyse_many([q.x for q in pts], [q.omega for q in pts], p)):
+        for pt, r in zip(pts, _analyse([q.x for q in pts], [q.omega for q in pts], p, settings)):
             pt.res = r
 
     ends = locate_changes(_STATE["hb"], p, oscale, tol, pairs, iters, mono, threshold, analyse)

@@ -143,7 +143,6 @@ def compiled(f: ca.Function, policy: str = "auto") -> ca.Function:
     if key in _loaded:
         _status[name] = "cached"
         return _loaded[key]
-    d = lib.parent
     if lib.exists():
         try:
             ext = ca.external(name, str(lib))
@@ -153,6 +152,22 @@ def compiled(f: ca.Function, policy: str = "auto") -> ca.Function:
         except RuntimeError:
             # a library that does not load (truncated, other platform): build it again
             lib.unlink(missing_ok=True)
+    why = _build(name, source, cc, lib)
+    if why is not None:
+        return _fallback(f, why)
+    try:
+        ext = ca.external(name, str(lib))
+    except RuntimeError as e:
+        return _fallback(f, f"the compiled library does not load ({str(e).splitlines()[0][:200]})")
+    _loaded[key] = ext
+    _status[name] = "compiled"
+    return ext
+
+
+def _build(name: str, source: str, cc: str, lib: Path) -> str | None:
+    """Compile ``source`` into the shared library ``lib`` (via a temporary file and a rename);
+    None, or why it failed."""
+    d = lib.parent
     try:
         d.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=d, prefix=".build-") as tmp:
@@ -161,14 +176,50 @@ def compiled(f: ca.Function, policy: str = "auto") -> ca.Function:
             out = Path(tmp) / "lib.so"
             run = subprocess.run([cc, *FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True, text=True)
             if run.returncode != 0:
-                return _fallback(f, f"{Path(cc).name} failed: {run.stderr.strip()[:300]}")
+                return f"{Path(cc).name} failed: {run.stderr.strip()[:300]}"
             os.replace(out, lib)
     except OSError as e:
-        return _fallback(f, f"cache {d} not writable ({e.strerror or e})")
-    try:
-        ext = ca.external(name, str(lib))
-    except RuntimeError as e:
-        return _fallback(f, f"the compiled library does not load ({str(e).splitlines()[0][:200]})")
-    _loaded[key] = ext
-    _status[name] = "compiled"
-    return ext
+        return f"cache {d} not writable ({e.strerror or e})"
+    return None
+
+
+def c_library(name: str, source: str, policy: str = "auto"):
+    """A hand-written C ``source`` built like :func:`compiled`'s (same compiler, flags and cache)
+    and loaded with :mod:`ctypes`; None (the reason in :func:`status`, warned once) if ``policy`` is
+    ``"never"`` or there is no compiler, the build fails or the library does not load."""
+    import ctypes
+
+    check_policy(policy)
+    if policy == "never":
+        return None
+    cc = compiler()
+    if cc is None:
+        why = "no C compiler found (set CC, or install cc/gcc)"
+    else:
+        key = hashlib.sha256("\0".join([source, cc, *FLAGS]).encode()).hexdigest()[:24]
+        lib = cache_dir() / f"{name}_{key}.so"
+        if lib.name in _loaded:
+            _status[name] = "cached"
+            return _loaded[lib.name]
+        why = None
+        for _ in range(2):
+            built = not lib.exists()
+            if built:
+                why = _build(name, source, cc, lib)
+                if why is not None:
+                    break
+            try:
+                out = ctypes.CDLL(str(lib))
+            except OSError as e:
+                # a library that does not load (truncated, other platform): build it again
+                why = f"the compiled library does not load ({str(e)[:200]})"
+                lib.unlink(missing_ok=True)
+                continue
+            _loaded[lib.name] = out
+            _status[name] = "compiled" if built else "cached"
+            return out
+    _status[name] = f"numpy ({why})"
+    if ("numpy", why) not in _warned:
+        _warned.add(("numpy", why))
+        warnings.warn(f"wm_casadi: {name} runs in numpy, not compiled: {why}", RuntimeWarning, stacklevel=3)
+    return None

@@ -27,6 +27,7 @@ from .compiled import check_policy, compiled, is_compiled, wanted
 from .errors import ConfigError
 from .jenkins import (jenkins_clip_function, jenkins_located_jacobian_matrix, jenkins_located_march_function,
                       jenkins_located_march_loop, jenkins_march_function)
+from .jenkins_kernel import located_product
 from .model import SymbolicModel
 
 QUADRATURES = ("uniform", "gauss")
@@ -596,13 +597,18 @@ class HarmonicBalance:
         S, Sm, KD, MU, s_v, m_v, f_v, trace = outs
         n, nh, N, ne = self.n_dof, self.n_harm, self.N, self.model.n_hyst
         E0, E1 = self._E[0], self._E[1]
-        G, g_mean = jenkins_located_jacobian_matrix(s_v, m_v, f_v, trace, KD, MU)   # (ne N, 2 ne N), (ne, N)
         # d s_k / d X[h n + b] = S_k[b] E0[h, k];  d m_k / d X = Sm_k[b] E0[h, k] + S_k[b] E1[h, k]
         St, Smt = S.transpose(0, 2, 1)[:, :, None, :], Sm.transpose(0, 2, 1)[:, :, None, :]   # (ne, N, 1, n)
         e0, e1 = E0.T[None, :, :, None], E1.T[None, :, :, None]                               # (1, N, nh, 1)
         Ws = (e0 * St).reshape(ne, N, nh * n)
         Wm = (e0 * Smt + e1 * St).reshape(ne, N, nh * n)
-        dF = G @ np.concatenate([Ws, Wm], axis=1).reshape(2 * ne * N, nh * n)                 # (ne N, n_x)
+        # G [Ws; Wm] (ne N, n_x): in C where it builds, else by the sparse G (the same bits)
+        got = located_product(s_v, f_v, trace, KD, MU, Ws, Wm, self.settings.compile)
+        if got is not None:
+            dF, g_mean = got
+        else:
+            G, g_mean = jenkins_located_jacobian_matrix(s_v, m_v, f_v, trace, KD, MU)   # (ne N, 2 ne N), (ne, N)
+            dF = G @ np.concatenate([Ws, Wm], axis=1).reshape(2 * ne * N, nh * n)
         dF += (g_mean[:, :, None] * Ws.mean(axis=1)[:, None, :]).reshape(ne * N, nh * n)
         T = (self._P[None, :, :, None] * D.transpose(1, 2, 0)[:, :, None, :]).reshape(ne * N, nh * n)  # [e j, h n + a]
         return T.T @ dF

@@ -1,0 +1,113 @@
+"""The located Jenkins Jacobian in C gives the bits of the numpy and scipy assembly."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import wm_casadi.hb as hbmod
+from wm_casadi import compiled
+from wm_casadi.config import load_config
+from wm_casadi.continuation import ContinuationSettings, frequency_response
+from wm_casadi.hb import HarmonicBalance, HBSettings
+from wm_casadi.jenkins import jenkins_located_jacobian_matrix
+from wm_casadi.jenkins_kernel import located_product
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _sparse_path(s, f, trace, kd, muN, Ws, Wm):
+    G, g = jenkins_located_jacobian_matrix(s, s, f, trace, kd, muN)
+    ne, N = s.shape
+    return G @ np.concatenate([Ws, Wm], axis=1).reshape(2 * ne * N, -1), g
+
+
+def _same_bits(a, b):
+    return np.ascontiguousarray(a).tobytes() == np.ascontiguousarray(b).tobytes()
+
+
+@pytest.fixture(scope="module")
+def branch_inputs():
+    """Every located-march input of a 2D friction branch with gravity (sticking, slipping, turns, onsets)."""
+    cfg = load_config(ROOT / "configs" / "opt_2d_friction_gravity.toml")
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, cfg.hb)
+    seen = []
+    real = hbmod.located_product
+
+    def record(s, f, trace, kd, muN, Ws, Wm, policy="auto"):
+        seen.append(tuple(np.array(v, copy=True) for v in (s, f, trace, kd, muN, Ws, Wm)))
+        return real(s, f, trace, kd, muN, Ws, Wm, policy)
+
+    hbmod.located_product = record
+    try:
+        fr = frequency_response(hb, ContinuationSettings(omega_min=1.0, omega_max=40.0))
+    finally:
+        hbmod.located_product = real
+    assert len(fr) > 50
+    return seen
+
+
+def test_located_product_has_the_bits_of_the_sparse_assembly_on_a_branch(branch_inputs):
+    if located_product(*branch_inputs[0]) is None:
+        pytest.skip("no C compiler: the numpy path is the only one")
+    onsets = 0
+    for args in branch_inputs:
+        got = located_product(*args)
+        assert got is not None  # no row of a real branch is longer than the sorted bound
+        dF, g = _sparse_path(*args)
+        assert _same_bits(got[0], dF) and _same_bits(got[1], g)
+        s, f, trace, kd, muN = args[:5]
+        N = s.shape[1]
+        pre = f[:, np.arange(N) - 1] + kd[:, None] * (s - s[:, np.arange(N) - 1])
+        onsets += int(((trace[:, 4 * N:5 * N] < 0.5) & (np.abs(pre) > muN[:, None])).sum())
+    assert onsets > 0  # located slip onsets (the rows copied from their neighbours) were exercised
+
+
+def test_located_product_on_random_traces_equals_the_sparse_path_or_declines():
+    """Saturation flags, turns and onsets at random: duplicate columns in most rows; a row over
+    16 entries is declined (the caller then takes the sparse path), every other result is exact."""
+    import wm_casadi.jenkins_kernel as jk
+
+    if jk._functions("auto") is None:
+        pytest.skip("no C compiler: the numpy path is the only one")
+    rng = np.random.default_rng(7)
+    exact = declined = 0
+    for trial in range(300):
+        ne, N, nx = int(rng.integers(1, 4)), int(rng.choice([4, 8, 16, 64])), int(rng.integers(1, 7))
+        trace = np.zeros((ne, 6 * N))
+        trace[:, :4 * N] = rng.random((ne, 4 * N)) < rng.uniform(0.02, 0.4)
+        trace[:, 4 * N:5 * N] = rng.random((ne, N)) < 0.3
+        trace[:, 5 * N:] = rng.random((ne, N))
+        s, f = rng.normal(size=(ne, N)), rng.normal(size=(ne, N)) * 0.5
+        kd, muN = rng.uniform(0.5, 3.0, ne), rng.uniform(0.1, 2.0, ne)
+        Ws, Wm = rng.normal(size=(ne, N, nx)), rng.normal(size=(ne, N, nx))
+        got = located_product(s, f, trace, kd, muN, Ws, Wm)
+        if got is None:
+            declined += 1
+            continue
+        dF, g = _sparse_path(s, f, trace, kd, muN, Ws, Wm)
+        assert _same_bits(got[0], dF) and _same_bits(got[1], g), trial
+        exact += 1
+    assert exact >= 100 and declined > 0, (exact, declined)
+
+
+def test_the_numpy_path_without_a_compiler_gives_the_same_jacobian(monkeypatch, tmp_path):
+    cfg = load_config(ROOT / "configs" / "opt_2d_friction_gravity.toml")
+    _, model = cfg.build()
+    hb = HarmonicBalance(model, HBSettings(harmonics=3, points=64, jenkins="located"))
+    x0 = np.random.default_rng(1).normal(size=hb.n_x) * 2.0
+    here = [a.copy() for a in hb.jacobian(x0, 17.0)]
+    # the same HB with the C path declined: the sparse assembly
+    monkeypatch.setattr(hbmod, "located_product", lambda *a, **k: None)
+    sparse = [a.copy() for a in hb.jacobian(x0, 17.0)]
+    assert all(_same_bits(a, b) for a, b in zip(here, sparse))
+    # no compiler: a warning, the numpy path, and the same Jacobian
+    import wm_casadi.jenkins_kernel as jk
+
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setattr(jk, "_lib", {})
+    monkeypatch.setattr(compiled, "_warned", set())
+    with pytest.warns(RuntimeWarning, match="jenkins_located_product runs in numpy"):
+        assert jk.located_product(np.zeros((1, 4)), np.zeros((1, 4)), np.zeros((1, 24)), np.ones(1), np.ones(1),
+                                  np.zeros((1, 4, 2)), np.zeros((1, 4, 2))) is None
+    assert compiled.status()["jenkins_located_product"].startswith("numpy (no C compiler")

@@ -1,0 +1,269 @@
+"""The located Jenkins Jacobian's sparse assembly and product in C.
+
+:func:`wm_casadi.jenkins.jenkins_located_jacobian_matrix` builds d f_eff / d[s; m] of every
+element as a list of sparse entries (one scipy CSR construction per call), and the harmonic
+balance multiplies it into the chain rule (``G @ [Ws; Wm]``). At the sizes of the drum models
+(2-4 elements, N = 64-512) that is ~100 small numpy operations and a sort: on the 3D drum at
+H = 1 the located part of a Jacobian took 0.66 ms, more than CasADi's part (0.4 ms).
+:func:`located_product` finds the slip onsets and does the assembly and the product in two C
+loops over the rows: 0.16 ms (measured with the profiler on, 2925 Jacobians of that branch).
+
+It gives the same bits as the numpy and scipy path, so every result (continuation points,
+design paths) is unchanged. The entries are made by the same floating-point operations in the
+same order (no contraction to fused multiply-add); each row's entries are sorted by column
+keeping their order among equal columns and summed left to right, which is what scipy's
+``csr_matrix`` does to duplicates in a row of up to 16 entries (its sort is an insertion sort
+there); and a row's product is accumulated from zero in column order, as ``csr_matvecs`` does.
+The cubes t^3 of the Hermite basis and th^3 of the onset fraction are taken in numpy, whose
+vectorised ``pow`` differs from the C library's in the last bit. A row with more than 16 entries
+(slip onsets in two consecutive intervals on top of a reference at a turn) makes it return None,
+and the caller takes the numpy path for that call. The library is built once per machine by the
+system C compiler (:func:`wm_casadi.compiled.c_library`); without one, or with ``hb.compile =
+"never"``, everything runs in numpy with the same results.
+"""
+from __future__ import annotations
+
+import ctypes
+
+import numpy as np
+
+
+__all__ = ["located_product"]
+
+#: most entries of one row that the C path sorts (scipy's sort is stable up to this many)
+MAX_ROW = 16
+
+_SOURCE = r"""
+#include <math.h>
+#include <string.h>
+
+#define MAX_ROW 16
+#define MAX_ALL 24
+
+/* the located slip onsets of located_onsets() (wm_casadi.jenkins), in row-major order: element,
+   sample j, the clipped fraction th, whether it lies inside (0, 1), and the shares a_al, b_al,
+   a_be (b_be needs th^3, which numpy computes); returns their number */
+long located_onsets(long ne, long N, const double *s, const double *f, const double *trace, const double *kd,
+                    const double *muN, long *eo, long *jo, double *th_o, signed char *inside_o,
+                    double *a_al, double *b_al, double *a_be)
+{
+    long n = 0;
+    for (long e = 0; e < ne; e++) {
+        for (long j = 0; j < N; j++) {
+            long i = (j - 1 + N) % N;
+            const double *se = s + e * N, *fe = f + e * N;
+            double pre = fe[i] + kd[e] * (se[j] - se[i]);
+            if (trace[e * 6 * N + 4 * N + j] > 0.5 || !(fabs(pre) > muN[e]))
+                continue;
+            double lim = pre >= 0 ? muN[e] : -muN[e];
+            double u = lim - fe[i], v = pre - fe[i];
+            v = fabs(v) > 1e-300 ? v : 1e-300;
+            double th = u / v;
+            int in = (th > 0) && (th < 1);
+            th = th < 0.0 ? 0.0 : (th > 1.0 ? 1.0 : th);
+            eo[n] = e; jo[n] = j; th_o[n] = th; inside_o[n] = (signed char)in;
+            a_al[n] = in ? ((2 - th) * (2 * th - 1) + th * (1 - th)) / 6 : 0.0;
+            b_al[n] = in ? th * th * (3 - 2 * th) / 6 : 0.0;
+            a_be[n] = in ? ((1 + th) * (2 * th - 1) - th * (1 - th)) / 6 : 0.0;
+            n++;
+        }
+    }
+    return n;
+}
+
+/* the entries of row (e, j) of d f_eff / d[s; m] before the onset terms (at most 5), in the
+   order jenkins_located_jacobian_matrix appends them; returns their number */
+static int own_entries(long N, long e, long j, const signed char *code, const long *L, const double *trace,
+                       double kd, const double *t3s, double h, long *col, double *val)
+{
+    long base = 2 * N * e, n = 0;
+    if (code[e * 2 * N + N + j] == 2)
+        return 0;                                   /* saturated: d f_j = 0 */
+    col[n] = base + j; val[n] = kd; n++;
+    long l = L[e * N + j];
+    if (l < 0)
+        return (int)n;
+    signed char lc = code[e * 2 * N + l];
+    long lj = l % N;
+    if (lc == 2) {
+        col[n] = base + lj; val[n] = -kd; n++;
+    } else if (lc == 1) {
+        long c = lj, ce = (c - 1 + N) % N;
+        int te = trace[e * 6 * N + 4 * N + c] > 0.5;
+        /* the Hermite basis as hermite_basis() computes it, from numpy's t^3 */
+        double t = trace[e * 6 * N + 5 * N + c], t2 = t * t, t3 = t3s[e * N + c];
+        double h00 = 2 * t3 - 3 * t2 + 1, h10 = t3 - 2 * t2 + t, h01 = -2 * t3 + 3 * t2, h11 = t3 - t2;
+        double nk = -kd;
+        col[n] = base + ce;     val[n] = nk * (te ? h00 : 1.0); n++;
+        col[n] = base + N + ce; val[n] = nk * (te ? h * h10 : 0.0); n++;
+        col[n] = base + c;      val[n] = nk * (te ? h01 : 0.0); n++;
+        col[n] = base + N + c;  val[n] = nk * (te ? h * h11 : 0.0); n++;
+    }
+    return (int)n;
+}
+
+/* dF = G [Ws; Wm] (ne N x nx) and g_mean (ne x N); returns 0, or 1 if a row has more than
+   MAX_ROW entries (nothing usable written then) */
+int located_product(long ne, long N, long nx, const double *trace, const double *kd, const double *t3s,
+                    long n_o, const long *eo, const long *jo, const double *a_al, const double *b_al,
+                    const double *a_be, const double *th3, const signed char *inside, const double *Ws,
+                    const double *Wm, double h, double *dF, double *g_mean, signed char *code, long *L, long *on_i,
+                    long *on_j, double *g_old, double *b_be)
+{
+    for (long k = 0; k < n_o; k++)
+        b_be[k] = inside[k] ? 2 * th3[k] / 6 : 0.0;
+    long nr = ne * N;
+    for (long e = 0; e < ne; e++) {
+        long last = -1;
+        for (long q = 0; q < 2 * N; q++) {
+            const double *tr = trace + e * 6 * N;
+            signed char c = tr[q] > 0.5 ? 2 : (tr[2 * N + q] > 0.5 ? 1 : 0);
+            code[e * 2 * N + q] = c;
+            if (c > 0)
+                last = q;
+            if (q >= N)
+                L[e * N + q - N] = last;
+        }
+    }
+    for (long r = 0; r < nr; r++) {
+        long e = r / N, j = r % N;
+        on_i[r] = -1; on_j[r] = -1;
+        g_mean[r] = (code[e * 2 * N + N + j] != 2 && L[r] < 0) ? -kd[e] : 0.0;
+    }
+    for (long k = 0; k < n_o; k++) {
+        on_i[eo[k] * N + (jo[k] - 1 + N) % N] = k;
+        on_j[eo[k] * N + jo[k]] = k;
+    }
+    if (n_o) {
+        memcpy(g_old, g_mean, sizeof(double) * nr);
+        for (long r = 0; r < nr; r++) {
+            long e = r / N, j = r % N, ki = on_i[r], kj = on_j[r];
+            double b1 = 0.0, b2 = 0.0;
+            if (ki >= 0) b1 += a_al[ki] * g_old[r];
+            if (kj >= 0) b2 += a_be[kj] * g_old[e * N + (j - 1 + N) % N];
+            g_mean[r] = g_old[r] + (b1 + b2);
+        }
+    }
+    long col[MAX_ALL], ocol[5];
+    double val[MAX_ALL], oval[5];
+    for (long r = 0; r < nr; r++) {
+        long e = r / N, j = r % N, ki = on_i[r], kj = on_j[r];
+        double kde = kd[e];
+        int n = own_entries(N, e, j, code, L, trace, kde, t3s, h, col, val);
+        int n0 = n;
+        if (ki >= 0)
+            for (int a = 0; a < n0; a++) { col[n] = col[a]; val[n] = a_al[ki] * val[a]; n++; }
+        if (kj >= 0) {
+            int m = own_entries(N, e, (j - 1 + N) % N, code, L, trace, kde, t3s, h, ocol, oval);
+            for (int a = 0; a < m; a++) { col[n] = ocol[a]; val[n] = a_be[kj] * oval[a]; n++; }
+        }
+        long base = 2 * N * e;
+        if (ki >= 0) {
+            col[n] = base + jo[ki];               val[n] = kde * b_al[ki]; n++;
+            col[n] = base + (jo[ki] - 1 + N) % N; val[n] = -kde * b_al[ki]; n++;
+        }
+        if (kj >= 0) {
+            col[n] = base + jo[kj];               val[n] = kde * b_be[kj]; n++;
+            col[n] = base + (jo[kj] - 1 + N) % N; val[n] = -kde * b_be[kj]; n++;
+        }
+        if (n > MAX_ROW)
+            return 1;
+        /* stable insertion sort by column */
+        for (int a = 1; a < n; a++) {
+            long c = col[a]; double v = val[a]; int b = a - 1;
+            while (b >= 0 && col[b] > c) { col[b + 1] = col[b]; val[b + 1] = val[b]; b--; }
+            col[b + 1] = c; val[b + 1] = v;
+        }
+        double *y = dF + r * nx;
+        for (long q = 0; q < nx; q++)
+            y[q] = 0.0;
+        int a = 0;
+        while (a < n) {
+            long c = col[a]; double v = val[a]; a++;
+            while (a < n && col[a] == c) { v += val[a]; a++; }
+            long cc = c - base;
+            const double *x = cc < N ? Ws + (e * N + cc) * nx : Wm + (e * N + cc - N) * nx;
+            for (long q = 0; q < nx; q++)
+                y[q] += v * x[q];
+        }
+    }
+    return 0;
+}
+"""
+
+_lib: dict = {}
+_buffers: dict = {}
+
+
+def _functions(policy: str):
+    if policy not in _lib:
+        from .compiled import c_library
+
+        lib = c_library("jenkins_located_product", _SOURCE, policy)
+        fns = None
+        if lib is not None:
+            on, prod = lib.located_onsets, lib.located_product
+            L, P, D = ctypes.c_long, ctypes.c_void_p, ctypes.c_double
+            on.restype, on.argtypes = L, [L, L] + [P] * 12
+            prod.restype, prod.argtypes = ctypes.c_int, [L, L, L, P, P, P, L] + [P] * 9 + [D] + [P] * 8
+            fns = on, prod
+        _lib[policy] = fns
+    return _lib[policy]
+
+
+def _work(ne: int, N: int, nx: int):
+    """Output and work arrays for one shape, reused from call to call, with their addresses."""
+    key = (ne, N, nx)
+    if key not in _buffers:
+        n = ne * N
+        arrs = {"eo": np.empty(n, np.int64), "jo": np.empty(n, np.int64), "th": np.empty(n),
+                "inside": np.empty(n, np.int8), "a_al": np.empty(n), "b_al": np.empty(n), "a_be": np.empty(n),
+                "dF": np.empty((n, nx)), "g_mean": np.empty((ne, N)), "code": np.empty(2 * n, np.int8),
+                "L": np.empty(n, np.int64), "on_i": np.empty(n, np.int64), "on_j": np.empty(n, np.int64),
+                "g_old": np.empty(n), "b_be": np.empty(n)}
+        _buffers[key] = arrs, {k: v.ctypes.data for k, v in arrs.items()}
+    return _buffers[key]
+
+
+def located_product(s, f, trace, kd, muN, Ws, Wm, policy: str = "auto"):
+    """``G @ [Ws; Wm]`` and ``g_mean`` for :func:`~wm_casadi.jenkins.jenkins_located_jacobian_matrix`'s
+    ``G, g_mean``, computed in C; None if the C path is off (``policy = "never"``), unavailable, or
+    a row is longer than :data:`MAX_ROW`.
+
+    Parameters
+    ----------
+    s, f : np.ndarray, shape (ne, N)
+        Elongation samples (m) and kept force samples (N) of each element.
+    trace : np.ndarray, shape (ne, 6N)
+        The located march's ``trace`` output.
+    kd, muN : np.ndarray, shape (ne,)
+        Series stiffness (N/m) and slip load (N) of each element.
+    Ws, Wm : np.ndarray, shape (ne, N, nx)
+        d s_j / d X and d m_j / d X of each element (rows of the [s; m] columns of G).
+    policy : str
+        ``hb.compile``.
+
+    Returns
+    -------
+    (dF, g_mean) : (np.ndarray (ne N, nx), np.ndarray (ne, N)) or None
+        Arrays reused by the next call of the same shape: use or copy them before it.
+    """
+    fns = _functions(policy)
+    if fns is None:
+        return None
+    on, prod = fns
+    s, f, trace, Ws, Wm = (np.ascontiguousarray(v, dtype=float) for v in (s, f, trace, Ws, Wm))
+    kd, muN = (np.ascontiguousarray(np.atleast_1d(v), dtype=float) for v in (kd, muN))
+    ne, N = s.shape
+    nx = Ws.shape[2]
+    arrs, ad = _work(ne, N, nx)
+    n_o = on(ne, N, s.ctypes.data, f.ctypes.data, trace.ctypes.data, kd.ctypes.data, muN.ctypes.data,
+             ad["eo"], ad["jo"], ad["th"], ad["inside"], ad["a_al"], ad["b_al"], ad["a_be"])
+    # the powers in numpy, as jenkins_located_jacobian_matrix takes them (its vectorised pow)
+    t3 = np.ascontiguousarray(trace[:, 5 * N:6 * N] ** 3)
+    th3 = np.ascontiguousarray(arrs["th"][:n_o] ** 3)
+    if prod(ne, N, nx, trace.ctypes.data, kd.ctypes.data, t3.ctypes.data, n_o, ad["eo"], ad["jo"], ad["a_al"],
+            ad["b_al"], ad["a_be"], th3.ctypes.data, ad["inside"], Ws.ctypes.data, Wm.ctypes.data, 2 * np.pi / N,
+            ad["dF"], ad["g_mean"], ad["code"], ad["L"], ad["on_i"], ad["on_j"], ad["g_old"], ad["b_be"]):
+        return None
+    return arrs["dF"], arrs["g_mean"]

@@ -413,3 +413,36 @@ def test_cli_prints_the_converged_value_of_the_optimum(tmp_path, capsys):
     conv = json.loads((out / "design.json").read_text())["converged_verification"]["optimum"]
     line = [ln for ln in text.splitlines() if ln.strip().startswith("converged:")]
     assert line == [f"  converged: {conv['max_total_force_N']:.6g} N at H = {conv['harmonics']} / N = {conv['points']}"]
+
+
+def test_a_design_verified_again_is_taken_from_the_memo_with_the_same_bits(monkeypatch):
+    """DesignProblem.verify answers a repeat (the same design and limits to the bit, the same
+    discretisation and point cap) without a continuation; anything else is continued again."""
+    from wm_casadi.design import problem as problem_mod
+
+    cfg = load_design_config(ROOT / "configs" / "opt_2d_friction.toml")
+    prob = DesignProblem(cfg)
+    d = {"k": 6000.0, "muN": 150.0, "kd": 150000.0}
+    v1 = prob.verify(d)
+    e1 = prob.evaluations
+    assert e1 > 0 and prob.verify_repeats == 0
+    assert prob.verify(dict(reversed(list(d.items())))) is v1       # key order does not matter
+    assert prob.evaluations == e1 and prob.verify_repeats == 1
+    # one ulp in one parameter, other limits, a point cap: new continuations
+    nudged = dict(d, muN=float(np.nextafter(150.0, 200.0)))
+    v2 = prob.verify(nudged)
+    e2 = prob.evaluations
+    assert v2 is not v1 and e2 > e1
+    prob.verify(d, limits={k: 2 * v for k, v in prob.settings.limits.items()})
+    assert prob.evaluations > e2
+    e3 = prob.evaluations
+    assert prob.verify(d, max_points=40) is not v1 and prob.evaluations > e3
+    # what the memo returns is what a fresh continuation gives
+    fresh = DesignProblem(cfg).verify(d)
+    assert fresh.max_total_force_N == v1.max_total_force_N and fresh.max_displacement == v1.max_displacement
+    # bounded: the oldest entries go
+    monkeypatch.setattr(problem_mod, "VERIFY_MEMO", 2)
+    prob.verify(dict(d, k=5000.0))
+    assert len(prob._verified) == 2
+    e4 = prob.evaluations
+    assert prob.verify(d) is not v1 and prob.evaluations > e4

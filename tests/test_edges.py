@@ -213,7 +213,8 @@ def test_a_gap_that_skipped_the_neck_of_a_tongue_is_bridged_and_the_tongue_verif
     assert abs(v.max_total_force_rpm - v_lo.max_total_force_rpm) < 1.0
     # a gap that cannot be bridged leaves the max a lower bound: the tongue is missed
     monkeypatch.setattr("wm_casadi.design.verification.bridge_gap", lambda fr, gap: None)
-    w = prob.verify({"k": 6000.0, "muN": 123.615, "kd": 200000.0})
+    # (a new problem: the first one's memo would answer with the bridged verification)
+    w = DesignProblem(prob.config, prob.settings).verify({"k": 6000.0, "muN": 123.615, "kd": 200000.0})
     assert w.gap_near_max and w.max_total_force_N < 380.0
 
 

@@ -13,6 +13,7 @@ unbounded fully-slipping resonance there; off the grid the NLP would walk into i
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from dataclasses import asdict
@@ -31,6 +32,9 @@ from .grid import _branch_guess, _outside, _unique
 from .sections import branch_sections
 from .settings import DesignSettings, parse_design
 from .verification import Verification, combine_cases, verify_design
+
+#: verifications kept by :meth:`DesignProblem.verify` (~0.4 MB each on the 2D problems), the oldest dropped
+VERIFY_MEMO = 32
 
 
 class DesignProblem:
@@ -70,6 +74,8 @@ class DesignProblem:
         self.fine = config.output.fine_points
         self._funcs = {}
         self.evaluations = 0  # continuation evaluations spent by verify()
+        self._verified = collections.OrderedDict()  # the last VERIFY_MEMO verifications
+        self.verify_repeats = 0  # verifications answered from them
 
     # -------------------------------------------------------- parameters
     @property
@@ -103,11 +109,33 @@ class DesignProblem:
         ``cases`` holding the per-case verifications (:func:`combine_cases`).
         See :func:`~wm_casadi.design.verification.verify_design`.
         """
+        key = self._verify_key(design, limits, max_points, hb)
+        if key is not None and key in self._verified:
+            # the same design, limits and discretisation again (e.g. the far side of a located
+            # jump, then the NLP's result there): the continuation would give the same bits
+            self._verified.move_to_end(key)
+            self.verify_repeats += 1
+            return self._verified[key]
         if not self.cases:
-            return verify_design(self, design, limits, max_points, hb)
-        vers = [verify_design(self, design, limits, max_points, hb, case=k) for k in range(len(self.cases))]
-        return combine_cases(vers, [c["name"] for c in self.cases], limits if limits is not None
-                             else self.settings.limits)
+            ver = verify_design(self, design, limits, max_points, hb)
+        else:
+            vers = [verify_design(self, design, limits, max_points, hb, case=k) for k in range(len(self.cases))]
+            ver = combine_cases(vers, [c["name"] for c in self.cases], limits if limits is not None
+                                else self.settings.limits)
+        if key is not None:
+            self._verified[key] = ver
+            while len(self._verified) > VERIFY_MEMO:
+                self._verified.popitem(last=False)
+        return ver
+
+    def _verify_key(self, design, limits, max_points, hb):
+        """The identity of a verification: the design and limits to the bit, the point cap and the
+        discretisation; None for an HB other than the problem's own (e.g. the converged check's)."""
+        if hb is not None and hb is not self.hb and hb is not self.hb_nlp:
+            return None
+        lim = self.settings.limits if limits is None else limits
+        bits = lambda d: tuple(sorted((k, float(v).hex()) for k, v in d.items()))  # noqa: E731
+        return bits(design), bits(lim), None if not max_points else int(max_points), hb is self.hb_nlp and hb is not self.hb
 
     # ------------------------------------------------------------- grids
     def natural_frequencies(self, design: dict, stuck: bool = True) -> np.ndarray:

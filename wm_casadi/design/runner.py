@@ -39,6 +39,9 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
     # from a neighbour that verifies better
     res, nb, restarts = restart_from_neighbours(prob, res, log=log)
     doc = res.to_dict()
+    # verifications of a design already verified with the same limits and discretisation, taken
+    # from DesignProblem.verify's memo (no continuation, no evaluations counted)
+    doc["model_evaluations"]["verifications_reused"] = prob.verify_repeats
     if nb is not None:
         doc["neighbour_check"] = nb
     if restarts:

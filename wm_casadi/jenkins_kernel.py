@@ -246,13 +246,15 @@ def located_product(s, f, trace, kd, muN, Ws, Wm, policy: str = "auto"):
     Returns
     -------
     (dF, g_mean) : (np.ndarray (ne N, nx), np.ndarray (ne, N)) or None
-        Arrays reused by the next call of the same shape: use or copy them before it.
+        Arrays reused by the next call of the same shape (in this process; not for concurrent
+        calls from threads): use or copy them before it.
     """
     fns = _functions(policy)
     if fns is None:
         return None
     on, prod = fns
-    s, f, trace, Ws, Wm = (np.ascontiguousarray(v, dtype=float) for v in (s, f, trace, Ws, Wm))
+    s, f, trace = (np.ascontiguousarray(np.atleast_2d(v), dtype=float) for v in (s, f, trace))
+    Ws, Wm = (np.ascontiguousarray(v, dtype=float) for v in (Ws, Wm))
     kd, muN = (np.ascontiguousarray(np.atleast_1d(v), dtype=float) for v in (kd, muN))
     ne, N = s.shape
     nx = Ws.shape[2]

@@ -463,18 +463,24 @@ class RunWorker:
         def locate(pairs, p, oscale, tol, iters, mono, threshold, settings, here):
             if len(pairs) < 2 or settings != self._settings or not self.ready():
                 return here(pairs)
-            k = (len(pairs) + 1) // 2
+            # every other bracket: neighbouring brackets cost alike (the same kind of orbit), so the
+            # halves take about as long (the first and second halves of the list did not: 0.44
+            # against 0.24 s on the 3D drum)
+            ours, their_pairs = pairs[0::2], pairs[1::2]
             self._locating = True  # the analyses of this process's half are not handed over meanwhile
             try:
-                mine, theirs, there = self._beside(_locate, (pairs[k:], p, oscale, tol, iters, mono, threshold, settings),
-                                                   lambda: here(pairs[:k]), lambda: here(pairs[k:]))
+                mine, theirs, there = self._beside(_locate, (their_pairs, p, oscale, tol, iters, mono, threshold,
+                                                             settings),
+                                                   lambda: here(ours), lambda: here(their_pairs))
             finally:
                 self._locating = False
             if there:
                 theirs = [(a if lo == "a" else lo, b if hi == "b" else hi)
-                          for (a, b), (lo, hi) in zip(pairs[k:], theirs)]
-                self.located += len(pairs) - k
-            return mine + theirs
+                          for (a, b), (lo, hi) in zip(their_pairs, theirs)]
+                self.located += len(their_pairs)
+            out = [None] * len(pairs)
+            out[0::2], out[1::2] = mine, theirs
+            return out
 
         return locate
 

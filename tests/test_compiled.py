@@ -178,3 +178,46 @@ def test_interrupt_during_the_build_leaves_no_library(fresh, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         C.compiled(_sample_function(), "always")
     assert not list(fresh.glob("*.so")) and not list(fresh.glob(".build-*"))
+
+
+_C_SOURCE = "double twice(double x) { return 2.0 * x; }\n"
+
+
+def _twice(lib):
+    import ctypes
+
+    lib.twice.restype, lib.twice.argtypes = ctypes.c_double, [ctypes.c_double]
+    return lib.twice(1.25)
+
+
+@needs_cc
+def test_c_library_is_built_once_cached_and_rebuilt_when_broken(fresh):
+    lib = C.c_library("probe_c", _C_SOURCE)
+    assert _twice(lib) == 2.5 and C.status()["probe_c"] == "compiled"
+    (so,) = fresh.glob("probe_c_*.so")
+    assert C.c_library("probe_c", _C_SOURCE) is lib and C.status()["probe_c"] == "cached"
+    # a new process finds it on disk; a truncated one is built again
+    C._loaded.clear()
+    assert _twice(C.c_library("probe_c", _C_SOURCE)) == 2.5 and C.status()["probe_c"] == "cached"
+    # a library in the cache that does not load is built again (a source never loaded in this
+    # process: the dynamic loader would hand back a library it has loaded already)
+    other = _C_SOURCE + "/* another */\n"
+    broken = C.c_library_path("probe_c", other)
+    assert broken != so
+    broken.write_bytes(b"truncated")
+    assert _twice(C.c_library("probe_c", other)) == 2.5 and C.status()["probe_c"] == "compiled"
+    assert broken.stat().st_size > 1000
+
+
+def test_c_library_failure_paths_return_none_with_the_reason(monkeypatch, fresh, tmp_path):
+    assert C.c_library("probe_c", _C_SOURCE, "never") is None
+    with pytest.raises(ConfigError, match="hb.compile"):
+        C.c_library("probe_c", _C_SOURCE, "sometimes")
+    monkeypatch.setenv("CC", shutil.which("false"))
+    with pytest.warns(RuntimeWarning, match="probe_c runs in numpy, not compiled: false failed"):
+        assert C.c_library("probe_c", _C_SOURCE) is None
+    assert C.status()["probe_c"].startswith("numpy (false failed")
+    assert not list(fresh.glob("*.so")) and not list(fresh.glob(".build-*"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        assert C.c_library("probe_c", _C_SOURCE) is None

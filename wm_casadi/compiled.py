@@ -183,6 +183,13 @@ def _build(name: str, source: str, cc: str, lib: Path) -> str | None:
     return None
 
 
+def c_library_path(name: str, source: str, cc: str | None = None) -> Path:
+    """Where :func:`c_library` caches ``source``'s library: named by a hash of the source, the
+    compiler (``cc``, found if None) and the flags."""
+    key = hashlib.sha256("\0".join([source, (compiler() if cc is None else cc) or "", *FLAGS]).encode()).hexdigest()[:24]
+    return cache_dir() / f"{name}_{key}.so"
+
+
 def c_library(name: str, source: str, policy: str = "auto"):
     """A hand-written C ``source`` built like :func:`compiled`'s (same compiler, flags and cache)
     and loaded with :mod:`ctypes`; None (the reason in :func:`status`, warned once) if ``policy`` is
@@ -196,8 +203,7 @@ def c_library(name: str, source: str, policy: str = "auto"):
     if cc is None:
         why = "no C compiler found (set CC, or install cc/gcc)"
     else:
-        key = hashlib.sha256("\0".join([source, cc, *FLAGS]).encode()).hexdigest()[:24]
-        lib = cache_dir() / f"{name}_{key}.so"
+        lib = c_library_path(name, source, cc)
         if lib.name in _loaded:
             _status[name] = "cached"
             return _loaded[lib.name]

@@ -506,6 +506,21 @@ os.kill(os.getpid(), signal.SIGKILL)
     p.wait(60)
     try:
         assert _alive(child)
+        # the child closes its copy of the lock fd as soon as it runs after the fork (on a loaded
+        # machine that can be a few ms after its parent has died): wait for that, not longer
+        lockfile = os.path.realpath(tmp_path / ".out.lock")
+
+        def holds():
+            fds = f"/proc/{child}/fd"
+            try:
+                return any(os.path.realpath(os.path.join(fds, fd)) == lockfile for fd in os.listdir(fds))
+            except OSError:
+                return False
+
+        t0 = time.monotonic()
+        while holds() and time.monotonic() - t0 < 5.0:
+            time.sleep(0.005)
+        assert not holds()
         lock = FolderLock(folder).acquire()  # raises "being written by another wm-casadi process" if held
         assert lock.stale is not None        # the dead owner's lock, taken over
         lock.release()

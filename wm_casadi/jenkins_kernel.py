@@ -35,6 +35,7 @@ MAX_ROW = 16
 
 _SOURCE = r"""
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
 
 #define MAX_ROW 16
@@ -43,14 +44,14 @@ _SOURCE = r"""
 /* the located slip onsets of located_onsets() (wm_casadi.jenkins), in row-major order: element,
    sample j, the clipped fraction th, whether it lies inside (0, 1), and the shares a_al, b_al,
    a_be (b_be needs th^3, which numpy computes); returns their number */
-long located_onsets(long ne, long N, const double *s, const double *f, const double *trace, const double *kd,
-                    const double *muN, long *eo, long *jo, double *th_o, signed char *inside_o,
+int64_t located_onsets(int64_t ne, int64_t N, const double *s, const double *f, const double *trace, const double *kd,
+                    const double *muN, int64_t *eo, int64_t *jo, double *th_o, signed char *inside_o,
                     double *a_al, double *b_al, double *a_be)
 {
-    long n = 0;
-    for (long e = 0; e < ne; e++) {
-        for (long j = 0; j < N; j++) {
-            long i = (j - 1 + N) % N;
+    int64_t n = 0;
+    for (int64_t e = 0; e < ne; e++) {
+        for (int64_t j = 0; j < N; j++) {
+            int64_t i = (j - 1 + N) % N;
             const double *se = s + e * N, *fe = f + e * N;
             double pre = fe[i] + kd[e] * (se[j] - se[i]);
             if (trace[e * 6 * N + 4 * N + j] > 0.5 || !(fabs(pre) > muN[e]))
@@ -73,22 +74,22 @@ long located_onsets(long ne, long N, const double *s, const double *f, const dou
 
 /* the entries of row (e, j) of d f_eff / d[s; m] before the onset terms (at most 5), in the
    order jenkins_located_jacobian_matrix appends them; returns their number */
-static int own_entries(long N, long e, long j, const signed char *code, const long *L, const double *trace,
-                       double kd, const double *t3s, double h, long *col, double *val)
+static int own_entries(int64_t N, int64_t e, int64_t j, const signed char *code, const int64_t *L, const double *trace,
+                       double kd, const double *t3s, double h, int64_t *col, double *val)
 {
-    long base = 2 * N * e, n = 0;
+    int64_t base = 2 * N * e, n = 0;
     if (code[e * 2 * N + N + j] == 2)
         return 0;                                   /* saturated: d f_j = 0 */
     col[n] = base + j; val[n] = kd; n++;
-    long l = L[e * N + j];
+    int64_t l = L[e * N + j];
     if (l < 0)
         return (int)n;
     signed char lc = code[e * 2 * N + l];
-    long lj = l % N;
+    int64_t lj = l % N;
     if (lc == 2) {
         col[n] = base + lj; val[n] = -kd; n++;
     } else if (lc == 1) {
-        long c = lj, ce = (c - 1 + N) % N;
+        int64_t c = lj, ce = (c - 1 + N) % N;
         int te = trace[e * 6 * N + 4 * N + c] > 0.5;
         /* the Hermite basis as hermite_basis() computes it, from numpy's t^3 */
         double t = trace[e * 6 * N + 5 * N + c], t2 = t * t, t3 = t3s[e * N + c];
@@ -104,18 +105,18 @@ static int own_entries(long N, long e, long j, const signed char *code, const lo
 
 /* dF = G [Ws; Wm] (ne N x nx) and g_mean (ne x N); returns 0, or 1 if a row has more than
    MAX_ROW entries (nothing usable written then) */
-int located_product(long ne, long N, long nx, const double *trace, const double *kd, const double *t3s,
-                    long n_o, const long *eo, const long *jo, const double *a_al, const double *b_al,
+int located_product(int64_t ne, int64_t N, int64_t nx, const double *trace, const double *kd, const double *t3s,
+                    int64_t n_o, const int64_t *eo, const int64_t *jo, const double *a_al, const double *b_al,
                     const double *a_be, const double *th3, const signed char *inside, const double *Ws,
-                    const double *Wm, double h, double *dF, double *g_mean, signed char *code, long *L, long *on_i,
-                    long *on_j, double *g_old, double *b_be)
+                    const double *Wm, double h, double *dF, double *g_mean, signed char *code, int64_t *L, int64_t *on_i,
+                    int64_t *on_j, double *g_old, double *b_be)
 {
-    for (long k = 0; k < n_o; k++)
+    for (int64_t k = 0; k < n_o; k++)
         b_be[k] = inside[k] ? 2 * th3[k] / 6 : 0.0;
-    long nr = ne * N;
-    for (long e = 0; e < ne; e++) {
-        long last = -1;
-        for (long q = 0; q < 2 * N; q++) {
+    int64_t nr = ne * N;
+    for (int64_t e = 0; e < ne; e++) {
+        int64_t last = -1;
+        for (int64_t q = 0; q < 2 * N; q++) {
             const double *tr = trace + e * 6 * N;
             signed char c = tr[q] > 0.5 ? 2 : (tr[2 * N + q] > 0.5 ? 1 : 0);
             code[e * 2 * N + q] = c;
@@ -125,29 +126,29 @@ int located_product(long ne, long N, long nx, const double *trace, const double 
                 L[e * N + q - N] = last;
         }
     }
-    for (long r = 0; r < nr; r++) {
-        long e = r / N, j = r % N;
+    for (int64_t r = 0; r < nr; r++) {
+        int64_t e = r / N, j = r % N;
         on_i[r] = -1; on_j[r] = -1;
         g_mean[r] = (code[e * 2 * N + N + j] != 2 && L[r] < 0) ? -kd[e] : 0.0;
     }
-    for (long k = 0; k < n_o; k++) {
+    for (int64_t k = 0; k < n_o; k++) {
         on_i[eo[k] * N + (jo[k] - 1 + N) % N] = k;
         on_j[eo[k] * N + jo[k]] = k;
     }
     if (n_o) {
         memcpy(g_old, g_mean, sizeof(double) * nr);
-        for (long r = 0; r < nr; r++) {
-            long e = r / N, j = r % N, ki = on_i[r], kj = on_j[r];
+        for (int64_t r = 0; r < nr; r++) {
+            int64_t e = r / N, j = r % N, ki = on_i[r], kj = on_j[r];
             double b1 = 0.0, b2 = 0.0;
             if (ki >= 0) b1 += a_al[ki] * g_old[r];
             if (kj >= 0) b2 += a_be[kj] * g_old[e * N + (j - 1 + N) % N];
             g_mean[r] = g_old[r] + (b1 + b2);
         }
     }
-    long col[MAX_ALL], ocol[5];
+    int64_t col[MAX_ALL], ocol[5];
     double val[MAX_ALL], oval[5];
-    for (long r = 0; r < nr; r++) {
-        long e = r / N, j = r % N, ki = on_i[r], kj = on_j[r];
+    for (int64_t r = 0; r < nr; r++) {
+        int64_t e = r / N, j = r % N, ki = on_i[r], kj = on_j[r];
         double kde = kd[e];
         int n = own_entries(N, e, j, code, L, trace, kde, t3s, h, col, val);
         int n0 = n;
@@ -157,7 +158,7 @@ int located_product(long ne, long N, long nx, const double *trace, const double 
             int m = own_entries(N, e, (j - 1 + N) % N, code, L, trace, kde, t3s, h, ocol, oval);
             for (int a = 0; a < m; a++) { col[n] = ocol[a]; val[n] = a_be[kj] * oval[a]; n++; }
         }
-        long base = 2 * N * e;
+        int64_t base = 2 * N * e;
         if (ki >= 0) {
             col[n] = base + jo[ki];               val[n] = kde * b_al[ki]; n++;
             col[n] = base + (jo[ki] - 1 + N) % N; val[n] = -kde * b_al[ki]; n++;
@@ -170,20 +171,20 @@ int located_product(long ne, long N, long nx, const double *trace, const double 
             return 1;
         /* stable insertion sort by column */
         for (int a = 1; a < n; a++) {
-            long c = col[a]; double v = val[a]; int b = a - 1;
+            int64_t c = col[a]; double v = val[a]; int b = a - 1;
             while (b >= 0 && col[b] > c) { col[b + 1] = col[b]; val[b + 1] = val[b]; b--; }
             col[b + 1] = c; val[b + 1] = v;
         }
         double *y = dF + r * nx;
-        for (long q = 0; q < nx; q++)
+        for (int64_t q = 0; q < nx; q++)
             y[q] = 0.0;
         int a = 0;
         while (a < n) {
-            long c = col[a]; double v = val[a]; a++;
+            int64_t c = col[a]; double v = val[a]; a++;
             while (a < n && col[a] == c) { v += val[a]; a++; }
-            long cc = c - base;
+            int64_t cc = c - base;
             const double *x = cc < N ? Ws + (e * N + cc) * nx : Wm + (e * N + cc - N) * nx;
-            for (long q = 0; q < nx; q++)
+            for (int64_t q = 0; q < nx; q++)
                 y[q] += v * x[q];
         }
     }
@@ -203,7 +204,7 @@ def _functions(policy: str):
         fns = None
         if lib is not None:
             on, prod = lib.located_onsets, lib.located_product
-            L, P, D = ctypes.c_long, ctypes.c_void_p, ctypes.c_double
+            L, P, D = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double
             on.restype, on.argtypes = L, [L, L] + [P] * 12
             prod.restype, prod.argtypes = ctypes.c_int, [L, L, L, P, P, P, L] + [P] * 9 + [D] + [P] * 8
             fns = on, prod

@@ -282,7 +282,14 @@ class HarmonicBalance:
             march = (jenkins_located_march_function(16) if self.settings.jenkins == "located"
                      else jenkins_march_function(16))
             per += self._hyst.n_instructions() + m.n_hyst * march.n_instructions() / 16
-        return wanted(self._sample, self.settings.compile, work=n * per)
+        work = n * per
+        if getattr(self, "graph", None) == "sx":
+            # not compiled, the whole residual is expanded to SX, its transforms too (q, q', q'' from
+            # the coefficients and the residual's projection: ~8 n n_harm n_dof instructions), which
+            # is most of it for a small model at a high H (Duffing H = 7, N = 64: 45 us a residual
+            # in the virtual machine, 12 us around the compiled physics)
+            work += 8 * n * self.n_harm * self.n_dof
+        return wanted(self._sample, self.settings.compile, work=work)
 
     def _map(self, f: ca.Function, n: int, reduce=(), compile: bool = False) -> ca.Function:
         """``f`` mapped over ``n`` columns, the inputs ``reduce`` shared by all columns; with

@@ -38,7 +38,9 @@ MIN_INSTRUCTIONS = 500
 #: "auto" compiles the harmonic-balance graphs that are only evaluated when one evaluation runs at
 #: least this many SX instructions (~20 us in the virtual machine, the order of the calls'
 #: overhead in the MX graph around the compiled parts; measured on the continuation: the main
-#: job 1.7 -> 1.0 s CPU, a 2D located branch 14 -> 9 s, Duffing H = 7, N = 64 (1400) equal)
+#: job 1.7 -> 1.0 s CPU, a 2D located branch 14 -> 9 s); an SX-expanded graph's transforms count
+#: too (:meth:`wm_casadi.hb.HarmonicBalance._compiles`: Duffing H = 7, N = 64, 1 408 of physics and
+#: 7 680 of transforms, 45 -> 12 us a residual compiled)
 MIN_WORK = 4000
 #: compiler flags: -O1 builds the 3D state function in 0.8 s and runs it as fast as -O3
 FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off")

@@ -73,6 +73,9 @@ def main():
     ap.add_argument("--points", type=int, default=300, help="branch points evaluated per case")
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args()
+    if located_product(np.zeros((1, 4)), np.zeros((1, 4)), np.zeros((1, 24)), np.ones(1), np.ones(1),
+                       np.zeros((1, 4, 1)), np.zeros((1, 4, 1))) is None:
+        sys.exit("no C compiler: only the numpy path exists here")
     rows = []
     for label, path, sets in CASES:
         cfg = load_config(os.path.join(ROOT, path), sets)
@@ -81,9 +84,6 @@ def main():
         fr = frequency_response(hb, cfg.continuation)
         idx = np.linspace(0, len(fr) - 1, min(a.points, len(fr))).astype(int)
         xs, oms, p = fr.x[idx], fr.omega[idx], fr.p
-        if located_product(*[np.zeros((1, 4)), np.zeros((1, 4)), np.zeros((1, 24)), np.ones(1), np.ones(1),
-                             np.zeros((1, 4, 1)), np.zeros((1, 4, 1))]) is None:
-            sys.exit("no C compiler: only the numpy path exists here")
         tn, pn, jn = timed(hb, xs, oms, p, False, a.repeat)
         tc, pc, jc = timed(hb, xs, oms, p, True, a.repeat)
         same = all(u.tobytes() == v.tobytes() for u, v in zip(jn, jc))

@@ -283,7 +283,7 @@ class HarmonicBalance:
                      else jenkins_march_function(16))
             per += self._hyst.n_instructions() + m.n_hyst * march.n_instructions() / 16
         work = n * per
-        if getattr(self, "graph", None) == "sx":
+        if self.graph == "sx":
             # not compiled, the whole residual is expanded to SX, its transforms too (q, q', q'' from
             # the coefficients and the residual's projection: ~8 n n_harm n_dof instructions), which
             # is most of it for a small model at a high H (Duffing H = 7, N = 64: 45 us a residual

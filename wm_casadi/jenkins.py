@@ -399,9 +399,27 @@ def jenkins_located_jacobian_matrix(s, m, f, trace, kd, muN):
                    (c, np.where(te, h01[ec, c], 0.0)), (N + c, np.where(te, h * h11[ec, c], 0.0))):
         rows.append(r); cols.append(b + cc); vals.append(-kr * vv)
     rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    eo, jo, io, a_al, b_al, a_be, b_be = located_onsets(s, f, turn, kd, muN)
+    # located slip onsets: interval prev -> j without a turn whose stick predictor passes muN
+    pre = f[:, prev] + kdb * (s - s[:, prev])
+    onset = (~turn) & (np.abs(pre) > muN[:, None])
+    eo, jo = np.nonzero(onset)
+    io = prev[jo]
     n_o = len(jo)
     if n_o:
+        lim = np.where(pre[eo, jo] >= 0, muN[eo], -muN[eo])
+        u = lim - f[eo, io]
+        v = pre[eo, jo] - f[eo, io]
+        v = np.where(np.abs(v) > 1e-300, v, 1e-300)
+        th = u / v
+        inside = (th > 0) & (th < 1)
+        th = np.clip(th, 0.0, 1.0)
+        # the triangle's sample shares alpha = delta (2 - th)/6, beta = delta (1 + th)/6 with
+        # delta = (1 - th) u, th = u / v, u = lim - f_i, v = kd (s_j - s_i) give
+        # d alpha, d beta = a * D f_i + b * kd (e_sj - e_si)
+        a_al = np.where(inside, ((2 - th) * (2 * th - 1) + th * (1 - th)) / 6, 0.0)
+        b_al = np.where(inside, th ** 2 * (3 - 2 * th) / 6, 0.0)
+        a_be = np.where(inside, ((1 + th) * (2 * th - 1) - th * (1 - th)) / 6, 0.0)
+        b_be = np.where(inside, 2 * th ** 3 / 6, 0.0)
         ri, rj, bo, ko = eo * N + io, eo * N + jo, 2 * N * eo, kd[eo]
         # a * D f_i: the entries of row i (the onsets' rows i are distinct) copied to rows i and j
         of_row = np.full(ne * N, -1)
@@ -422,38 +440,3 @@ def hermite_basis(t):
     """The cubic Hermite basis ``h00, h10, h01, h11`` at the fractions ``t`` of a sample interval
     (the interval's extremum of :func:`jenkins_located_march_function`)."""
     return 2 * t ** 3 - 3 * t ** 2 + 1, t ** 3 - 2 * t ** 2 + t, -2 * t ** 3 + 3 * t ** 2, t ** 3 - t ** 2
-
-
-def located_onsets(s, f, turn, kd, muN):
-    """The located slip onsets of :func:`jenkins_located_jacobian_matrix` and their derivative shares.
-
-    An onset is an interval ``i = j - 1 -> j`` without a turn whose stick predictor passes muN.
-    Returns ``eo, jo, io`` (element, sample j and i of each onset, in row-major order) and
-    ``a_al, b_al, a_be, b_be``: the onset triangle's sample shares alpha (to sample i) and beta
-    (to sample j) have ``d alpha = a_al D f_i + b_al kd (e_sj - e_si)``, likewise beta.
-    """
-    ne, N = s.shape
-    prev = (np.arange(N) - 1) % N
-    kdb = np.broadcast_to(kd[:, None], (ne, N))
-    pre = f[:, prev] + kdb * (s - s[:, prev])
-    onset = (~turn) & (np.abs(pre) > muN[:, None])
-    eo, jo = np.nonzero(onset)
-    io = prev[jo]
-    if not len(jo):
-        z = np.zeros(0)
-        return eo, jo, io, z, z, z, z
-    lim = np.where(pre[eo, jo] >= 0, muN[eo], -muN[eo])
-    u = lim - f[eo, io]
-    v = pre[eo, jo] - f[eo, io]
-    v = np.where(np.abs(v) > 1e-300, v, 1e-300)
-    th = u / v
-    inside = (th > 0) & (th < 1)
-    th = np.clip(th, 0.0, 1.0)
-    # the triangle's sample shares alpha = delta (2 - th)/6, beta = delta (1 + th)/6 with
-    # delta = (1 - th) u, th = u / v, u = lim - f_i, v = kd (s_j - s_i) give
-    # d alpha, d beta = a * D f_i + b * kd (e_sj - e_si)
-    a_al = np.where(inside, ((2 - th) * (2 * th - 1) + th * (1 - th)) / 6, 0.0)
-    b_al = np.where(inside, th ** 2 * (3 - 2 * th) / 6, 0.0)
-    a_be = np.where(inside, ((1 + th) * (2 * th - 1) - th * (1 - th)) / 6, 0.0)
-    b_be = np.where(inside, 2 * th ** 3 / 6, 0.0)
-    return eo, jo, io, a_al, b_al, a_be, b_be

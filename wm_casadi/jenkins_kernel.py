@@ -41,7 +41,7 @@ _SOURCE = r"""
 #define MAX_ROW 16
 #define MAX_ALL 24
 
-/* the located slip onsets of located_onsets() (wm_casadi.jenkins), in row-major order: element,
+/* the located slip onsets of jenkins_located_jacobian_matrix (wm_casadi.jenkins), in row-major order: element,
    sample j, the clipped fraction th, whether it lies inside (0, 1), and the shares a_al, b_al,
    a_be (b_be needs th^3, which numpy computes); returns their number */
 int64_t located_onsets(int64_t ne, int64_t N, const double *s, const double *f, const double *trace, const double *kd,

@@ -213,8 +213,11 @@ def test_ipopt_alone_on_the_2d_gravity_problem_at_h1_reaches_the_scanned_optimum
 
 
 class _PlainTracker(PeakTracker):
-    """The tracker without its two shortcuts: every tangent and gradient evaluates its Jacobian
-    again, and a search runs to its end whatever the jump test will say of it."""
+    """The tracker without its three shortcuts: every tangent and gradient evaluates its Jacobian
+    again, a search runs to its end whatever the jump test will say of it, and no evaluation is
+    taken from the memo of repeated inputs."""
+
+    MEMO = 0
 
     def _jac_at(self, pk, y, p):
         return self._jac_y(y, p)[1]
@@ -227,8 +230,9 @@ class _PlainTracker(PeakTracker):
 def test_the_walks_shortcuts_change_nothing_but_the_cost(factor):
     """A walk of every tracked peak of the 2D gravity start design to muN x factor, with the jump
     test on (1.3: one peak is lost on the way, its searches rejected): the Jacobian reused from the
-    last section solve and the search given up at its first rejected value give the same walk, to
-    the bit (success, value, solution, gradient), for fewer HB evaluations."""
+    last section solve, the search given up at its first rejected value and the evaluations
+    repeated at the same inputs taken from the memo give the same walk, to the bit (success,
+    value, solution, gradient), for fewer HB evaluations."""
     prob = DesignProblem(load_design_config(CFG / "opt_2d_friction_gravity.toml",
                                             ["hb.harmonics=1", "hb.points=32", "hb.jenkins='located'",
                                              "output.fine_points=256"]))
@@ -249,8 +253,9 @@ def test_the_walks_shortcuts_change_nothing_but_the_cost(factor):
             assert tr.locate(pk, p0)
             ok = tr.follow(pk, p0, p1, jump_rel=0.02)
             out.append((ok, pk.value, pk.y.copy(), tr.gradient(pk, p1) if ok else None))
-        runs.append((out, tr.evaluations))
-    (plain, n_plain), (fast, n_fast) = runs
+        runs.append((out, tr.evaluations, tr.reused))
+    (plain, n_plain, r_plain), (fast, n_fast, r_fast) = runs
+    assert r_plain == 0 and r_fast > 0
     for a, b in zip(plain, fast):
         assert a[0] == b[0] and a[1] == b[1]
         assert np.array_equal(a[2], b[2])

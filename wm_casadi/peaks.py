@@ -29,6 +29,7 @@ a tracked peak equals the verified one.
 from __future__ import annotations
 
 import copy
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import casadi as ca
@@ -252,17 +253,42 @@ class PeakTracker:
         Relative tolerance of the search along the branch.
     """
 
+    #: HB evaluations kept for a repeat at the same inputs (:meth:`_evaluate`)
+    MEMO = 64
+
     def __init__(self, hb: HarmonicBalance, fine: int = 512, xtol: float = 1e-6):
         self.hb = hb
         self.out = OutputSensitivity(hb, fine)
         self.xtol = xtol
         self.evaluations = 0  # HB residual-and-Jacobian evaluations (Newton iterations)
+        self.reused = 0       # evaluations answered by the memo instead
+        self._memo = OrderedDict()
 
     # ----------------------------------------------------------- branch pieces
+    def _evaluate(self, x, omega, p):
+        """(R, dR/dX, dR/dOmega) at (x, omega, p), each a fresh array.
+
+        The last :data:`MEMO` evaluations are kept under the bits of their inputs: a solve
+        that starts again where one started before (a walk's step cut after a failure, a
+        section re-solved from the same guess) gets the same arrays without evaluating
+        again, so nothing else changes. Only evaluations made count in ``evaluations``.
+        """
+        key = (np.asarray(x, float).tobytes(), np.float64(omega).tobytes(), np.asarray(p, float).tobytes())
+        got = self._memo.get(key)
+        if got is None:
+            got = tuple(np.array(v, float) for v in self.hb.jacobian(x, omega, p))
+            self.evaluations += 1
+            self._memo[key] = got
+            if len(self._memo) > self.MEMO:
+                self._memo.popitem(last=False)
+        else:
+            self.reused += 1
+            self._memo.move_to_end(key)
+        return tuple(v.copy() for v in got)
+
     def _jac_y(self, y, p):
-        R, Jx, Jo = self.hb.jacobian(y[:-1], y[-1] * OMEGA_SCALE, p)
-        self.evaluations += 1
-        return np.array(R), np.hstack([Jx, (Jo * OMEGA_SCALE)[:, None]])
+        R, Jx, Jo = self._evaluate(y[:-1], y[-1] * OMEGA_SCALE, p)
+        return R, np.hstack([Jx, (Jo * OMEGA_SCALE)[:, None]])
 
     def _jac_at(self, pk: TrackedPeak | None, y, p) -> np.ndarray:
         """dR/dy at (y, p): the one that the last search of ``pk`` ended with at y, if it is there."""
@@ -287,8 +313,7 @@ class PeakTracker:
 
     def solve_end(self, y_start, p, omega_end):
         def fun(x):
-            R, J, _ = self.hb.jacobian(x, omega_end, p)
-            self.evaluations += 1
+            R, J, _ = self._evaluate(x, omega_end, p)
             return R, J
 
         r = newton(fun, y_start[:-1], tol=1e-10, max_iters=15)

@@ -76,6 +76,7 @@ class DesignProblem:
         self.evaluations = 0  # continuation evaluations spent by verify()
         self._verified = collections.OrderedDict()  # the last VERIFY_MEMO verifications
         self.verify_repeats = 0  # verifications answered from them
+        self.jacobians_reused = 0  # HB evaluations of the reduced NLP answered by its tracker's memo
 
     # -------------------------------------------------------- parameters
     @property

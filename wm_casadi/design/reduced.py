@@ -797,6 +797,7 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             not (ver.complete and ver.feasible) or _better(best, ver)):
         # the run ended on a solve that did not improve: what it returns is the best verified design
         ver, design, obj = best, dict(best.design), best_solve[0] if best_solve is not None else float("nan")
+    problem.jacobians_reused += tracker.reused
     return ReducedResult(design, obj, ver, success, msg, status, iters,
                          problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves,
                          backtracked, all_edges)

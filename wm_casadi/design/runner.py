@@ -42,6 +42,9 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
     # verifications of a design already verified with the same limits and discretisation, taken
     # from DesignProblem.verify's memo (no continuation, no evaluations counted)
     doc["model_evaluations"]["verifications_reused"] = prob.verify_repeats
+    # HB evaluations of the NLP's peak tracking repeated at the same inputs (PeakTracker's memo:
+    # the same arrays, not counted as evaluations)
+    doc["model_evaluations"]["jacobians_reused"] = prob.jacobians_reused
     if nb is not None:
         doc["neighbour_check"] = nb
     if restarts:

@@ -208,7 +208,8 @@ def optimize(problem: DesignProblem, start: dict | None = None, limits: dict | N
             cands.append(sol.pop("verification"))
             solves.append(sol)
         cands.extend(red.backtracked)
-        nlp_evals = sum(sol["evaluations"] for sol in red.solves)
+        # all of the peak tracking's evaluations, also those outside IPOPT's calls
+        nlp_evals = red.nlp_evaluations
         return result(red.success, "reduced-space NLP: " + red.message)
     F_ref = ver0.max_total_force_N if math.isfinite(ver0.max_total_force_N) and ver0.max_total_force_N > 0 else 1.0
     # grid windows and warm start in the NLP's own discretisation (a richer branch truncated

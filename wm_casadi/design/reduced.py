@@ -447,6 +447,9 @@ class ReducedResult:
         IPOPT iterations over all solves.
     evaluations : int
         HB residual-and-Jacobian evaluations (peak tracking) plus the verifications'.
+    nlp_evaluations : int
+        Those of the peak tracking alone: every solve's (its peaks located at its start design,
+        IPOPT's calls) and any made between solves.
     solves : list of dict
         Per IPOPT solve: status, iterations, objective, verified maximum, tracked peaks.
     backtracked : list of Verification
@@ -468,6 +471,7 @@ class ReducedResult:
     solves: list = field(default_factory=list)
     backtracked: list = field(default_factory=list)
     edges: list = field(default_factory=list)
+    nlp_evaluations: int = 0
 
 
 def _track(problem, ver, limits, force_rel: float, limit_rel: dict) -> list:
@@ -562,6 +566,8 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
                             jump_rel=s.jump_rel)
         names = [c["name"] for c in problem.cases]
         u0 = problem.to_u(design)
+        # the solve's evaluations: its tracked peaks located at the start design, then IPOPT's
+        ev_solve = tracker.evaluations
         v0, _ = cons.evaluate(u0, False)
         if not np.all(np.isfinite(v0)) and np.any(np.isfinite(v0)):
             # a maximum of the table that the search cannot locate at the start design (a corner
@@ -602,7 +608,6 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
             opts["iteration_callback"] = stall
         solver = ca.nlpsol("reduced_design", "ipopt", nlp, opts)
         t_solve = time.perf_counter()
-        ev_solve = tracker.evaluations
         t_init = float(np.nanmax(np.where(isF, v0, -np.inf))) if isF.any() else 1.0
         lo_u, hi_u = np.maximum(0.0, u0 - radius), np.minimum(1.0, u0 + radius)
         sol = solver(x0=np.append(u0, t_init), lbx=np.append(lo_u, -np.inf),
@@ -800,5 +805,5 @@ def solve_reduced(problem, start: dict, limits: dict | None = None, settings: Re
     problem.jacobians_reused += tracker.reused
     return ReducedResult(design, obj, ver, success, msg, status, iters,
                          problem.evaluations - ev0 + tracker.evaluations, time.perf_counter() - t0, solves,
-                         backtracked, all_edges)
+                         backtracked, all_edges, tracker.evaluations)
 

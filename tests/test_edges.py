@@ -205,14 +205,16 @@ def test_a_gap_that_skipped_the_neck_of_a_tongue_is_bridged_and_the_tongue_verif
     b = bridge_gap(v.response, gaps[0])
     assert b is not None and b.omega.min() < gaps[0].omega_from
     assert np.allclose(b.x[0], v.response.x[gaps[0].index - 1]) and np.allclose(b.x[-1], v.response.x[gaps[0].index])
-    assert bridge_gap(v.response, gaps[0], max_points=len(b) // 2) is None  # not met that soon: unknown
+    spent = []
+    assert bridge_gap(v.response, gaps[0], max_points=len(b) // 2, spent=spent) is None  # not met that soon
+    assert len(spent) == 1 and spent[0] > len(b) // 2  # a failed bridge has evaluated too: counted
     assert not v.gap_near_max and "bridged" in v.message
     assert v.max_total_force_N > 400.0
     mid = v_lo.max_total_force_N + (v_hi.max_total_force_N - v_lo.max_total_force_N) * 0.3
     assert v.max_total_force_N == pytest.approx(mid, rel=1e-3)
     assert abs(v.max_total_force_rpm - v_lo.max_total_force_rpm) < 1.0
     # a gap that cannot be bridged leaves the max a lower bound: the tongue is missed
-    monkeypatch.setattr("wm_casadi.design.verification.bridge_gap", lambda fr, gap: None)
+    monkeypatch.setattr("wm_casadi.design.verification.bridge_gap", lambda fr, gap, spent=None: None)
     # (a new problem: the first one's memo would answer with the bridged verification)
     w = DesignProblem(prob.config, prob.settings).verify({"k": 6000.0, "muN": 123.615, "kd": 200000.0})
     assert w.gap_near_max and w.max_total_force_N < 380.0

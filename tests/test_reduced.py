@@ -350,3 +350,27 @@ def test_a_stalled_solve_returns_its_best_iterate_verified():
         assert top["active"]
         assert top["value"] == pytest.approx(s["t"], rel=1e-12)
     assert res.verification.complete and res.verification.feasible
+
+
+def test_design_evaluations_count_every_hb_jacobian_made(monkeypatch):
+    """``optimize``'s model evaluations are the HB Jacobians actually evaluated: the peak tracking's
+    (each solve's tracked peaks located at its start design too, which were once left out) plus the
+    verifications' continuations, and nothing taken from a memo."""
+    from wm_casadi.design.optimization import optimize
+    from wm_casadi.hb import HarmonicBalance
+
+    sets = ["hb.harmonics=1", "hb.points=32", "hb.jenkins='located'", "output.fine_points=256"]
+    prob = DesignProblem(load_design_config(CFG / "opt_2d_friction_gravity.toml", sets))
+    calls = {"n": 0}
+    jac = HarmonicBalance.jacobian
+
+    def counted(self, *a, **k):
+        calls["n"] += 1
+        return jac(self, *a, **k)
+
+    monkeypatch.setattr(HarmonicBalance, "jacobian", counted)
+    res = optimize(prob)
+    ev = res.evaluations
+    assert len(res.solves) >= 2
+    assert ev["nlp"] == sum(s["evaluations"] for s in res.solves)
+    assert ev["total"] == ev["nlp"] + ev["continuation"] == calls["n"]

@@ -190,6 +190,8 @@ class NewtonResult:
         Iterations done as residual-only Broyden steps (included in ``iterations``).
     jac_exact : bool
         ``jac`` was evaluated at ``x`` (False: a Broyden update or a stale start).
+    evaluations : int
+        Calls of ``fun`` (each a residual and Jacobian), line-search trials included.
     """
 
     x: np.ndarray
@@ -201,6 +203,7 @@ class NewtonResult:
     jac: np.ndarray | None = None
     broyden_steps: int = 0
     jac_exact: bool = False
+    evaluations: int = 0
 
 
 def _solve(A, b):
@@ -247,6 +250,18 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
         ``max_iters``). For solves whose failure is cheap to handle (a skipped scan point,
         a bisection instead of a placed trial): there LM creeps for dozens of iterations.
     """
+    calls = [0]
+
+    def counted(z):
+        calls[0] += 1
+        return fun(z)
+
+    r = _newton(counted, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm)
+    r.evaluations = calls[0]
+    return r
+
+
+def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm) -> NewtonResult:
     y = np.array(y0, dtype=float)
 
     def trial(z, need_jac):
@@ -697,7 +712,8 @@ def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=No
     return _Tracer(hb, settings, p, progress, on_point).run(x0)
 
 
-def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> FrequencyResponse | None:
+def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400, spent: list | None = None
+               ) -> FrequencyResponse | None:
     """The stretch of branch ``fr`` skipped at ``gap``, traced backwards from the point after it.
 
     The continuation restarts past a place where it could not go on (a corner of the
@@ -725,6 +741,8 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> Freque
         The gap to bridge (``gap.index`` the first point after it).
     max_points : int
         Points followed at most.
+    spent : list, optional
+        The trace's evaluations are appended to it, also when it returns None.
 
     Returns
     -------
@@ -740,6 +758,14 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400) -> Freque
     if s is None or i < 1 or i >= len(fr):
         return None
     tr = _Tracer(fr.hb, s, fr.p, None)
+    try:
+        return _bridge(fr, gap, max_points, tr, i)
+    finally:
+        if spent is not None:
+            spent.append(tr.F.n)
+
+
+def _bridge(fr, gap, max_points, tr, i):
     sc = tr.oscale
     y_end = np.append(fr.x[i - 1], fr.omega[i - 1] / sc)
     y0 = np.append(fr.x[i], fr.omega[i] / sc)

@@ -265,7 +265,7 @@ def refine_peaks(fr: FrequencyResponse, cols: dict, column: str, fine_points: in
         def f(w):
             x0 = np.array([np.interp(w, w_pts, x_pts[:, k]) for k in range(x_pts.shape[1])])
             r = solve_fixed(hb, float(w), x0, fr.p)
-            evals[0] += r.iterations + 1
+            evals[0] += r.evaluations
             if not r.success:
                 return np.inf
             val = point_columns(hb, r.x, float(w), fr.p, fine_points)[column]
@@ -303,7 +303,7 @@ def range_max(fr: FrequencyResponse, cols: dict, column: str, omega_from: float 
     evals = 0
     for i, w in crossings(om, omega_from):
         r = solve_fixed(fr.hb, float(omega_from), (1 - w) * fr.x[i] + w * fr.x[i + 1], fr.p)
-        evals += r.iterations + 1
+        evals += r.evaluations
         vals.append(point_columns(fr.hb, r.x, float(omega_from), fr.p, fine_points)[column] if r.success
                     else (1 - w) * v[i] + w * v[i + 1])
     return (float(max(vals)) if vals else float("nan")), evals

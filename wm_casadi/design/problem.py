@@ -254,7 +254,7 @@ class DesignProblem:
         for i, w in enumerate(grid):
             x0 = _branch_guess(fr, float(w), hb)
             r = solve_fixed(hb, float(w), x0, p)
-            evals += r.iterations + 1
+            evals += r.evaluations
             X[:, i] = r.x if r.success else x0
         return X, evals
 

@@ -186,11 +186,12 @@ def verify_design(problem: DesignProblem, design: dict, limits: dict | None = No
     for g in fr.gaps:
         if not _gap_near(fr, tab, g, fmax):
             continue
-        b = bridge_gap(fr, g)
+        spent = []
+        b = bridge_gap(fr, g, spent=spent)
+        ev_bridge += sum(spent)  # a bridge that fails has evaluated too
         if b is None:
             open_gaps.append(g)
             continue
-        ev_bridge += b.n_evaluations
         tb = response_table(b, problem.fine)
         k = int(np.argmax(tb["F_total"]))
         msgs.append(f"the gap at {g.omega_from:.5g} rad/s bridged in {len(b)} points (its stretch peaks at "

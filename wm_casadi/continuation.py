@@ -262,6 +262,7 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
 
 
 def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm) -> NewtonResult:
+    """:func:`newton`'s iteration (its ``fun`` counted by the caller)."""
     y = np.array(y0, dtype=float)
 
     def trial(z, need_jac):
@@ -766,6 +767,7 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400, spent: li
 
 
 def _bridge(fr, gap, max_points, tr, i):
+    """:func:`bridge_gap`'s backward trace of ``fr`` from its point ``i`` with the tracer ``tr``."""
     sc = tr.oscale
     y_end = np.append(fr.x[i - 1], fr.omega[i - 1] / sc)
     y0 = np.append(fr.x[i], fr.omega[i] / sc)

@@ -129,8 +129,11 @@ def run_design(config: RunConfig, out_dir, starts: int = 1, with_baseline: bool 
     doc["model"] = {"kind": config.kind, **prob.definition.opts}
     doc["hb"] = asdict(config.hb)
     doc["settings"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.to_dict().items()}
-    doc["evaluation_unit"] = ("one evaluation of the HB equations (residual and/or derivatives) at one "
-                              "design and one speed; IPOPT: grid points x (g + jac_g + hess_l calls)")
+    doc["evaluation_unit"] = ("one evaluation of the HB residual and Jacobian at one design and one speed: "
+                              "the continuations' Newton and corrector steps (residual-only Broyden steps "
+                              "not counted), the reduced NLP's peak tracking (repeats answered by its memo "
+                              "not counted: jacobians_reused); simultaneous NLP: grid points x "
+                              "(g + jac_g + hess_l calls)")
     doc["total_wall_time_s"] = time.perf_counter() - t0
     if plots:
         curves = [("optimum", res.verified), ("start", res.start)] + ([("thesis", thesis)] if thesis else [])

@@ -101,10 +101,15 @@ def _source(f: ca.Function) -> str:
 def library_path(f: ca.Function, source: str | None = None, cc: str | None = None) -> Path:
     """Where the compiled library of ``f`` is cached: named by a hash of its C source (``source``,
     generated if None), the compiler (``cc``, found if None), the flags and the CasADi version."""
-    parts = [_source(f) if source is None else source, (compiler() if cc is None else cc) or "", *FLAGS,
-             ca.__version__]
-    key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:24]
-    return cache_dir() / f"{f.name()}_{key}.so"
+    return _cache_path(f.name(), [_source(f) if source is None else source, cc, ca.__version__])
+
+
+def _cache_path(name: str, parts: list) -> Path:
+    """The cached library ``name`` built from ``parts`` (the source first, then the compiler: found
+    if None), named by a hash of them and the flags."""
+    source, cc, *rest = parts
+    key = "\0".join([source, (compiler() if cc is None else cc) or "", *FLAGS, *rest])
+    return cache_dir() / f"{name}_{hashlib.sha256(key.encode()).hexdigest()[:24]}.so"
 
 
 def wanted(f: ca.Function, policy: str = "auto", work: float | None = None) -> bool:
@@ -188,8 +193,7 @@ def _build(name: str, source: str, cc: str, lib: Path) -> str | None:
 def c_library_path(name: str, source: str, cc: str | None = None) -> Path:
     """Where :func:`c_library` caches ``source``'s library: named by a hash of the source, the
     compiler (``cc``, found if None) and the flags."""
-    key = hashlib.sha256("\0".join([source, (compiler() if cc is None else cc) or "", *FLAGS]).encode()).hexdigest()[:24]
-    return cache_dir() / f"{name}_{key}.so"
+    return _cache_path(name, [source, cc])
 
 
 def c_library(name: str, source: str, policy: str = "auto"):

@@ -603,22 +603,50 @@ class HarmonicBalance:
         element (all elements in one block-diagonal product)."""
         S, Sm, KD, MU, s_v, m_v, f_v, trace = outs
         n, nh, N, ne = self.n_dof, self.n_harm, self.N, self.model.n_hyst
-        E0, E1 = self._E[0], self._E[1]
-        # d s_k / d X[h n + b] = S_k[b] E0[h, k];  d m_k / d X = Sm_k[b] E0[h, k] + S_k[b] E1[h, k]
-        St, Smt = S.transpose(0, 2, 1)[:, :, None, :], Sm.transpose(0, 2, 1)[:, :, None, :]   # (ne, N, 1, n)
-        e0, e1 = E0.T[None, :, :, None], E1.T[None, :, :, None]                               # (1, N, nh, 1)
-        Ws = (e0 * St).reshape(ne, N, nh * n)
-        Wm = (e0 * Smt + e1 * St).reshape(ne, N, nh * n)
+        nx = nh * n
+        w = self._located_work()
+        # d s_k / d X[h n + b] = S_k[b] E0[h, k];  d m_k / d X = Sm_k[b] E0[h, k] + S_k[b] E1[h, k].
+        # The broadcast products are fastest with the longer of (b, h) innermost (H = 12, N = 512:
+        # 0.6 instead of 3.9 ms with the harmonics innermost); J's columns are in (h, b) order
+        St, Smt = S.transpose(0, 2, 1), Sm.transpose(0, 2, 1)                               # (ne, N, n)
+        St, Smt = (St[:, :, :, None], Smt[:, :, :, None]) if w["bh"] else (St[:, :, None, :], Smt[:, :, None, :])
+        Ws, Wm, tmp = w["Ws"], w["Wm"], w["tmp"]
+        np.multiply(St, w["e0"], out=Ws)
+        np.multiply(Smt, w["e0"], out=Wm)
+        np.multiply(St, w["e1"], out=tmp)
+        Wm += tmp
+        Ws, Wm = Ws.reshape(ne, N, nx), Wm.reshape(ne, N, nx)
         # G [Ws; Wm] (ne N, n_x): in C where it builds, else by the sparse G (the same bits)
         got = located_product(s_v, f_v, trace, KD, MU, Ws, Wm, self.settings.compile)
         if got is not None:
             dF, g_mean = got
         else:
             G, g_mean = jenkins_located_jacobian_matrix(s_v, m_v, f_v, trace, KD, MU)   # (ne N, 2 ne N), (ne, N)
-            dF = G @ np.concatenate([Ws, Wm], axis=1).reshape(2 * ne * N, nh * n)
-        dF += (g_mean[:, :, None] * Ws.mean(axis=1)[:, None, :]).reshape(ne * N, nh * n)
-        T = (self._P[None, :, :, None] * D.transpose(1, 2, 0)[:, :, None, :]).reshape(ne * N, nh * n)  # [e j, h n + a]
-        return T.T @ dF
+            dF = G @ np.concatenate([Ws, Wm], axis=1).reshape(2 * ne * N, nx)
+        dF = dF.reshape(ne, N, nx)
+        dF += g_mean[:, :, None] * Ws.mean(axis=1)[:, None, :]
+        # sum_j P[j, h] sum_e D[a, e, j] dF[e, j, :]: over the elements at each sample first, then
+        # one product with P (H = 12, N = 512: 23 instead of 92 MFlop, and no (ne N, n_x) array)
+        Y = np.matmul(D.transpose(2, 0, 1), dF.transpose(1, 0, 2))                           # (N, n, n_x)
+        Jm = w["PT"] @ Y.reshape(N, n * nx)                                                   # [h, a, column]
+        if w["bh"]:
+            return Jm.reshape(nx, n, nh).transpose(0, 2, 1).reshape(nx, nx)
+        return Jm.reshape(nx, nx)
+
+    def _located_work(self) -> dict:
+        """Reused arrays of :meth:`_located_march_jacobian` (one set per HB, made on first use);
+        ``bh``: the columns of its d[s; m]/dX in (b, h) order (more harmonics than DOFs)."""
+        w = self.__dict__.get("_located_arrays")
+        if w is None:
+            n, nh, N, ne = self.n_dof, self.n_harm, self.N, self.model.n_hyst
+            bh = nh > n
+            E0t, E1t = np.ascontiguousarray(self._E[0].T), np.ascontiguousarray(self._E[1].T)   # (N, nh)
+            shape = (ne, N, n, nh) if bh else (ne, N, nh, n)
+            e = (lambda a: a[None, :, None, :]) if bh else (lambda a: a[None, :, :, None])
+            w = {"bh": bh, "Ws": np.empty(shape), "Wm": np.empty(shape), "tmp": np.empty(shape),
+                 "e0": e(E0t), "e1": e(E1t), "PT": np.ascontiguousarray(self._P.T)}
+            self._located_arrays = w
+        return w
 
     # --------------------------------------------------------------- numerics
     def residual(self, x, omega, p=None) -> np.ndarray:

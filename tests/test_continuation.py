@@ -96,6 +96,34 @@ def test_newton_levenberg_marquardt_on_singular_system():
     assert r.success and abs(r.x[1] - 1.0) < 1e-9 and abs(r.x[0]) < 1e-4
 
 
+def test_newton_without_broyden_takes_the_same_steps_with_residual_trials():
+    """``fun_r`` with ``broyden=False`` (the corner step's candidate solves): the iterates of plain
+    damped Newton to the bit, the line search's rejected trials by residuals instead of Jacobians."""
+    def fun(y):  # atan overshoots from 1.5: the line search halves the first steps
+        return (np.array([np.arctan(y[0]), y[1] ** 3 + y[1]]),
+                np.array([[1.0 / (1.0 + y[0] ** 2), 0.0], [0.0, 3.0 * y[1] ** 2 + 1.0]]))
+
+    calls = {"jacobian": 0, "residual": 0}
+
+    def with_jacobian(y):
+        calls["jacobian"] += 1
+        return fun(y)
+
+    def residual(y):
+        calls["residual"] += 1
+        return fun(y)[0]
+
+    plain = newton(with_jacobian, np.array([1.5, 2.0]))
+    n_plain = calls["jacobian"]
+    calls.update(jacobian=0, residual=0)
+    trials = newton(with_jacobian, np.array([1.5, 2.0]), fun_r=residual, broyden=False)
+    assert plain.success and trials.success and trials.broyden_steps == 0
+    assert trials.x.tobytes() == plain.x.tobytes() and trials.iterations == plain.iterations
+    # a trial accepted after a halving gets its Jacobian then: fewer, not one fewer per residual
+    assert calls["residual"] > 0 and calls["jacobian"] < n_plain
+    assert trials.evaluations == calls["jacobian"]
+
+
 def test_restart_is_backfilled_so_the_speed_range_is_covered(monkeypatch):
     """A corrector that fails at every step (and no corner step past it) makes the branch restart
     past the highest speed reached: the restarted branch is followed backwards below the gap

@@ -219,7 +219,7 @@ def _solve(A, b):
 def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20,
            max_step: float | None = None, reject_slow: bool = False,
            fun_r: Callable | None = None, jac0: np.ndarray | None = None,
-           max_lm: int | None = None) -> NewtonResult:
+           max_lm: int | None = None, broyden: bool = True) -> NewtonResult:
     """Damped Newton with Levenberg-Marquardt fallback for square systems G(y) = 0.
 
     Parameters
@@ -245,6 +245,9 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
     jac0 : np.ndarray, optional
         Jacobian approximation at ``y0`` (with ``fun_r``): saves the first
         Jacobian evaluation, e.g. the exact Jacobian at the last branch point.
+    broyden : bool
+        With ``fun_r``: try the Broyden steps (False: Newton steps only, ``fun_r`` evaluating
+        the line search's trial points, so that a rejected trial costs a residual, not a Jacobian).
     max_lm : int, optional
         Levenberg-Marquardt iterations allowed before giving up (None: no limit but
         ``max_iters``). For solves whose failure is cheap to handle (a skipped scan point,
@@ -256,12 +259,12 @@ def newton(fun: Callable, y0: np.ndarray, tol: float = 1e-9, max_iters: int = 20
         calls[0] += 1
         return fun(z)
 
-    r = _newton(counted, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm)
+    r = _newton(counted, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm, broyden)
     r.evaluations = calls[0]
     return r
 
 
-def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm) -> NewtonResult:
+def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm, broyden) -> NewtonResult:
     """:func:`newton`'s iteration (its ``fun`` counted by the caller)."""
     y = np.array(y0, dtype=float)
 
@@ -283,7 +286,7 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm)
     lam = None  # None: plain (damped) Newton; a number: Levenberg-Marquardt
     lm = 0
     r_hist = [r]
-    broyden_ok = True
+    broyden_ok = broyden
     n_broyden = 0
     for it in range(1, max_iters + 1):
         if not np.isfinite(r):
@@ -635,7 +638,12 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
                 R, Jx, Jo = F(z)
                 return np.append(R, d @ (z - yk) - ds), np.vstack([np.hstack([Jx, Jo[:, None]]), d[None, :]])
 
-            rc = newton(G, yk + ds * d, tol=s.tol, max_iters=s.max_iters, max_step=2.0 * ds)
+            def Gr(z, d=d):
+                return np.append(F.r(z), d @ (z - yk) - ds)
+
+            # a candidate that leads nowhere runs all max_iters, each with up to five line-search
+            # trials: residuals for the rejected ones (3D drum, H = 12: 26-67 Jacobians a failed solve)
+            rc = newton(G, yk + ds * d, tol=s.tol, max_iters=s.max_iters, max_step=2.0 * ds, fun_r=Gr, broyden=False)
             nul = None
             if rc.success:
                 J_n = _jacobian(F, rc.x)

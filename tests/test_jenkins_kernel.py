@@ -111,3 +111,63 @@ def test_the_numpy_path_without_a_compiler_gives_the_same_jacobian(monkeypatch, 
         assert jk.located_product(np.zeros((1, 4)), np.zeros((1, 4)), np.zeros((1, 24)), np.ones(1), np.ones(1),
                                   np.zeros((1, 4, 2)), np.zeros((1, 4, 2))) is None
     assert compiled.status()["jenkins_located_product"].startswith("numpy (no C compiler")
+
+
+def _march_inputs(rng, N):
+    tau = 2 * np.pi * np.arange(N) / N
+    amp, ph = rng.uniform(0.1, 3.0), rng.uniform(0, 2 * np.pi)
+    noise = rng.choice([0.0, 0.01, 0.3])
+    s = amp * np.sin(tau + ph) + noise * rng.normal(size=N) + rng.normal()
+    m = amp * np.cos(tau + ph) + noise * rng.normal(size=N)
+    if rng.random() < 0.15:
+        m[rng.integers(N)] = 0.0  # a slope exactly zero at a sample
+    return s, m, rng.uniform(0.1, 5.0), rng.uniform(0.01, 3.0) * rng.choice([1.0, 1e-3, 1e3])
+
+
+@pytest.mark.parametrize("N", [4, 16, 128])
+def test_the_hand_written_located_march_has_the_bits_of_the_loop_function(N):
+    """The C loop of ``located_march`` against the loop Function (virtual machine) on random
+    inputs: sticking throughout, slipping throughout, and between (turns and onsets in the intervals)."""
+    import casadi as ca
+
+    from wm_casadi.jenkins import jenkins_located_march_loop
+    from wm_casadi.jenkins_kernel import located_march
+
+    if compiled.compiler() is None:
+        pytest.skip("no C compiler: the generated code is the only one")
+    hand = located_march(N)
+    # with a compiler the hand-written loop is the one in use (the load check passed)
+    assert compiled.status()["jenkins_located_march"].endswith("(hand-written C)")
+    ref = jenkins_located_march_loop(N)
+    rng = np.random.default_rng(N)
+    seen = set()
+    for _ in range(2000 if N < 128 else 500):
+        args = [ca.DM(v) for v in _march_inputs(rng, N)]
+        a, b = hand.call(args), ref.call(args)
+        assert all(_same_bits(np.array(x.nonzeros()), np.array(y.nonzeros())) for x, y in zip(a, b))
+        tr = np.array(b[2]).ravel()
+        seen.update({("turn", bool(tr[4 * N:5 * N].any())), ("saturated", bool(tr[1:2 * N].any())),
+                     ("onset", bool(np.any(np.array(b[1]) != np.array(b[0]))))})
+    assert {("turn", True), ("saturated", True), ("saturated", False), ("onset", True)} <= seen
+
+
+def test_a_hand_written_external_that_differs_is_not_used(tmp_path, monkeypatch):
+    """c_external checks the bits at load: a source off in one constant is refused with a warning
+    (the caller then compiles the generated code); policy "never" builds nothing."""
+    import wm_casadi.jenkins_kernel as jk
+    from wm_casadi.jenkins import jenkins_located_march_loop
+
+    if compiled.compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("WM_CASADI_CACHE", str(tmp_path))
+    monkeypatch.setattr(compiled, "_warned", set())
+    f = jenkins_located_march_loop(16)
+    src = jk._MARCH_SOURCE.replace("@N@", "16").replace("@H@", repr(2 * np.pi / 16))
+    assert compiled.c_external(f, src, jk._march_trials(16), "never") is None
+    good = compiled.c_external(f, src, jk._march_trials(16))
+    assert good is not None and compiled.status()["jenkins_located_march"].endswith("(hand-written C)")
+    bad = src.replace("(0.5 * d) * cen", "(0.5000001 * d) * cen")
+    assert bad != src
+    with pytest.warns(RuntimeWarning, match="differs from the generated code's in its bits"):
+        assert compiled.c_external(f, bad, jk._march_trials(16)) is None
+    assert compiled.status()["jenkins_located_march"].startswith("generated C (output f_eff differs")

@@ -27,6 +27,7 @@ import warnings
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 from .errors import ConfigError
 
@@ -234,4 +235,68 @@ def c_library(name: str, source: str, policy: str = "auto"):
     if ("numpy", why) not in _warned:
         _warned.add(("numpy", why))
         warnings.warn(f"wm_casadi: {name} runs in numpy, not compiled: {why}", RuntimeWarning, stacklevel=3)
+    return None
+
+
+def c_external(f: ca.Function, source: str, trials, policy: str = "auto") -> ca.Function | None:
+    """A hand-written C ``source`` in place of ``f``: CasADi's external-function API under
+    ``f.name()``, built like :func:`compiled`'s (same compiler, flags and cache) and loaded with
+    :func:`casadi.external`.
+
+    It is used only if it has ``f``'s inputs and outputs (sizes and sparsities) and gives ``f``'s
+    bits on every input list of ``trials`` (``f`` evaluated as it is: in the virtual machine, whose
+    bits the generated code of :func:`compiled` has too). None (the reason in :func:`status`, warned
+    once) if ``policy`` is ``"never"``, there is no compiler, the build fails, the library does not
+    load or a check fails: the caller then takes ``f`` compiled the usual way.
+    """
+    check_policy(policy)
+    if policy == "never":
+        return None
+    name = f.name()
+    cc = compiler()
+    why = "no C compiler found (set CC, or install cc/gcc)" if cc is None else None
+    if cc is not None:
+        lib = c_library_path(name, source, cc)
+        if lib.name in _loaded:
+            _status[name] = "cached (hand-written C)"
+            return _loaded[lib.name]
+        for _ in range(2):
+            built = not lib.exists()
+            if built:
+                why = _build(name, source, cc, lib)
+                if why is not None:
+                    break
+            try:
+                ext = ca.external(name, str(lib))
+            except RuntimeError as e:
+                why = f"the compiled library does not load ({str(e).splitlines()[0][:200]})"
+                lib.unlink(missing_ok=True)
+                continue
+            why = _same_as(ext, f, trials)
+            if why is None:
+                _loaded[lib.name] = ext
+                _status[name] = ("compiled" if built else "cached") + " (hand-written C)"
+                return ext
+            break
+    _status[name] = f"generated C ({why})"
+    if ("c_external", why) not in _warned:
+        _warned.add(("c_external", why))
+        warnings.warn(f"wm_casadi: the hand-written C of {name} is not used: {why}", RuntimeWarning, stacklevel=3)
+    return None
+
+
+def _same_as(ext: ca.Function, f: ca.Function, trials) -> str | None:
+    """None if ``ext`` has ``f``'s interface and bits on ``trials``, else what differs."""
+    if (ext.n_in(), ext.n_out()) != (f.n_in(), f.n_out()):
+        return "its inputs or outputs differ from the generated code's"
+    for i in range(f.n_in()):
+        if ext.sparsity_in(i) != f.sparsity_in(i):
+            return f"input {f.name_in(i)} has another shape"
+    for i in range(f.n_out()):
+        if ext.sparsity_out(i) != f.sparsity_out(i):
+            return f"output {f.name_out(i)} has another shape"
+    for args in trials:
+        for a, b, nm in zip(ext.call(list(args)), f.call(list(args)), f.name_out()):
+            if np.asarray(a.nonzeros()).tobytes() != np.asarray(b.nonzeros()).tobytes():
+                return f"output {nm} differs from the generated code's in its bits"
     return None

@@ -26,8 +26,8 @@ import numpy as np
 from .compiled import check_policy, compiled, is_compiled, wanted
 from .errors import ConfigError
 from .jenkins import (jenkins_clip_function, jenkins_located_jacobian_matrix, jenkins_located_march_function,
-                      jenkins_located_march_loop, jenkins_march_function)
-from .jenkins_kernel import located_product
+                      jenkins_march_function)
+from .jenkins_kernel import located_march, located_product
 from .model import SymbolicModel
 
 QUADRATURES = ("uniform", "gauss")
@@ -360,8 +360,8 @@ class HarmonicBalance:
             extra = {"kd": KD[:, 0], "muN": MU[:, 0]}
             if march is None and self.settings.jenkins == "located":
                 Sr = self._map(self._hyst_rate, n, [2], ev)(Q, ca.mtimes(Xm, ca.DM(E1)), p)
-                # compiled: the loop form (a small step in a loop; the same bits)
-                loc = self._companion(jenkins_located_march_loop(n), ev) if ev else jenkins_located_march_function(n)
+                # compiled: the loop form as one C loop (hand-written, else generated; the same bits)
+                loc = located_march(n) if ev else jenkins_located_march_function(n)
                 trip = [loc(ca.transpose(S[i, :]), ca.transpose(Sr[i, :]), KD[i, 0], MU[i, 0]) for i in range(nh)]
                 FH = ca.vertcat(*[ca.transpose(a) for a, _, _ in trip])
                 FH_eff = ca.vertcat(*[ca.transpose(b) for _, b, _ in trip])

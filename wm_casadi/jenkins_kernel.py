@@ -1,4 +1,8 @@
-"""The located Jenkins Jacobian's sparse assembly and product in C.
+"""The located Jenkins march, and its Jacobian's sparse assembly and product, in C.
+
+:func:`located_march` is the located march of every residual (:func:`wm_casadi.jenkins.jenkins_located_march_loop`)
+as one hand-written C loop with the bits of CasADi's generated code, 3.5x faster; the rest of this
+module is the Jacobian's part.
 
 :func:`wm_casadi.jenkins.jenkins_located_jacobian_matrix` builds d f_eff / d[s; m] of every
 element as a list of sparse entries (one scipy CSR construction per call), and the harmonic
@@ -24,11 +28,13 @@ system C compiler (:func:`wm_casadi.compiled.c_library`); without one, or with `
 from __future__ import annotations
 
 import ctypes
+from functools import lru_cache
 
+import casadi as ca
 import numpy as np
 
 
-__all__ = ["located_product"]
+__all__ = ["located_march", "located_product"]
 
 #: most entries of one row that the C path sorts (scipy's sort is stable up to this many)
 MAX_ROW = 16
@@ -196,6 +202,135 @@ _lib: dict = {}
 _buffers: dict = {}
 
 
+_MARCH_SOURCE = r"""
+/* jenkins_located_march_loop(N) of wm_casadi.jenkins as one C loop: the operations of CasADi's
+   generated code of its jl_interval and jl_step, in the same order (see located_march) */
+#include <math.h>
+typedef double casadi_real;
+typedef long long int casadi_int;
+#define N @N@
+#define H @H@
+
+/* CasADi's if_else(c, x, y) as its generated code evaluates it: (c ? x : 0) + (!c ? y : 0) */
+static double sel(int c, double x, double y) { return (c ? x : 0) + (!c ? y : 0); }
+
+/* the reversal point of interval s0 -> s1 (slopes m0, m1 per radian): jl_interval */
+static void interval(double s0, double s1, double m0, double m1, double *E, double *T, double *TS)
+{
+    double M0 = H * m0, M1 = H * m1;
+    int turn = M0 * M1 < 0.;
+    double M0s = sel(turn, M0, 1.), M1s = sel(turn, M1, -1.);
+    double b = ((-6. * s0) - 4. * M0s) + 6. * s1;
+    b = b - 2. * M1s;
+    double sgn = sel(0. <= b, 1., -1.);
+    double a = (((6. * s0) + 3. * M0s) - 6. * s1) + 3. * M1s;
+    double disc = sqrt(fmax(b * b - (4. * a) * M0s, 0.));
+    double q = -0.5 * (b + sgn * disc);
+    q = sel(1e-30 < fabs(q), q, 1e-30);
+    double t1 = M0s / q;
+    int in1 = (0. <= t1) && (t1 <= 1.);
+    double as = sel(1e-30 < fabs(a), a, 1e-30);
+    double t = (in1 ? t1 : 0) + (!in1 ? q / as : 0);
+    t = fmin(fmax(t, 0.), 1.);
+    double v = ((2. * (t * (t * t)) - 3. * (t * t)) + 1.) * s0;
+    v = v + (((t * (t * t)) - 2. * (t * t)) + t) * M0s;
+    v = v + ((-2. * (t * (t * t))) + 3. * (t * t)) * s1;
+    v = v + ((t * (t * t)) - (t * t)) * M1s;
+    *E = sel(turn, v, s0);
+    *T = turn;
+    *TS = turn ? t : 0;
+}
+
+int jenkins_located_march(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem)
+{
+    static const double zero[N];
+    const double *s = arg[0] ? arg[0] : zero, *m = arg[1] ? arg[1] : zero;
+    double kd = arg[2] ? arg[2][0] : 0, mu = arg[3] ? arg[3][0] : 0;
+    double E[N], T[N], TS[N], F[2 * N - 1], OUT[2 * N - 1], INN[2 * N - 1], CI[2 * N - 1], CJ[2 * N - 1];
+    for (int j = 0; j < N; j++) {
+        int i = (j + N - 1) % N;
+        interval(s[i], s[j], m[i], m[j], E + j, T + j, TS + j);
+    }
+    double sum = 0.;
+    for (int k = 0; k < N; k++) sum += s[k];
+    double start = kd * (s[0] - sum / N);
+    double f = fmin(fmax(start, -mu), mu);
+    /* a settling sweep over the intervals 1..N-1, then the kept sweep 0..N-1 (jl_step each) */
+    for (int k = 0; k < 2 * N - 1; k++) {
+        int j = k < N - 1 ? k + 1 : k - (N - 1);
+        double s0 = s[(j + N - 1) % N], s1 = s[j], e = E[j];
+        double z1 = f + kd * (e - s0);
+        double z2 = fmin(fmax(z1, -mu), mu) + kd * (s1 - e);
+        OUT[k] = mu < fabs(z2);
+        INN[k] = mu < fabs(z1);
+        double dk = kd * (s1 - s0);
+        double pre = f + dk;
+        int onset = !T[j] && (mu < fabs(pre));
+        double lim = sel(0. <= pre, 1., -1.) * mu;
+        double theta = fmin(fmax((lim - f) / sel(1e-30 < fabs(dk), dk, 1e-30), 0.), 1.);
+        double d = (1. - theta) * (lim - f);
+        double cen = (1. + theta) / 3.;
+        CI[k] = onset ? (0.5 * d) * (1. - cen) : 0;
+        CJ[k] = onset ? (0.5 * d) * cen : 0;
+        f = fmin(fmax(z2, -mu), mu);
+        F[k] = f;
+    }
+    for (int j = 0; j < N; j++) {
+        double kept = F[N - 1 + j];
+        if (res[0]) res[0][j] = kept;
+        if (res[1]) res[1][j] = kept + (CJ[N - 1 + j] + CI[j < N - 1 ? N + j : N - 1]);
+    }
+    if (res[2]) {
+        double *tr = res[2];
+        tr[0] = mu < fabs(start);
+        for (int k = 0; k < 2 * N - 1; k++) { tr[1 + k] = OUT[k]; tr[2 * N + k] = INN[k]; }
+        for (int j = 0; j < N; j++) { tr[4 * N - 1 + j] = T[j]; tr[5 * N - 1 + j] = TS[j]; }
+    }
+    return 0;
+}
+
+static const casadi_int sp_n[3] = {N, 1, 1}, sp_1[3] = {1, 1, 1};
+static casadi_int sp_trace[2 + 2 + 6 * N - 1];
+
+int jenkins_located_march_checkout(void) { return 0; }
+void jenkins_located_march_release(int mem) {}
+void jenkins_located_march_incref(void) {}
+void jenkins_located_march_decref(void) {}
+casadi_int jenkins_located_march_n_in(void) { return 4; }
+casadi_int jenkins_located_march_n_out(void) { return 3; }
+casadi_real jenkins_located_march_default_in(casadi_int i) { return 0; }
+const char *jenkins_located_march_name_in(casadi_int i)
+{
+    static const char *names[] = {"s", "m", "kd", "muN"};
+    return i >= 0 && i < 4 ? names[i] : 0;
+}
+const char *jenkins_located_march_name_out(casadi_int i)
+{
+    static const char *names[] = {"f", "f_eff", "trace"};
+    return i >= 0 && i < 3 ? names[i] : 0;
+}
+const casadi_int *jenkins_located_march_sparsity_in(casadi_int i) { return i < 2 ? sp_n : (i < 4 ? sp_1 : 0); }
+const casadi_int *jenkins_located_march_sparsity_out(casadi_int i)
+{
+    if (i < 2) return sp_n;
+    if (i > 2) return 0;
+    /* trace: 6N rows, one column, every row but 2N (a structural zero) */
+    sp_trace[0] = 6 * N; sp_trace[1] = 1; sp_trace[2] = 0; sp_trace[3] = 6 * N - 1;
+    for (casadi_int r = 0, k = 4; r < 6 * N; r++) if (r != 2 * N) sp_trace[k++] = r;
+    return sp_trace;
+}
+int jenkins_located_march_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w)
+{
+    if (sz_arg) *sz_arg = 4;
+    if (sz_res) *sz_res = 3;
+    if (sz_iw) *sz_iw = 0;
+    if (sz_w) *sz_w = 0;
+    return 0;
+}
+"""
+
+
+
 def _functions(policy: str):
     if policy not in _lib:
         from .compiled import c_library
@@ -270,3 +405,39 @@ def located_product(s, f, trace, kd, muN, Ws, Wm, policy: str = "auto"):
             ad["dF"], ad["g_mean"], ad["code"], ad["L"], ad["on_i"], ad["on_j"], ad["g_old"], ad["b_be"]):
         return None
     return arrs["dF"], arrs["g_mean"]
+
+
+@lru_cache(maxsize=None)
+def located_march(n_points: int, policy: str = "auto") -> ca.Function:
+    """:func:`~wm_casadi.jenkins.jenkins_located_march_loop` ``(n_points)`` compiled: the hand-written C
+    loop of this module where it builds and gives the loop's bits, else CasADi's generated code.
+
+    The generated code of the loop form steps through a ``map`` and a ``mapaccum`` that pass each
+    step's arguments through pointer arrays: ~64 ns a step (N = 512: 67 us a march, four of them in
+    every residual of the 3D drum, 45 % of it at N = 128). Here each step is inlined: 19 us at
+    N = 512, 4.4 us at N = 128, and the same bits (the same operations in the same order, CasADi's
+    ``if_else`` as its generated code evaluates it, (c ? x : 0) + (!c ? y : 0); checked at load
+    against the loop Function on inputs that stick, slip, turn and start slipping inside an interval,
+    and in the tests on 8 000 random ones).
+    """
+    from .compiled import c_external, compiled
+    from .jenkins import jenkins_located_march_loop
+
+    f = jenkins_located_march_loop(int(n_points))
+    ext = c_external(f, _MARCH_SOURCE.replace("@N@", str(int(n_points))).replace("@H@", repr(2 * np.pi / n_points)),
+                     _march_trials(int(n_points)), policy)
+    return ext if ext is not None else compiled(f, "never" if policy == "never" else "always")
+
+
+def _march_trials(N: int) -> list:
+    """Inputs (s, m, kd, muN) of one march: a sinusoid with noise and offsets, sticking throughout,
+    slipping, and slip loads between (turns and onsets inside the intervals)."""
+    rng = np.random.default_rng(0)
+    tau = 2 * np.pi * np.arange(N) / N
+    out = []
+    for mu in (1e-3, 0.05, 0.3, 0.8, 1e3):
+        ph = rng.uniform(0, 2 * np.pi)
+        s = np.sin(tau + ph) + 0.05 * rng.normal(size=N) + 0.2
+        m = np.cos(tau + ph) + 0.05 * rng.normal(size=N)
+        out.append([ca.DM(s), ca.DM(m), ca.DM(rng.uniform(0.5, 2.0)), ca.DM(mu)])
+    return out

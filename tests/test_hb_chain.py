@@ -98,3 +98,29 @@ def test_products_through_the_2H_lowest_harmonics():
         hb._Zf = keep
         assert np.max(np.abs(J - J2)) <= 1e-13 * np.max(np.abs(J2))
         assert np.array_equal(Jo, Jo2)
+
+
+@pytest.mark.parametrize("kind,params,opts", [
+    ("3d", {"e1": 0.1}, dict(damper="jenkins", gravity=True)),
+    ("chain", dict(F=1.0, c=0.05), dict(masses=4, forced=[4], elements=[
+        {"type": "jenkins", "dofs": [2], "kd": 1.0, "muN": 0.5},
+        {"type": "jenkins", "dofs": [4, 2], "kd": 2.0, "muN": 1.0}])),
+], ids=["3d", "chain"])
+def test_the_reordered_located_jacobian_equals_the_plain_one(kind, params, opts, monkeypatch):
+    """Above ``REORDER_MIN`` the located march's Jacobian sums over the elements first, with the
+    columns in (DOF, harmonic) order: the same matrix as the plain order (checked against AD above)."""
+    _, model = build_model(kind, params, opts)
+    settings = HBSettings(harmonics=3, points=32, jenkins="located")
+    plain = HarmonicBalance(model, settings)
+    plain.jacobian(np.zeros(plain.n_x), 1.0)  # its order is fixed at the first Jacobian
+    monkeypatch.setattr(HarmonicBalance, "REORDER_MIN", 0)
+    reordered = HarmonicBalance(model, settings)
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        x = rng.normal(size=plain.n_x) * 2.0
+        om = rng.uniform(0.5, 2.0) if kind == "chain" else rng.uniform(5.0, 60.0)
+        Ja = plain.jacobian(x, om)[1].copy()
+        Jb = reordered.jacobian(x, om)[1].copy()
+        assert not np.array_equal(Ja, Jb) or not Ja.any()  # another summation order...
+        np.testing.assert_allclose(Jb, Ja, rtol=0, atol=1e-13 * np.abs(Ja).max())  # ...the same matrix
+    assert reordered._located_arrays["bh"] and not plain._located_arrays["bh"]

@@ -606,8 +606,8 @@ class HarmonicBalance:
         nx = nh * n
         w = self._located_work()
         # d s_k / d X[h n + b] = S_k[b] E0[h, k];  d m_k / d X = Sm_k[b] E0[h, k] + S_k[b] E1[h, k].
-        # The broadcast products are fastest with the longer of (b, h) innermost (H = 12, N = 512:
-        # 0.6 instead of 3.9 ms with the harmonics innermost); J's columns are in (h, b) order
+        # Reordered (large N n_x), the broadcast products run with the harmonics innermost, the
+        # columns in (b, h) order (H = 12, N = 512: 0.6 instead of 3.9 ms); J's are put back at the end
         St, Smt = S.transpose(0, 2, 1), Sm.transpose(0, 2, 1)                               # (ne, N, n)
         St, Smt = (St[:, :, :, None], Smt[:, :, :, None]) if w["bh"] else (St[:, :, None, :], Smt[:, :, None, :])
         Ws, Wm, tmp = w["Ws"], w["Wm"], w["tmp"]
@@ -623,23 +623,29 @@ class HarmonicBalance:
         else:
             G, g_mean = jenkins_located_jacobian_matrix(s_v, m_v, f_v, trace, KD, MU)   # (ne N, 2 ne N), (ne, N)
             dF = G @ np.concatenate([Ws, Wm], axis=1).reshape(2 * ne * N, nx)
-        dF = dF.reshape(ne, N, nx)
-        dF += g_mean[:, :, None] * Ws.mean(axis=1)[:, None, :]
+        dF += (g_mean[:, :, None] * Ws.mean(axis=1)[:, None, :]).reshape(ne * N, nx)
+        if not w["bh"]:
+            # T[e j, h n + a] = P[j, h] D[a, e, j]: one product T^T dF (the bits of the paths
+            # recorded before the reordering, kept where it gains nothing)
+            T = (self._P[None, :, :, None] * D.transpose(1, 2, 0)[:, :, None, :]).reshape(ne * N, nx)
+            return T.T @ dF
         # sum_j P[j, h] sum_e D[a, e, j] dF[e, j, :]: over the elements at each sample first, then
-        # one product with P (H = 12, N = 512: 23 instead of 92 MFlop, and no (ne N, n_x) array)
-        Y = np.matmul(D.transpose(2, 0, 1), dF.transpose(1, 0, 2))                           # (N, n, n_x)
-        Jm = w["PT"] @ Y.reshape(N, n * nx)                                                   # [h, a, column]
-        if w["bh"]:
-            return Jm.reshape(nx, n, nh).transpose(0, 2, 1).reshape(nx, nx)
-        return Jm.reshape(nx, nx)
+        # one product with P (H = 12, N = 512: 23 instead of 92 MFlop, and no (ne N, n_x) T array)
+        Y = np.matmul(D.transpose(2, 0, 1), dF.reshape(ne, N, nx).transpose(1, 0, 2))        # (N, n, n_x)
+        Jm = w["PT"] @ Y.reshape(N, n * nx)                                                   # [h, a, (b, h')]
+        return Jm.reshape(nx, n, nh).transpose(0, 2, 1).reshape(nx, nx)
+
+    #: N n_x from which :meth:`_located_march_jacobian` is reordered (3D drum: H >= 5 at N = 256;
+    #: below it the reordering gains < 10 % and the old order keeps the recorded paths' bits)
+    REORDER_MIN = 16384
 
     def _located_work(self) -> dict:
         """Reused arrays of :meth:`_located_march_jacobian` (one set per HB, made on first use);
-        ``bh``: the columns of its d[s; m]/dX in (b, h) order (more harmonics than DOFs)."""
+        ``bh``: reordered (columns of d[s; m]/dX in (b, h) order, the elements summed first)."""
         w = self.__dict__.get("_located_arrays")
         if w is None:
             n, nh, N, ne = self.n_dof, self.n_harm, self.N, self.model.n_hyst
-            bh = nh > n
+            bh = nh > n and N * nh * n >= self.REORDER_MIN
             E0t, E1t = np.ascontiguousarray(self._E[0].T), np.ascontiguousarray(self._E[1].T)   # (N, nh)
             shape = (ne, N, n, nh) if bh else (ne, N, nh, n)
             e = (lambda a: a[None, :, None, :]) if bh else (lambda a: a[None, :, :, None])

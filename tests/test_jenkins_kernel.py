@@ -153,7 +153,8 @@ def test_the_hand_written_located_march_has_the_bits_of_the_loop_function(N):
 
 def test_a_hand_written_external_that_differs_is_not_used(tmp_path, monkeypatch):
     """c_external checks the bits at load: a source off in one constant is refused with a warning
-    (the caller then compiles the generated code); policy "never" builds nothing."""
+    (the caller then compiles the generated code); policy "never" builds nothing; a cached library
+    that does not load is built again."""
     import wm_casadi.jenkins_kernel as jk
     from wm_casadi.jenkins import jenkins_located_march_loop
 
@@ -166,6 +167,13 @@ def test_a_hand_written_external_that_differs_is_not_used(tmp_path, monkeypatch)
     assert compiled.c_external(f, src, jk._march_trials(16), "never") is None
     good = compiled.c_external(f, src, jk._march_trials(16))
     assert good is not None and compiled.status()["jenkins_located_march"].endswith("(hand-written C)")
+    # a library in the cache that does not load is built again
+    other = src + "/* another */\n"
+    broken = compiled.c_library_path("jenkins_located_march", other)
+    broken.parent.mkdir(parents=True, exist_ok=True)
+    broken.write_bytes(b"truncated")
+    assert compiled.c_external(f, other, jk._march_trials(16)) is not None and broken.stat().st_size > 1000
+    assert compiled.status()["jenkins_located_march"] == "compiled (hand-written C)"
     bad = src.replace("(0.5 * d) * cen", "(0.5000001 * d) * cen")
     assert bad != src
     with pytest.warns(RuntimeWarning, match="differs from the generated code's in its bits"):

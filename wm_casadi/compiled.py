@@ -214,20 +214,8 @@ def c_library(name: str, source: str, policy: str = "auto"):
         if lib.name in _loaded:
             _status[name] = "cached"
             return _loaded[lib.name]
-        why = None
-        for _ in range(2):
-            built = not lib.exists()
-            if built:
-                why = _build(name, source, cc, lib)
-                if why is not None:
-                    break
-            try:
-                out = ctypes.CDLL(str(lib))
-            except OSError as e:
-                # a library that does not load (truncated, other platform): build it again
-                why = f"the compiled library does not load ({str(e)[:200]})"
-                lib.unlink(missing_ok=True)
-                continue
+        out, built, why = _load_built(name, source, cc, lambda path: ctypes.CDLL(str(path)), OSError)
+        if out is not None:
             _loaded[lib.name] = out
             _status[name] = "compiled" if built else "cached"
             return out
@@ -236,6 +224,28 @@ def c_library(name: str, source: str, policy: str = "auto"):
         _warned.add(("numpy", why))
         warnings.warn(f"wm_casadi: {name} runs in numpy, not compiled: {why}", RuntimeWarning, stacklevel=3)
     return None
+
+
+def _load_built(name: str, source: str, cc: str, load, error):
+    """``load(path)`` of ``source``'s cached library, built first if it is absent and built again
+    once if it does not load (truncated, another platform; ``load`` raising ``error``).
+
+    Returns ``(loaded, built, None)``, or ``(None, built, why)``.
+    """
+    lib = c_library_path(name, source, cc)
+    why, built = None, False
+    for _ in range(2):
+        built = not lib.exists()
+        if built:
+            why = _build(name, source, cc, lib)
+            if why is not None:
+                return None, built, why
+        try:
+            return load(lib), built, None
+        except error as e:
+            why = f"the compiled library does not load ({str(e).splitlines()[0][:200] if str(e) else type(e).__name__})"
+            lib.unlink(missing_ok=True)
+    return None, built, why
 
 
 def c_external(f: ca.Function, source: str, trials, policy: str = "auto") -> ca.Function | None:
@@ -260,24 +270,13 @@ def c_external(f: ca.Function, source: str, trials, policy: str = "auto") -> ca.
         if lib.name in _loaded:
             _status[name] = "cached (hand-written C)"
             return _loaded[lib.name]
-        for _ in range(2):
-            built = not lib.exists()
-            if built:
-                why = _build(name, source, cc, lib)
-                if why is not None:
-                    break
-            try:
-                ext = ca.external(name, str(lib))
-            except RuntimeError as e:
-                why = f"the compiled library does not load ({str(e).splitlines()[0][:200]})"
-                lib.unlink(missing_ok=True)
-                continue
+        ext, built, why = _load_built(name, source, cc, lambda path: ca.external(name, str(path)), RuntimeError)
+        if ext is not None:
             why = _same_as(ext, f, trials)
             if why is None:
                 _loaded[lib.name] = ext
                 _status[name] = ("compiled" if built else "cached") + " (hand-written C)"
                 return ext
-            break
     _status[name] = f"generated C ({why})"
     if ("c_external", why) not in _warned:
         _warned.add(("c_external", why))

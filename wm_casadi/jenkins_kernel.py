@@ -246,7 +246,9 @@ int jenkins_located_march(const casadi_real **arg, casadi_real **res, casadi_int
     static const double zero[N];
     const double *s = arg[0] ? arg[0] : zero, *m = arg[1] ? arg[1] : zero;
     double kd = arg[2] ? arg[2][0] : 0, mu = arg[3] ? arg[3][0] : 0;
-    double E[N], T[N], TS[N], F[2 * N - 1], OUT[2 * N - 1], INN[2 * N - 1], CI[2 * N - 1], CJ[2 * N - 1];
+    /* in CasADi's work vector (jenkins_located_march_work), not on the stack: N reaches 4096 and more */
+    double *E = w, *T = E + N, *TS = T + N, *F = TS + N, *OUT = F + 2 * N - 1, *INN = OUT + 2 * N - 1,
+           *CI = INN + 2 * N - 1, *CJ = CI + 2 * N - 1;
     for (int j = 0; j < N; j++) {
         int i = (j + N - 1) % N;
         interval(s[i], s[j], m[i], m[j], E + j, T + j, TS + j);
@@ -324,7 +326,7 @@ int jenkins_located_march_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_in
     if (sz_arg) *sz_arg = 4;
     if (sz_res) *sz_res = 3;
     if (sz_iw) *sz_iw = 0;
-    if (sz_w) *sz_w = 0;
+    if (sz_w) *sz_w = 3 * N + 5 * (2 * N - 1);
     return 0;
 }
 """
@@ -418,7 +420,7 @@ def located_march(n_points: int, policy: str = "auto") -> ca.Function:
     N = 512, 4.4 us at N = 128, and the same bits (the same operations in the same order, CasADi's
     ``if_else`` as its generated code evaluates it, (c ? x : 0) + (!c ? y : 0); checked at load
     against the loop Function on inputs that stick, slip, turn and start slipping inside an interval,
-    and in the tests on 8 000 random ones).
+    and in the tests on 4 500 random ones).
     """
     from .compiled import c_external, compiled
     from .jenkins import jenkins_located_march_loop

@@ -84,12 +84,18 @@ def is_compiled(f: ca.Function) -> bool:
     return f.class_name() == "External"
 
 
+def _declined(name: str, state: str, why: str, message: str) -> None:
+    """Record in :func:`status` that ``name`` runs as ``state`` because of ``why``, and warn
+    ``message`` once per (state, why), at the caller of the function that declined."""
+    _status[name] = f"{state} ({why})"
+    if (state, why) not in _warned:
+        _warned.add((state, why))
+        warnings.warn(message, RuntimeWarning, stacklevel=4)
+
+
 def _fallback(f: ca.Function, why: str) -> ca.Function:
-    _status[f.name()] = f"virtual machine ({why})"
-    if why not in _warned:
-        _warned.add(why)
-        warnings.warn(f"wm_casadi: {f.name()} runs in CasADi's virtual machine, not compiled: {why}",
-                      RuntimeWarning, stacklevel=3)
+    _declined(f.name(), "virtual machine", why,
+              f"wm_casadi: {f.name()} runs in CasADi's virtual machine, not compiled: {why}")
     return f
 
 
@@ -214,25 +220,21 @@ def c_library(name: str, source: str, policy: str = "auto"):
         if lib.name in _loaded:
             _status[name] = "cached"
             return _loaded[lib.name]
-        out, built, why = _load_built(name, source, cc, lambda path: ctypes.CDLL(str(path)), OSError)
+        out, built, why = _load_built(name, source, cc, lib, lambda path: ctypes.CDLL(str(path)), OSError)
         if out is not None:
             _loaded[lib.name] = out
             _status[name] = "compiled" if built else "cached"
             return out
-    _status[name] = f"numpy ({why})"
-    if ("numpy", why) not in _warned:
-        _warned.add(("numpy", why))
-        warnings.warn(f"wm_casadi: {name} runs in numpy, not compiled: {why}", RuntimeWarning, stacklevel=3)
+    _declined(name, "numpy", why, f"wm_casadi: {name} runs in numpy, not compiled: {why}")
     return None
 
 
-def _load_built(name: str, source: str, cc: str, load, error):
-    """``load(path)`` of ``source``'s cached library, built first if it is absent and built again
-    once if it does not load (truncated, another platform; ``load`` raising ``error``).
+def _load_built(name: str, source: str, cc: str, lib: Path, load, error):
+    """``load(lib)`` of ``source``'s cached library ``lib``, built first if it is absent and built
+    again once if it does not load (truncated, another platform; ``load`` raising ``error``).
 
     Returns ``(loaded, built, None)``, or ``(None, built, why)``.
     """
-    lib = c_library_path(name, source, cc)
     why, built = None, False
     for _ in range(2):
         built = not lib.exists()
@@ -270,17 +272,14 @@ def c_external(f: ca.Function, source: str, trials, policy: str = "auto") -> ca.
         if lib.name in _loaded:
             _status[name] = "cached (hand-written C)"
             return _loaded[lib.name]
-        ext, built, why = _load_built(name, source, cc, lambda path: ca.external(name, str(path)), RuntimeError)
+        ext, built, why = _load_built(name, source, cc, lib, lambda path: ca.external(name, str(path)), RuntimeError)
         if ext is not None:
             why = _same_as(ext, f, trials)
             if why is None:
                 _loaded[lib.name] = ext
                 _status[name] = ("compiled" if built else "cached") + " (hand-written C)"
                 return ext
-    _status[name] = f"generated C ({why})"
-    if ("c_external", why) not in _warned:
-        _warned.add(("c_external", why))
-        warnings.warn(f"wm_casadi: the hand-written C of {name} is not used: {why}", RuntimeWarning, stacklevel=3)
+    _declined(name, "generated C", why, f"wm_casadi: the hand-written C of {name} is not used: {why}")
     return None
 
 

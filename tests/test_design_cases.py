@@ -263,12 +263,31 @@ def test_the_neighbour_check_finds_the_jump_down_next_to_the_attached_peak_optim
     # between the scan's 579.33 (muN 204) and 582.78 N (206)
     assert 579.3 < up["max_total_force_N"] < 582.8
     assert all(r["change_N"] > 0 for r in nb["neighbours"] if r is not up)
+    # the worse ones are worse in the heavy case alone (the other cases not continued), the better
+    # one is verified in all three
+    assert up["cases_verified"] == ["light", "nominal", "heavy"] and len(vers[1].cases) == 3
+    assert all(r["cases_verified"] == ["heavy"] and r["feasible"] is None for r in nb["neighbours"] if r is not up)
     # where a restart starts (restart_from_neighbours): just past the jump down, bracketed to 1e-3
     # of the box between the optimum and that neighbour; the scan puts it between muN 201.884
-    # (602.06 N) and 202 (575.90 N)
+    # (602.06 N) and 202 (575.90 N). The jump is the heavy case's: the midpoints continue it alone,
+    # the two ends are then verified in every case
+    e0 = prob.evaluations
     found, n = locate_jump(prob, prob.settings.limits, prob.to_u(v.design), v, prob.to_u(up["design"]),
                            vers[1], 1e-3, 0.02)
-    assert found is not None and n == 5
+    e_one = prob.evaluations - e0
+    assert found is not None and n == 5 + 2
+    # the same bracket as the bisection that continues every case at every midpoint, for less
+    from wm_casadi.design.edges import _bisect
+    prob._verified.clear()
+    prob._verified_case.clear()
+    e0 = prob.evaluations
+    every, _ = _bisect(prob, prob.settings.limits, prob.to_u(v.design), v, prob.to_u(up["design"]), vers[1],
+                       1e-3, None)
+    e_all = prob.evaluations - e0
+    assert np.array_equal(every[0], found[0]) and np.array_equal(every[2], found[2])
+    assert every[1].max_total_force_N == found[1].max_total_force_N
+    assert every[3].max_total_force_N == found[3].max_total_force_N
+    assert e_one < 0.75 * e_all
     _, kept, _, past = found
     assert 201.87 < kept.design["muN"] < past.design["muN"] < 202.2
     assert kept.max_total_force_N == pytest.approx(602.06, abs=0.3) and abs(kept.max_total_force_rpm - 161.8) < 1.0

@@ -205,8 +205,53 @@ def merged(edge: JumpEdge, older: list, tol: float) -> JumpEdge:
                     edge.verification, own + taken, edge.evaluations, edge.direction, edge.tangents_found)
 
 
+def judging_case(problem, v_a, v_b):
+    """The load case whose jump a bisection between ``v_a`` and ``v_b`` can follow alone (index or None).
+
+    With load cases the verified max is the worst case's; where both ends have their max in the same
+    case, the jump between them is that case's max jumping (a tongue of its branch detaching), and the
+    other cases, continuous across it, need not be continued at the designs in between.
+    """
+    if not getattr(problem, "cases", None) or not v_a.cases or not v_b.cases or v_a.case is None or v_a.case != v_b.case:
+        return None
+    names = [c["name"] for c in problem.cases]
+    return names.index(v_a.case) if v_a.case in names else None
+
+
+def _verify(problem, u, limits, case):
+    """``problem``'s verification of the normalised design ``u`` (of load case ``case`` alone if given)."""
+    if case is None:
+        return problem.verify(problem.from_u(u), limits)
+    return problem.verify(problem.from_u(u), limits, case=case)
+
+
+def _bisect(problem, limits, u_a, v_a, u_b, v_b, tol: float, case):
+    """Halve [u_a, u_b] (max norm) down to ``tol``, keeping the jump between ``v_a``'s and ``v_b``'s sides.
+
+    ``case`` (an index or None): continue that load case alone at the midpoints, the ends being
+    that case's verifications. Returns ((u_a, v_a, u_b, v_b), count), the bracket None where a
+    midpoint's continuation is incomplete.
+    """
+    count = 0
+    while np.max(np.abs(u_b - u_a)) > tol:
+        u_m = 0.5 * (u_a + u_b)
+        v_m = _verify(problem, u_m, limits, case)
+        count += 1
+        if not v_m.complete:
+            return None, count
+        if _kept(v_m, v_a, v_b):
+            u_a, v_a = u_m, v_m
+        else:
+            u_b, v_b = u_m, v_m
+    return (u_a, v_a, u_b, v_b), count
+
+
 def locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol: float, jump_rel: float):
     """Bracket the place between designs ``u_a`` and ``u_b`` where the verified max jumps.
+
+    With load cases whose jump is one case's (:func:`judging_case`) the midpoints continue that
+    case alone; the bracket's ends are then verified in every case, and the bracket is kept only if
+    they still lie on their sides (else the bisection is repeated with every case).
 
     Parameters
     ----------
@@ -226,49 +271,67 @@ def locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol: float, jump_rel: float
     (bracket, count)
         ``bracket`` = (u_a, v_a, u_b, v_b), the ends of the bracket with their verifications, or None
         when the verified max is continuous along the segment or a verification is incomplete;
-        ``count`` the verifications run.
+        ``count`` the verifications run (of one case or of all).
     """
     u_a, u_b = np.asarray(u_a, float), np.asarray(u_b, float)
-    count = 0
-    while np.max(np.abs(u_b - u_a)) > tol:
-        u_m = 0.5 * (u_a + u_b)
-        v_m = problem.verify(problem.from_u(u_m), limits)
-        count += 1
-        if not v_m.complete:
-            return None, count
-        if _kept(v_m, v_a, v_b):
-            u_a, v_a = u_m, v_m
-        else:
-            u_b, v_b = u_m, v_m
-    Fa, Fb = v_a.max_total_force_N, v_b.max_total_force_N
-    if abs(Fb - Fa) <= jump_rel * min(Fa, Fb) and not v_b.gap_near_max:
+    k = judging_case(problem, v_a, v_b)
+    if k is None:
+        found, count = _bisect(problem, limits, u_a, v_a, u_b, v_b, tol, None)
+    else:
+        found, count = _bisect(problem, limits, u_a, v_a.cases[k], u_b, v_b.cases[k], tol, k)
+        if found is not None:
+            # (an end that did not move is the caller's verification of every case; a moved one is
+            # verified in the other cases now, its own case's continuation taken over)
+            ends = [full if v is full.cases[k] else problem.verify(problem.from_u(u), limits)
+                    for u, v, full in ((found[0], found[1], v_a), (found[2], found[3], v_b))]
+            count += sum(1 for v, full in ((found[1], v_a), (found[3], v_b)) if v is not full.cases[k])
+            if all(v.complete for v in ends) and _kept(ends[0], v_a, v_b) and not _kept(ends[1], v_a, v_b):
+                found = (found[0], ends[0], found[2], ends[1])
+            else:
+                # another case's max or gap decides a side there: the bracket of the worst case is
+                # not that one case's
+                found, c2 = _bisect(problem, limits, u_a, v_a, u_b, v_b, tol, None)
+                count += c2
+    return _jump(found, jump_rel), count
+
+
+def _jump(found, jump_rel: float):
+    """The bracket ``found`` if its two maxima differ by more than ``jump_rel`` (relative), else None."""
+    if found is None:
+        return None
+    Fa, Fb = found[1].max_total_force_N, found[3].max_total_force_N
+    if abs(Fb - Fa) <= jump_rel * min(Fa, Fb) and not found[3].gap_near_max:
         # (an end whose max may lie in a gap is no verified value: the bracket ends where the
         # verification stops being trustworthy, which is a place to stay away from as well)
-        return None, count
-    return (u_a, v_a, u_b, v_b), count
+        return None
+    return found
 
 
 def _edge_point(problem, limits, u0, v0, direction, h, ka, kb, tol: float, jump_rel: float, steps: int = 6,
-                reach: float = np.inf):
+                reach: float = np.inf, case: int | None = None):
     """A point of the edge between ``ka``'s and ``kb``'s sides, searched from ``u0`` along ``direction``.
 
     Doubling steps from ``h`` (``steps`` at most, clipped to the box, none that would end further than
     ``reach`` from ``u0``), forwards from a kept-side start and backwards from a crossed-side one, until
-    the side changes; then bisected (:func:`locate_jump`).
+    the side changes; then bisected (as :func:`locate_jump`). ``case`` (a load case index, see
+    :func:`judging_case`): continue that case alone and judge the sides by it.
 
     Returns
     -------
     ((u, Verification) or None, int)
-        The kept-side end of the bracket and its verification (None if not found), and the
-        verifications run.
+        The kept-side end of the bracket and its verification (of ``case`` alone where given; None if
+        not found), and the verifications run.
     """
     count = 0
+    ra, rb = (ka, kb) if case is None else (ka.cases[case], kb.cases[case])
     if v0 is None:
-        v0 = problem.verify(problem.from_u(u0), limits)
+        v0 = _verify(problem, u0, limits, case)
         count += 1
+    elif case is not None and v0.cases:
+        v0 = v0.cases[case]
     if not v0.complete:
         return None, count
-    kept = _kept(v0, ka, kb)
+    kept = _kept(v0, ra, rb)
     got = None
     went = 0.0
     for _ in range(steps):
@@ -278,17 +341,18 @@ def _edge_point(problem, limits, u0, v0, direction, h, ka, kb, tol: float, jump_
         u1 = np.clip(u0 + (h if kept else -h) * direction, 0.0, 1.0)
         if np.allclose(u1, u0):
             break
-        v1 = problem.verify(problem.from_u(u1), limits)
+        v1 = _verify(problem, u1, limits, case)
         count += 1
         if not v1.complete:
             break
-        if _kept(v1, ka, kb) != kept:
+        if _kept(v1, ra, rb) != kept:
             got = (u0, v0, u1, v1) if kept else (u1, v1, u0, v0)
             break
         u0, v0, h = u1, v1, 2 * h
     if got is None:
         return None, count
-    found, c2 = locate_jump(problem, limits, *got, tol, jump_rel)
+    found, c2 = _bisect(problem, limits, *got, tol, case)
+    found = _jump(found, jump_rel)
     return (None if found is None else (found[0], found[1])), count + c2
 
 
@@ -329,6 +393,9 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
         return None, None
     d = (eb - ea) / np.linalg.norm(eb - ea)
     better = ka
+    # the designs searched for more edge points only tell a side: where one case's max jumps, that
+    # case alone (the kept end and any design taken as a candidate are verified in every case)
+    k = judging_case(problem, ka, kb)
     points = [ea]
     n = len(ea)
     half = max(offset, 8 * tol)
@@ -340,10 +407,15 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
         # better design (from a short first step: the trial usually ends just across, and far from
         # the edge the kept side's peak has moved on, so that its speed no longer tells the side)
         p, c2 = _edge_point(problem, limits, np.asarray(u_b, float), v_b, -same[-1].normal, 4 * tol, ka, kb, tol,
-                            jump_rel, steps=int(np.ceil(np.log2(0.1 / (4 * tol)))) + 1)  # out to ~0.1 of the box
+                            jump_rel, steps=int(np.ceil(np.log2(0.1 / (4 * tol)))) + 1,  # out to ~0.1 of the box
+                            case=k)
         count += c2
         if p is not None and np.max(np.abs(p[0] - ea)) > 8 * tol:
             points.append(p[0])
+            if k is not None:
+                # a candidate design: judged by every case
+                p = (p[0], problem.verify(problem.from_u(p[0]), limits))
+                count += 1
             if p[1].feasible and p[1].max_total_force_N < ka.max_total_force_N:
                 better = p[1]
             log(f"    jump edge: the trial projected onto it verifies at {p[1].max_total_force_N:.4f} N")
@@ -366,7 +438,7 @@ def locate_edge(problem, limits, u_a, v_a, u_b, v_b, tol: float = 1e-4, jump_rel
         # across the box, not the local tangent, and the designs out there are the expensive ones
         # to verify: measured on the 2D drum with gravity, 17 300 of 178 500 evaluations on two
         # designs 0.6 and 1.3 of the box away whose search found nothing)
-        p, c2 = _edge_point(problem, limits, c, None, d, half, ka, kb, tol, jump_rel, reach=SEARCH_REACH)
+        p, c2 = _edge_point(problem, limits, c, None, d, half, ka, kb, tol, jump_rel, reach=SEARCH_REACH, case=k)
         count += c2
         if p is None:
             log(f"    jump edge: not found along sideways shift {j + 1}")

@@ -353,7 +353,10 @@ def restart_from_neighbours(problem: DesignProblem, res: DesignResult, log=None)
         ch = [r["change_N"] for r in nb["neighbours"]]
         if nb["local_optimum"]:
             say(f"neighbour check (+-{s.neighbour_check:g} of the box per parameter, {len(ch)} designs): every "
-                f"one verifies worse" + (f" (by {min(ch):+.4g} to {max(ch):+.4g} N)" if ch else ""))
+                f"one verifies worse" + (f" (by {min(ch):+.4g} to {max(ch):+.4g} N" + (
+                    "; at least, where its worst case alone was continued" if any(
+                        len(r["cases_verified"]) < len(problem.cases) for r in nb["neighbours"]) else "") + ")"
+                    if ch else ""))
             break
         lower = nb["better"] + nb["maybe_better"]
         say(f"neighbour check (+-{s.neighbour_check:g} of the box per parameter): NOT a local optimum: " + ", ".join(

@@ -75,6 +75,7 @@ class DesignProblem:
         self._funcs = {}
         self.evaluations = 0  # continuation evaluations spent by verify()
         self._verified = collections.OrderedDict()  # the last VERIFY_MEMO verifications
+        self._verified_case = collections.OrderedDict()  # the last single-case ones (verify(case=k))
         self.verify_repeats = 0  # verifications answered from them
         self.jacobians_reused = 0  # HB evaluations of the reduced NLP answered by its tracker's memo
 
@@ -101,33 +102,57 @@ class DesignProblem:
 
     # -------------------------------------------------------- verification
     def verify(self, design: dict, limits: dict | None = None, max_points: int | None = None,
-               hb: HarmonicBalance | None = None) -> Verification:
+               hb: HarmonicBalance | None = None, case: int | None = None) -> Verification:
         """Full continuation of ``design`` with the exact model; verified maxima and feasibility.
 
         ``max_points`` (optional) lowers the point cap of this continuation (DE members);
         ``hb`` replaces the ``[hb]`` discretisation (the NLP's own, for its grid refinement).
         With load cases, every case is continued and the worst case is returned, its
-        ``cases`` holding the per-case verifications (:func:`combine_cases`).
+        ``cases`` holding the per-case verifications (:func:`combine_cases`); ``case`` (an
+        index of :attr:`cases`) continues that case alone and returns its verification (a
+        bisection that only needs to tell the side of one case's jump). A later verification
+        of every case takes that case's continuation over instead of repeating it.
         See :func:`~wm_casadi.design.verification.verify_design`.
         """
+        if case is not None and not self.cases:
+            raise ValueError(f"verify: case = {case} given but the problem has no [[design.cases]]")
         key = self._verify_key(design, limits, max_points, hb)
         if key is not None and key in self._verified:
             # the same design, limits and discretisation again (e.g. the far side of a located
             # jump, then the NLP's result there): the continuation would give the same bits
             self._verified.move_to_end(key)
             self.verify_repeats += 1
-            return self._verified[key]
+            return self._verified[key] if case is None else self._verified[key].cases[case]
         if not self.cases:
             ver = verify_design(self, design, limits, max_points, hb)
         else:
-            vers = [verify_design(self, design, limits, max_points, hb, case=k) for k in range(len(self.cases))]
-            ver = combine_cases(vers, [c["name"] for c in self.cases], limits if limits is not None
+            one = [None] * len(self.cases)
+            for k in range(len(self.cases)):
+                if key is not None and (key, k) in self._verified_case:
+                    one[k] = self._verified_case.pop((key, k))
+                    self.verify_repeats += 1
+            todo = range(len(self.cases)) if case is None else [case]
+            for k in todo:
+                if one[k] is None:
+                    one[k] = verify_design(self, design, limits, max_points, hb, case=k)
+            if case is not None:
+                if key is not None:
+                    for k in range(len(one)):
+                        if one[k] is not None:
+                            self._memo(self._verified_case, (key, k), one[k])
+                return one[case]
+            ver = combine_cases(one, [c["name"] for c in self.cases], limits if limits is not None
                                 else self.settings.limits)
         if key is not None:
-            self._verified[key] = ver
-            while len(self._verified) > VERIFY_MEMO:
-                self._verified.popitem(last=False)
+            self._memo(self._verified, key, ver)
         return ver
+
+    @staticmethod
+    def _memo(memo, key, value):
+        memo[key] = value
+        memo.move_to_end(key)
+        while len(memo) > VERIFY_MEMO:
+            memo.popitem(last=False)
 
     def _verify_key(self, design, limits, max_points, hb):
         """The identity of a verification: the design and limits to the bit, the point cap and the

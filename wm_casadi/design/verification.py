@@ -466,19 +466,28 @@ def neighbour_check(problem, v_opt: Verification, limits: dict | None = None, st
     that leave the box are skipped) and the design verified by a full continuation. A check of
     the label "optimum" by the exact model, independent of the NLP: a neighbour that verifies
     better by more than ``rel`` means the optimum is not a local one at this step (a jump *down*
-    of the verified max next to it, which the NLP's peaks cannot see).
+    of the verified max next to it, which the NLP's peaks cannot see). With load cases, a
+    neighbour is continued first in ``v_opt``'s worst case; where that case alone is already
+    not better (its max not lower by ``rel``, or it breaks a limit or stops short), the worst
+    case over all cases cannot be either, and the other cases are not continued.
 
     Returns
     -------
     dict
         ``step``; ``neighbours``: per move the parameter, the direction (+1 / -1), the design,
-        its verified max F_total, feasibility and ``gap_near_max``; ``better``: the moves that
-        are feasible and verify better; ``maybe_better``: those whose max is lower but only a
-        lower bound (``gap_near_max``); ``local_optimum``: neither kind exists. ``keep``, if
-        given, gets the neighbours' Verifications appended (in the order of ``neighbours``).
+        its verified max F_total, feasibility and ``gap_near_max`` (over ``cases_verified``, the
+        load cases continued: where that is not every case, the max is a lower bound of the
+        design's and ``feasible`` is False or None, unknown); ``better``: the moves that are
+        feasible and verify better; ``maybe_better``: those whose max is lower but only a lower
+        bound (``gap_near_max``); ``local_optimum``: neither kind exists. ``keep``, if given, gets
+        the neighbours' Verifications appended (in the order of ``neighbours``; of the one case
+        continued where the check stopped there).
     """
     limits = problem.settings.limits if limits is None else limits
     u = problem.to_u(v_opt.design)
+    names = [c["name"] for c in problem.cases]
+    first = names.index(v_opt.case) if problem.cases and v_opt.case in names else None
+    bar = v_opt.max_total_force_N * (1 - rel)
     rows = []
     for i, name in enumerate(problem.free):
         for sign in (1, -1):
@@ -486,14 +495,22 @@ def neighbour_check(problem, v_opt: Verification, limits: dict | None = None, st
             ui[i] += sign * step
             if ui[i] < 0.0 or ui[i] > 1.0:
                 continue
-            v = problem.verify(problem.from_u(ui), limits)
+            design = problem.from_u(ui)
+            v, seen = None, names
+            if first is not None:
+                v1 = problem.verify(design, limits, case=first)
+                if not (v1.complete and v1.feasible and v1.max_total_force_N < bar):
+                    v, seen = v1, [names[first]]
+            if v is None:
+                v = problem.verify(design, limits)
             if keep is not None:
                 keep.append(v)
+            whole = len(seen) == len(names)
             rows.append({"parameter": name, "direction": sign, "design": dict(v.design),
                          "max_total_force_N": v.max_total_force_N, "change_N": v.max_total_force_N
-                         - v_opt.max_total_force_N, "feasible": bool(v.feasible), "gap_near_max": bool(v.gap_near_max),
-                         "lower": bool(v.complete and v.feasible
-                                       and v.max_total_force_N < v_opt.max_total_force_N * (1 - rel))})
+                         - v_opt.max_total_force_N, "feasible": bool(v.feasible) if whole or not v.feasible else None,
+                         "gap_near_max": bool(v.gap_near_max), "cases_verified": list(seen),
+                         "lower": bool(whole and v.complete and v.feasible and v.max_total_force_N < bar)})
     better = [r for r in rows if r["lower"] and not r["gap_near_max"]]
     maybe = [r for r in rows if r["lower"] and r["gap_near_max"]]
     return {"step": step, "neighbours": rows, "better": better, "maybe_better": maybe,

@@ -280,11 +280,14 @@ def locate_jump(problem, limits, u_a, v_a, u_b, v_b, tol: float, jump_rel: float
     else:
         found, count = _bisect(problem, limits, u_a, v_a.cases[k], u_b, v_b.cases[k], tol, k)
         if found is not None:
-            # (an end that did not move is the caller's verification of every case; a moved one is
-            # verified in the other cases now, its own case's continuation taken over)
-            ends = [full if v is full.cases[k] else problem.verify(problem.from_u(u), limits)
-                    for u, v, full in ((found[0], found[1], v_a), (found[2], found[3], v_b))]
-            count += sum(1 for v, full in ((found[1], v_a), (found[3], v_b)) if v is not full.cases[k])
+            ends = []
+            for u, v, full in ((found[0], found[1], v_a), (found[2], found[3], v_b)):
+                if v is full.cases[k]:
+                    ends.append(full)  # an end that did not move: the caller's verification of every case
+                else:
+                    # verified in the other cases now, its own case's continuation taken over
+                    ends.append(problem.verify(problem.from_u(u), limits))
+                    count += 1
             if all(v.complete for v in ends) and _kept(ends[0], v_a, v_b) and not _kept(ends[1], v_a, v_b):
                 found = (found[0], ends[0], found[2], ends[1])
             else:

@@ -123,24 +123,25 @@ class DesignProblem:
             self._verified.move_to_end(key)
             self.verify_repeats += 1
             return self._verified[key] if case is None else self._verified[key].cases[case]
+        if case is not None:
+            got = self._verified_case.get((key, case)) if key is not None else None
+            if got is not None:
+                self._verified_case.move_to_end((key, case))
+                self.verify_repeats += 1
+                return got
+            got = verify_design(self, design, limits, max_points, hb, case=case)
+            if key is not None:
+                self._memo(self._verified_case, (key, case), got)
+            return got
         if not self.cases:
             ver = verify_design(self, design, limits, max_points, hb)
         else:
-            one = [None] * len(self.cases)
+            one = []
             for k in range(len(self.cases)):
-                if key is not None and (key, k) in self._verified_case:
-                    one[k] = self._verified_case.pop((key, k))
+                got = self._verified_case.pop((key, k), None) if key is not None else None
+                if got is not None:
                     self.verify_repeats += 1
-            todo = range(len(self.cases)) if case is None else [case]
-            for k in todo:
-                if one[k] is None:
-                    one[k] = verify_design(self, design, limits, max_points, hb, case=k)
-            if case is not None:
-                if key is not None:
-                    for k in range(len(one)):
-                        if one[k] is not None:
-                            self._memo(self._verified_case, (key, k), one[k])
-                return one[case]
+                one.append(got if got is not None else verify_design(self, design, limits, max_points, hb, case=k))
             ver = combine_cases(one, [c["name"] for c in self.cases], limits if limits is not None
                                 else self.settings.limits)
         if key is not None:

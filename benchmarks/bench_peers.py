@@ -38,7 +38,7 @@ wm_casadi with an 8x smaller maximum step (the same H and N).
 CPU time is ``time.process_time()`` of the continuation alone (model/system
 build listed apart, imports excluded), BLAS limited to one thread for both.
 
-Run: ``python benchmarks/bench_peers.py [--only NAME] [--markdown BENCHMARKS.md]``.
+Run: ``python benchmarks/bench_peers.py [--only NAME] [--cross-corners] [--markdown BENCHMARKS.md]``.
 pyHarm is optional (``pip install "wm_casadi[peers]"``); without it only
 wm_casadi runs and the table says so.
 """
@@ -200,14 +200,15 @@ def jenkins1_peak(m, c, k, kd, muN, F):
 
 
 # ------------------------------------------------------------------ wm_casadi
-def run_wm(prob: Problem, step_factor=1.0):
+def run_wm(prob: Problem, step_factor=1.0, extra=None):
     _, model = prob.model()
     t = time.process_time()
     hb = HarmonicBalance(model, HBSettings(harmonics=prob.H, points=prob.N))
     build = time.process_time() - t
     base = ContinuationSettings()
     cs = ContinuationSettings(omega_min=prob.omega[0], omega_max=prob.omega[1], tol=TOL,
-                              step=base.step / step_factor, step_max=base.step_max / step_factor, **prob.cont)
+                              step=base.step / step_factor, step_max=base.step_max / step_factor,
+                              **{**(CONT_EXTRA if extra is None else extra), **prob.cont})
     t = time.process_time()
     fr = frequency_response(hb, cs)
     cpu = time.process_time() - t
@@ -226,6 +227,7 @@ def pyharm_available():
 
 
 PYHARM_XTOL = None   # hybr's relative step tolerance; None = scipy's default 1.49e-8
+CONT_EXTRA = {}      # wm_casadi continuation settings for every problem (--cross-corners)
 
 
 def pyharm_input(prob: Problem, ds: float):
@@ -324,7 +326,7 @@ def reference_peak(prob, chk, dof):
     if prob.reference == "jenkins1":
         p, e = prob.params, prob.elements[0]
         return jenkins1_peak(p["m"], p["c"], p["k"], e["kd"], e["muN"], p["F"]), "describing function (H=1)"
-    dense = run_wm(prob, step_factor=8.0)
+    dense = run_wm(prob, step_factor=8.0, extra={})  # the reference at the default settings
     return max(chk.amplitude(X, dof) for X in dense["X"]), f"wm_casadi step/8 ({len(dense['X'])} pts)"
 
 
@@ -379,9 +381,13 @@ def main(argv=None):
                     help="hybr xtol for pyHarm (default scipy's 1.49e-8; points above the residual "
                          "tolerance are rejected by pyHarm and retried with a smaller step)")
     ap.add_argument("--markdown", help="replace the peers section of this Markdown file with the table")
+    ap.add_argument("--cross-corners", action="store_true",
+                    help="wm_casadi with continuation.cross_corners = true (off by default)")
     args = ap.parse_args(argv)
     global PYHARM_XTOL
     PYHARM_XTOL = args.pyharm_xtol
+    if args.cross_corners:
+        CONT_EXTRA["cross_corners"] = True
     have = pyharm_available()
     if not have:
         print("pyHarm not installed (pip install 'wm_casadi[peers]' or pip install pyharm-os): "

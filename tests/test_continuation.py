@@ -230,6 +230,67 @@ def test_branch_point_of_a_smooth_branch_is_passed_straight():
     assert fr.rejected_steps == 0 and fr.kinks == 0
 
 
+def test_a_45_degree_corner_is_crossed_at_the_step_that_saw_it():
+    """corner_hb(2.414) turns the branch by 45 degrees at 2 rad/s (not a fold). The turn does not
+    shrink with the step, so halving down to 100 step_min approached the corner by halves of the
+    distance left: 11 rejections, 19 points and 56 evaluations (the 8-mass Jenkins chain: 116
+    rejections for 137 points). With ``cross_corners`` the second step that sees the same turn
+    crosses it."""
+    slope = 2.414
+    hb = corner_hb(slope)
+    off = frequency_response(hb, ContinuationSettings(omega_min=0.5, omega_max=3.5, omega_scale=3.0))
+    assert off.success and off.crossed == 0 and off.rejected_steps >= 10 and off.kinks == 1  # the default
+    fr = frequency_response(hb, ContinuationSettings(omega_min=0.5, omega_max=3.5, omega_scale=3.0,
+                                                     cross_corners=True))
+    assert fr.success and not fr.gaps, fr.message
+    assert fr.crossed == 1 and fr.kinks == 0 and fr.rejected_steps <= 2 and fr.n_evaluations <= 20
+    x, w = fr.x[:, 0], fr.omega / 3.0
+    assert np.allclose(x, 1.0 - np.abs(w - 2.0 / 3.0) / slope, atol=1e-12, rtol=0)
+    assert np.all(np.diff(w) > 0) and w[-1] == pytest.approx(3.5 / 3.0)
+
+
+def test_cross_corners_must_be_a_boolean():
+    from wm_casadi.config import ConfigError
+
+    with pytest.raises(ConfigError, match="continuation.cross_corners = 'yes': must be true or false"):
+        ContinuationSettings(cross_corners="yes")
+
+
+def test_crossed_corner_refuses_curvature_another_sheet_and_another_start():
+    """The rule of _Tracer.crossed_corner on hand-made geometry in three dimensions: a corner at the
+    origin between the incoming direction t_in and the outgoing t_out (45 degrees apart)."""
+    from wm_casadi.continuation import _Tracer
+
+    tr = _Tracer(corner_hb(2.414), ContinuationSettings(omega_min=0.5, omega_max=3.5, omega_scale=3.0),
+                 None, None)
+    t_in = np.array([1.0, 0.0, 0.0])
+    t_out = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
+    ds = 0.01
+    yk = -0.3 * ds * t_in
+
+    def on_out(dist):  # the point of the outgoing piece whose plane distance from yk is dist
+        return t_out * (dist - 0.3 * ds) / float(t_out @ t_in)
+
+    y0, yn = on_out(2 * ds), on_out(ds)
+    tr.turned = (yk, 2 * ds, t_out, y0)
+    assert tr.crossed_corner(yk, t_in, ds, yn, t_out)
+    # the same step from another start
+    tr.turned = (yk.copy(), 2 * ds, t_out, y0)
+    assert not tr.crossed_corner(yk, t_in, ds, yn, t_out)
+    # curvature: the longer step turned twice as far
+    t_far = np.array([0.0, 1.0, 0.0])
+    tr.turned = (yk, 2 * ds, t_far, y0)
+    assert not tr.crossed_corner(yk, t_in, ds, yn, t_out)
+    # another sheet: both points on a line parallel to the outgoing piece, 0.2 ds off it
+    off = np.array([0.0, 0.0, 0.2 * ds])
+    tr.turned = (yk, 2 * ds, t_out, y0 + off)
+    assert not tr.crossed_corner(yk, t_in, ds, yn + off, t_out)
+    # a turn past 90 degrees is left to the orientation rules
+    t_back = np.array([-1.0, 1.0, 0.0]) / np.sqrt(2.0)
+    tr.turned = (yk, 2 * ds, t_back, y0)
+    assert not tr.crossed_corner(yk, t_in, ds, yn, t_back)
+
+
 def z_hb(s=10.0, x1=0.0, x2=0.02, w1=0.7):
     """A one-unknown stand-in for :class:`HarmonicBalance` whose branch is Omega / 3 = g(x), g
     continuous and piecewise linear with slopes +s, -s, +s (corners at x1 and x2): in the scaled

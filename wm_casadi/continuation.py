@@ -95,6 +95,18 @@ class ContinuationSettings:
         plane through the new one normal to its tangent (it converges to the new point only
         if the old curve passes through it); then the points back to where the retrace began
         are dropped and the continuation resumes there with a quarter of the step.
+    cross_corners : bool
+        Take a step across a corner of the branch (a Jenkins element starting to slip) at the
+        size where the corner was seen, once a step half as long turns by the same angle to the
+        same outgoing piece (``_Tracer.crossed_corner``), instead of halving down to
+        ``100 step_min``. It halves the Jacobians of the Jenkins chains (8 masses, H = 3: 830 ->
+        576) and saves 14 % on the 3D drum with gravity, with the same folds. With it, a step
+        whose secant is more than ``max_angle`` off the tangent is rejected too (a point on
+        another part of the branch, which larger steps reach more often). Off by default:
+        on the 2D gravity load cases (heavy case, k 6000, muN 204.78, kd 200000) the changed
+        points moved the start of a bridge trace at a junction of more than two pieces, which
+        then went round a loop instead of out of the speed range, and the gap stayed open;
+        the secant rule alone changed the main job's branch and the gravity load cases' bracket.
     backfill : int
         After a restart, follow the new branch backwards for at most this many points;
         if it comes back below the speed where the old one was left, those points are
@@ -119,6 +131,7 @@ class ContinuationSettings:
     jump: float = 0.002
     stall_points: int = 300
     broyden: bool = True
+    cross_corners: bool = False
     backfill: int = 400
     retrace: int = 20
 
@@ -159,8 +172,9 @@ class ContinuationSettings:
         num("stall_points", 10, integer=True)
         num("backfill", 0, integer=True)
         num("retrace", 0, integer=True)
-        if not isinstance(self.broyden, bool):
-            raise ConfigError(f"continuation.broyden = {self.broyden!r}: must be true or false")
+        for name in ("broyden", "cross_corners"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"continuation.{name} = {getattr(self, name)!r}: must be true or false")
 
     def to_dict(self):
         return asdict(self)
@@ -490,6 +504,9 @@ class FrequencyResponse:
     corners : int
         Corners passed by a fixed-speed step where the corrector failed at ``step_min``
         (``_Tracer.pass_corner``; each a gap before).
+    crossed : int
+        Steps across a corner taken at the size where the corner was seen, not halved down
+        to it (``_Tracer.crossed_corner``).
     gaps : list of Gap
         Restarts past stretches that could not be followed (see ``max_jumps``).
     segment : np.ndarray
@@ -515,6 +532,7 @@ class FrequencyResponse:
     corners: int = 0
     retraces: int = 0
     reoriented: int = 0
+    crossed: int = 0
     gaps: list = field(default_factory=list)
     segment: np.ndarray | None = None
     settings: ContinuationSettings | None = None
@@ -547,6 +565,7 @@ class FrequencyResponse:
             "corners": int(self.corners),
             "retraces": int(self.retraces),
             "reoriented": int(self.reoriented),
+            "crossed_corners": int(self.crossed),
             "gaps": len(self.gaps),
             "wall_time_s": float(self.wall_time),
         }
@@ -855,7 +874,10 @@ class _Tracer:
         self.pts, self.res, self.its, self.tw, self.seg = [], [], [], [], []
         self.folds: list = []
         self.gaps: list = []
-        self.stats = {"rejected": 0, "lm": 0, "kinks": 0, "retraces": 0, "reoriented": 0, "corners": 0}
+        self.stats = {"rejected": 0, "lm": 0, "kinks": 0, "retraces": 0, "reoriented": 0, "corners": 0,
+                      "crossed": 0}
+        # (y_k, ds, t, y) of the last step from y_k that converged but turned by more than max_angle
+        self.turned = None
         self.tan = []  # full unit tangents of the accepted points (retrace check)
         self.ds_cap, self.cap_left = math.inf, 0
         self._P, self._P_n = np.zeros((0, hb.n_x + 1)), 0
@@ -880,7 +902,7 @@ class _Tracer:
             hb=self.hb, p=self.p, tangent_omega=np.array(self.tw), n_evaluations=self.F.n,
             n_residuals=self.F.n_r, wall_time=time.perf_counter() - self.t0, rejected_steps=st["rejected"],
             lm_points=st["lm"], kinks=st["kinks"], retraces=st["retraces"], reoriented=st["reoriented"],
-            corners=st["corners"],
+            corners=st["corners"], crossed=st["crossed"],
             gaps=self.gaps, segment=np.array(self.seg, int), settings=self.s)
 
     def accept(self, y, r: NewtonResult, t):
@@ -1160,7 +1182,21 @@ class _Tracer:
                 tn = -tn
             # a non-smooth force (stick-slip onset) puts genuine kinks in the branch:
             # once the step is tiny a sharp turn is a kink, not a jump to another branch
-            ok = bool(np.all(np.isfinite(tn)) and (float(tn @ tk) >= self.cos_max or ds <= 100 * s.step_min))
+            smooth = float(tn @ tk) >= self.cos_max
+            if smooth and s.cross_corners:
+                # on a smooth piece that turns by less than max_angle the secant lies within
+                # max_angle of the tangent too; a secant further off is a point on another part of
+                # the branch (measured on the 8-mass cubic chain, H = 3, with corners crossed: a 0.2
+                # step from 0.5776 rad/s landed back at 0.5173 rad/s, the tangents 22 degrees
+                # apart, the secant 33 degrees off)
+                smooth = float(sec @ tk) >= self.cos_max * float(np.linalg.norm(sec))
+            ok = bool(np.all(np.isfinite(tn)) and (smooth or ds <= 100 * s.step_min))
+            if not ok and s.cross_corners and G is G_plane and np.all(np.isfinite(tn)):
+                if self.crossed_corner(yk, tk, ds, yn, tn):
+                    ok = True
+                    self.stats["crossed"] += 1
+                else:
+                    self.turned = (yk, ds, tn, yn)
             if ok:
                 self.stats["reoriented"] += flipped
                 break
@@ -1176,6 +1212,44 @@ class _Tracer:
                 ok = True
                 self.stats["kinks"] += 1
         return ok, rc, yn, tn, jac_n
+
+    def crossed_corner(self, yk, tk, ds, yn, tn) -> bool:
+        """Is the turn from ``tk`` to ``tn`` beyond max_angle within this step a corner of the
+        branch, crossed by the step, rather than curvature or a point on another sheet?
+
+        A corner (a Jenkins element starting to slip: the dissipation grows linearly from the
+        threshold, so the branch has a kink there) turns the tangent by the same angle whatever
+        the step, while on a smooth branch the turn halves with the step. Halving down to
+        ``100 step_min`` approached such a corner by halves of the distance left (measured on the
+        8-mass Jenkins chain, H = 3: corners of 44-51 degrees, 7-10 rejections each, 116
+        rejections for 137 points). So the step is taken if the last step from the same point,
+        at least twice as long, turned by the same angle (0.8-1.25 times, where curvature would
+        give about half), to a point on the same outgoing piece (the two tangents and the
+        secant between the two points within a quarter of the turn), and the incoming tangent
+        line from ``yk`` and the outgoing one through ``yn`` meet within the step (to 0.1 ds).
+        Turns beyond 90 degrees are left to the orientation rules and kink steps.
+        """
+        prev = self.turned
+        if prev is None or prev[0] is not yk or not prev[1] >= 1.9 * ds:
+            return False
+        _, ds0, t0, y0 = prev
+        c, c0 = float(tn @ tk), float(t0 @ tk)
+        if not (0.0 < c < 1.0 and 0.0 < c0 < 1.0):
+            return False
+        a, a0 = math.acos(c), math.acos(c0)
+        if not 0.8 * a0 <= a <= 1.25 * a0:
+            return False
+        cos_piece = math.cos(0.25 * a)
+        sec = y0 - yn
+        d = float(np.linalg.norm(sec))
+        if float(tn @ t0) < cos_piece or d == 0.0 or float(sec @ tn) < cos_piece * d:
+            return False
+        # yk + alpha tk = yn - beta tn, in the least-squares sense
+        M = np.stack([tk, tn], axis=1)
+        ab, *_ = np.linalg.lstsq(M, yn - yk, rcond=None)
+        miss = float(np.linalg.norm(M @ ab - (yn - yk)))
+        alpha, beta = float(ab[0]), float(ab[1])
+        return miss <= 0.1 * ds and -0.05 * ds <= alpha <= 1.1 * ds and -0.05 * ds <= beta <= 1.1 * ds
 
     def orientation(self, y, t, jac=None) -> float:
         """Sign of det [dR/dy; t] at ``y`` (+1 or -1; 0 if singular), ``jac`` the n x (n+1)

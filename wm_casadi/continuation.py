@@ -99,8 +99,8 @@ class ContinuationSettings:
         Take a step across a corner of the branch (a Jenkins element starting to slip) at the
         size where the corner was seen, once a step half as long turns by the same angle to the
         same outgoing piece (``_Tracer.crossed_corner``), instead of halving down to
-        ``100 step_min``. It halves the Jacobians of the Jenkins chains (8 masses, H = 3: 830 ->
-        576) and saves 14 % on the 3D drum with gravity, with the same folds. With it, a step
+        ``100 step_min``. It saves about a third of the Jacobians of the Jenkins chains (8 masses,
+        H = 3: 830 -> 576) and 14 % on the 3D drum with gravity, with the same folds. With it, a step
         whose secant is more than ``max_angle`` off the tangent is rejected too (a point on
         another part of the branch, which larger steps reach more often). Off by default:
         on the 2D gravity load cases (heavy case, k 6000, muN 204.78, kd 200000) the changed
@@ -1190,8 +1190,9 @@ class _Tracer:
                 # step from 0.5776 rad/s landed back at 0.5173 rad/s, the tangents 22 degrees
                 # apart, the secant 33 degrees off)
                 smooth = float(sec @ tk) >= self.cos_max * float(np.linalg.norm(sec))
-            ok = bool(np.all(np.isfinite(tn)) and (smooth or ds <= 100 * s.step_min))
-            if not ok and s.cross_corners and G is G_plane and np.all(np.isfinite(tn)):
+            finite = bool(np.all(np.isfinite(tn)))
+            ok = finite and (smooth or ds <= 100 * s.step_min)
+            if not ok and s.cross_corners and G is G_plane and finite:
                 if self.crossed_corner(yk, tk, ds, yn, tn):
                     ok = True
                     self.stats["crossed"] += 1
@@ -1229,10 +1230,11 @@ class _Tracer:
         line from ``yk`` and the outgoing one through ``yn`` meet within the step (to 0.1 ds).
         Turns beyond 90 degrees are left to the orientation rules and kink steps.
         """
-        prev = self.turned
-        if prev is None or prev[0] is not yk or not prev[1] >= 1.9 * ds:
+        if self.turned is None:
             return False
-        _, ds0, t0, y0 = prev
+        y_from, ds0, t0, y0 = self.turned
+        if y_from is not yk or not ds0 >= 1.9 * ds:
+            return False
         c, c0 = float(tn @ tk), float(t0 @ tk)
         if not (0.0 < c < 1.0 and 0.0 < c0 < 1.0):
             return False

@@ -214,8 +214,7 @@ def judging_case(problem, v_a, v_b):
     """
     if not getattr(problem, "cases", None) or not v_a.cases or not v_b.cases or v_a.case is None or v_a.case != v_b.case:
         return None
-    names = [c["name"] for c in problem.cases]
-    return names.index(v_a.case) if v_a.case in names else None
+    return problem.case_index(v_a.case)
 
 
 def _verify(problem, u, limits, case):

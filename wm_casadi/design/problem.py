@@ -85,6 +85,11 @@ class DesignProblem:
         """The load cases (``[[design.cases]]``: name and ``[params]`` overrides); empty: one condition."""
         return self.settings.cases
 
+    def case_index(self, name) -> int | None:
+        """Index in :attr:`cases` of the load case called ``name`` (None if there is none)."""
+        names = [c["name"] for c in self.cases]
+        return names.index(name) if name in names else None
+
     def p_of(self, design: dict, case: int | None = None) -> np.ndarray:
         """Parameter vector of ``design`` (in load case ``case``, an index of :attr:`cases`; None: ``[params]``)."""
         if case is None:

@@ -486,7 +486,7 @@ def neighbour_check(problem, v_opt: Verification, limits: dict | None = None, st
     limits = problem.settings.limits if limits is None else limits
     u = problem.to_u(v_opt.design)
     names = [c["name"] for c in problem.cases]
-    first = names.index(v_opt.case) if problem.cases and v_opt.case in names else None
+    first = problem.case_index(v_opt.case) if problem.cases else None
     bar = v_opt.max_total_force_N * (1 - rel)
     rows = []
     for i, name in enumerate(problem.free):

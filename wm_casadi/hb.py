@@ -526,14 +526,41 @@ class HarmonicBalance:
         la, lb = (np.asarray(v, int) for v in pat.get_triplet())
         order = np.argsort(la * n + lb)
         la, lb = la[order], lb[order]
-        self._local_pattern = (la, lb, la * n + lb)
+        npair = len(la)
+        # the pairs' entries of the (F-ordered) per-sample outputs, gathered in one take each,
+        # and the 0/1 matrix that sums the pairs' terms into their rows
+        flat = (la + n * lb)[:, None] + n * n * np.arange(N)[None, :]
+        rows_of = np.zeros((n, npair))
+        rows_of[la, np.arange(npair)] = 1.0
+        self._local_pattern = (la, lb, la * n + lb, flat, rows_of, npair == n * n)
+        # the three products of a pair's dr/dq, dr/dq', dr/dq'' with Z_0, Z_1, Z_2 as one
+        self._Zcat = (np.vstack(self._Z), None if self._Zf is None else np.vstack(self._Zf[1]))
+        self._jenkins_elements = None
         if ne:
             # The Jenkins terms couple only the DOFs the elements act on (rows of dr/df_h) with the
             # DOFs their elongations read (columns of ds/dq): for a chain a few of n, for the drums
             # all. Assemble them on that (a, b) block alone; the pattern is structural, fixed.
-            ia = np.unique(ca.jacobian(m.residual, m.fh).sparsity().get_triplet()[0])
-            ib = np.unique(ca.jacobian(m.s_h, m.q).sparsity().get_triplet()[1])
+            fr, fc = (np.asarray(v, int) for v in ca.jacobian(m.residual, m.fh).sparsity().get_triplet())
+            sr, sc = (np.asarray(v, int) for v in ca.jacobian(m.s_h, m.q).sparsity().get_triplet())
+            ia, ib = np.unique(fr), np.unique(sc)
             self._jenkins_block = (ia, ib, (ia[:, None] * n + ib[None, :]).ravel())
+            rows_e = [np.unique(fr[fc == e]) for e in range(ne)]
+            cols_e = [np.unique(sc[sr == e]) for e in range(ne)]
+            slots = sum(len(r) * len(c) for r, c in zip(rows_e, cols_e))
+            if 2 * slots <= len(ia) * len(ib) and all(len(r) and len(c) for r, c in zip(rows_e, cols_e)):
+                # each element touches a few of the block's pairs (a chain: one DOF or two each):
+                # assemble per element on its own rows and columns, then add the slots to their
+                # pairs (chain of 16 masses, 8 Jenkins elements: 8 instead of 64 pairs)
+                nr, nc = max(len(r) for r in rows_e), max(len(c) for c in cols_e)
+                rp = np.array([np.pad(r, (0, nr - len(r)), mode="edge") for r in rows_e])
+                cp = np.array([np.pad(c, (0, nc - len(c)), mode="edge") for c in cols_e])
+                pair = (rp[:, :, None] * n + cp[:, None, :]).ravel()          # slot (e, r, c) -> a n + b
+                real = ((np.arange(nr)[None, :] < np.array([len(r) for r in rows_e])[:, None])[:, :, None]
+                        & (np.arange(nc)[None, :] < np.array([len(c) for c in cols_e])[:, None])[:, None, :]).ravel()
+                upairs = np.unique(pair[real])
+                to_pairs = np.zeros((len(upairs), len(pair)))
+                to_pairs[np.searchsorted(upairs, pair[real]), np.nonzero(real)[0]] = 1.0
+                self._jenkins_elements = (rp, cp, upairs, to_pairs)
 
     def _galerkin(self, X, t: int) -> np.ndarray:
         """``X @ Z_t`` (rows of per-sample values times the Galerkin tensor of basis derivative
@@ -549,54 +576,99 @@ class HarmonicBalance:
         n, nh, N = self.n_dof, self.n_harm, self.N
         P = self._P
         # J[h,a,k,b] = sum_j P[j,h] (A_j E0[k,j] + Omega B_j E1[k,j] + Omega^2 C_j E2[k,j])[a,b],
-        # as BLAS products of the (a,b)-by-j local Jacobians with constant (j)-by-(h,k) tensors
-        la, lb, lrows = self._local_pattern
-        g = self._galerkin
-        if len(lrows) == n * n:
-            M = g(A.reshape(n * n, N), 0) + omega * g(B.reshape(n * n, N), 1) + omega ** 2 * g(C.reshape(n * n, N), 2)
-        else:  # only the structurally nonzero (a, b) pairs (a chain: 3n - 2 of n^2)
+        # as BLAS products of the (a,b)-by-j local Jacobians with constant (j)-by-(h,k) tensors,
+        # on the structurally nonzero (a, b) pairs only (a chain: 3n - 2 of n^2)
+        la, lb, lrows, flat, rows_of, dense = self._local_pattern
+        flats = self._buf_chain.outs
+        Al, Bl, Cl = flats[1][flat], flats[2][flat], flats[3][flat]            # (pairs, N)
+        v = rows_of @ (Bl * Qp[lb] + (2.0 * omega) * (Cl * Qpp[lb])) + W
+        X3 = np.concatenate([Al, omega * Bl, (omega * omega) * Cl], axis=1)    # (pairs, 3N)
+        if self._Zf is None:
+            Mp = X3 @ self._Zcat[0]
+        else:
+            Mp = (X3.reshape(-1, N) @ self._Zf[0]).reshape(len(la), -1) @ self._Zcat[1]
+        if dense:
+            M = Mp
+        else:
             M = np.zeros((n * n, nh * nh))
-            M[lrows] = g(A[la, lb], 0) + omega * g(B[la, lb], 1) + omega ** 2 * g(C[la, lb], 2)
-        v = np.einsum("abj,bj->aj", B, Qp) + 2.0 * omega * np.einsum("abj,bj->aj", C, Qpp) + W
+            M[lrows] = Mp
         # with located transitions the march's part is added in the final layout below
         if self.model.n_hyst and not self._located:
             # The kept pass of the march has d f_j / d s = kd (e_j - e_c), c the last saturated
             # step (or kd (e_j - mean) if none), and zero where step j saturates itself.
             # All elements at once (a Python loop over them costs more than the arithmetic).
             S, flags, KD = out[8:]                                # (ne, n, N), (2N, ne), (ne,)
-            ia, ib, rows = self._jenkins_block
-            na, nb = len(ia), len(ib)
-            D, S = D[ia], S[:, ib, :]                             # (na, ne, N), (ne, nb, N)
-            E0 = self._E[0]
             seq = np.arange(2 * N)[:, None]
             last = np.maximum.accumulate(np.where(flags > 0.5, seq, -1), axis=0)[N:]   # (N, ne)
             moving = last != seq[N:]
-            kD = KD[:, None, None] * D.transpose(1, 0, 2) * moving.T[:, None, :]    # (ne, na, N)
-            Mb = g(np.einsum("eaj,ebj->abj", kD, S).reshape(na * nb, N), 0)
-            held = moving & (last >= 0)                           # (N, ne)
-            if held.any():
-                # - sum over the held (j, e) of kD_e[a, j] S_e[b, c] P[j, h] E0[k, c], c = c(j, e):
-                # first over the elements at each j (into W[j, ab, k]), then over j with P
-                # (12 instead of 27 MFlop at H = 12, N = 512, and no (pairs x n_harm^2) temporary)
-                ne = self.model.n_hyst
-                c = np.where(held, last % N, 0)
-                Uj = (kD.transpose(2, 0, 1)[:, :, :, None] * S[np.arange(ne)[None, :], :, c][:, :, None, :]
-                      * held[:, :, None, None]).reshape(N, ne, na * nb)
-                Wc = np.matmul(Uj.transpose(0, 2, 1), E0[:, c].transpose(1, 2, 0))           # (N, ab, k)
-                Mb -= (P.T @ Wc.reshape(N, -1)).reshape(nh, na * nb, nh).transpose(1, 0, 2).reshape(na * nb, -1)
-            mean = moving & (last < 0)
-            for e in np.nonzero(mean.any(axis=0))[0]:
-                me = mean[:, e]
-                PD = P[me].T @ kD[e][:, me].T                      # (nh, na)  [h, a]
-                SW = (S[e] * self._wmean[None, :]) @ E0.T          # (nb, nh)  [b, k]
-                Mb -= np.einsum("ha,bk->abhk", PD, SW).reshape(na * nb, nh * nh)
-            M[rows] += Mb
+            if self._jenkins_elements is not None:
+                upairs, Me = self._jenkins_per_element(D, S, KD, last, moving)
+                M[upairs] += Me
+            else:
+                ia, ib, rows = self._jenkins_block
+                M[rows] += self._jenkins_on_block(D, S, KD, last, moving)
         J = M.reshape(n, n, nh, nh).transpose(2, 0, 3, 1).reshape(nh * n, nh * n)
         if self._located:
             J += self._located_march_jacobian(out[8:], D)
         J *= self._scale_J
         Jo = (v @ P).T.reshape(nh * n) / self.r_scale
         return R, J, Jo
+
+    def _jenkins_on_block(self, D, S, KD, last, moving):
+        """The march's part of M on the (a, b) block of all elements' rows and columns
+        (the drums: every element reads and loads all DOFs), summed over the elements first."""
+        ia, ib, rows = self._jenkins_block
+        na, nb, N, nh, ne = len(ia), len(ib), self.N, self.n_harm, self.model.n_hyst
+        P, E0, g = self._P, self._E[0], self._galerkin
+        D, S = D[ia], S[:, ib, :]                                 # (na, ne, N), (ne, nb, N)
+        kD = KD[:, None, None] * D.transpose(1, 0, 2) * moving.T[:, None, :]    # (ne, na, N)
+        # sum_e kD[e, a, j] S[e, b, j] as one product per sample
+        Y = np.matmul(kD.transpose(2, 1, 0), S.transpose(2, 0, 1))             # (N, na, nb)
+        Mb = g(Y.reshape(N, na * nb).T, 0)
+        held = moving & (last >= 0)                               # (N, ne)
+        if held.any():
+            # - sum over the held (j, e) of kD_e[a, j] S_e[b, c] P[j, h] E0[k, c], c = c(j, e):
+            # first over the elements at each j (into W[j, ab, k]), then over j with P
+            # (12 instead of 27 MFlop at H = 12, N = 512, and no (pairs x n_harm^2) temporary)
+            c = np.where(held, last % N, 0)
+            Uj = (kD.transpose(2, 0, 1)[:, :, :, None] * S[np.arange(ne)[None, :], :, c][:, :, None, :]
+                  * held[:, :, None, None]).reshape(N, ne, na * nb)
+            Wc = np.matmul(Uj.transpose(0, 2, 1), E0[:, c].transpose(1, 2, 0))           # (N, ab, k)
+            Mb -= (P.T @ Wc.reshape(N, -1)).reshape(nh, na * nb, nh).transpose(1, 0, 2).reshape(na * nb, -1)
+        mean = moving & (last < 0)
+        if mean.any():
+            # elements that do not slip in the period: d f_j / d s = kd (e_j - mean), all at once
+            PD = np.matmul(kD * mean.T[:, None, :], P)                          # (ne, na, nh) [e, a, h]
+            SW = np.matmul(S * self._wmean, E0.T)                               # (ne, nb, nh) [e, b, k]
+            Mb -= np.tensordot(PD, SW, axes=(0, 0)).transpose(0, 2, 1, 3).reshape(na * nb, nh * nh)
+        return Mb
+
+    def _jenkins_per_element(self, D, S, KD, last, moving):
+        """The march's part of M per element on its own rows and columns (slots (e, r, c)),
+        added into the pairs it touches: (pairs, M rows)."""
+        rp, cp, upairs, to_pairs = self._jenkins_elements
+        N, nh, ne = self.N, self.n_harm, self.model.n_hyst
+        nr, nc = rp.shape[1], cp.shape[1]
+        P, E0 = self._P, self._E[0]
+        er = np.arange(ne)[:, None]
+        De, Se = D[rp, er, :], S[er, cp, :]                                     # (ne, nr, N), (ne, nc, N)
+        kDe = KD[:, None, None] * De * moving.T[:, None, :]
+        Me = self._galerkin((kDe[:, :, None, :] * Se[:, None, :, :]).reshape(ne * nr * nc, N), 0)
+        held = moving & (last >= 0)
+        mean = moving & (last < 0)
+        hm = held | mean
+        if hm.any():
+            # - sum_j P[j, h] kd D_e[r, j] (S_e[c, c_j] E0[k, c_j] held, or the weighted mean of
+            # S_e[c, .] E0[k, .] where the element does not slip in the period): one product per element
+            cj = np.where(held, last % N, 0)                                      # (N, ne)
+            V = Se[er.T, :, cj][:, :, :, None] * E0[:, cj].transpose(1, 2, 0)[:, :, None, :]   # (N, ne, nc, nh)
+            V *= held[:, :, None, None]
+            if mean.any():
+                V += mean[:, :, None, None] * np.matmul(Se * self._wmean, E0.T)[None]
+            Ut = (P.T[None, :, None, :] * (kDe * hm.T[:, None, :])[:, None, :, :]).reshape(ne, nh * nr, N)
+            M2 = np.matmul(Ut, V.transpose(1, 0, 2, 3).reshape(ne, N, nc * nh))  # (ne, nh nr, nc nh)
+            Me -= M2.reshape(ne, nh, nr, nc, nh).transpose(0, 2, 3, 1, 4).reshape(ne * nr * nc, nh * nh)
+        return upairs, to_pairs @ Me
 
     def _located_march_jacobian(self, outs, D):
         """d R / d X (unscaled, layout of J) through the located Jenkins march, structured per

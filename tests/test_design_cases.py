@@ -294,6 +294,31 @@ def test_the_neighbour_check_finds_the_jump_down_next_to_the_attached_peak_optim
     assert past.complete and not past.gap_near_max and 575.8 < past.max_total_force_N < 576.3
 
 
+def test_a_backward_trace_does_not_run_back_along_itself_at_a_kink_fold():
+    """opt_2d_friction_loads, heavy case at k 6000, muN 204.78, kd 200 000 (the neighbour above):
+    the gap of the branch at 15.785 rad/s is bridged by a backward trace that passes kink folds
+    at 14.4164 and 15.237 rad/s. Its kink steps once took the main branch's points for the way
+    the trace came (a backward trace keeps its own): a step turned by 179.997 degrees, straight
+    back along the trace, which then went to and fro between the two folds along itself and out
+    through the point after the gap along the main branch (its stretch 'peaked' at the branch's
+    580.6 N max, 200 rpm). Now it meets the point before the gap: the stretch lies within
+    13.9-15.8 rad/s, peaks at ~455 N, and no point returns onto an earlier one."""
+    from wm_casadi.continuation import bridge_gap
+
+    prob = DesignProblem(load_design_config(ROOT / "configs" / "opt_2d_friction_loads.toml"))
+    v = prob.verify({"k": 6000.0, "muN": 204.78, "kd": 200000.0}, case=prob.case_index("heavy"))
+    fr = v.response
+    gaps = [g for g in fr.gaps if abs(g.omega_from - 15.785) < 0.01]
+    assert len(gaps) == 1 and gaps[0].closed
+    b = bridge_gap(fr, gaps[0])
+    assert b is not None and b.message.startswith("bridged the gap")
+    assert 13.9 < b.omega.min() and b.omega.max() < 15.8
+    Y = np.column_stack([b.x, b.omega / fr.settings.omega_max])
+    closest = min(float(np.min(np.linalg.norm(Y[:k - 3] - Y[k], axis=1))) for k in range(4, len(Y)))
+    assert closest > 1e-4
+    assert "peaks at 455" in v.message or "peaks at 454" in v.message
+
+
 def test_restart_from_a_better_neighbour_reaches_the_closed_form_optimum():
     """restart_from_neighbours: a 'result' stuck at c = 300 (k 6000) of the linear viscous drum is
     not a local optimum (F_total rises with c beyond c* = 145.4): the neighbour check finds

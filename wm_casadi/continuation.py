@@ -701,9 +701,21 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
                     continue
                 sec = rc.x - yk
                 tn = nul[0] if nul[1] == o_in else -nul[0]
+                if back is not None and float(sec @ back) < -RETRACE_COS * np.linalg.norm(sec) \
+                        and float(tn @ tk) < -RETRACE_COS:
+                    # straight back along the way we came (within 0.8 degrees), its tangent reversed:
+                    # the incoming piece, not a turn. Measured on the gravity load cases (heavy case,
+                    # k 6000, muN 204.78, kd 200000, a backward trace at 14.4164 rad/s: a turn of
+                    # 179.997 degrees that sent the trace back and forth between 14.416 and 15.237
+                    # rad/s along itself for 400 points)
+                    continue
                 if float(tn @ sec) > 0:  # oriented along the branch it leads away from y_k
                     return rc, rc.x, tn
     return None
+
+
+#: cosine of the turn (179.2 degrees) beyond which a kink step's way out is the way we came
+RETRACE_COS = 0.9999
 
 
 def frequency_response(hb: HarmonicBalance, settings: ContinuationSettings, p=None, x0=None,
@@ -757,9 +769,11 @@ def bridge_gap(fr: FrequencyResponse, gap: Gap, max_points: int = 400, spent: li
 
     Where the branch before the gap closed on itself (``gap.closed``: a loop traced whole, which
     does not run into the gap), a backward trace that leaves the speed range instead also
-    settles it: both pieces are then traced whole (measured on the gravity load cases, heavy
-    case, k 6000, muN 204.78, kd 200000: the trace folds at 15.24 rad/s and runs out past
-    150 rad/s, its max 580.63 N against the branch's 580.67 N).
+    settles it: both pieces are then traced whole. (The gravity load cases' heavy case, k 6000,
+    muN 204.78, kd 200000, was once settled so, wrongly: the trace turned back on itself at a
+    kink fold at 14.4164 rad/s and left the range along the forward branch. With kink steps that
+    know the trace's own previous point it meets the point before that gap after 281 points,
+    13.96-15.77 rad/s, a stretch that peaks at 455 N.)
 
     Parameters
     ----------
@@ -888,6 +902,7 @@ class _Tracer:
         self.cos_max = math.cos(math.radians(s.max_angle))
         # current point, tangent, step; exact [dR/dX, dR/dw] at the last accepted point
         self.y = self.t = None
+        self.back_prev = None   # [previous point] while a backward trace runs
         self.ds = s.step
         self.J_last = None
         self.top = None
@@ -916,6 +931,14 @@ class _Tracer:
             self.on_point(x, float(y[-1] * self.oscale))
         if self.progress:
             self.progress(y[-1] * self.oscale)
+
+    def previous_point(self):
+        """The point before the current one on the trace being followed (None at its start):
+        the forward branch's, or a backward trace's own (:meth:`backward`)."""
+        if self.back_prev is not None:
+            return self.back_prev[0]
+        pts = self.pts
+        return pts[-2] if len(pts) > 1 else None
 
     def tangent(self, y, t_ref, jac=None):
         return bordered_tangent((_jacobian(self.F, y) if jac is None else jac)[:self.n], t_ref)
@@ -1053,7 +1076,7 @@ class _Tracer:
         s = self.s
         if not s.backfill:
             return []
-        saved = (self.y, self.t, self.ds, self.J_last)
+        saved = (self.y, self.t, self.ds, self.J_last, self.back_prev)
         got = []
         try:
             for yn, rc, tn in self.backward(y0, t0):
@@ -1064,7 +1087,7 @@ class _Tracer:
                     return []
             return []
         finally:
-            self.y, self.t, self.ds, self.J_last = saved
+            self.y, self.t, self.ds, self.J_last, self.back_prev = saved
 
     def backward(self, y0, t0):
         """Follow the branch through ``y0`` against ``t0`` with the corrector and step control.
@@ -1076,6 +1099,8 @@ class _Tracer:
         """
         s = self.s
         self.y, self.t, self.ds, self.J_last = y0, -t0, s.step, None
+        # the way this trace came (for kink steps), not the forward branch's
+        self.back_prev = [None]
         while True:
             ok, rc, yn, tn, jac_n = self.correct(self.y + self.ds * self.t)
             if not ok:
@@ -1083,6 +1108,7 @@ class _Tracer:
                 if self.ds < s.step_min:
                     return
                 continue
+            self.back_prev[0] = self.y
             self.y, self.t = yn, tn
             self.J_last = np.array(jac_n[:self.n]) if jac_n is not None else None
             yield yn, rc, tn
@@ -1205,8 +1231,7 @@ class _Tracer:
             # still failing at a tiny step: the point sits on a corner of the piecewise-smooth
             # residual (a Jenkins element exactly at its slip threshold). Leave along the
             # null directions of the one-sided Jacobians there.
-            pts = self.pts
-            rec = _kink_step(F, yk, tk, pts[-2] if len(pts) > 1 else None, max(ds, 10 * s.step_min), s)
+            rec = _kink_step(F, yk, tk, self.previous_point(), max(ds, 10 * s.step_min), s)
             if rec is not None:
                 rc, yn, tn = rec
                 jac_n = None  # one-sided at a corner: let the next corrector start afresh

@@ -133,6 +133,8 @@ def stop_pool(executor, join: float | None = None) -> None:
     ``join``: wait up to this many seconds per worker for it to be gone.
     """
     procs = list((getattr(executor, "_processes", None) or {}).values())
+    # shutdown(wait=False) drops the executor's reference to its manager thread
+    manager = getattr(executor, "_executor_manager_thread", None)
     for proc in procs:
         if proc.is_alive():
             proc.terminate()
@@ -140,6 +142,11 @@ def stop_pool(executor, join: float | None = None) -> None:
     if join is not None:
         for proc in procs:
             proc.join(join)
+        # the manager thread closes its wake-up pipe as it ends; if the interpreter's exit wakes
+        # it at that moment (Python 3.11's atexit hook), the write hits the closed pipe and prints
+        # "OSError: [Errno 9] Bad file descriptor" with a traceback (seen once in ~20 SIGTERMs)
+        if manager is not None and manager.is_alive():
+            manager.join(join)
         # the executor's own thread may have reaped a worker just before the join looked: then
         # that thread sets its exit code a moment later, and until it has, is_alive() says True
         import time

@@ -36,9 +36,11 @@ phase; Jenkins: the describing function, MODEL.md section 3), otherwise
 wm_casadi with an 8x smaller maximum step (the same H and N).
 
 CPU time is ``time.process_time()`` of the continuation alone (model/system
-build listed apart, imports excluded), BLAS limited to one thread for both.
+build listed apart, imports excluded; for wm_casadi the build includes the first Jacobian call,
+which builds its AD Functions), BLAS limited to one thread for both; the least of ``--repeat``
+timed runs of each code (default 3, alternating).
 
-Run: ``python benchmarks/bench_peers.py [--only NAME] [--cross-corners] [--markdown BENCHMARKS.md]``.
+Run: ``python benchmarks/bench_peers.py [--only NAME] [--cross-corners] [--repeat R] [--markdown BENCHMARKS.md]``.
 pyHarm is optional (``pip install "wm_casadi[peers]"``); without it only
 wm_casadi runs and the table says so.
 """
@@ -204,6 +206,9 @@ def run_wm(prob: Problem, step_factor=1.0, extra=None):
     _, model = prob.model()
     t = time.process_time()
     hb = HarmonicBalance(model, HBSettings(harmonics=prob.H, points=prob.N))
+    # the Jacobian Functions are built on first use (symbolic AD and expansion, Duffing H = 1:
+    # 15 of 31 ms): system build, like pyHarm's numba compilation, which its untimed run pays
+    hb.jacobian(hb.zero(), prob.omega[0])
     build = time.process_time() - t
     base = ContinuationSettings()
     cs = ContinuationSettings(omega_min=prob.omega[0], omega_max=prob.omega[1], tol=TOL,
@@ -227,6 +232,7 @@ def pyharm_available():
 
 
 PYHARM_XTOL = None   # hybr's relative step tolerance; None = scipy's default 1.49e-8
+REPEAT = 3           # timed runs of each code per problem (--repeat); the least CPU is reported
 CONT_EXTRA = {}      # wm_casadi continuation settings for every problem (--cross-corners)
 
 
@@ -349,9 +355,17 @@ def bench(prob: Problem, have_pyharm: bool):
                 break
             ds *= len(ph["X"]) / len(wm["X"])
             ph = run_pyharm(prob, ds)
+        for _ in range(REPEAT - 1):
+            # the same runs again, alternating: the least CPU of each (pyHarm's varied by up to 50 %
+            # from run to run on this shared machine, e.g. 0.085-0.126 s on Duffing H = 1)
+            ph["cpu"] = min(ph["cpu"], run_pyharm(prob, ds)["cpu"])
+            row["wm"]["cpu"] = min(row["wm"]["cpu"], run_wm(prob)["cpu"])
         row["ph"] = dict(summary(chk, ph, ref, dof), cpu=ph["cpu"], build=ph["build"], ok=ph["ok"],
                          ds=ds, tried=ph["all"])
-        row["ratio"] = wm["cpu"] / ph["cpu"]
+        row["ratio"] = row["wm"]["cpu"] / ph["cpu"]
+    else:
+        for _ in range(REPEAT - 1):
+            row["wm"]["cpu"] = min(row["wm"]["cpu"], run_wm(prob)["cpu"])
     return row
 
 
@@ -381,11 +395,16 @@ def main(argv=None):
                     help="hybr xtol for pyHarm (default scipy's 1.49e-8; points above the residual "
                          "tolerance are rejected by pyHarm and retried with a smaller step)")
     ap.add_argument("--markdown", help="replace the peers section of this Markdown file with the table")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="timed runs of each code per problem, alternating; the least CPU time is reported (default 3)")
     ap.add_argument("--cross-corners", action="store_true",
                     help="wm_casadi with continuation.cross_corners = true (off by default)")
     args = ap.parse_args(argv)
-    global PYHARM_XTOL
+    global PYHARM_XTOL, REPEAT
     PYHARM_XTOL = args.pyharm_xtol
+    if args.repeat < 1:
+        ap.error(f"--repeat {args.repeat}: must be at least 1")
+    REPEAT = args.repeat
     if args.cross_corners:
         CONT_EXTRA["cross_corners"] = True
     have = pyharm_available()

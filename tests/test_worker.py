@@ -275,8 +275,20 @@ def _children(pid):
 
     out = []
     for f in glob.glob(f"/proc/{pid}/task/*/children"):
-        out += [int(c) for c in open(f).read().split()]
+        try:  # a thread may end between the listing and the read
+            with open(f) as fh:
+                out += [int(c) for c in fh.read().split()]
+        except (FileNotFoundError, ProcessLookupError):
+            pass
     return out
+
+
+def _cmdline(pid) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline") as fh:
+            return fh.read()
+    except (FileNotFoundError, ProcessLookupError):
+        return "resource_tracker"  # gone: not the worker we wait for
 
 
 def _alive(pid):
@@ -303,7 +315,7 @@ def test_worker_ends_when_its_parent_is_killed(tmp_path):
         while not kids and time.monotonic() - t0 < 60:
             time.sleep(0.05)
             # the worker: forked (the run's own command line) or spawned; not the resource tracker
-            kids = [c for c in _children(p.pid) if "resource_tracker" not in open(f"/proc/{c}/cmdline").read()]
+            kids = [c for c in _children(p.pid) if "resource_tracker" not in _cmdline(c)]
         assert kids, "the run started no worker"
         p.kill()
         p.wait(10)

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Callable
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from .errors import ConfigError
 from .hb import HarmonicBalance
@@ -220,13 +221,19 @@ class NewtonResult:
     evaluations: int = 0
 
 
+def _norm(v) -> float:
+    """Euclidean norm of a vector (np.linalg.norm's generality costs ~3 us a call, several per
+    Newton iteration; on the Duffing oscillator at H = 1 a tenth of the continuation)."""
+    s = float(v @ v)
+    return math.sqrt(s) if s < math.inf else float(np.linalg.norm(v))   # overflow, nan: the exact one
+
+
 def _solve(A, b):
-    try:
-        d = np.linalg.solve(A, b)
-        if np.all(np.isfinite(d)):
-            return d
-    except np.linalg.LinAlgError:
-        pass
+    # LAPACK's gesv directly: numpy's solve costs 4-7 us more a call on small systems
+    # (Duffing H = 1: 4 x 4, ~370 solves in a continuation of 64 points)
+    _, _, d, info = _dgesv(A, b)
+    if info == 0 and math.isfinite(float(d.sum())):
+        return d
     return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
@@ -296,7 +303,7 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
     else:
         G, A = (np.array(v) for v in fun(y))
         exact = True
-    r = float(np.linalg.norm(G))
+    r = float(_norm(G))
     lam = None  # None: plain (damped) Newton; a number: Levenberg-Marquardt
     lm = 0
     r_hist = [r]
@@ -315,10 +322,10 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
         accepted = False
         if lam is None and fun_r is not None and broyden_ok:
             d = _solve(A, -G)
-            if max_step is not None and np.linalg.norm(d) > max_step:
-                d *= max_step / np.linalg.norm(d)
+            if max_step is not None and _norm(d) > max_step:
+                d *= max_step / _norm(d)
             Gn = np.array(fun_r(y + d))
-            rn = float(np.linalg.norm(Gn))
+            rn = float(_norm(Gn))
             if np.isfinite(rn) and rn < 0.5 * r:
                 dd = d @ d
                 if dd > 0:
@@ -332,17 +339,17 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
             exact = True
         if lam is None:
             d = _solve(A, -G)
-            if r <= 1e3 * tol and np.linalg.norm(d) <= 1e-10 * (1.0 + np.linalg.norm(y)):
+            if r <= 1e3 * tol and _norm(d) <= 1e-10 * (1.0 + _norm(y)):
                 # a piecewise-smooth residual (a friction sample on its kink) can stall Newton
                 # just above tol although the iterate no longer moves: that is converged
                 return NewtonResult(y, True, "converged (step below round-off)", it - 1, r, lm, A, n_broyden, exact)
-            if max_step is not None and np.linalg.norm(d) > max_step:
-                d *= max_step / np.linalg.norm(d)
+            if max_step is not None and _norm(d) > max_step:
+                d *= max_step / _norm(d)
             alpha = 1.0
             A_far = None
             for _ in range(3 if reject_slow else 5):
                 Gn, An = trial(y + alpha * d, A_far is None)
-                rn = float(np.linalg.norm(Gn))
+                rn = float(_norm(Gn))
                 if np.isfinite(rn) and rn < r:
                     y, G, r = y + alpha * d, Gn, rn
                     A = An if An is not None else np.array(fun(y)[1])
@@ -356,7 +363,7 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
                 # cycles between the two sides; the far side's Jacobian is the right one there
                 d = _solve(A_far, -G)
                 Gn, An = fun(y + d)
-                rn = float(np.linalg.norm(Gn))
+                rn = float(_norm(Gn))
                 if np.isfinite(rn) and rn < r:
                     y, G, A, r = y + d, np.array(Gn), np.array(An), rn
                     accepted = True
@@ -377,7 +384,7 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
             for _ in range(14):
                 d = _solve(AtA + lam * I, -g)
                 Gn, An = trial(y + d, False)
-                rn = float(np.linalg.norm(Gn))
+                rn = float(_norm(Gn))
                 if np.isfinite(rn) and rn < r:
                     y, G, r = y + d, Gn, rn
                     A = An if An is not None else np.array(fun(y)[1])

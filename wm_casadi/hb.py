@@ -851,7 +851,10 @@ class Buffered:
 
     def __call__(self, *args):
         for a, v in zip(self.args, args):
-            a[:] = np.ravel(v)
+            try:
+                a[:] = v              # a vector or a number: no np.ravel (~1 us each, 3 a call)
+            except ValueError:
+                a[:] = np.ravel(v)    # a matrix
         self.trigger()
         return self.views
 

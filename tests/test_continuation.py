@@ -428,3 +428,38 @@ def test_shipped_3d_drum_with_gravity_at_h3_has_no_gap():
     fr = frequency_response(HarmonicBalance(model, cfg.hb), cfg.continuation)
     assert fr.success and not fr.gaps, fr.message
     assert len(fr.folds) == 30
+
+
+def test_broyden_solves_from_one_lu_equal_solves_of_the_updated_matrix():
+    """_InverseUpdates (Sherman-Morrison on one LU) against np.linalg.solve of the explicitly
+    Broyden-updated matrix, and its transposed solves, after up to 8 updates."""
+    from wm_casadi.continuation import _InverseUpdates
+
+    rng = np.random.default_rng(3)
+    n = 60
+    A = rng.standard_normal((n, n)) + 8.0 * np.eye(n)
+    inv = _InverseUpdates(A)
+    assert inv.ok
+    for _ in range(8):
+        s, y = rng.standard_normal(n), rng.standard_normal(n)
+        inv.update(s, y)
+        A = A + np.outer(y - A @ s, s) / (s @ s)
+        v = rng.standard_normal(n)
+        assert np.allclose(inv.solve(v), np.linalg.solve(A, v), rtol=1e-9, atol=1e-12)
+        assert np.allclose(inv.solve_t(v), np.linalg.solve(A.T, v), rtol=1e-9, atol=1e-12)
+    assert inv.ok
+
+
+def test_oriented_tangent_gives_the_null_vector_and_the_sign_of_its_determinant():
+    """oriented_tangent: dR/dy t = 0, |t| = 1, t . t_ref > 0, and the sign of det [dR/dy; t] equal
+    to numpy's slogdet of that matrix, for both orientations of the reference."""
+    from wm_casadi.continuation import oriented_tangent
+
+    rng = np.random.default_rng(4)
+    for n in (3, 20, 57):
+        J = rng.standard_normal((n, n + 1))
+        for t_ref in (rng.standard_normal(n + 1), -rng.standard_normal(n + 1)):
+            t, o = oriented_tangent(J, t_ref)
+            assert np.linalg.norm(J @ t) < 1e-10 and abs(np.linalg.norm(t) - 1.0) < 1e-12
+            assert t @ t_ref > 0
+            assert o == np.linalg.slogdet(np.vstack([J, t[None, :]]))[0]

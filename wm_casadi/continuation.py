@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.linalg.lapack import dgesv as _dgesv
+from scipy.linalg.lapack import dgesv as _dgesv, dgetrf as _dgetrf, dgetrs as _dgetrs
 
 from .errors import ConfigError
 from .hb import HarmonicBalance
@@ -228,6 +228,55 @@ def _norm(v) -> float:
     return math.sqrt(s) if s < math.inf else float(np.linalg.norm(v))   # overflow, nan: the exact one
 
 
+class _InverseUpdates:
+    """Solves with Broyden-updated matrices A_k = A_0 + rank-one updates from one LU of A_0.
+
+    Good Broyden's inverse H_{k+1} = H_k + (s - H_k y) (H_k^T s)^T / (s . H_k y) (Sherman-Morrison),
+    kept as H_k = H_0 + sum_i a_i b_i^T: a solve is one LU back-substitution and k dot products
+    instead of a new factorisation (16-mass Jenkins chain, 113 unknowns: 72 us a gesv, 8 us a
+    back-substitution).
+    """
+
+    def __init__(self, A0):
+        self.lu, self.piv, info = _dgetrf(A0)
+        self.ok = info == 0
+        self.a, self.b = [], []
+
+    def solve(self, v):
+        """H_k v."""
+        x = _dgetrs(self.lu, self.piv, v)[0]
+        for a, b in zip(self.a, self.b):
+            x += a * float(b @ v)
+        return x
+
+    def solve_t(self, v):
+        """H_k^T v."""
+        x = _dgetrs(self.lu, self.piv, v, trans=1)[0]
+        for a, b in zip(self.a, self.b):
+            x += b * float(a @ v)
+        return x
+
+    def update(self, s, y):
+        """After A_{k+1} = A_k + (y - A_k s) s^T / (s . s)."""
+        Hy = self.solve(y)
+        sHy = float(s @ Hy)
+        if not (abs(sHy) > 1e-12 * _norm(s) * _norm(Hy)) or len(self.a) >= 30:
+            self.ok = False   # nearly singular update (or a long run): plain solves from here
+            return
+        self.b.append(self.solve_t(s))
+        self.a.append((s - Hy) / sHy)
+
+
+class _NoInverse:
+    ok = False
+
+
+_NO_INVERSE = _NoInverse()
+
+#: unknowns from which the Broyden steps' solves reuse one LU (below, a gesv costs less than the bookkeeping)
+BROYDEN_LU_MIN = 40
+
+
 def _solve(A, b):
     # LAPACK's gesv directly: numpy's solve costs 4-7 us more a call on small systems
     # (Duffing H = 1: 4 x 4, ~370 solves in a continuation of 64 points)
@@ -308,6 +357,7 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
     lm = 0
     r_hist = [r]
     broyden_ok = broyden
+    inv = None   # the Broyden steps' solves from one LU of their first matrix (large systems)
     n_broyden = 0
     for it in range(1, max_iters + 1):
         if not np.isfinite(r):
@@ -321,7 +371,12 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
         r_hist.append(r)
         accepted = False
         if lam is None and fun_r is not None and broyden_ok:
-            d = _solve(A, -G)
+            if inv is None and len(y) >= BROYDEN_LU_MIN:
+                inv = _InverseUpdates(A)
+            d = inv.solve(-G) if inv is not None and inv.ok else None
+            if d is None or not math.isfinite(float(d.sum())):
+                inv = _NO_INVERSE
+                d = _solve(A, -G)
             if max_step is not None and _norm(d) > max_step:
                 d *= max_step / _norm(d)
             Gn = np.array(fun_r(y + d))
@@ -329,6 +384,8 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
             if np.isfinite(rn) and rn < 0.5 * r:
                 dd = d @ d
                 if dd > 0:
+                    if inv is not None and inv.ok:
+                        inv.update(d, Gn - G)
                     A = A + np.outer(Gn - G - A @ d, d) / dd  # Broyden's good update
                 y, G, r = y + d, Gn, rn
                 n_broyden += 1
@@ -595,6 +652,25 @@ class Counter:
 
 
 _Counter = Counter
+
+
+def oriented_tangent(jac, t_ref):
+    """(:func:`bordered_tangent`, sign of det [dR/dy; t] for that tangent t, 0 if singular).
+
+    The bordered solve's LU gives the sign: with [dR/dy; t_ref] z = e_n, z is the cofactor
+    vector of the last row over det [dR/dy; t_ref], so det [dR/dy; z/|z|] = det [dR/dy; t_ref] |z|
+    (one LU where the tangent and :func:`_orientation` took two).
+    """
+    n = jac.shape[0]
+    b = np.zeros(n + 1)
+    b[-1] = 1.0
+    lu, piv, z, info = _dgesv(np.vstack([jac, t_ref[None, :]]), b)
+    if info != 0 or not math.isfinite(float(z.sum())):
+        t = bordered_tangent(jac, t_ref)
+        return t, _orientation(jac, t)
+    d = np.diagonal(lu)
+    neg = int(np.count_nonzero(d < 0)) + int(np.count_nonzero(piv != np.arange(n + 1)))
+    return z / _norm(z), -1.0 if neg % 2 else 1.0
 
 
 def bordered_tangent(jac, t_ref):
@@ -950,6 +1026,16 @@ class _Tracer:
     def tangent(self, y, t_ref, jac=None):
         return bordered_tangent((_jacobian(self.F, y) if jac is None else jac)[:self.n], t_ref)
 
+    def orientation_from(self, y, t, jac=None) -> float:
+        """:meth:`orientation` at the current point of the trace, computed once per point
+        (every corrector attempt from it asks, a rejected step's too)."""
+        memo = self.__dict__.get("_o_memo")
+        if memo is not None and memo[0] is y and memo[1] is t:
+            return memo[2]
+        o = self.orientation(y, t, jac)
+        self._o_memo = (y, t, o)
+        return o
+
     def forward_tangent(self, y):
         t = self.tangent(y, self.e_w)
         return -t if t[-1] < 0 else t
@@ -1200,13 +1286,12 @@ class _Tracer:
                 # the sphere's other root, the branch we came along, or a corner that turns the
                 # branch back by more than 154 degrees: the orientation tells them apart
                 t_o = bordered_tangent(jac_n[:self.n], tk)
-                if self.orientation(yn, t_o, jac_n) * self.orientation(yk, tk, J_last) < 0:
+                if self.orientation(yn, t_o, jac_n) * self.orientation_from(yk, tk, J_last) < 0:
                     t_o = -t_o
                 if float(t_o @ sec) <= 0:
                     continue
-            tn = self.tangent(yn, sec / max(np.linalg.norm(sec), 1e-300), jac_n)
-            flipped = abs(float(tn @ tk)) < self.cos_max and self.orientation(yn, tn, jac_n) * \
-                self.orientation(yk, tk, J_last) < 0
+            tn, o_n = oriented_tangent(jac_n[:self.n], sec / max(_norm(sec), 1e-300))
+            flipped = abs(float(tn @ tk)) < self.cos_max and o_n * self.orientation_from(yk, tk, J_last) < 0
             if flipped:
                 # the tangent line turned by more than max_angle within the step: a corner, where
                 # the secant (mostly along the incoming piece when yn is just past the corner)

@@ -381,3 +381,10 @@ def test_a_restart_whose_gain_does_not_survive_convergence_is_flagged(tmp_path, 
     assert best["max_total_force_N"] == conv["before_restart_1"]["max_total_force_N"]
     assert (best["harmonics"], best["points"]) == (conv["before_restart_1"]["harmonics"],
                                                    conv["before_restart_1"]["points"])
+
+
+@pytest.mark.parametrize("case", [3, -1, 1.0, True])
+def test_verify_of_one_case_names_the_allowed_indices(case):
+    prob = DesignProblem(load_design_config(ROOT / "configs" / "opt_2d_friction_loads.toml"))
+    with pytest.raises(ValueError, match=r"verify: case = .*: must be an index 0\.\.2 of the 3 \[\[design.cases\]\]"):
+        prob.verify({"k": 6000.0, "muN": 200.0, "kd": 200000.0}, case=case)

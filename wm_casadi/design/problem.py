@@ -121,6 +121,10 @@ class DesignProblem:
         """
         if case is not None and not self.cases:
             raise ValueError(f"verify: case = {case} given but the problem has no [[design.cases]]")
+        if case is not None and (isinstance(case, bool) or not isinstance(case, (int, np.integer))
+                                 or not 0 <= case < len(self.cases)):
+            raise ValueError(f"verify: case = {case!r}: must be an index 0..{len(self.cases) - 1} of the "
+                             f"{len(self.cases)} [[design.cases]] (case_index(name) gives it by name)")
         key = self._verify_key(design, limits, max_points, hb)
         if key is not None and key in self._verified:
             # the same design, limits and discretisation again (e.g. the far side of a located

@@ -108,7 +108,9 @@ def test_products_through_the_2H_lowest_harmonics():
 ], ids=["3d", "chain"])
 def test_the_reordered_located_jacobian_equals_the_plain_one(kind, params, opts, monkeypatch):
     """Above ``REORDER_MIN`` the located march's Jacobian sums over the elements first, with the
-    columns in (DOF, harmonic) order: the same matrix as the plain order (checked against AD above)."""
+    columns in (DOF, harmonic) order: the same matrix as the plain order (checked against AD above).
+    At the small amplitude every element sticks the whole period: the mean terms (g_mean), which
+    the reordered path adds as one rank-one product per element."""
     _, model = build_model(kind, params, opts)
     settings = HBSettings(harmonics=3, points=32, jenkins="located")
     plain = HarmonicBalance(model, settings)
@@ -116,8 +118,8 @@ def test_the_reordered_located_jacobian_equals_the_plain_one(kind, params, opts,
     monkeypatch.setattr(HarmonicBalance, "REORDER_MIN", 0)
     reordered = HarmonicBalance(model, settings)
     rng = np.random.default_rng(11)
-    for _ in range(3):
-        x = rng.normal(size=plain.n_x) * 2.0
+    for scale in (2.0, 2.0, 1e-3):
+        x = rng.normal(size=plain.n_x) * scale
         om = rng.uniform(0.5, 2.0) if kind == "chain" else rng.uniform(5.0, 60.0)
         Ja = plain.jacobian(x, om)[1].copy()
         Jb = reordered.jacobian(x, om)[1].copy()

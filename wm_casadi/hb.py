@@ -695,8 +695,8 @@ class HarmonicBalance:
         else:
             G, g_mean = jenkins_located_jacobian_matrix(s_v, m_v, f_v, trace, KD, MU)   # (ne N, 2 ne N), (ne, N)
             dF = G @ np.concatenate([Ws, Wm], axis=1).reshape(2 * ne * N, nx)
-        dF += (g_mean[:, :, None] * Ws.mean(axis=1)[:, None, :]).reshape(ne * N, nx)
         if not w["bh"]:
+            dF += (g_mean[:, :, None] * Ws.mean(axis=1)[:, None, :]).reshape(ne * N, nx)
             # T[e j, h n + a] = P[j, h] D[a, e, j]: one product T^T dF (the bits of the paths
             # recorded before the reordering, kept where it gains nothing)
             T = (self._P[None, :, :, None] * D.transpose(1, 2, 0)[:, :, None, :]).reshape(ne * N, nx)
@@ -705,6 +705,12 @@ class HarmonicBalance:
         # one product with P (H = 12, N = 512: 23 instead of 92 MFlop, and no (ne N, n_x) T array)
         Y = np.matmul(D.transpose(2, 0, 1), dF.reshape(ne, N, nx).transpose(1, 0, 2))        # (N, n, n_x)
         Jm = w["PT"] @ Y.reshape(N, n * nx)                                                   # [h, a, (b, h')]
+        # the elements' mean terms, g_mean[e, j] times the mean over the samples of d s_e / dX, are
+        # rank one per element: sum_e (sum_j P[j, h] D[a, e, j] g_mean[e, j]) mean_e[(b, h')], with
+        # mean_e = S_e E0^T / N, instead of adding them into dF (H = 12, N = 512: 1.0 -> 0.05 ms)
+        mean = np.matmul(S, self._E[0].T).reshape(ne, nx) / N                                  # (ne, (b, h'))
+        Q = w["PT"] @ (D * g_mean[None, :, :]).transpose(2, 0, 1).reshape(N, n * ne)           # [h, (a, e)]
+        Jm += (Q.reshape(nh * n, ne) @ mean).reshape(nh, n * nx)
         return Jm.reshape(nx, n, nh).transpose(0, 2, 1).reshape(nx, nx)
 
     #: N n_x from which :meth:`_located_march_jacobian` is reordered (3D drum: H >= 5 at N = 256;

@@ -25,6 +25,13 @@ CASES = [
     ("chain", dict(F=1.0, c=0.05), dict(masses=4, forced=[4], elements=[
         {"type": "jenkins", "dofs": [2], "kd": 1.0, "muN": 0.5},
         {"type": "jenkins", "dofs": [4, 2], "kd": 2.0, "muN": 1.0}]), 3, 32, "located"),
+    # each element on its own one or two DOFs of 8 (the per-element assembly), one never slipping
+    ("chain", dict(F=1.0, c=0.05), dict(masses=8, forced=[8], elements=[
+        {"type": "jenkins", "dofs": [2], "kd": 1.0, "muN": 0.5},
+        {"type": "jenkins", "dofs": [4, 2], "kd": 2.0, "muN": 1.0},
+        {"type": "jenkins", "dofs": [6], "kd": 0.5, "muN": 0.3},
+        {"type": "jenkins", "dofs": [7], "kd": 0.5, "muN": 1e3},
+        {"type": "jenkins", "dofs": [8], "kd": 0.2, "muN": 0.2}]), 3, 32, "uniform"),
 ]
 
 
@@ -38,6 +45,8 @@ def test_chain_equals_ad(kind, params, opts, H, N, quad, mean):
                                               jenkins=jenkins))
     ad = HarmonicBalance(model, HBSettings(harmonics=H, points=N, quadrature=quad, mean=mean, jacobian="ad",
                                            jenkins=jenkins))
+    if kind == "chain" and opts["masses"] == 8:
+        assert chain._jenkins_elements is not None  # the per-element path, not the block
     rng = np.random.default_rng(3)
     slipping = 0
     for _ in range(3):

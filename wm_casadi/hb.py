@@ -572,7 +572,7 @@ class HarmonicBalance:
 
     def _jacobian_chain(self, x, omega, p):
         out = self._buf_chain(x, omega, p)
-        R, A, B, C, W, D, Qp, Qpp = out[:8]
+        R, _, _, _, W, D, Qp, Qpp = out[:8]     # dr/dq, dr/dq', dr/dq'' are read from the flat buffers
         n, nh, N = self.n_dof, self.n_harm, self.N
         P = self._P
         # J[h,a,k,b] = sum_j P[j,h] (A_j E0[k,j] + Omega B_j E1[k,j] + Omega^2 C_j E2[k,j])[a,b],
@@ -605,8 +605,7 @@ class HarmonicBalance:
                 upairs, Me = self._jenkins_per_element(D, S, KD, last, moving)
                 M[upairs] += Me
             else:
-                ia, ib, rows = self._jenkins_block
-                M[rows] += self._jenkins_on_block(D, S, KD, last, moving)
+                M[self._jenkins_block[2]] += self._jenkins_on_block(D, S, KD, last, moving)
         J = M.reshape(n, n, nh, nh).transpose(2, 0, 3, 1).reshape(nh * n, nh * n)
         if self._located:
             J += self._located_march_jacobian(out[8:], D)

@@ -103,11 +103,12 @@ class ContinuationSettings:
         ``100 step_min``. It saves about a third of the Jacobians of the Jenkins chains (8 masses,
         H = 3: 830 -> 576) and 14 % on the 3D drum with gravity, with the same folds. With it, a step
         whose secant is more than ``max_angle`` off the tangent is rejected too (a point on
-        another part of the branch, which larger steps reach more often). Off by default:
-        on the 2D gravity load cases (heavy case, k 6000, muN 204.78, kd 200000) the changed
-        points moved the start of a bridge trace at a junction of more than two pieces, which
-        then went round a loop instead of out of the speed range, and the gap stayed open;
-        the secant rule alone changed the main job's branch and the gravity load cases' bracket.
+        another part of the branch, which larger steps reach more often). Off by default: the
+        larger steps move the points at which three stability tests of the main job judge its
+        labels against shooting, and those labels are not yet re-judged (BENCHMARKS.md). (The
+        bridge trace of the gravity load cases that once failed with it on ran back along
+        itself at a kink fold with either setting; that was a backward trace without its own
+        previous point, since fixed.)
     backfill : int
         After a restart, follow the new branch backwards for at most this many points;
         if it comes back below the speed where the old one was left, those points are
@@ -267,12 +268,6 @@ class _InverseUpdates:
         self.a.append((s - Hy) / sHy)
 
 
-class _NoInverse:
-    ok = False
-
-
-_NO_INVERSE = _NoInverse()
-
 #: unknowns from which the Broyden steps' solves reuse one LU (below, a gesv costs less than the bookkeeping)
 BROYDEN_LU_MIN = 40
 
@@ -352,12 +347,12 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
     else:
         G, A = (np.array(v) for v in fun(y))
         exact = True
-    r = float(_norm(G))
+    r = _norm(G)
     lam = None  # None: plain (damped) Newton; a number: Levenberg-Marquardt
     lm = 0
     r_hist = [r]
     broyden_ok = broyden
-    inv = None   # the Broyden steps' solves from one LU of their first matrix (large systems)
+    inv = None   # the Broyden steps' solves from one LU of their first matrix (False: small system)
     n_broyden = 0
     for it in range(1, max_iters + 1):
         if not np.isfinite(r):
@@ -371,20 +366,21 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
         r_hist.append(r)
         accepted = False
         if lam is None and fun_r is not None and broyden_ok:
-            if inv is None and len(y) >= BROYDEN_LU_MIN:
-                inv = _InverseUpdates(A)
-            d = inv.solve(-G) if inv is not None and inv.ok else None
+            if inv is None:
+                inv = _InverseUpdates(A) if len(y) >= BROYDEN_LU_MIN else False
+            d = inv.solve(-G) if inv and inv.ok else None
             if d is None or not math.isfinite(float(d.sum())):
-                inv = _NO_INVERSE
+                if inv:
+                    inv.ok = False
                 d = _solve(A, -G)
             if max_step is not None and _norm(d) > max_step:
                 d *= max_step / _norm(d)
             Gn = np.array(fun_r(y + d))
-            rn = float(_norm(Gn))
+            rn = _norm(Gn)
             if np.isfinite(rn) and rn < 0.5 * r:
                 dd = d @ d
                 if dd > 0:
-                    if inv is not None and inv.ok:
+                    if inv and inv.ok:
                         inv.update(d, Gn - G)
                     A = A + np.outer(Gn - G - A @ d, d) / dd  # Broyden's good update
                 y, G, r = y + d, Gn, rn
@@ -406,7 +402,7 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
             A_far = None
             for _ in range(3 if reject_slow else 5):
                 Gn, An = trial(y + alpha * d, A_far is None)
-                rn = float(_norm(Gn))
+                rn = _norm(Gn)
                 if np.isfinite(rn) and rn < r:
                     y, G, r = y + alpha * d, Gn, rn
                     A = An if An is not None else np.array(fun(y)[1])
@@ -420,7 +416,7 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
                 # cycles between the two sides; the far side's Jacobian is the right one there
                 d = _solve(A_far, -G)
                 Gn, An = fun(y + d)
-                rn = float(_norm(Gn))
+                rn = _norm(Gn)
                 if np.isfinite(rn) and rn < r:
                     y, G, A, r = y + d, np.array(Gn), np.array(An), rn
                     accepted = True
@@ -441,7 +437,7 @@ def _newton(fun, y0, tol, max_iters, max_step, reject_slow, fun_r, jac0, max_lm,
             for _ in range(14):
                 d = _solve(AtA + lam * I, -g)
                 Gn, An = trial(y + d, False)
-                rn = float(_norm(Gn))
+                rn = _norm(Gn)
                 if np.isfinite(rn) and rn < r:
                     y, G, r = y + d, Gn, rn
                     A = An if An is not None else np.array(fun(y)[1])
@@ -661,16 +657,19 @@ def oriented_tangent(jac, t_ref):
     vector of the last row over det [dR/dy; t_ref], so det [dR/dy; z/|z|] = det [dR/dy; t_ref] |z|
     (one LU where the tangent and :func:`_orientation` took two).
     """
-    n = jac.shape[0]
-    b = np.zeros(n + 1)
-    b[-1] = 1.0
-    lu, piv, z, info = _dgesv(np.vstack([jac, t_ref[None, :]]), b)
+    lu, piv, z, info = _dgesv(*_bordered_system(jac, t_ref))
     if info != 0 or not math.isfinite(float(z.sum())):
         t = bordered_tangent(jac, t_ref)
         return t, _orientation(jac, t)
-    d = np.diagonal(lu)
-    neg = int(np.count_nonzero(d < 0)) + int(np.count_nonzero(piv != np.arange(n + 1)))
+    neg = int(np.count_nonzero(np.diagonal(lu) < 0)) + int(np.count_nonzero(piv != np.arange(len(piv))))
     return z / _norm(z), -1.0 if neg % 2 else 1.0
+
+
+def _bordered_system(jac, t_ref):
+    """[dR/dy; t_ref] and the right-hand side (0, ..., 0, 1) of the bordered tangent solve."""
+    b = np.zeros(jac.shape[0] + 1)
+    b[-1] = 1.0
+    return np.vstack([jac, t_ref[None, :]]), b
 
 
 def bordered_tangent(jac, t_ref):
@@ -679,10 +678,7 @@ def bordered_tangent(jac, t_ref):
     The solution t of [dR/dy; t_ref] t = (0, ..., 0, 1), normalised: the null vector of
     dR/dy oriented along the reference direction ``t_ref`` (the previous tangent or a secant).
     """
-    n = jac.shape[0]
-    b = np.zeros(n + 1)
-    b[-1] = 1.0
-    t = _solve(np.vstack([jac, t_ref[None, :]]), b)
+    t = _solve(*_bordered_system(jac, t_ref))
     return t / np.linalg.norm(t)
 
 
@@ -787,10 +783,12 @@ def _kink_step(F, yk, tk, y_prev, ds, s):
                 if back is not None and float(sec @ back) < -RETRACE_COS * np.linalg.norm(sec) \
                         and float(tn @ tk) < -RETRACE_COS:
                     # straight back along the way we came (within 0.8 degrees), its tangent reversed:
-                    # the incoming piece, not a turn. Measured on the gravity load cases (heavy case,
-                    # k 6000, muN 204.78, kd 200000, a backward trace at 14.4164 rad/s: a turn of
-                    # 179.997 degrees that sent the trace back and forth between 14.416 and 15.237
-                    # rad/s along itself for 400 points)
+                    # the incoming piece, not a turn. A backstop: the reversal measured on the gravity
+                    # load cases (heavy case, k 6000, muN 204.78, kd 200000, a backward trace at
+                    # 14.4164 rad/s turned by 179.997 degrees and went to and fro along itself) came
+                    # from a backward trace that passed no previous point (back = None, where this
+                    # test cannot act either); with its own previous point the angle rule above takes
+                    # a way out first, and this keeps the orientation fallback from the way back
                     continue
                 if float(tn @ sec) > 0:  # oriented along the branch it leads away from y_k
                     return rc, rc.x, tn
@@ -986,6 +984,7 @@ class _Tracer:
         # current point, tangent, step; exact [dR/dX, dR/dw] at the last accepted point
         self.y = self.t = None
         self.back_prev = None   # [previous point] while a backward trace runs
+        self._o_memo = None     # (y, t, orientation) of the current point (orientation_from)
         self.ds = s.step
         self.J_last = None
         self.top = None
@@ -1029,7 +1028,7 @@ class _Tracer:
     def orientation_from(self, y, t, jac=None) -> float:
         """:meth:`orientation` at the current point of the trace, computed once per point
         (every corrector attempt from it asks, a rejected step's too)."""
-        memo = self.__dict__.get("_o_memo")
+        memo = self._o_memo
         if memo is not None and memo[0] is y and memo[1] is t:
             return memo[2]
         o = self.orientation(y, t, jac)

@@ -11,6 +11,7 @@ import pytest
 from wm_casadi.config import load_config
 from wm_casadi.worker import RunWorker
 from wm_casadi.run import run, write_run
+from test_reliability import _alive, _children  # /proc: a pid's live children, a pid not a zombie
 
 ROOT = Path(__file__).resolve().parents[1]
 # a drum model (both figures, stability styles) that runs in about a second
@@ -270,33 +271,12 @@ def test_a_worker_without_figures_is_not_asked_to_draw(drum_result):
     assert res.summary["solver"]["worker"]["analysed"] > 0
 
 
-def _children(pid):
-    import glob
-
-    out = []
-    for f in glob.glob(f"/proc/{pid}/task/*/children"):
-        try:  # a thread may end between the listing and the read
-            with open(f) as fh:
-                out += [int(c) for c in fh.read().split()]
-        except (FileNotFoundError, ProcessLookupError):
-            pass
-    return out
-
-
 def _cmdline(pid) -> str:
     try:
         with open(f"/proc/{pid}/cmdline") as fh:
             return fh.read()
     except (FileNotFoundError, ProcessLookupError):
         return "resource_tracker"  # gone: not the worker we wait for
-
-
-def _alive(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs /proc (Linux)")
